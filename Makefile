@@ -1,0 +1,70 @@
+# csr_ros: one-command setup and test. `make test` sets up whatever is missing, then runs the tests.
+# Setup is idempotent: each step leaves a stamp in .venv/ and reruns only when its inputs change.
+
+PYTHON ?= python3.11
+VENV := $(CURDIR)/.venv
+BIN := $(VENV)/bin
+MSG_BUILD := $(CURDIR)/build/csr_msgs
+CMAKE_GENERATOR := $(if $(shell command -v ninja 2>/dev/null),Ninja,Unix Makefiles)
+
+MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv)
+PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) \
+	$(shell find csr_ros -name '*.py' 2>/dev/null)
+
+.PHONY: setup test lint bench clean help
+.DEFAULT_GOAL := help
+
+help:
+	@echo "make setup   create .venv, install pinned requirements, build csr_msgs, install csr_ros"
+	@echo "make test    setup (if needed), then run the test suite"
+	@echo "make lint    ruff check"
+	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
+	@echo "make clean   remove .venv and build/"
+
+setup: $(VENV)/.stamp-csr_ros
+
+$(VENV)/.stamp-prereqs:
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "ERROR: $(PYTHON) not found. csr_ros needs Python 3.11 (the ROS 2 Jazzy wheels are cp311); install it or pass PYTHON=/path/to/python3.11." >&2; exit 1; }
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { echo "ERROR: $(PYTHON) is not Python 3.11 ($$($(PYTHON) --version 2>&1))." >&2; exit 1; }
+	@$(PYTHON) -c 'import venv, ensurepip' 2>/dev/null || { echo "ERROR: $(PYTHON) lacks the venv/ensurepip modules (Debian: apt-get install python3.11-venv)." >&2; exit 1; }
+	@command -v cmake >/dev/null 2>&1 || { echo "ERROR: cmake not found; it builds the csr_msgs interfaces (Debian: apt-get install cmake)." >&2; exit 1; }
+	@command -v cc >/dev/null 2>&1 && command -v c++ >/dev/null 2>&1 || { echo "ERROR: a C and C++ compiler (cc, c++) are needed to build csr_msgs (Debian: apt-get install build-essential)." >&2; exit 1; }
+	@test -f $(CURDIR)/requirements.txt || { echo "ERROR: requirements.txt missing; run make from the repository root." >&2; exit 1; }
+	@echo "[setup] prerequisites ok: $$($(PYTHON) --version), $$(cmake --version | head -1), generator $(CMAKE_GENERATOR)"
+	@$(PYTHON) -m venv $(VENV)
+	@touch $@
+
+$(VENV)/.stamp-requirements: requirements.txt $(VENV)/.stamp-prereqs
+	@echo "[setup] installing pinned requirements into .venv (first time: about 2 minutes)"
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	@touch $@
+
+$(VENV)/.stamp-csr_msgs: $(MSG_SOURCES) $(VENV)/.stamp-requirements
+	@echo "[setup] building csr_msgs into .venv"
+	PATH="$(BIN):$$PATH" AMENT_PREFIX_PATH="$(VENV)" CMAKE_PREFIX_PATH="$(VENV)" \
+		cmake -S msg_defs -B $(MSG_BUILD) -G "$(CMAKE_GENERATOR)" -DCMAKE_INSTALL_PREFIX="$(VENV)" \
+		-DPython3_EXECUTABLE="$(BIN)/python" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release --log-level=WARNING
+	PATH="$(BIN):$$PATH" cmake --build $(MSG_BUILD) --parallel
+	cmake --install $(MSG_BUILD) > $(MSG_BUILD)/install.log
+	@env -i HOME="$$HOME" PATH=/usr/bin:/bin $(BIN)/python -c 'import csr_msgs.msg, csr_msgs.srv' \
+		|| { echo "ERROR: csr_msgs was built but does not import from .venv" >&2; exit 1; }
+	@touch $@
+
+$(VENV)/.stamp-csr_ros: $(PKG_SOURCES) $(VENV)/.stamp-csr_msgs
+	@echo "[setup] installing csr_ros into .venv"
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation .
+	@rm -rf build/lib build/bdist.* csr_ros.egg-info
+	@touch $@
+	@echo "[setup] done: executables are in .venv/bin (on a native ROS install: ros2 run csr_ros <exe>)"
+
+test: setup
+	$(BIN)/python -m pytest test
+
+lint: setup
+	$(BIN)/ruff check .
+
+bench: setup
+	$(BIN)/bench_graph_update
+
+clean:
+	rm -rf $(VENV) build

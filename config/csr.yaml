@@ -1,0 +1,20 @@
+# csr_ros parameters, in ROS 2 --params-file format: one section per node.
+# The plain-Python commands (benchmarks, evaluation) read the same sections through csr_ros.config.
+
+graph_builder:
+  ros__parameters:
+    # M_CSR: a local node matches a global node when their cosine is strictly above this (paper: 0.5).
+    match_threshold: 0.5
+    # How matched features are merged: "ema" = normalise((old + new) / 2), the official CSR code;
+    # "mean" = normalise(sum of all observations), the count-weighted mean.
+    averaging: "ema"
+    # Embodied state graph: poses within these tolerances are one state.
+    position_tolerance_m: 0.1
+    rotation_tolerance_deg: 10.0
+
+change_detector:
+  ros__parameters:
+    # Walkthrough and unshuffle nodes are the same object when their object-feature cosine exceeds this.
+    object_match_threshold: 0.4
+    # A matched object moved when its scene-node cosine is below this.
+    moved_threshold: 0.8

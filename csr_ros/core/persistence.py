@@ -1,0 +1,128 @@
+"""Saving and loading scene graphs and state graphs without pickle.
+
+A graph file is one uncompressed ``.npz`` archive: the numeric arrays of the scene graph under ``scene/``,
+those of the state graph under ``state/``, and one JSON document (``meta.json``, stored as a uint8 array) with
+the format name, the format version and each graph's metadata. Loading uses ``allow_pickle=False``, so a file
+can hold numbers and text only. Writes go to a temporary file in the same directory that is then renamed over
+the target, so a crash or a failed write never leaves a half-written file or destroys the previous one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csr_ros.core.scene_graph import SceneGraph
+from csr_ros.core.state_graph import StateGraph
+
+FORMAT_NAME = "csr_ros.graphs"
+FORMAT_VERSION = 1
+_META_KEY = "meta.json"
+_SCENE_PREFIX = "scene/"
+_STATE_PREFIX = "state/"
+
+
+class GraphFileError(ValueError):
+    """A graph file is corrupt, truncated, of another format or of an unsupported version."""
+
+
+@dataclass
+class GraphFile:
+    """The contents of a graph file. Either graph may be absent; ``info`` is free-form JSON metadata."""
+
+    scene_graph: SceneGraph | None = None
+    state_graph: StateGraph | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def save_graphs(
+    path: str | os.PathLike[str],
+    scene_graph: SceneGraph | None = None,
+    state_graph: StateGraph | None = None,
+    info: dict[str, Any] | None = None,
+) -> Path:
+    """Atomically write a scene graph and/or a state graph to ``path``; returns the path written."""
+    if scene_graph is None and state_graph is None:
+        raise ValueError("save_graphs needs a scene graph, a state graph or both")
+    path = Path(path)
+    meta: dict[str, Any] = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "info": dict(info or {})}
+    arrays: dict[str, np.ndarray] = {}
+    if scene_graph is not None:
+        scene_meta, scene_arrays = scene_graph.to_arrays()
+        meta["scene_graph"] = scene_meta
+        arrays.update({_SCENE_PREFIX + k: v for k, v in scene_arrays.items()})
+    if state_graph is not None:
+        state_meta, state_arrays = state_graph.to_arrays()
+        meta["state_graph"] = state_meta
+        arrays.update({_STATE_PREFIX + k: v for k, v in state_arrays.items()})
+    try:
+        meta_bytes = json.dumps(meta, allow_nan=False, sort_keys=True).encode("utf-8")
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"graph metadata is not plain JSON: {exc}") from exc
+    arrays[_META_KEY] = np.frombuffer(meta_bytes, dtype=np.uint8)
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            np.savez(handle, **arrays)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        # The previous file at `path`, if any, is untouched: only the temporary file is removed.
+        if os.path.exists(tmp_name):
+            os.unlink(tmp_name)
+        raise
+    return path
+
+
+def load_graphs(path: str | os.PathLike[str]) -> GraphFile:
+    """Read a file written by :func:`save_graphs`.
+
+    Raises FileNotFoundError when the file does not exist and GraphFileError (a ValueError) when it is not a
+    valid graph file of a supported version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"graph file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            # Reading every member checks each one's CRC, so truncation and bit rot are caught here.
+            arrays = {name: archive[name] for name in archive.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise GraphFileError(f"{path} is not a readable graph file (corrupt or truncated?): {exc}") from exc
+
+    if _META_KEY not in arrays:
+        raise GraphFileError(f"{path} has no {_META_KEY}: not a csr_ros graph file")
+    try:
+        meta = json.loads(arrays.pop(_META_KEY).tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise GraphFileError(f"{path}: {_META_KEY} is not valid JSON: {exc}") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise GraphFileError(f"{path} is not a csr_ros graph file (format {meta.get('format')!r})")
+    if meta.get("version") != FORMAT_VERSION:
+        raise GraphFileError(
+            f"{path} has graph format version {meta.get('version')!r}; this csr_ros reads version {FORMAT_VERSION}"
+        )
+
+    result = GraphFile(info=dict(meta.get("info") or {}))
+    try:
+        if "scene_graph" in meta:
+            result.scene_graph = SceneGraph.from_arrays(meta["scene_graph"], _strip(arrays, _SCENE_PREFIX))
+        if "state_graph" in meta:
+            result.state_graph = StateGraph.from_arrays(meta["state_graph"], _strip(arrays, _STATE_PREFIX))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise GraphFileError(f"{path}: inconsistent graph contents: {exc}") from exc
+    return result
+
+
+def _strip(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}

@@ -1,0 +1,210 @@
+"""Rearrangement planning over the fused state graph (CSR, Sec. 3.4).
+
+For each object that moved between the walkthrough and the unshuffle trajectory: BFS to a state where the
+unshuffle trajectory saw it, Pickup, BFS to a state where the walkthrough saw it, Place. Objects are served
+greedily, nearest pickup state first. Pure Python: no ROS and no torch import here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.types import PICKUP, PLACE, Phase
+
+__all__ = ["ObjectPlan", "RearrangementPlan", "plan_rearrangement", "plan_to_node"]
+
+
+@dataclass
+class ObjectPlan:
+    """Plan for one moved object: walk to it, pick it up, walk to where it was in the walkthrough, place it.
+
+    pickup_state / place_state are the state ids where Pickup / Place happen; reason says what is missing
+    when reachable is False ("" otherwise).
+    """
+
+    walkthrough_node: int
+    unshuffle_node: int
+    reachable: bool
+    actions_to_object: list[str] = field(default_factory=list)
+    actions_to_goal: list[str] = field(default_factory=list)
+    pickup_state: int | None = None
+    place_state: int | None = None
+    reason: str = ""
+
+    @property
+    def actions(self) -> list[str]:
+        """actions_to_object + [Pickup] + actions_to_goal + [Place]; [] when unreachable."""
+        if not self.reachable:
+            return []
+        return [*self.actions_to_object, PICKUP, *self.actions_to_goal, PLACE]
+
+
+@dataclass
+class RearrangementPlan:
+    """The whole plan: objects in execution order (reachable ones in greedy order, then unreachable ones)."""
+
+    start_state: int
+    objects: list[ObjectPlan] = field(default_factory=list)
+
+    @property
+    def actions(self) -> list[str]:
+        """All actions of the reachable objects, in execution order."""
+        return [a for obj in self.objects if obj.reachable for a in obj.actions]
+
+    @property
+    def unreachable(self) -> list[ObjectPlan]:
+        """The objects that could not be planned."""
+        return [obj for obj in self.objects if not obj.reachable]
+
+    @property
+    def end_state(self) -> int:
+        """The state the agent is in after executing the plan."""
+        for obj in reversed(self.objects):
+            if obj.reachable and obj.place_state is not None:
+                return obj.place_state
+        return self.start_state
+
+
+def plan_to_node(
+    state_graph: StateGraph, start_state: int, node_id: int, phase: Phase | int
+) -> list[str] | None:
+    """Shortest actions from start_state to any state where the given phase saw node_id (None if none)."""
+    goals = state_graph.states_seeing(node_id, phase)
+    if not goals:
+        state_graph.state(start_state)  # still reject an invalid start
+        return None
+    return state_graph.shortest_path(start_state, goals)
+
+
+@dataclass
+class _Pending:
+    walkthrough_node: int
+    unshuffle_node: int
+    pickup_goals: list[int]
+    place_goals: list[int]
+
+
+def _parse_moved(moved: Iterable[tuple[int, int]]) -> list[tuple[int, int]]:
+    pairs: list[tuple[int, int]] = []
+    seen_w: set[int] = set()
+    seen_u: set[int] = set()
+    for pair in moved:
+        try:
+            w, u = pair
+            w, u = int(w), int(u)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"moved entries must be (walkthrough_node, unshuffle_node) pairs, got {pair!r}"
+            ) from None
+        # The change detector matches one-to-one; a repeated id means two plans would fight over one object.
+        if w in seen_w:
+            raise ValueError(f"walkthrough node {w} appears in more than one moved pair")
+        if u in seen_u:
+            raise ValueError(f"unshuffle node {u} appears in more than one moved pair")
+        seen_w.add(w)
+        seen_u.add(u)
+        pairs.append((w, u))
+    return pairs
+
+
+def _unseen_reason(w: int, u: int, pickup: list[int], place: list[int]) -> str:
+    missing = []
+    if not pickup:
+        missing.append(f"unshuffle node {u} was never seen during the unshuffle trajectory")
+    if not place:
+        missing.append(f"walkthrough node {w} was never seen during the walkthrough")
+    return "; ".join(missing)
+
+
+def plan_rearrangement(
+    state_graph: StateGraph,
+    moved: Iterable[tuple[int, int]],
+    start_state: int | None = None,
+) -> RearrangementPlan:
+    """Greedy pick-and-place plan for the moved (walkthrough_node, unshuffle_node) pairs.
+
+    At each step the remaining object whose pickup state is fewest actions away from the current state is
+    served next (ties: lower walkthrough id, then unshuffle id); its pickup state is the nearest state where
+    the unshuffle trajectory saw it from which a walkthrough-seen state is reachable, and afterwards the agent
+    stands at its place state. Objects never seen in a phase or with no path are returned as unreachable,
+    with a reason, after the reachable ones. ValueError for an empty graph or an invalid start state.
+    """
+    start = state_graph.start_state if start_state is None else start_state
+    if start is None:
+        raise ValueError("state graph is empty: no start state to plan from")
+    start = state_graph.state(start).id  # validates the id
+
+    plan = RearrangementPlan(start_state=start)
+    unreachable: list[ObjectPlan] = []
+    pending: list[_Pending] = []
+    for w, u in _parse_moved(moved):
+        pickup = state_graph.states_seeing(u, Phase.UNSHUFFLE)
+        place = state_graph.states_seeing(w, Phase.WALKTHROUGH)
+        if pickup and place:
+            pending.append(_Pending(w, u, pickup, place))
+        else:
+            unreachable.append(ObjectPlan(w, u, False, reason=_unseen_reason(w, u, pickup, place)))
+
+    # Path from a pickup state to the nearest place state does not depend on where the agent came from.
+    place_paths: dict[tuple[int, int], tuple[list[str], list[int]] | None] = {}
+
+    def goal_path(obj: _Pending, pickup_state: int) -> tuple[list[str], list[int]] | None:
+        key = (obj.walkthrough_node, pickup_state)
+        if key not in place_paths:
+            place_paths[key] = state_graph.shortest_path_states(pickup_state, obj.place_goals)
+        return place_paths[key]
+
+    current = start
+    while pending:
+        dist = state_graph.distances_from(current)
+        order = {s: i for i, s in enumerate(dist)}  # BFS discovery order, the tie-break shortest_path uses
+        best: tuple[tuple[int, int, int], _Pending, int] | None = None
+        for obj in pending:
+            reachable = sorted((s for s in obj.pickup_goals if s in dist), key=lambda s: (dist[s], order[s]))
+            for p in reachable:
+                if goal_path(obj, p) is not None:
+                    key = (dist[p], obj.walkthrough_node, obj.unshuffle_node)
+                    if best is None or key < best[0]:
+                        best = (key, obj, p)
+                    break
+        if best is None:
+            break
+        _, obj, pickup_state = best
+        to_object = state_graph.shortest_path(current, [pickup_state])
+        to_goal = goal_path(obj, pickup_state)
+        assert to_object is not None and to_goal is not None  # both were checked reachable above
+        place_state = to_goal[1][-1]
+        plan.objects.append(
+            ObjectPlan(
+                obj.walkthrough_node,
+                obj.unshuffle_node,
+                True,
+                actions_to_object=list(to_object),
+                actions_to_goal=list(to_goal[0]),
+                pickup_state=pickup_state,
+                place_state=place_state,
+            )
+        )
+        pending.remove(obj)
+        current = place_state
+
+    # Whatever is left cannot be planned from where the agent ended up; say which half of the plan failed.
+    dist = state_graph.distances_from(current)
+    for obj in pending:
+        if not any(s in dist for s in obj.pickup_goals):
+            reason = (
+                f"no path from state {current} to a state where the unshuffle trajectory saw node "
+                f"{obj.unshuffle_node} (states {obj.pickup_goals})"
+            )
+        else:
+            reason = (
+                f"no path from any reachable pickup state of unshuffle node {obj.unshuffle_node} to a state "
+                f"where the walkthrough saw node {obj.walkthrough_node} (states {obj.place_goals})"
+            )
+        unreachable.append(ObjectPlan(obj.walkthrough_node, obj.unshuffle_node, False, reason=reason))
+
+    unreachable.sort(key=lambda o: (o.walkthrough_node, o.unshuffle_node))
+    plan.objects.extend(unreachable)
+    return plan

@@ -1,0 +1,11 @@
+# The plan to put one moved object back: go to it, pick it up, go to its place, place it.
+
+uint32 walkthrough_node_id      # the object in the walkthrough graph (where it belongs)
+uint32 unshuffle_node_id        # the object in the unshuffle graph (where it is now)
+bool reachable                  # false: no plan; `reason` says why
+string reason                   # "" when reachable
+uint32 pickup_state             # state where the unshuffle graph saw the object (valid if reachable)
+uint32 place_state              # state where the walkthrough graph saw the object (valid if reachable)
+string[] actions_to_object      # navigation actions from the previous object's place state (or start)
+string[] actions_to_goal        # navigation actions from pickup_state to place_state
+# Execution: actions_to_object, then "Pickup", then actions_to_goal, then "Place".

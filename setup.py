@@ -1,0 +1,29 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "csr_ros"
+
+# Executables: on a native ROS install `ros2 run csr_ros <name>`; in this repo's venv `.venv/bin/<name>`.
+CONSOLE_SCRIPTS = [
+    "bench_graph_update = csr_ros.eval.bench_graph_update:main",
+]
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+    ],
+    install_requires=["setuptools"],
+    extras_require={"test": ["pytest", "hypothesis"]},
+    zip_safe=True,
+    maintainer="csr_ros developers",
+    maintainer_email="csr-ros@example.org",
+    description="Continuous Scene Representations (CSR) as a ROS 2 node graph",
+    license="Apache-2.0",
+    entry_points={"console_scripts": CONSOLE_SCRIPTS},
+)
