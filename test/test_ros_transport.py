@@ -84,9 +84,10 @@ def test_message_diff_finds_a_changed_field() -> None:
     assert diff_messages(local_msg, other_local) == [] and diff_messages(scene_msg, other_scene) == []
     other_local.node_features[7] += 1e-3
     other_local.detections.detections[2].instance_id = 99
-    other_scene.nodes[1].observation_count += 1
+    count = other_scene.nodes[1].observation_count
+    other_scene.nodes[1].observation_count = count + 1
     assert diff_messages(local_msg, other_local) == [
         "msg.detections.detections[2].instance_id: 9 != 99",
         "msg.node_features: 1 values differ",
     ]
-    assert diff_messages(scene_msg, other_scene) == ["msg.nodes[1].observation_count: 2 != 3"]
+    assert diff_messages(scene_msg, other_scene) == [f"msg.nodes[1].observation_count: {count} != {count + 1}"]
