@@ -17,7 +17,7 @@ DEFAULT_CONFIG_NAME = "csr.yaml"
 
 
 def default_config_path() -> Path:
-    """config/csr.yaml of the source tree when running from a checkout, else the installed share/csr_ros copy."""
+    """config/csr.yaml of the source checkout when run from one, else the installed share/csr_ros copy."""
     source_tree = Path(__file__).resolve().parent.parent / "config" / DEFAULT_CONFIG_NAME
     if source_tree.is_file():
         return source_tree

@@ -27,11 +27,12 @@ from csr_msgs.msg import (
     DetectionArray,
     GraphUpdate,
     MatchedObject,
-    ObjectPlan as ObjectPlanMsg,
+    StateTransition,
 )
 from csr_msgs.msg import (
     LocalGraph as LocalGraphMsg,
 )
+from csr_msgs.msg import ObjectPlan as ObjectPlanMsg
 from csr_msgs.msg import (
     RearrangementPlan as RearrangementPlanMsg,
 )
@@ -46,9 +47,6 @@ from csr_msgs.msg import (
 )
 from csr_msgs.msg import (
     StateGraph as StateGraphMsg,
-)
-from csr_msgs.msg import (
-    StateTransition,
 )
 from std_msgs.msg import Header
 
@@ -81,7 +79,9 @@ def make_header(stamp_ns: int = 0, frame_id: str = "") -> Header:
     """A std_msgs/Header from a time in nanoseconds."""
     if stamp_ns < 0:
         raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
-    return Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame_id)
+    return Header(
+        stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame_id
+    )
 
 
 def stamp_to_ns(stamp: Time) -> int:
@@ -101,20 +101,30 @@ def detections_to_msg(
     boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 4)
     n = len(boxes)
     scores = np.ones(n, np.float32) if scores is None else np.asarray(scores, np.float32)
-    ids = np.full(n, Detection.INSTANCE_UNKNOWN, np.int64) if instance_ids is None else np.asarray(instance_ids)
+    ids = (
+        np.full(n, Detection.INSTANCE_UNKNOWN, np.int64) if instance_ids is None else np.asarray(instance_ids)
+    )
     picks = np.zeros(n, bool) if pickupable is None else np.asarray(pickupable, bool)
     if not (len(scores) == len(ids) == len(picks) == n):
-        raise ValueError(f"per-box fields must have {n} entries (scores {len(scores)}, ids {len(ids)}, "
-                         f"pickupable {len(picks)})")
+        raise ValueError(
+            f"per-box fields must have {n} entries (scores {len(scores)}, ids {len(ids)}, "
+            f"pickupable {len(picks)})"
+        )
     detections = [
         Detection(
-            x_min=float(b[0]), y_min=float(b[1]), x_max=float(b[2]), y_max=float(b[3]),
-            score=float(s), instance_id=int(i), pickupable=bool(p),
+            x_min=float(b[0]),
+            y_min=float(b[1]),
+            x_max=float(b[2]),
+            y_max=float(b[3]),
+            score=float(s),
+            instance_id=int(i),
+            pickupable=bool(p),
         )
         for b, s, i, p in zip(boxes, scores, ids, picks, strict=True)
     ]
-    return DetectionArray(header=header, image_width=int(image_width), image_height=int(image_height),
-                          detections=detections)
+    return DetectionArray(
+        header=header, image_width=int(image_width), image_height=int(image_height), detections=detections
+    )
 
 
 def boxes_from_msg(msg: DetectionArray) -> np.ndarray:
@@ -132,7 +142,9 @@ def local_graph_to_msg(
 ) -> LocalGraphMsg:
     """A LocalGraph message; ``detections`` must be the n detections the features were computed for."""
     if len(detections.detections) != local.num_nodes:
-        raise ValueError(f"{len(detections.detections)} detections for a local graph of {local.num_nodes} nodes")
+        raise ValueError(
+            f"{len(detections.detections)} detections for a local graph of {local.num_nodes} nodes"
+        )
     return LocalGraphMsg(
         header=detections.header,
         episode_id=episode_id,
@@ -177,16 +189,22 @@ def local_graph_from_msg(msg: LocalGraphMsg) -> LocalGraph:
 
 def scene_node_to_msg(node: SceneNode) -> SceneNodeMsg:
     return SceneNodeMsg(
-        id=int(node.id), feature=float_array(node.feature), object_feature=float_array(node.object_feature),
-        observation_count=int(node.observation_count), first_step=int(node.first_step),
+        id=int(node.id),
+        feature=float_array(node.feature),
+        object_feature=float_array(node.object_feature),
+        observation_count=int(node.observation_count),
+        first_step=int(node.first_step),
         last_step=int(node.last_step),
     )
 
 
 def scene_edge_to_msg(edge: SceneEdge) -> SceneEdgeMsg:
     return SceneEdgeMsg(
-        source_id=int(edge.source), target_id=int(edge.target), feature=float_array(edge.feature),
-        observation_count=int(edge.observation_count), first_step=int(edge.first_step),
+        source_id=int(edge.source),
+        target_id=int(edge.target),
+        feature=float_array(edge.feature),
+        observation_count=int(edge.observation_count),
+        first_step=int(edge.first_step),
         last_step=int(edge.last_step),
     )
 
@@ -279,8 +297,10 @@ def change_report_to_msg(
         moved_threshold=float(report.moved_threshold),
         matches=[
             MatchedObject(
-                walkthrough_node_id=m.walkthrough_node, unshuffle_node_id=m.unshuffle_node,
-                object_similarity=float(m.object_similarity), scene_similarity=float(m.scene_similarity),
+                walkthrough_node_id=m.walkthrough_node,
+                unshuffle_node_id=m.unshuffle_node,
+                object_similarity=float(m.object_similarity),
+                scene_similarity=float(m.scene_similarity),
                 moved=bool(m.moved),
             )
             for m in report.matches
@@ -290,7 +310,9 @@ def change_report_to_msg(
     )
 
 
-def rearrangement_plan_to_msg(plan: RearrangementPlan, header: Header, episode_id: str) -> RearrangementPlanMsg:
+def rearrangement_plan_to_msg(
+    plan: RearrangementPlan, header: Header, episode_id: str
+) -> RearrangementPlanMsg:
     objects = [
         ObjectPlanMsg(
             walkthrough_node_id=o.walkthrough_node,
@@ -305,6 +327,9 @@ def rearrangement_plan_to_msg(plan: RearrangementPlan, header: Header, episode_i
         for o in plan.objects
     ]
     return RearrangementPlanMsg(
-        header=header, episode_id=episode_id, start_state=plan.start_state, objects=objects,
+        header=header,
+        episode_id=episode_id,
+        start_state=plan.start_state,
+        objects=objects,
         actions=list(plan.actions),
     )

@@ -15,7 +15,9 @@ MSG_DIR = REPO_ROOT / "msg_defs"
 
 
 def interface_names() -> list[tuple[str, str]]:
-    return [(p.parent.name, p.stem) for p in sorted(MSG_DIR.glob("msg/*.msg")) + sorted(MSG_DIR.glob("srv/*.srv"))]
+    return [
+        (p.parent.name, p.stem) for p in sorted(MSG_DIR.glob("msg/*.msg")) + sorted(MSG_DIR.glob("srv/*.srv"))
+    ]
 
 
 def test_every_interface_imports_in_a_fresh_process(ros_env: dict[str, str]) -> None:
@@ -25,15 +27,23 @@ def test_every_interface_imports_in_a_fresh_process(ros_env: dict[str, str]) -> 
         ["import importlib"]
         + [
             f"m = getattr(importlib.import_module('csr_msgs.{kind}'), '{name}'); "
-            + (f"m(); print('{name}', len(m.get_fields_and_field_types()))" if kind == "msg" else
-               f"m.Request(); m.Response(); print('{name}', len(m.Request.get_fields_and_field_types()))")
+            + (
+                f"m(); print('{name}', len(m.get_fields_and_field_types()))"
+                if kind == "msg"
+                else f"m.Request(); r = m.Response(); print('{name}', len(r.get_fields_and_field_types()))"
+            )
             for kind, name in names
         ]
     )
     # env -i style: nothing sourced, only the venv's python; the wheels' bootstrapper must be enough.
-    env = {"PATH": "/usr/bin:/bin", "HOME": ros_env.get("HOME", "/tmp"), "ROS_LOG_DIR": ros_env["ROS_LOG_DIR"]}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
-                         cwd="/")
+    env = {
+        "PATH": "/usr/bin:/bin",
+        "HOME": ros_env.get("HOME", "/tmp"),
+        "ROS_LOG_DIR": ros_env["ROS_LOG_DIR"],
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, cwd="/"
+    )
     assert out.returncode == 0, out.stderr
     printed = [line.split()[0] for line in out.stdout.splitlines()]
     assert printed == [name for _, name in names]
@@ -57,12 +67,23 @@ def test_every_interface_field_is_commented() -> None:
 def test_local_graph_and_scene_graph_cross_two_processes(ros_env: dict[str, str], tmp_path: Path) -> None:
     result_file = tmp_path / "result.json"
     peer = [sys.executable, "-m", "test.ros_peers.transport_peer"]
-    publisher = subprocess.Popen(peer + ["publish", "--seed", "11", "--timeout", "90"], cwd=REPO_ROOT,
-                                 env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    publisher = subprocess.Popen(
+        peer + ["publish", "--seed", "11", "--timeout", "90"],
+        cwd=REPO_ROOT,
+        env=ros_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
-        receiver = subprocess.run(peer + ["receive", "--seed", "11", "--result", str(result_file),
-                                          "--timeout", "60"], cwd=REPO_ROOT, env=ros_env,
-                                  capture_output=True, text=True, timeout=120)
+        receiver = subprocess.run(
+            peer + ["receive", "--seed", "11", "--result", str(result_file), "--timeout", "60"],
+            cwd=REPO_ROOT,
+            env=ros_env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     finally:
         publisher.send_signal(signal.SIGINT)
         pub_out, _ = publisher.communicate(timeout=30)
@@ -90,4 +111,6 @@ def test_message_diff_finds_a_changed_field() -> None:
         "msg.detections.detections[2].instance_id: 9 != 99",
         "msg.node_features: 1 values differ",
     ]
-    assert diff_messages(scene_msg, other_scene) == [f"msg.nodes[1].observation_count: {count} != {count + 1}"]
+    assert diff_messages(scene_msg, other_scene) == [
+        f"msg.nodes[1].observation_count: {count} != {count + 1}"
+    ]

@@ -110,7 +110,8 @@ def load_graphs(path: str | os.PathLike[str]) -> GraphFile:
         raise GraphFileError(f"{path} is not a csr_ros graph file (format {meta.get('format')!r})")
     if meta.get("version") != FORMAT_VERSION:
         raise GraphFileError(
-            f"{path} has graph format version {meta.get('version')!r}; this csr_ros reads version {FORMAT_VERSION}"
+            f"{path} has graph format version {meta.get('version')!r}; "
+            f"this csr_ros reads version {FORMAT_VERSION}"
         )
 
     result = GraphFile(info=dict(meta.get("info") or {}))

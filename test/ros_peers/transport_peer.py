@@ -56,8 +56,15 @@ def expected(seed: int) -> tuple[LocalGraph, LocalGraphMsg, SceneGraphMsg]:
     rng = np.random.default_rng(seed)
     local = random_local_graph(rng, n=5, step=3)
     header = make_header(1_700_000_000_123_456_789, "camera")
-    detections = detections_to_msg(local.boxes, header, 224, 224, scores=rng.uniform(0.5, 1.0, 5),
-                                   instance_ids=local.instance_ids, pickupable=[True, False, True, True, False])
+    detections = detections_to_msg(
+        local.boxes,
+        header,
+        224,
+        224,
+        scores=rng.uniform(0.5, 1.0, 5),
+        instance_ids=local.instance_ids,
+        pickupable=[True, False, True, True, False],
+    )
     local_msg = local_graph_to_msg(local, detections, episode_id="ep-42", phase=Phase.UNSHUFFLE)
     graph = SceneGraph(FEATURE_DIM, OBJECT_DIM, averaging="mean")
     for step, n in enumerate((4, 3, 6)):
