@@ -1,0 +1,1 @@
+"""Benchmarks and evaluation scripts of csr_ros."""
