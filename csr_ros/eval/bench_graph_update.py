@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from csr_ros.config import load_node_params
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.scene_graph import AVERAGING_MODES, SceneGraph
 
@@ -193,7 +194,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--object-dim", type=int, default=None, help="object feature dim (default: --dim)")
     parser.add_argument("--repeats", type=int, default=20, help="timed updates per line")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--averaging", choices=AVERAGING_MODES, default="ema")
+    config = load_node_params("graph_builder")
+    parser.add_argument(
+        "--averaging",
+        choices=AVERAGING_MODES,
+        default=config.get("averaging", "ema"),
+        help="feature averaging (default: graph_builder.averaging in config/csr.yaml)",
+    )
     parser.add_argument("--json", metavar="PATH", default=None, help="also write the results as JSON")
     args = parser.parse_args(argv)
     if args.dim < 1 or args.repeats < 1 or (args.object_dim is not None and args.object_dim < 1):

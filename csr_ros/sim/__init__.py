@@ -1,1 +1,1 @@
-"""The MuJoCo room simulator: rooms from a seed, a grid agent, walkthrough/unshuffle episodes, RoomR metrics."""
+"""MuJoCo room simulator: seeded rooms, a grid agent, walkthrough/unshuffle episodes and RoomR metrics."""
