@@ -25,13 +25,13 @@ setup: $(VENV)/.stamp-csr_ros
 
 $(VENV)/.stamp-prereqs:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "ERROR: $(PYTHON) not found. csr_ros needs Python 3.11 (the ROS 2 Jazzy wheels are cp311); install it or pass PYTHON=/path/to/python3.11." >&2; exit 1; }
-	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { echo "ERROR: $(PYTHON) is not Python 3.11 ($$($(PYTHON) --version 2>&1))." >&2; exit 1; }
-	@$(PYTHON) -c 'import venv, ensurepip' 2>/dev/null || { echo "ERROR: $(PYTHON) lacks the venv/ensurepip modules (Debian: apt-get install python3.11-venv)." >&2; exit 1; }
+	@test "$$($(PYTHON) -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null)" = 3.11 || { echo "ERROR: $(PYTHON) is not Python 3.11 ($$($(PYTHON) --version 2>&1 | head -1)); pass PYTHON=/path/to/python3.11." >&2; exit 1; }
+	@test "$$($(PYTHON) -c 'import venv, ensurepip; print(1)' 2>/dev/null)" = 1 || { echo "ERROR: $(PYTHON) lacks the venv/ensurepip modules (Debian: apt-get install python3.11-venv)." >&2; exit 1; }
 	@command -v cmake >/dev/null 2>&1 || { echo "ERROR: cmake not found; it builds the csr_msgs interfaces (Debian: apt-get install cmake)." >&2; exit 1; }
 	@command -v cc >/dev/null 2>&1 && command -v c++ >/dev/null 2>&1 || { echo "ERROR: a C and C++ compiler (cc, c++) are needed to build csr_msgs (Debian: apt-get install build-essential)." >&2; exit 1; }
 	@test -f $(CURDIR)/requirements.txt || { echo "ERROR: requirements.txt missing; run make from the repository root." >&2; exit 1; }
 	@echo "[setup] prerequisites ok: $$($(PYTHON) --version), $$(cmake --version | head -1), generator $(CMAKE_GENERATOR)"
-	@$(PYTHON) -m venv $(VENV)
+	@$(PYTHON) -m venv $(VENV) && test -x $(BIN)/python || { echo "ERROR: could not create a venv in $(VENV)." >&2; exit 1; }
 	@touch $@
 
 $(VENV)/.stamp-requirements: requirements.txt $(VENV)/.stamp-prereqs
