@@ -1,4 +1,4 @@
-"""`make setup` stops with a clear message when a prerequisite is missing (checked before anything is built)."""
+"""`make setup` stops with a clear message when a prerequisite is missing, before anything is built."""
 
 from __future__ import annotations
 
