@@ -22,8 +22,8 @@ order camera_info, image, detections, agent step: tools that order by receive ti
 reader) then replay one step in a defined order, with the AgentStep that may carry end_of_phase last.
 
 Every topic is recorded with one offered QoS profile, reliable / volatile / keep-last 10 with infinite
-deadline, lifespan and lease: a reliable publisher on replay serves both reliable and best-effort (sensor-data)
-subscribers, which a best-effort profile would not.
+deadline, lifespan and lease: a reliable publisher on replay serves both reliable and best-effort
+(sensor-data) subscribers, which a best-effort profile would not.
 
 Episode metadata (object poses in both configurations, seeds, ...) goes to ``csr_episode.json`` in the bag
 directory (written atomically after the bag is closed), and the same JSON, compact, is stored in
@@ -47,7 +47,15 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
-from rosbags.interfaces import Connection, Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.interfaces import (
+    Connection,
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from csr_ros.bag.typestore import csr_typestore
@@ -149,7 +157,9 @@ def to_jsonable(value: Any) -> Any:
         return [to_jsonable(v) for v in value]
     if value is None or isinstance(value, bool | int | float | str):
         return value
-    raise TypeError(f"episode metadata value of type {type(value).__name__} is not JSON-serialisable: {value!r}")
+    raise TypeError(
+        f"episode metadata value of type {type(value).__name__} is not JSON-serialisable: {value!r}"
+    )
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -177,7 +187,9 @@ def _prepare_output(path: Path, overwrite: bool) -> None:
     foreign = [p.name for p in path.iterdir() if p.is_dir() or not p.name.endswith(_BAG_FILE_SUFFIXES)]
     if foreign:
         # Refuse to rmtree a directory that does not look like a bag: overwrite must never eat user data.
-        raise FileExistsError(f"{path} holds files that are not part of a bag ({foreign[:5]}); not removing it")
+        raise FileExistsError(
+            f"{path} holds files that are not part of a bag ({foreign[:5]}); not removing it"
+        )
     shutil.rmtree(path)
 
 
@@ -287,14 +299,18 @@ class EpisodeBagWriter:
 
     def _header(self, stamp_ns: int, frame_id: str) -> Any:
         t = self._types
-        stamp = t["builtin_interfaces/msg/Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+        stamp = t["builtin_interfaces/msg/Time"](
+            sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000
+        )
         return t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
     def _camera_info(self, stamp_ns: int, width: int, height: int) -> Any:
         t = self._types
         k = camera_matrix(width, height, self.fov_deg)
         p = np.hstack([k, np.zeros((3, 1))])
-        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        roi = t["sensor_msgs/msg/RegionOfInterest"](
+            x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+        )
         return t[CAMERA_INFO_TYPE](
             header=self._header(stamp_ns, CAMERA_FRAME_ID),
             height=height,
@@ -355,9 +371,11 @@ class EpisodeBagWriter:
     def _agent_step(self, stamp_ns: int, obs: Observation, end_of_phase: bool) -> Any:
         t = self._types
         pose = t["csr_msgs/msg/AgentPose"](
-            x=float(obs.pose.x), y=float(obs.pose.y), yaw_deg=float(obs.pose.yaw_deg),
+            x=float(obs.pose.x),
+            y=float(obs.pose.y),
+            yaw_deg=float(obs.pose.yaw_deg),
             horizon_deg=float(obs.pose.horizon_deg),
-        )  # fmt: skip
+        )
         return t[AGENT_STEP_TYPE](
             header=self._header(stamp_ns, ""),
             episode_id=self.episode_id,
@@ -371,7 +389,9 @@ class EpisodeBagWriter:
 
     def _check(self, obs: Observation) -> np.ndarray:
         rgb = obs.rgb
-        if not (isinstance(rgb, np.ndarray) and rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3):
+        if not (
+            isinstance(rgb, np.ndarray) and rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
+        ):
             raise ValueError(
                 f"obs.rgb must be an (H, W, 3) uint8 array, got {getattr(rgb, 'dtype', type(rgb))} "
                 f"{getattr(rgb, 'shape', '')}"
@@ -379,7 +399,9 @@ class EpisodeBagWriter:
         height, width = rgb.shape[:2]
         if self.image_size is not None and self.image_size != (width, height):
             raise ValueError(f"image size changed within the bag: {self.image_size} then {(width, height)}")
-        boxes = np.asarray(obs.boxes, dtype=np.float64).reshape(-1, 4) if np.size(obs.boxes) else np.zeros((0, 4))
+        boxes = (
+            np.asarray(obs.boxes, dtype=np.float64).reshape(-1, 4) if np.size(obs.boxes) else np.zeros((0, 4))
+        )
         n = len(boxes)
         if len(obs.instance_ids) != n or len(obs.pickupable) != n:
             raise ValueError(
@@ -408,15 +430,18 @@ class EpisodeBagWriter:
         height, width = obs.rgb.shape[:2]
         stamp = self.start_time_ns + int(obs.step) * self.period_ns
         store = csr_typestore()
+        # Built and serialised before writing anything, so that a bad observation leaves the bag unchanged.
         messages = (
-            (CAMERA_INFO_TOPIC, CAMERA_INFO_TYPE, self._camera_info(stamp, width, height)),
-            (self.image_topic, None, self._image(stamp, obs.rgb)),
-            (GT_DETECTIONS_TOPIC, DETECTION_ARRAY_TYPE, self._detections(stamp, obs, boxes, width, height)),
-            (AGENT_STEP_TOPIC, AGENT_STEP_TYPE, self._agent_step(stamp, obs, end_of_phase)),
+            (CAMERA_INFO_TOPIC, self._camera_info(stamp, width, height)),
+            (self.image_topic, self._image(stamp, obs.rgb)),
+            (GT_DETECTIONS_TOPIC, self._detections(stamp, obs, boxes, width, height)),
+            (AGENT_STEP_TOPIC, self._agent_step(stamp, obs, end_of_phase)),
         )
-        for order, (topic, _, msg) in enumerate(messages):
-            connection = self._connections[topic]
-            data = store.serialize_cdr(msg, connection.msgtype)
+        payloads = [
+            (self._connections[topic], store.serialize_cdr(msg, self._connections[topic].msgtype))
+            for topic, msg in messages
+        ]
+        for order, (connection, data) in enumerate(payloads):
             self._writer.write(connection, stamp + order * TOPIC_ORDER_OFFSET_NS, data)
         self.image_size = (width, height)
         self._last_step = int(obs.step)
@@ -496,7 +521,8 @@ def write_episode_bags(
     """
     if not walkthrough_obs or not unshuffle_obs:
         raise ValueError(
-            f"both phases need observations (walkthrough {len(walkthrough_obs)}, unshuffle {len(unshuffle_obs)})"
+            "both phases need observations "
+            f"(walkthrough {len(walkthrough_obs)}, unshuffle {len(unshuffle_obs)})"
         )
     if "/" in episode_id or episode_id in ("", ".", ".."):
         raise ValueError(f"episode_id {episode_id!r} cannot be used as a directory name")
@@ -517,9 +543,15 @@ def write_episode_bags(
     try:
         for path, phase, observations, phase_start in phases:
             with EpisodeBagWriter(
-                path, episode_id, phase, storage, image_format, metadata=metadata, start_time_ns=phase_start,
+                path,
+                episode_id,
+                phase,
+                storage,
+                image_format,
+                metadata=metadata,
+                start_time_ns=phase_start,
                 **writer_options,
-            ) as writer:  # fmt: skip
+            ) as writer:
                 for index, obs in enumerate(observations):
                     writer.write(obs, end_of_phase=index == len(observations) - 1)
             written.append(path)
