@@ -78,7 +78,8 @@ def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Rend
         return mujoco.Renderer(model, height=height, width=width)
     except Exception as err:  # the GL layers raise assorted types (RuntimeError, OSError, GLError, ...)
         raise RuntimeError(
-            f"MuJoCo could not create an offscreen renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}"
+            "MuJoCo could not create an offscreen renderer with "
+            f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}"
             f" ({type(err).__name__}: {err}). Set the environment variable MUJOCO_GL to 'egl' or 'osmesa'"
             " (or unset it to let csr_ros.sim probe them)."
         ) from err

@@ -1,0 +1,579 @@
+"""A compiled, settled MuJoCo room with an egocentric RGB + instance-mask camera.
+
+Instance ids: receptacle k of spec.receptacles is id k (0 .. R-1); object k of spec.objects is id R + k.
+Floor, walls and ceiling are -1 in masks. An object that could not be settled on a receptacle even after
+re-placement is removed from the room: it is parked out of sight and its id is absent from `object_ids`.
+
+Objects are free bodies whose frame has its origin at the centre of the object's base (the lowest point of
+its geoms in the upright orientation), so `ObjectPose.position` is that point. A held or removed object is
+"parked": moved far outside the walls, with gravity compensated so it hangs still and never collides.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from csr_ros.core.types import AgentPose
+from csr_ros.sim.gl import make_renderer, mujoco
+from csr_ros.sim.rooms import (
+    DROP_GAP,
+    GeomSpec,
+    MaterialSpec,
+    ObjectSpec,
+    RoomSpec,
+    TextureSpec,
+    sample_spot,
+)
+from csr_ros.sim.types import ObjectPose
+
+_GEOM_TYPE = int(mujoco.mjtObj.mjOBJ_GEOM)  # an int compare is ~30x faster than against the enum
+# Families that can roll away on a tiny disturbance get rolling friction (condim 6).
+_ROLLERS = frozenset({"sphere", "capsule", "ellipsoid", "dumbbell", "cylinder", "can", "bottle", "cone"})
+REST_SPEED = 0.01  # m/s and rad/s: every free dof slower than this counts as at rest
+SETTLE_MAX_S = 3.0  # seconds of simulated time at most per settle
+PLACE_ROUNDS = 3  # re-placement rounds for objects that did not come to rest on a receptacle
+
+
+def _f(v: float) -> str:
+    return f"{float(v):.6g}"
+
+
+def _fs(values: tuple[float, ...] | list[float] | np.ndarray) -> str:
+    return " ".join(_f(v) for v in values)
+
+
+def yaw_quat(yaw_deg: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a rotation by yaw_deg about +z."""
+    h = math.radians(yaw_deg) / 2
+    return np.array([math.cos(h), 0.0, 0.0, math.sin(h)])
+
+
+def camera_axes(pose: AgentPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(forward, right, up) unit vectors of the agent camera in the room frame."""
+    yaw, pitch = math.radians(pose.yaw_deg), math.radians(pose.horizon_deg)
+    fwd = np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), -math.sin(pitch)])
+    right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
+    up = np.cross(right, fwd)
+    return fwd, right, up
+
+
+class _Assets:
+    """Collects textures, materials and meshes for the MJCF <asset> block, deduplicated by value."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self._tex: dict[tuple[TextureSpec, str], str] = {}
+        self._mat: dict[tuple[MaterialSpec, str], str] = {}
+        self._mesh = 0
+
+    def texture(self, t: TextureSpec, kind: str) -> str:
+        key = (t, kind)
+        if key not in self._tex:
+            name = f"tex{len(self._tex)}"
+            size = 'width="128" height="128"' if kind == "2d" else 'width="32" height="32"'
+            extra = f' mark="random" random="{_f(t.noise)}" markrgb="{_fs(t.rgb2)}"' if t.noise > 0 else ""
+            self.lines.append(
+                f'<texture name="{name}" type="{kind}" builtin="{t.builtin}" rgb1="{_fs(t.rgb1)}" '
+                f'rgb2="{_fs(t.rgb2)}" {size}{extra}/>'
+            )
+            self._tex[key] = name
+        return self._tex[key]
+
+    def material(self, m: MaterialSpec, kind: str = "cube") -> str:
+        key = (m, kind)
+        if key not in self._mat:
+            name = f"mat{len(self._mat)}"
+            tex = ""
+            if m.texture is not None:
+                tex = f' texture="{self.texture(m.texture, kind)}"'
+                if kind == "2d":
+                    tex += f' texrepeat="{_f(m.texture.repeat)} {_f(m.texture.repeat)}" texuniform="true"'
+            self.lines.append(
+                f'<material name="{name}" rgba="{_fs(m.rgba)}" specular="{_f(m.specular)}" '
+                f'shininess="{_f(m.shininess)}"{tex}/>'
+            )
+            self._mat[key] = name
+        return self._mat[key]
+
+    def mesh(self, vertices: tuple[float, ...]) -> str:
+        name = f"mesh{self._mesh}"
+        self._mesh += 1
+        self.lines.append(f'<mesh name="{name}" vertex="{_fs(vertices)}"/>')
+        return name
+
+
+def _geom_xml(g: GeomSpec, assets: _Assets, name: str, physical: str) -> str:
+    mat = assets.material(g.material)
+    shape = (
+        f'type="mesh" mesh="{assets.mesh(g.vertices)}"'
+        if g.kind == "mesh"
+        else f'type="{g.kind}" size="{_fs(g.size)}"'
+    )
+    coll = ' contype="0" conaffinity="0" density="0" group="1"' if g.visual else physical
+    rot = f' euler="{_fs(g.euler)}"' if any(g.euler) else ""
+    return f'<geom name="{name}" {shape} pos="{_fs(g.pos)}"{rot} material="{mat}"{coll}/>'
+
+
+def build_mjcf(spec: RoomSpec, image_size: int = 224, fov_deg: float = 90.0) -> str:
+    """The MJCF text of a room: static walls and receptacles, one free body per object, the agent camera."""
+    a = _Assets()
+    w, d, h = spec.width, spec.depth, spec.wall_height
+    floor_mat = a.material(spec.floor, "2d")
+    wall_mat = a.material(spec.wall, "2d")
+    body: list[str] = []
+    for k, lt in enumerate(spec.lights):
+        body.append(
+            f'<light name="light{k}" pos="{_fs(lt.pos)}" dir="{_fs(lt.dir)}" diffuse="{_fs(lt.diffuse)}" '
+            f'specular="0.1 0.1 0.1" directional="{str(lt.directional).lower()}" castshadow="false" '
+            f'cutoff="85" exponent="1"/>'
+        )
+    t = 0.05
+    body.append(
+        f'<geom name="floor" type="plane" size="{_f(w / 2)} {_f(d / 2)} 0.1" pos="{_f(w / 2)} {_f(d / 2)} 0" '
+        f'material="{floor_mat}"/>'
+    )
+    walls = [
+        (w / 2, -t, h / 2, w / 2 + 2 * t, t, h / 2),
+        (w / 2, d + t, h / 2, w / 2 + 2 * t, t, h / 2),
+        (-t, d / 2, h / 2, t, d / 2 + 2 * t, h / 2),
+        (w + t, d / 2, h / 2, t, d / 2 + 2 * t, h / 2),
+    ]
+    for k, (x, y, z, sx, sy, sz) in enumerate(walls):
+        body.append(
+            f'<geom name="wall{k}" type="box" pos="{_f(x)} {_f(y)} {_f(z)}" '
+            f'size="{_f(sx)} {_f(sy)} {_f(sz)}" '
+            f'material="{wall_mat}"/>'
+        )
+    body.append(
+        f'<geom name="ceiling" type="box" pos="{_f(w / 2)} {_f(d / 2)} {_f(h + t)}" '
+        f'size="{_f(w / 2 + 2 * t)} {_f(d / 2 + 2 * t)} {_f(t)}" rgba="0.92 0.92 0.9 1" contype="0" '
+        f'conaffinity="0"/>'
+    )
+    for k, r in enumerate(spec.receptacles):
+        geoms = "".join(_geom_xml(g, a, f"rec{k}_g{j}", "") for j, g in enumerate(r.geoms))
+        body.append(
+            f'<body name="rec{k}" pos="{_fs(r.position)} 0" euler="0 0 {_f(r.yaw_deg)}">{geoms}</body>'
+        )
+    for k, o in enumerate(spec.objects):
+        physical = (
+            ' condim="6" friction="1 0.02 0.002"' if o.family in _ROLLERS else ' condim="3" friction="1"'
+        )
+        geoms = "".join(
+            _geom_xml(g, a, f"obj{k}_g{j}", physical + ' density="400"') for j, g in enumerate(o.geoms)
+        )
+        body.append(
+            f'<body name="obj{k}" pos="{_fs(o.position)}" quat="{_fs(yaw_quat(o.yaw_deg))}">'
+            f'<freejoint name="obj{k}_joint"/>{geoms}</body>'
+        )
+    body.append(f'<camera name="agent" pos="1 1 1.5" fovy="{_f(fov_deg)}"/>')
+    amb = _fs(spec.ambient)
+    return (
+        f'<mujoco model="room_{spec.seed}">'
+        '<compiler angle="degree" autolimits="true"/>'
+        '<option timestep="0.002" integrator="implicitfast"/>'
+        f'<visual><global offwidth="{image_size}" offheight="{image_size}"/>'
+        '<quality shadowsize="0" offsamples="0"/>'
+        f'<headlight ambient="{amb}" diffuse="0.15 0.15 0.15" specular="0 0 0"/>'
+        '<map znear="0.01" zfar="10"/></visual>'
+        f"<asset>{''.join(a.lines)}</asset>"
+        f"<worldbody>{''.join(body)}</worldbody>"
+        "</mujoco>"
+    )
+
+
+class RoomWorld:
+    """A room compiled into MuJoCo and settled: object poses, physics, and the agent's camera.
+
+    The constructor settles the objects (dropped DROP_GAP above their spot), then checks each one: an object
+    below the floor, outside the walls, not at rest or not resting on a receptacle is re-placed on a random
+    free spot (rng seeded by the room seed and the round, so deterministic) and everything is settled again,
+    up to PLACE_ROUNDS rounds; objects that still fail are removed (parked, absent from object_ids).
+    """
+
+    def __init__(
+        self,
+        spec: RoomSpec,
+        image_size: int = 224,
+        fov_deg: float = 90.0,
+        eye_height: float = 1.5,
+        settle: bool = True,
+    ) -> None:
+        if not isinstance(image_size, int) or not 16 <= image_size <= 2048:
+            raise ValueError(f"image_size must be an int in [16, 2048], got {image_size!r}")
+        if not 10.0 <= float(fov_deg) <= 170.0:
+            raise ValueError(f"fov_deg must be in [10, 170], got {fov_deg!r}")
+        if not 0.1 <= float(eye_height) < spec.wall_height:
+            raise ValueError(
+                f"eye_height must be in [0.1, wall height {spec.wall_height}), got {eye_height!r}"
+            )
+        self.spec = spec
+        self.image_size = image_size
+        self.fov_deg = float(fov_deg)
+        self.eye_height = float(eye_height)
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(spec, image_size, fov_deg))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        n_rec = len(spec.receptacles)
+        self._n_rec = n_rec
+        self._body_of: dict[int, int] = {}
+        for k in range(n_rec):
+            self._body_of[k] = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"rec{k}")
+        for k in range(len(spec.objects)):
+            self._body_of[n_rec + k] = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"obj{k}")
+        body_to_inst = np.full(m.nbody, -1, np.int64)
+        for inst, b in self._body_of.items():
+            body_to_inst[b] = inst
+        # geom id -> instance id; one extra slot at the end so that a background id of -1 maps to -1.
+        self.geom_to_instance = np.append(body_to_inst[m.geom_bodyid], -1).astype(np.int32)
+        self._qadr = {
+            inst: int(m.jnt_qposadr[m.body_jntadr[b]]) for inst, b in self._body_of.items() if inst >= n_rec
+        }
+        self._dadr = {
+            inst: int(m.jnt_dofadr[m.body_jntadr[b]]) for inst, b in self._body_of.items() if inst >= n_rec
+        }
+        self._local_box = {inst: self._body_aabb(b) for inst, b in self._body_of.items()}
+        self._parked: set[int] = set()
+        self._removed: set[int] = set()
+        self._renderer: mujoco.Renderer | None = None
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = 0
+        mujoco.mj_forward(m, self.data)
+        if settle:
+            self._settle_and_check()
+
+    # ------------------------------------------------------------------------------------------ identity
+
+    @property
+    def object_ids(self) -> list[int]:
+        """Ids of the pickupable objects present in the room (removed ones excluded), ascending."""
+        return [i for i in range(self._n_rec, self._n_rec + len(self.spec.objects)) if i not in self._removed]
+
+    @property
+    def receptacle_ids(self) -> list[int]:
+        """Ids of the receptacles, ascending (0 .. R-1)."""
+        return list(range(self._n_rec))
+
+    def is_pickupable(self, instance_id: int) -> bool:
+        """True for object ids, False for receptacles; ValueError for an unknown id."""
+        self._check_id(instance_id)
+        return instance_id >= self._n_rec
+
+    def family(self, instance_id: int) -> str:
+        """Object family, or the receptacle kind."""
+        self._check_id(instance_id)
+        if instance_id < self._n_rec:
+            return self.spec.receptacles[instance_id].kind
+        return self.spec.objects[instance_id - self._n_rec].family
+
+    def _check_id(self, instance_id: int) -> None:
+        if int(instance_id) not in self._body_of:
+            raise ValueError(f"unknown instance id {instance_id!r}; ids are 0..{len(self._body_of) - 1}")
+
+    # ------------------------------------------------------------------------------------------- poses
+
+    def _body_aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """Body-frame (min, max) corners of the box around all of the body's geoms."""
+        m = self.model
+        pts = []
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        for g in np.nonzero(m.geom_bodyid == body)[0]:
+            centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+            rot = np.empty(9)
+            mujoco.mju_quat2Mat(rot, m.geom_quat[g])
+            local = centre + signs * half
+            pts.append(local @ rot.reshape(3, 3).T + m.geom_pos[g])
+        allp = np.concatenate(pts)
+        return allp.min(axis=0), allp.max(axis=0)
+
+    def object_pose(self, instance_id: int) -> ObjectPose:
+        """Pose of an object or receptacle: body origin, quaternion (w, x, y, z) and 8 OBB corners."""
+        self._check_id(instance_id)
+        b = self._body_of[int(instance_id)]
+        pos = self.data.xpos[b].copy()
+        rot = self.data.xmat[b].reshape(3, 3)
+        lo, hi = self._local_box[int(instance_id)]
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
+        return ObjectPose(pos, self.data.xquat[b].copy(), corners @ rot.T + pos)
+
+    def object_poses(self) -> dict[int, ObjectPose]:
+        """Poses of all present pickupable objects, keyed by id."""
+        return {i: self.object_pose(i) for i in self.object_ids}
+
+    def set_object_pose(
+        self,
+        instance_id: int,
+        position: np.ndarray | tuple[float, float, float],
+        quaternion: np.ndarray | tuple[float, float, float, float],
+    ) -> None:
+        """Teleport a pickupable object (velocity zeroed, unparked); no physics step is taken."""
+        if not self.is_pickupable(instance_id):
+            raise ValueError(f"instance {instance_id} is a receptacle; only objects can be moved")
+        q = np.asarray(quaternion, float)
+        if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
+            raise ValueError(f"quaternion must be 4 finite numbers (w, x, y, z), got {quaternion!r}")
+        p = np.asarray(position, float)
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise ValueError(f"position must be 3 finite numbers, got {position!r}")
+        a = self._qadr[int(instance_id)]
+        self.data.qpos[a : a + 3] = p
+        self.data.qpos[a + 3 : a + 7] = q / np.linalg.norm(q)
+        dof = self._dadr[int(instance_id)]
+        self.data.qvel[dof : dof + 6] = 0.0
+        self._set_parked(int(instance_id), False)
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_object_poses(self, poses: dict[int, ObjectPose]) -> None:
+        """Teleport several objects at once (one forward pass)."""
+        for inst, pose in poses.items():
+            a = self._qadr[int(inst)]
+            self.data.qpos[a : a + 3] = pose.position
+            self.data.qpos[a + 3 : a + 7] = pose.quaternion
+            self.data.qvel[self._dadr[int(inst)] : self._dadr[int(inst)] + 6] = 0.0
+            self._set_parked(int(inst), False)
+        mujoco.mj_forward(self.model, self.data)
+
+    def park(self, instance_id: int) -> None:
+        """Take an object out of the scene (held or removed): far outside the walls, floating, no contacts."""
+        if not self.is_pickupable(instance_id):
+            raise ValueError(f"instance {instance_id} is a receptacle and cannot be parked")
+        k = int(instance_id) - self._n_rec
+        a = self._qadr[int(instance_id)]
+        self.data.qpos[a : a + 3] = (-100.0 - 3.0 * k, -100.0, 5.0)
+        self.data.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
+        self.data.qvel[self._dadr[int(instance_id)] : self._dadr[int(instance_id)] + 6] = 0.0
+        self._set_parked(int(instance_id), True)
+        mujoco.mj_forward(self.model, self.data)
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, frozenset[int]]:
+        """The physical state (qpos, qvel, parked objects), for `restore`."""
+        return self.data.qpos.copy(), self.data.qvel.copy(), frozenset(self._parked)
+
+    def restore(self, state: tuple[np.ndarray, np.ndarray, frozenset[int]]) -> None:
+        """Go back to a `snapshot`."""
+        qpos, qvel, parked = state
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = qvel
+        for inst in list(self._parked | parked):
+            self._set_parked(inst, inst in parked)
+        mujoco.mj_forward(self.model, self.data)
+
+    def is_parked(self, instance_id: int) -> bool:
+        """True while an object is out of the scene."""
+        return int(instance_id) in self._parked
+
+    def _set_parked(self, inst: int, parked: bool) -> None:
+        self.model.body_gravcomp[self._body_of[inst]] = 1.0 if parked else 0.0
+        (self._parked.add if parked else self._parked.discard)(inst)
+
+    # ----------------------------------------------------------------------------------------- physics
+
+    def settle(self, max_time: float = SETTLE_MAX_S) -> bool:
+        """Step physics until every free object is at rest (at most max_time simulated s); True if at rest."""
+        m, d = self.model, self.data
+        if not self._dadr:
+            return True
+        dofs = np.concatenate([np.arange(a, a + 6) for a in self._dadr.values()])
+        steps = int(max_time / m.opt.timestep)
+        for k in range(1, steps + 1):
+            mujoco.mj_step(m, d)
+            if k % 25 == 0 and k * m.opt.timestep >= 0.2 and np.abs(d.qvel[dofs]).max() < REST_SPEED:
+                d.qvel[dofs] = 0.0
+                mujoco.mj_forward(m, d)
+                return True
+        mujoco.mj_forward(m, d)
+        return False
+
+    def supporting_receptacle(self, instance_id: int) -> int | None:
+        """The receptacle an object rests on (directly or through objects under it), or None.
+
+        From contacts first: a receptacle geom in contact with the object through a mostly vertical normal.
+        If there is no such contact (e.g. before physics ran), from geometry: the surface whose rect holds the
+        object's centre and whose height is within 3 cm of the object's lowest point.
+        """
+        if not self.is_pickupable(instance_id) or int(instance_id) in self._parked:
+            return None
+        seen: set[int] = set()
+        frontier = [int(instance_id)]
+        while frontier:
+            inst = frontier.pop()
+            seen.add(inst)
+            below = self._touching(inst)
+            recs = sorted(o for o in below if 0 <= o < self._n_rec)
+            if recs:
+                return recs[0]
+            frontier += [o for o in sorted(below) if o >= self._n_rec and o not in seen]
+        return self._support_by_geometry(int(instance_id))
+
+    def _touching(self, inst: int) -> set[int]:
+        """Instances in contact with `inst` from below (the contact point is under the object's centre)."""
+        d = self.data
+        out: set[int] = set()
+        if d.ncon == 0:
+            return out
+        g1 = d.contact.geom1[: d.ncon]
+        g2 = d.contact.geom2[: d.ncon]
+        i1, i2 = self.geom_to_instance[g1], self.geom_to_instance[g2]
+        normal_z = np.abs(d.contact.frame[: d.ncon, 2])
+        centre_z = self.object_pose(inst).box_corners[:, 2].mean()
+        for k in np.nonzero(((i1 == inst) | (i2 == inst)) & (normal_z > 0.5))[0]:
+            other = int(i2[k] if i1[k] == inst else i1[k])
+            if other >= 0 and d.contact.pos[k, 2] < centre_z:
+                out.add(other)
+        return out
+
+    def _support_by_geometry(self, inst: int) -> int | None:
+        corners = self.object_pose(inst).box_corners
+        cx, cy = corners[:, 0].mean(), corners[:, 1].mean()
+        bottom = corners[:, 2].min()
+        for k, r in enumerate(self.spec.receptacles):
+            for s in r.surfaces:
+                x0, y0, x1, y1 = s.rect
+                if x0 <= cx <= x1 and y0 <= cy <= y1 and -0.02 <= bottom - s.z <= 0.03:
+                    return k
+        return None
+
+    def object_ok(self, inst: int) -> bool:
+        """Resting on a receptacle, above the floor and inside the walls."""
+        corners = self.object_pose(inst).box_corners
+        if corners[:, 2].min() < -0.01:
+            return False
+        cx, cy = corners[:, 0].mean(), corners[:, 1].mean()
+        if not (0.0 < cx < self.spec.width and 0.0 < cy < self.spec.depth):
+            return False
+        return self.supporting_receptacle(inst) is not None
+
+    def occupied_circles(self, exclude: int | None = None) -> list[tuple[float, float, float, float]]:
+        """(x, y, radius, base z) of every present, unparked object except `exclude`."""
+        out = []
+        for inst in self.object_ids:
+            if inst == exclude or inst in self._parked:
+                continue
+            corners = self.object_pose(inst).box_corners
+            o = self.spec.objects[inst - self._n_rec]
+            out.append(
+                (
+                    float(corners[:, 0].mean()),
+                    float(corners[:, 1].mean()),
+                    o.radius,
+                    float(corners[:, 2].min()),
+                )
+            )
+        return out
+
+    def free_spot(
+        self,
+        inst: int,
+        rng: np.random.Generator,
+        surfaces: list[tuple[int, int]] | None = None,
+        avoid: tuple[float, float, float] | None = None,
+    ) -> tuple[int, np.ndarray] | None:
+        """A random free spot for object `inst` on one of `surfaces` ((receptacle, surface) pairs; all by
+        default): (receptacle id, base position DROP_GAP above the surface), or None."""
+        o = self.spec.objects[inst - self._n_rec]
+        if surfaces is None:
+            surfaces = [
+                (ri, si) for ri, r in enumerate(self.spec.receptacles) for si in range(len(r.surfaces))
+            ]
+        order = [surfaces[k] for k in rng.permutation(len(surfaces))]
+        circles = self.occupied_circles(exclude=inst)
+        for ri, si in order:
+            s = self.spec.receptacles[ri].surfaces[si]
+            here = [(x, y, r) for x, y, r, z in circles if s.z - 0.05 <= z <= s.z + 0.3]
+            spot = sample_spot(s, o.radius, o.height, here, rng, avoid=avoid)
+            if spot is not None:
+                return ri, np.array([spot[0], spot[1], s.z + DROP_GAP])
+        return None
+
+    def _settle_and_check(self) -> None:
+        at_rest = self.settle()
+        for rnd in range(PLACE_ROUNDS):
+            bad = [i for i in self.object_ids if not self.object_ok(i)]
+            if at_rest and not bad:
+                return
+            if not bad:  # still moving but all supported: give physics one more settle
+                at_rest = self.settle()
+                continue
+            rng = np.random.default_rng([self.spec.seed, 7919, rnd])
+            for inst in bad:
+                self.park(inst)
+            for inst in bad:
+                spot = self.free_spot(inst, rng)
+                if spot is not None:
+                    self.set_object_pose(inst, spot[1], yaw_quat(float(rng.uniform(0, 360))))
+            at_rest = self.settle()
+        for inst in self.object_ids:
+            if not self.object_ok(inst):
+                self.park(inst)
+                self._removed.add(inst)
+        self.settle()
+
+    # ------------------------------------------------------------------------------------------ camera
+
+    def eye(self, pose: AgentPose) -> np.ndarray:
+        """Camera position for an agent pose."""
+        return np.array([pose.x, pose.y, self.eye_height])
+
+    def project(self, pose: AgentPose, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (n, 2) (x right, y down) of world points and whether each is in front."""
+        fwd, right, up = camera_axes(pose)
+        rel = np.atleast_2d(points) - self.eye(pose)
+        zc = rel @ fwd
+        f = (self.image_size / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.image_size / 2 + f * (rel @ right) / zc
+            v = self.image_size / 2 - f * (rel @ up) / zc
+        return np.stack([u, v], axis=1), zc > 1e-6
+
+    def pixel_ray(self, pose: AgentPose, px: float, py: float) -> np.ndarray:
+        """Unit direction in the room frame of the ray through pixel coordinates (px, py)."""
+        fwd, right, up = camera_axes(pose)
+        f = (self.image_size / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        d = fwd * f + right * (px - self.image_size / 2) - up * (py - self.image_size / 2)
+        return d / np.linalg.norm(d)
+
+    def _place_camera(self, pose: AgentPose) -> None:
+        fwd, right, up = camera_axes(pose)
+        # MuJoCo cameras look along their -z axis with +y up: columns of the frame are (right, up, -forward).
+        mat = np.stack([right, up, -fwd], axis=1)
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, mat.ravel())
+        eye = self.eye(pose)
+        self.model.cam_pos[0] = eye
+        self.model.cam_quat[0] = quat
+        self.data.cam_xpos[0] = eye
+        self.data.cam_xmat[0] = mat.ravel()
+
+    @property
+    def renderer(self) -> mujoco.Renderer:
+        """The one Renderer of this world, created on first use (its GL context costs ~0.3-0.8 s)."""
+        if self._renderer is None:
+            self._renderer = make_renderer(self.model, self.image_size, self.image_size)
+        return self._renderer
+
+    def render(self, pose: AgentPose) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (H, W, 3) uint8 and instance mask (H, W) int32 (-1 for floor, walls, ceiling) from `pose`."""
+        r = self.renderer
+        self._place_camera(pose)
+        r.update_scene(self.data, camera=self._camera)
+        rgb = r.render()
+        r.enable_segmentation_rendering()
+        try:
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        ids = np.where(seg[..., 1] == _GEOM_TYPE, seg[..., 0], -1)
+        return rgb, self.geom_to_instance[ids]
+
+    def close(self) -> None:
+        """Free the GL context."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+__all__ = ["ObjectSpec", "RoomWorld", "build_mjcf", "camera_axes", "yaw_quat"]
