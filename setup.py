@@ -7,6 +7,9 @@ PACKAGE = "csr_ros"
 # Executables: on a native ROS install `ros2 run csr_ros <name>`; in this repo's venv `.venv/bin/<name>`.
 CONSOLE_SCRIPTS = [
     "bench_graph_update = csr_ros.eval.bench_graph_update:main",
+    "bench_sim = csr_ros.eval.bench_sim:main",
+    "record = csr_ros.sim.record:main",
+    "draw_episode = csr_ros.sim.draw:main",
 ]
 
 setup(

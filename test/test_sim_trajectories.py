@@ -1,0 +1,121 @@
+"""Trajectories: the coverage explorer, the GT-T heuristic and random poses, executed in the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from csr_ros.core.types import NAVIGATION_ACTIONS, AgentPose, Phase
+from csr_ros.sim.env import RearrangementEnv
+from csr_ros.sim.episode import make_episode
+from csr_ros.sim.trajectories import (
+    coverage_trajectory,
+    heuristic_trajectory,
+    heuristic_viewpoints,
+    random_poses,
+    run_actions,
+    visibility_oracle,
+)
+
+ROOMS = (200_000, 200_003)
+
+
+@pytest.fixture(scope="module")
+def env() -> RearrangementEnv:
+    environment = RearrangementEnv()
+    yield environment
+    environment.close()
+
+
+def seen_pickupable(observations) -> set[int]:
+    seen: set[int] = set()
+    for obs in observations:
+        seen.update(obs.instance_ids[obs.pickupable].tolist())
+    return seen
+
+
+def random_walk(env: RearrangementEnv, steps: int, rng: np.random.Generator) -> list:
+    return [env.step(NAVIGATION_ACTIONS[int(rng.integers(len(NAVIGATION_ACTIONS)))]) for _ in range(steps)]
+
+
+@pytest.mark.parametrize("room", ROOMS)
+def test_coverage_explorer_succeeds_is_deterministic_and_beats_a_random_walk(env, room: int) -> None:
+    episode = make_episode(room)
+    env.reset(episode, Phase.WALKTHROUGH)
+    actions = coverage_trajectory(env.navigator, episode.start_pose, budget=150)
+    assert 0 < len(actions) <= 150
+    assert actions == coverage_trajectory(env.navigator, episode.start_pose, budget=150)
+    observations = run_actions(env, actions)
+    assert all(o.action_success for o in observations), "a planned action failed in the simulator"
+    explored = seen_pickupable(observations)
+
+    env.reset(episode, Phase.WALKTHROUGH)
+    walked = seen_pickupable(random_walk(env, len(actions), np.random.default_rng(room)))
+    assert len(explored) > len(walked)
+    pickupable = sum(1 for o in episode.objects.values() if o["pickupable"])
+    assert len(explored) >= 0.4 * pickupable
+
+
+def test_coverage_explorer_ignores_objects(env) -> None:
+    # It uses no object ground truth: the same room in both configurations gives the same actions.
+    episode = make_episode(ROOMS[0])
+    env.reset(episode, Phase.WALKTHROUGH)
+    walk = coverage_trajectory(env.navigator, episode.start_pose)
+    env.reset(episode, Phase.UNSHUFFLE)
+    assert coverage_trajectory(env.navigator, episode.start_pose) == walk
+
+
+def test_budget_truncates(env) -> None:
+    episode = make_episode(ROOMS[0])
+    env.reset(episode, Phase.WALKTHROUGH)
+    assert len(coverage_trajectory(env.navigator, episode.start_pose, budget=7)) == 7
+    assert coverage_trajectory(env.navigator, episode.start_pose, budget=0) == []
+    with pytest.raises(ValueError, match="budget"):
+        coverage_trajectory(env.navigator, episode.start_pose, budget=-1)
+
+
+@pytest.mark.parametrize("room", ROOMS)
+def test_heuristic_trajectory_sees_the_shuffled_objects_in_both_phases(env, room: int) -> None:
+    episode = make_episode(room)
+    for phase in (Phase.WALKTHROUGH, Phase.UNSHUFFLE):
+        env.reset(episode, phase)
+        actions = heuristic_trajectory(env.navigator, episode, phase, None, visibility_oracle(env, episode))
+        env.reset(episode, phase)
+        observations = run_actions(env, actions)
+        assert all(o.action_success for o in observations)
+        seen = set()
+        for obs in observations:
+            seen.update(obs.instance_ids.tolist())
+        assert set(episode.shuffled) <= seen, (
+            f"{phase.name}: shuffled {episode.shuffled}, seen {sorted(seen)}"
+        )
+
+
+def test_heuristic_unshuffle_visits_in_reverse_order(env) -> None:
+    episode = make_episode(ROOMS[1])
+    env.reset(episode, Phase.WALKTHROUGH)
+    _, order = heuristic_viewpoints(env.navigator, episode)
+    assert len(order) >= 2
+    for phase, expected in ((Phase.WALKTHROUGH, order), (Phase.UNSHUFFLE, order[::-1])):
+        env.reset(episode, phase)
+        poses = [o.pose for o in run_actions(env, heuristic_trajectory(env.navigator, episode, phase, None))]
+        visits = []
+        for view in expected:
+            hits = [
+                k for k, p in enumerate(poses) if (p.x, p.y, int(p.yaw_deg)) == (view.x, view.y, view.yaw_deg)
+            ]
+            assert hits, f"viewpoint {view} never reached"
+            visits.append(min(k for k in hits if not visits or k >= visits[-1]))
+        assert visits == sorted(visits)
+
+
+def test_random_poses_are_distinct_valid_and_seeded(env) -> None:
+    episode = make_episode(ROOMS[0])
+    env.reset(episode, Phase.WALKTHROUGH)
+    poses = random_poses(env.navigator, episode.start_pose, np.random.default_rng(3), 20)
+    assert len(poses) == 20 and len(set(poses)) == 20
+    assert all(env.navigator.is_valid_pose(p) for p in poses)
+    assert poses == random_poses(env.navigator, episode.start_pose, np.random.default_rng(3), 20)
+    assert env.set_agent_pose(poses[0]).pose == poses[0]
+    with pytest.raises(ValueError, match="not on a free grid cell"):
+        random_poses(env.navigator, AgentPose(-5.0, -5.0, 0.0, 0.0), np.random.default_rng(0), 3)
