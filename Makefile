@@ -11,7 +11,9 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null)
 
-.PHONY: setup test lint bench clean help
+.PHONY: setup test lint bench bench-sim bags clean help
+BAG_SEED := 200000
+BAG_EPISODES := 2
 .DEFAULT_GOAL := help
 
 help:
@@ -19,6 +21,8 @@ help:
 	@echo "make test    setup (if needed), then run the test suite"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
+	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
+	@echo "make bags    regenerate the sample episodes in bags/ (seed $(BAG_SEED), $(BAG_EPISODES) episodes)"
 	@echo "make clean   remove .venv and build/"
 
 setup: $(VENV)/.stamp-csr_ros
@@ -65,6 +69,13 @@ lint: setup
 
 bench: setup
 	$(BIN)/bench_graph_update
+
+bench-sim: setup
+	$(BIN)/bench_sim
+
+bags: setup
+	$(BIN)/record --seed $(BAG_SEED) --episodes $(BAG_EPISODES) --out bags --overwrite
+	for d in bags/room*/; do $(BIN)/draw_episode $$d --out $$d/topdown.png; done
 
 clean:
 	rm -rf $(VENV) build

@@ -804,3 +804,48 @@ def generate_room(seed: int) -> RoomSpec:
     return RoomSpec(
         int(seed), width, depth, wall_height, floor, wall, ambient, lights, tuple(receptacles), tuple(objects)
     )
+
+
+# ------------------------------------------------------------------------------------------ configurations
+
+
+def configure_room(spec: RoomSpec, configuration: int) -> RoomSpec:
+    """Configuration `configuration` of a room: the same furniture and the same object instances (shape,
+    size, colours), with every object re-placed at random on any receptacle surface, and new floor and wall
+    materials and lighting. Configuration 0 is the room itself. Training data uses 5 per room (the paper's
+    randomised configurations); an object keeps its index, so its instance id is the same in all of them."""
+    if isinstance(configuration, bool) or not isinstance(configuration, int) or configuration < 0:
+        raise ValueError(f"configuration must be an int >= 0, got {configuration!r}")
+    if configuration == 0:
+        return spec
+    rng = np.random.default_rng([spec.seed, configuration])
+    floor = _material(rng, textured=0.85, repeat=round(float(rng.uniform(0.5, 2.0)), 3))
+    wall = _material(rng, textured=0.7, repeat=round(float(rng.uniform(0.3, 1.5)), 3))
+    ambient = tuple(round(float(v), 4) for v in np.full(3, rng.uniform(0.15, 0.35)))
+    lights = _lights(rng, spec.width, spec.depth, spec.wall_height)
+    surfaces = [(ri, si, s) for ri, r in enumerate(spec.receptacles) for si, s in enumerate(r.surfaces)]
+    weights = np.array([s.area for _, _, s in surfaces])
+    weights = weights / weights.sum()
+    occupied: dict[tuple[int, int], list[tuple[float, float, float]]] = {}
+    objects: list[ObjectSpec] = []
+    for obj in spec.objects:
+        placed = None
+        for _ in range(20):
+            ri, si, surface = surfaces[int(rng.choice(len(surfaces), p=weights))]
+            spot = sample_spot(surface, obj.radius, obj.height, occupied.setdefault((ri, si), []), rng)
+            if spot is not None:
+                placed = (ri, si, (spot[0], spot[1], round(surface.z + DROP_GAP, 4)))
+                occupied[(ri, si)].append((spot[0], spot[1], obj.radius))
+                break
+        if placed is None:  # keep its place in the original room; the world settles or parks it
+            placed = (obj.receptacle, obj.surface, obj.position)
+        objects.append(
+            replace(
+                obj,
+                receptacle=placed[0],
+                surface=placed[1],
+                position=placed[2],
+                yaw_deg=round(float(rng.uniform(0.0, 360.0)), 3),
+            )
+        )
+    return replace(spec, floor=floor, wall=wall, ambient=ambient, lights=lights, objects=tuple(objects))

@@ -213,7 +213,9 @@ def coverage_trajectory(
     return _tour(PoseGraph(navigator), start, [first_round, second_round], budget)
 
 
-def object_viewpoints(positions: Sequence[tuple[float, float]], target: np.ndarray, index: int) -> list[Viewpoint]:
+def object_viewpoints(
+    positions: Sequence[tuple[float, float]], target: np.ndarray, index: int
+) -> list[Viewpoint]:
     """Reachable grid cells facing a 3D point, best first: about OBJECT_VIEW_DISTANCE away and facing it."""
     scored: list[tuple[float, Viewpoint]] = []
     for x, y in positions:

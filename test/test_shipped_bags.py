@@ -1,0 +1,56 @@
+"""The sample episodes in bags/: complete, small, readable, and exactly what `make bags` regenerates."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from csr_ros.bag.reader import open_bag, read_episode
+from csr_ros.sim import record
+from test.conftest import REPO_ROOT
+
+BAGS = REPO_ROOT / "bags"
+
+
+def episode_dirs() -> list[Path]:
+    return sorted(p for p in BAGS.glob("room*") if p.is_dir())
+
+
+def test_at_least_two_complete_episodes_under_10_mb() -> None:
+    episodes = episode_dirs()
+    assert len(episodes) >= 2
+    total = sum(f.stat().st_size for f in BAGS.rglob("*") if f.is_file())
+    assert total <= 10 * 1024 * 1024, f"bags/ holds {total / 1e6:.1f} MB"
+    for episode in episodes:
+        for phase in ("walkthrough", "unshuffle"):
+            bag = open_bag(episode / phase)
+            assert set(bag.topic_counts) == {
+                "/camera/image_raw/compressed",
+                "/camera/camera_info",
+                "/agent/step",
+                "/csr/gt/detections",
+            }
+            assert len(set(bag.topic_counts.values())) == 1 and not bag.unknown_types
+        meta = read_episode(episode / "walkthrough").metadata["episode"]
+        assert meta["split"] == "test" and meta["moved"]
+
+
+def test_shipped_bags_regenerate_from_their_seed(tmp_path: Path) -> None:
+    shipped = episode_dirs()[0]
+    seed = int(shipped.name.removeprefix("room"))
+    assert record.main(["--seed", str(seed), "--out", str(tmp_path)]) == 0
+    for phase in ("walkthrough", "unshuffle"):
+        old, new = read_episode(shipped / phase), read_episode(tmp_path / shipped.name / phase)
+        assert old.metadata["episode"] == new.metadata["episode"]
+        assert len(old.steps) == len(new.steps)
+        for a, b in zip(old.steps, new.steps, strict=True):
+            assert (a.pose, a.action, a.action_success, a.end_of_phase) == (
+                b.pose,
+                b.action,
+                b.action_success,
+                b.end_of_phase,
+            )
+            assert np.array_equal(a.boxes, b.boxes) and np.array_equal(a.instance_ids, b.instance_ids)
+            # Rendering is deterministic here; a different Mesa build could shift a few pixels.
+            assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 2.0
