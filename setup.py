@@ -10,6 +10,10 @@ CONSOLE_SCRIPTS = [
     "bench_sim = csr_ros.eval.bench_sim:main",
     "record = csr_ros.sim.record:main",
     "draw_episode = csr_ros.sim.draw:main",
+    "bench_encoder = csr_ros.eval.bench_encoder:main",
+    "build_dataset = csr_ros.model.dataset:main",
+    "build_retrieval_set = csr_ros.model.heldout:retrieval_main",
+    "build_probe_set = csr_ros.model.heldout:probe_main",
 ]
 
 setup(

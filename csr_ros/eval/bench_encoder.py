@@ -1,0 +1,222 @@
+"""Speed of `FrameEncoder.encode_frame` (scene encoder on n^2 pairs + object encoder on n boxes) on CPU.
+
+Variants: the reference (default the paper config, fp32, batch 100, as the official code runs it) and the
+shipped config (default "fast") in fp32 and in bf16 (autocast + channels_last). Weights are random-init (speed
+does not depend on them). One frame = one `encode_frame` call on a random uint8 image with n random boxes;
+"inputs" = n^2 scene pairs + n object inputs, pairs/s = inputs / median frame time. The variants are measured
+side by side: every repetition times each (n, variant) once, in a rotating order, so a stall of the (noisy)
+machine hits all variants alike; a warm-up round (untimed) comes first. ratio = reference fp32 median ms /
+this median ms (higher = faster). Reports, never asserts:
+
+    python -m csr_ros.eval.bench_encoder [--config fast] [--sizes 5,10,15] [--repeats 5] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from csr_ros.model.encoder import CONFIGS, CSREncoder, EncoderConfig, get_config
+from csr_ros.model.inference import FrameEncoder
+
+__all__ = ["Row", "main"]
+
+
+@dataclass
+class Row:
+    """One benchmark line."""
+
+    config: str
+    image_size: int
+    width: int
+    precision: str
+    boxes: int
+    inputs: int
+    median_ms: float
+    min_ms: float
+    pairs_per_s: float
+    ratio_to_reference: float
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+    if not values or any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _boxes(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
+    """n random boxes, 10-60% of the frame side, inside the frame."""
+    wh = rng.uniform(0.1, 0.6, (n, 2)) * size
+    lo = rng.uniform(0.0, 1.0, (n, 2)) * (size - wh)
+    return np.concatenate([lo, lo + wh], axis=1).astype(np.float32)
+
+
+def _table(rows: list[Row]) -> str:
+    head = ("config", "px", "width", "precision", "n", "inputs", "median ms", "min ms", "pairs/s", "ratio")
+    lines = [
+        (
+            r.config,
+            str(r.image_size),
+            str(r.width),
+            r.precision,
+            str(r.boxes),
+            str(r.inputs),
+            f"{r.median_ms:.1f}",
+            f"{r.min_ms:.1f}",
+            f"{r.pairs_per_s:.0f}",
+            f"{r.ratio_to_reference:.2f}x",
+        )
+        for r in rows
+    ]
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
+    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
+    out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))]
+    out += [fmt.format(*line) for line in lines]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; prints the machine, a table and returns 0."""
+    parser = argparse.ArgumentParser(prog="bench_encoder", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="fast", help=f"shipped config, one of {sorted(CONFIGS)}")
+    parser.add_argument("--reference", default="paper", help="reference config, timed in fp32 only")
+    parser.add_argument("--sizes", type=_int_list, default=None, help="boxes per frame (default 5,10,15)")
+    parser.add_argument("--repeats", type=int, default=None, help="timed rounds (default 5)")
+    parser.add_argument("--batch-size", type=int, default=100, help="pairs per forward pass (official: 100)")
+    parser.add_argument("--frame-size", type=int, default=224, help="side of the random source frame")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="tiny config, n=2,3, one round (for tests)")
+    parser.add_argument("--json", metavar="PATH", default=None, help="also write the results as JSON")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.config, args.reference = "tiny", "tiny"
+        args.sizes = args.sizes or [2, 3]
+        args.repeats = args.repeats or 1
+    sizes = sorted(set(args.sizes or [5, 10, 15]))
+    repeats = args.repeats or 5
+    if repeats < 1 or args.batch_size < 1 or args.frame_size < 16:
+        parser.error("--repeats and --batch-size must be positive, --frame-size >= 16")
+    try:
+        shipped, reference = get_config(args.config), get_config(args.reference)
+    except KeyError as exc:
+        parser.error(str(exc.args[0]))
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    variants: list[tuple[EncoderConfig, bool]] = [(reference, False)]
+    for bf16 in (False, True):
+        if (shipped, bf16) not in variants:
+            variants.append((shipped, bf16))
+    encoders = [
+        FrameEncoder(CSREncoder(cfg), CSREncoder(cfg), batch_size=args.batch_size, bf16=bf16)
+        for cfg, bf16 in variants
+    ]
+    image = rng.integers(0, 256, (args.frame_size, args.frame_size, 3), dtype=np.uint8)
+    frames = {n: _boxes(rng, n, args.frame_size) for n in sizes}
+
+    flags = _cpu_flags()
+    print(
+        f"machine: {_cpu_name()}, cpu_count={os.cpu_count()}, torch {torch.__version__} "
+        f"threads={torch.get_num_threads()}, cpu capability {torch.backends.cpu.get_cpu_capability()}, "
+        f"amx_bf16={'amx_bf16' in flags}, avx512_bf16={'avx512_bf16' in flags}"
+    )
+    print(
+        f"load average {os.getloadavg()[0]:.2f}; frame {args.frame_size}px, batch {args.batch_size}, "
+        f"sizes {sizes}, repeats {repeats} (+1 warm-up), seed {args.seed}"
+    )
+    t_start = time.perf_counter()
+    times: dict[tuple[int, int], list[float]] = {(v, n): [] for v in range(len(variants)) for n in sizes}
+    for rnd in range(repeats + 1):
+        for n in sizes:
+            # Rotate the order each round so no variant always runs right after a particular other one.
+            order = [(rnd + k) % len(variants) for k in range(len(variants))]
+            for v in order:
+                t0 = time.perf_counter()
+                encoders[v].encode_frame(image, frames[n])
+                dt = time.perf_counter() - t0
+                if rnd > 0:  # round 0 warms up oneDNN's per-shape kernels
+                    times[(v, n)].append(dt)
+
+    rows: list[Row] = []
+    ref_ms = {n: float(np.median(times[(0, n)])) * 1e3 for n in sizes}
+    for v, (cfg, bf16) in enumerate(variants):
+        for n in sizes:
+            ms = np.array(times[(v, n)]) * 1e3
+            med = float(np.median(ms))
+            rows.append(
+                Row(
+                    config=cfg.name,
+                    image_size=cfg.image_size,
+                    width=cfg.width,
+                    precision="bf16" if bf16 else "fp32",
+                    boxes=n,
+                    inputs=n * n + n,
+                    median_ms=med,
+                    min_ms=float(ms.min()),
+                    pairs_per_s=(n * n + n) / (med / 1e3),
+                    ratio_to_reference=ref_ms[n] / med,
+                )
+            )
+    print(_table(rows))
+    print(
+        f"ratio = {reference.name} fp32 median ms / row median ms; inputs = n^2 scene pairs + n object inputs"
+    )
+    print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
+    if args.json:
+        payload = {
+            "machine": {
+                "cpu": _cpu_name(),
+                "cpu_count": os.cpu_count(),
+                "torch": torch.__version__,
+                "threads": torch.get_num_threads(),
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                "amx_bf16": "amx_bf16" in flags,
+            },
+            "args": {k: v for k, v in vars(args).items() if k != "json"},
+            "configs": {cfg.name: cfg.to_dict() for cfg, _ in variants},
+            "rows": [asdict(r) for r in rows],
+        }
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(payload, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,195 @@
+"""Encoder checkpoints that load with `torch.load(..., weights_only=True)`: no pickled code, only data.
+
+File content (a torch.save'd dict of tensors and plain containers):
+
+    {"format": "csr_ros.encoder", "version": 1, "config": EncoderConfig.to_dict(),
+     "state_dict": {name: tensor}, "extra": JSON-able dict (training info, data seeds, metrics)}
+
+Writes are atomic (temp file in the same directory, fsync, rename), so a crash never leaves a half-written
+checkpoint under the final name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from csr_ros.model.encoder import CSREncoder, EncoderConfig
+
+__all__ = ["FORMAT", "VERSION", "CheckpointError", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
+
+FORMAT = "csr_ros.encoder"
+VERSION = 1
+_MAX_LISTED = 5
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that exists but cannot be used (corrupt, foreign, wrong version, mismatched)."""
+
+
+def _first_line(text: str) -> str:
+    """The informative part of a torch.load error (its weights_only errors start with boilerplate)."""
+    marker = "WeightsUnpickler error:"
+    if marker in text:
+        text = text[text.index(marker) + len(marker) :]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return (lines[0] if lines else "no message")[:200]
+
+
+def _json_extra(extra: Mapping[str, Any] | None) -> dict[str, Any]:
+    if extra is None:
+        return {}
+    if not isinstance(extra, Mapping):
+        raise TypeError(f"extra must be a dict, got {type(extra).__name__}")
+    try:
+        # A JSON round trip normalises tuples to lists and rejects objects that would need pickling.
+        text = json.dumps(dict(extra))
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"extra must be JSON-serialisable: {exc}") from exc
+    return json.loads(text)
+
+
+def _shape_problems(config: EncoderConfig, state: Mapping[str, Any], strict: bool) -> list[str]:
+    """Differences between `state` and the parameters/buffers an encoder of `config` has."""
+    with torch.device("meta"):
+        # Meta tensors: shapes only, no memory and no init cost even for the paper config.
+        reference = CSREncoder(config).state_dict()
+    problems = []
+    missing = [k for k in reference if k not in state]
+    unexpected = [k for k in state if k not in reference]
+    if strict and missing:
+        problems.append(f"missing keys {missing[:_MAX_LISTED]}{' ...' if len(missing) > _MAX_LISTED else ''}")
+    if strict and unexpected:
+        problems.append(
+            f"unexpected keys {unexpected[:_MAX_LISTED]}{' ...' if len(unexpected) > _MAX_LISTED else ''}"
+        )
+    for key, ref in reference.items():
+        value = state.get(key)
+        if value is None:
+            continue
+        if not isinstance(value, torch.Tensor):
+            problems.append(f"{key} is a {type(value).__name__}, not a tensor")
+        elif tuple(value.shape) != tuple(ref.shape):
+            problems.append(f"{key} has shape {tuple(value.shape)}, config needs {tuple(ref.shape)}")
+        if len(problems) > _MAX_LISTED:
+            break
+    return problems
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    model: nn.Module,
+    config: EncoderConfig,
+    extra: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write `model`'s weights, `config` and JSON-able `extra` to `path` atomically; returns the path.
+
+    ValueError when the model's parameters do not fit `config` (so a file never holds a config that cannot
+    load its own weights).
+    """
+    if not isinstance(config, EncoderConfig):
+        raise TypeError(f"config must be an EncoderConfig, got {type(config).__name__}")
+    model_config = getattr(model, "config", None)
+    if isinstance(model_config, EncoderConfig) and model_config != config:
+        raise ValueError(f"model was built with config {model_config}, not {config}")
+    # Contiguous CPU copies: channels_last or CUDA tensors would otherwise be stored with their layout/device.
+    state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
+    problems = _shape_problems(config, state, strict=True)
+    if problems:
+        raise ValueError(f"model does not match config {config.name!r}: " + "; ".join(problems))
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": config.to_dict(),
+        "state_dict": state,
+        "extra": _json_extra(extra),
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> dict[str, Any]:
+    """Validated raw content of a checkpoint: format, version, config (EncoderConfig), state_dict, extra."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"encoder checkpoint not found: {path}")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a regular file")
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError... depending on damage
+        text = str(exc)
+        if "Unsupported global" in text:
+            # The weights_only unpickler met a reference to a class or function: pickled code, refused.
+            detail = text[text.index("Unsupported global") :].split(". ")[0]
+            reason = f"it holds pickled objects, refused by weights_only=True ({detail})"
+        else:
+            reason = (
+                f"it is corrupt, truncated or not a torch file ({type(exc).__name__}: {_first_line(text)})"
+            )
+        raise CheckpointError(f"{path}: cannot read encoder checkpoint: {reason}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path}: not a csr_ros encoder checkpoint (format {found!r}, need {FORMAT!r})")
+    version = payload.get("version")
+    if version != VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint version {version!r} is not supported (this code reads {VERSION})"
+        )
+    try:
+        config = EncoderConfig.from_dict(payload.get("config"))
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: invalid encoder config: {exc}") from exc
+    state = payload.get("state_dict")
+    if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
+        raise CheckpointError(f"{path}: state_dict is missing or not a dict of named tensors")
+    extra = payload.get("extra", {})
+    if not isinstance(extra, dict):
+        raise CheckpointError(f"{path}: extra must be a dict, got {type(extra).__name__}")
+    return {"format": FORMAT, "version": version, "config": config, "state_dict": state, "extra": extra}
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu", strict: bool = True
+) -> tuple[CSREncoder, EncoderConfig, dict[str, Any]]:
+    """(encoder in eval mode on `device`, its config, extra) from a file written by `save_checkpoint`.
+
+    FileNotFoundError when the file is missing; CheckpointError for anything unusable. With strict=True (the
+    default) the state_dict must have exactly the model's keys; with strict=False missing/extra keys are
+    tolerated (missing ones keep their init) but shapes must still match.
+    """
+    content = read_checkpoint(path, device="cpu")
+    config: EncoderConfig = content["config"]
+    state = content["state_dict"]
+    try:
+        problems = _shape_problems(config, state, strict=strict)
+    except ValueError as exc:  # e.g. an architecture this code does not know
+        raise CheckpointError(f"{path}: {exc}") from exc
+    if problems:
+        raise CheckpointError(
+            f"{path}: weights do not match config {config.name!r} ({config}): " + "; ".join(problems)
+        )
+    model = CSREncoder(config)
+    try:
+        model.load_state_dict(state, strict=strict)
+    except RuntimeError as exc:  # dtype or other mismatch the shape check cannot see
+        raise CheckpointError(f"{path}: cannot load weights: {exc}") from exc
+    return model.to(device).eval(), config, content["extra"]

@@ -1,0 +1,359 @@
+"""The CSR pair encoder f_CSR(I, r_i, r_j): a 5-channel ResNet-18 with a 512-256-512 MLP head, in plain torch.
+
+Input: RGB normalised with the ImageNet mean/std, then two full-frame binary masks (1 inside box i, 1 inside
+box j), all at `image_size` x `image_size`. The backbone (global-average-pooled) feeds a linear layer to
+`feature_dim` ("features before the head", read by linear probes); the head Linear-BN-ReLU-Linear maps them to
+the embedding, which is L2-normalised. i == j gives a node feature, i != j an edge feature.
+
+Configs and backbone architectures live in small registries (`CONFIGS`, `ARCHITECTURES`), so a faster variant
+is one `register_config` / `ARCHITECTURES[...] = builder` away and callers only pass an `EncoderConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
+from torch import nn
+
+__all__ = [
+    "ARCHITECTURES",
+    "CONFIGS",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "CSREncoder",
+    "EncoderConfig",
+    "box_masks",
+    "get_config",
+    "make_input",
+    "normalize_rgb",
+    "register_config",
+    "resize_rgb",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+# Smallest input the stride-32 ResNet stem handles without degenerate feature maps.
+MIN_IMAGE_SIZE = 16
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Shape of one encoder. `width` is the ResNet base width (64 = standard ResNet-18)."""
+
+    name: str
+    image_size: int = 224
+    width: int = 64
+    feature_dim: int = 512
+    head_hidden: int = 256
+    embedding_dim: int = 512
+    in_channels: int = 5
+    architecture: str = "resnet18"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"config name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.architecture, str) or not self.architecture:
+            raise ValueError(f"architecture must be a non-empty string, got {self.architecture!r}")
+        for field in ("image_size", "width", "feature_dim", "head_hidden", "embedding_dim", "in_channels"):
+            value = getattr(self, field)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"config {self.name!r}: {field} must be a positive integer, got {value!r}")
+            object.__setattr__(self, field, int(value))
+        if self.image_size < MIN_IMAGE_SIZE:
+            raise ValueError(
+                f"config {self.name!r}: image_size must be >= {MIN_IMAGE_SIZE}, got {self.image_size}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-able), the form stored in checkpoints."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> EncoderConfig:
+        """Inverse of `to_dict`; unknown or missing keys raise ValueError."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"encoder config must be a mapping, got {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"encoder config has unknown keys {unknown}")
+        if "name" not in data:
+            raise ValueError("encoder config has no 'name'")
+        return cls(**dict(data))
+
+
+CONFIGS: dict[str, EncoderConfig] = {}
+
+
+def register_config(config: EncoderConfig, overwrite: bool = False) -> EncoderConfig:
+    """Add `config` to `CONFIGS` under its name; re-registering a different config needs overwrite=True."""
+    if not isinstance(config, EncoderConfig):
+        raise TypeError(f"expected an EncoderConfig, got {type(config).__name__}")
+    old = CONFIGS.get(config.name)
+    if old is not None and old != config and not overwrite:
+        raise ValueError(f"encoder config {config.name!r} is already registered as {old}")
+    CONFIGS[config.name] = config
+    return config
+
+
+def get_config(name: str) -> EncoderConfig:
+    """The registered config `name`; KeyError listing the known names otherwise."""
+    try:
+        return CONFIGS[name]
+    except (KeyError, TypeError):
+        raise KeyError(f"unknown encoder config {name!r}; known: {sorted(CONFIGS)}") from None
+
+
+# The paper's setting; "fast" is the CPU-friendly candidate (PLATFORM.md: ~3.5x fewer pixels, 1/4 the
+# channels' FLOPs); "tiny" exists for tests only.
+register_config(EncoderConfig("paper", image_size=224, width=64))
+register_config(EncoderConfig("fast", image_size=128, width=32))
+register_config(
+    EncoderConfig("tiny", image_size=32, width=8, feature_dim=32, head_hidden=16, embedding_dim=24)
+)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Backbones
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block: two 3x3 convs with a (projected when the shape changes) identity shortcut."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(out_ch)
+        self.conv2 = nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(out_ch)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_ch != out_ch:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False), nn.BatchNorm2d(out_ch)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        out = self.bn2(self.conv2(out))
+        return F.relu(out + identity, inplace=True)
+
+
+class ResNetBackbone(nn.Module):
+    """ResNet with BasicBlocks up to the global average pool; output (B, out_channels)."""
+
+    def __init__(self, in_channels: int, width: int, layers: tuple[int, ...] = (2, 2, 2, 2)) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, width, 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        stages = []
+        in_ch = width
+        for k, blocks in enumerate(layers):
+            out_ch = width * 2**k
+            stage = [BasicBlock(in_ch, out_ch, 1 if k == 0 else 2)]
+            stage += [BasicBlock(out_ch, out_ch, 1) for _ in range(blocks - 1)]
+            stages.append(nn.Sequential(*stage))
+            in_ch = out_ch
+        self.layer1, self.layer2, self.layer3, self.layer4 = stages
+        self.out_channels = in_ch
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        x = F.max_pool2d(x, 3, stride=2, padding=1)
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return torch.flatten(F.adaptive_avg_pool2d(x, 1), 1)
+
+
+def _resnet18(config: EncoderConfig) -> nn.Module:
+    return ResNetBackbone(config.in_channels, config.width, (2, 2, 2, 2))
+
+
+# name -> builder of a backbone module mapping (B, in_channels, S, S) to (B, out_channels) pooled features;
+# the module must expose `out_channels`.
+ARCHITECTURES: dict[str, Callable[[EncoderConfig], nn.Module]] = {"resnet18": _resnet18}
+
+
+class CSREncoder(nn.Module):
+    """Backbone -> fc (features) -> MLP head -> L2-normalised embedding; kaiming init, from scratch."""
+
+    def __init__(self, config: EncoderConfig) -> None:
+        super().__init__()
+        if not isinstance(config, EncoderConfig):
+            raise TypeError(f"expected an EncoderConfig, got {type(config).__name__}")
+        builder = ARCHITECTURES.get(config.architecture)
+        if builder is None:
+            raise ValueError(
+                f"config {config.name!r}: unknown architecture {config.architecture!r}; "
+                f"known: {sorted(ARCHITECTURES)}"
+            )
+        self.config = config
+        self.backbone = builder(config)
+        self.fc = nn.Linear(int(self.backbone.out_channels), config.feature_dim)
+        self.head = nn.Sequential(
+            nn.Linear(config.feature_dim, config.head_hidden),
+            nn.BatchNorm1d(config.head_hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(config.head_hidden, config.embedding_dim),
+        )
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d | nn.BatchNorm1d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        # Linear layers keep torch's default (kaiming-uniform) init.
+
+    @property
+    def feature_dim(self) -> int:
+        return self.config.feature_dim
+
+    @property
+    def embedding_dim(self) -> int:
+        return self.config.embedding_dim
+
+    def _check(self, x: torch.Tensor) -> None:
+        c, s = self.config.in_channels, self.config.image_size
+        if x.ndim != 4 or x.shape[1] != c:
+            raise ValueError(f"encoder input must be (B, {c}, H, W), got {tuple(x.shape)}")
+        if x.shape[2] != s or x.shape[3] != s:
+            # Other sizes would run (global pooling) but silently differ from what the model was trained on.
+            raise ValueError(
+                f"encoder config {self.config.name!r} expects {s}x{s} input, got {tuple(x.shape)}"
+            )
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, feature_dim) float32 features before the head (for linear probes)."""
+        self._check(x)
+        return self.fc(self.backbone(x)).float()
+
+    def forward_both(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(features (B, feature_dim), L2-normalised embedding (B, embedding_dim)), both float32."""
+        feats = self.features(x)
+        z = self.head(feats)
+        # Normalise in float32 even under bf16 autocast, so outputs are unit-norm to fp32 precision.
+        return feats, F.normalize(z.float(), dim=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, embedding_dim) float32 L2-normalised embedding."""
+        return self.forward_both(x)[1]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Inputs
+
+
+def _as_image_batch(images: np.ndarray | torch.Tensor) -> torch.Tensor:
+    t = torch.as_tensor(np.ascontiguousarray(images) if isinstance(images, np.ndarray) else images)
+    if t.dtype != torch.uint8:
+        raise ValueError(f"images must be uint8, got {t.dtype}")
+    if t.ndim == 3:
+        t = t.unsqueeze(0)
+    if t.ndim != 4 or t.shape[3] != 3 or t.shape[1] < 1 or t.shape[2] < 1:
+        raise ValueError(f"images must be (H, W, 3) or (B, H, W, 3) uint8, got shape {tuple(t.shape)}")
+    return t
+
+
+def resize_rgb(images: np.ndarray | torch.Tensor, image_size: int) -> torch.Tensor:
+    """uint8 (H, W, 3) or (B, H, W, 3) -> float32 (B, 3, S, S) in [0, 1].
+
+    Resizing (to a square; the aspect is not kept, the masks are scaled per axis alike) is cv2.INTER_AREA on
+    the uint8 image, one image at a time: the same resampling the MoCo trainer applies to its training crops,
+    so train and inference inputs agree. An image already S x S is not resampled (exact).
+    """
+    t = _as_image_batch(images)
+    if t.shape[1] != image_size or t.shape[2] != image_size:
+        arr = t.numpy()
+        t = torch.from_numpy(
+            np.stack([cv2.resize(im, (image_size, image_size), interpolation=cv2.INTER_AREA) for im in arr])
+        )
+    return t.permute(0, 3, 1, 2).float().div_(255.0).contiguous()
+
+
+def normalize_rgb(rgb: torch.Tensor) -> torch.Tensor:
+    """(B, 3, S, S) [0, 1] -> ImageNet mean/std normalised (a new tensor)."""
+    mean = torch.tensor(IMAGENET_MEAN, dtype=rgb.dtype, device=rgb.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=rgb.dtype, device=rgb.device).view(1, 3, 1, 1)
+    return (rgb - mean) / std
+
+
+def _boxes_tensor(boxes: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+    b = torch.as_tensor(np.asarray(boxes, dtype=np.float64) if not isinstance(boxes, torch.Tensor) else boxes)
+    b = b.to(torch.float64)
+    if b.ndim == 1 and b.shape[0] == 4:
+        b = b.unsqueeze(0)
+    if b.ndim != 2 or b.shape[1] != 4:
+        raise ValueError(f"{name} must have shape (B, 4), got {tuple(b.shape)}")
+    bad = ~torch.isfinite(b).all(dim=1) | (b[:, 2] <= b[:, 0]) | (b[:, 3] <= b[:, 1])
+    if bool(bad.any()):
+        k = int(torch.nonzero(bad)[0, 0])
+        raise ValueError(
+            f"{name}[{k}] = {b[k].tolist()} is not a finite box with x_max > x_min and y_max > y_min"
+        )
+    return b
+
+
+def box_masks(boxes: np.ndarray | torch.Tensor, source_hw: tuple[int, int], image_size: int) -> torch.Tensor:
+    """Binary masks (B, S, S) float32 of boxes [x_min, y_min, x_max, y_max) given in source-image pixels.
+
+    Pixel-centre convention: output pixel (v, u) covers source x in [u, u + 1) * W / S, and lies inside a box
+    when its centre (u + 0.5) * W / S is in [x_min, x_max) (same for y). At S == W this is exactly the pixels
+    x_min <= u < x_max of an integer box. A box too thin to contain any pixel centre along an axis still gets
+    the one pixel holding its centre on that axis, so no box is ever invisible to the encoder.
+    """
+    b = _boxes_tensor(boxes, "boxes")
+    h, w = int(source_hw[0]), int(source_hw[1])
+    s = int(image_size)
+    grid = torch.arange(s, dtype=torch.float64) + 0.5
+
+    def axis(lo: torch.Tensor, hi: torch.Tensor, scale: float) -> torch.Tensor:
+        centres = grid * scale
+        inside = (centres[None, :] >= lo[:, None]) & (centres[None, :] < hi[:, None])
+        empty = ~inside.any(dim=1)
+        if bool(empty.any()):
+            mid = ((lo + hi) * 0.5 / scale).floor().clamp(0, s - 1).long()
+            rows = torch.nonzero(empty)[:, 0]
+            inside[rows, mid[rows]] = True
+        return inside
+
+    mx = axis(b[:, 0], b[:, 2], w / s)
+    my = axis(b[:, 1], b[:, 3], h / s)
+    return (my[:, :, None] & mx[:, None, :]).float()
+
+
+def make_input(
+    images: np.ndarray | torch.Tensor,
+    boxes_i: np.ndarray | torch.Tensor,
+    boxes_j: np.ndarray | torch.Tensor,
+    image_size: int,
+) -> torch.Tensor:
+    """Encoder input (B, 5, S, S) float32: normalised RGB, mask of box i, mask of box j.
+
+    `images` is one uint8 (H, W, 3) image shared by all B pairs (resized once) or a batch (B, H, W, 3).
+    Boxes are (B, 4) [x_min, y_min, x_max, y_max) in source pixels (see `box_masks`); they are not clipped
+    here (pixels outside the image simply do not exist), but must be finite and non-empty.
+    """
+    t = _as_image_batch(images)
+    bi = _boxes_tensor(boxes_i, "boxes_i")
+    bj = _boxes_tensor(boxes_j, "boxes_j")
+    if bi.shape[0] != bj.shape[0]:
+        raise ValueError(f"boxes_i has {bi.shape[0]} rows but boxes_j has {bj.shape[0]}")
+    n = bi.shape[0]
+    if t.shape[0] not in (1, n):
+        raise ValueError(f"{t.shape[0]} images for {n} box pairs (need 1 or {n})")
+    rgb = normalize_rgb(resize_rgb(t, image_size))
+    hw = (int(t.shape[1]), int(t.shape[2]))
+    out = torch.empty((n, 5, image_size, image_size), dtype=torch.float32)
+    out[:, :3] = rgb  # broadcasts a single image over all pairs
+    out[:, 3] = box_masks(bi, hw, image_size)
+    out[:, 4] = box_masks(bj, hw, image_size)
+    return out

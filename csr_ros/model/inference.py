@@ -1,0 +1,210 @@
+"""Per-frame inference: one image and its n boxes -> node, edge and object features of all n^2 ordered pairs.
+
+The scene encoder sees every ordered pair (i, j) (row-major, k = i * n + j) in batches of at most
+`batch_size`; i == j gives node features, i != j edge features, returned in the `edge_pairs(n)` ordering of
+`csr_ros.core.local_graph`. The object encoder sees the n (i, i) inputs. The image is resized and normalised
+once per input size and the box masks rasterised once per box; pairs are assembled from them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from csr_ros.core.local_graph import LocalGraph, edge_pairs
+from csr_ros.model.checkpoint import load_checkpoint
+from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, normalize_rgb, resize_rgb
+
+__all__ = ["EncoderSource", "FrameEncoder", "FrameFeatures", "clip_boxes", "to_local_graph"]
+
+# A checkpoint path, a CSREncoder (it carries its config) or (model, config).
+EncoderSource = str | os.PathLike | CSREncoder | tuple[torch.nn.Module, EncoderConfig]
+
+
+@dataclass(frozen=True)
+class FrameFeatures:
+    """Encoder output of one frame; float32, rows L2-normalised.
+
+    node_features (n, L), edge_features (n*(n-1), L) in `edge_pairs(n)` order, object_features (n, Lo),
+    boxes (n, 4) float32 as encoded (clipped to the image).
+    """
+
+    node_features: np.ndarray
+    edge_features: np.ndarray
+    object_features: np.ndarray
+    boxes: np.ndarray
+
+    @property
+    def num_boxes(self) -> int:
+        return int(self.boxes.shape[0])
+
+
+def clip_boxes(boxes: np.ndarray | list, image_hw: tuple[int, int]) -> np.ndarray:
+    """Validate (n, 4) [x_min, y_min, x_max, y_max) boxes and clip them to the image; float32 (n, 4).
+
+    ValueError naming the first bad box: wrong shape, NaN/Inf, or no area left inside the image.
+    """
+    b = np.asarray(boxes, dtype=np.float64)
+    if b.shape == (0,) or (b.ndim == 2 and b.shape[0] == 0 and b.shape[1] in (0, 4)):
+        return np.zeros((0, 4), np.float32)
+    if b.ndim != 2 or b.shape[1] != 4:
+        raise ValueError(f"boxes must have shape (n, 4) [x_min, y_min, x_max, y_max], got {b.shape}")
+    finite = np.isfinite(b).all(axis=1)
+    if not finite.all():
+        k = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"box {k} {b[k].tolist()} contains NaN or Inf")
+    h, w = image_hw
+    c = b.copy()
+    c[:, [0, 2]] = np.clip(c[:, [0, 2]], 0.0, float(w))
+    c[:, [1, 3]] = np.clip(c[:, [1, 3]], 0.0, float(h))
+    bad = (c[:, 2] <= c[:, 0]) | (c[:, 3] <= c[:, 1])
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"box {k} {b[k].tolist()} is degenerate: no area inside the {w}x{h} image after clipping "
+            f"(clipped {c[k].tolist()}; need x_max > x_min and y_max > y_min)"
+        )
+    return c.astype(np.float32)
+
+
+def _check_image(image: object) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy (H, W, 3) uint8 array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got dtype {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 1 or image.shape[1] < 1:
+        raise ValueError(f"image must have shape (H, W, 3), got {image.shape}")
+    return image
+
+
+def _resolve(source: EncoderSource, device: torch.device, what: str) -> tuple[CSREncoder, EncoderConfig]:
+    if isinstance(source, str | os.PathLike):
+        model, config, _ = load_checkpoint(source, device=device)
+        return model, config
+    if isinstance(source, tuple):
+        if len(source) != 2 or not isinstance(source[1], EncoderConfig):
+            raise TypeError(f"{what}: expected (model, EncoderConfig), got {source!r}")
+        model, config = source
+        own = getattr(model, "config", None)
+        if isinstance(own, EncoderConfig) and own != config:
+            raise ValueError(f"{what}: model was built with config {own}, not {config}")
+    elif isinstance(source, CSREncoder):
+        model, config = source, source.config
+    else:
+        raise TypeError(f"{what}: expected a checkpoint path, a CSREncoder or (model, config)")
+    if config.in_channels != 5:
+        raise ValueError(f"{what}: config {config.name!r} has in_channels={config.in_channels}, need 5")
+    return model, config
+
+
+class FrameEncoder:
+    """Scene + object encoders behind `encode_frame(image, boxes)`.
+
+    The models are put in eval mode and moved to `device` in place (with channels_last when bf16 is on, or
+    when `channels_last=True`). bf16=True runs under bf16 autocast (CPU with AMX, or CUDA); outputs stay
+    float32 and unit-norm either way. fp32 results are deterministic: the same input gives bitwise the same
+    output.
+    """
+
+    def __init__(
+        self,
+        scene: EncoderSource,
+        objects: EncoderSource,
+        device: str | torch.device = "cpu",
+        batch_size: int = 100,
+        bf16: bool = False,
+        channels_last: bool | None = None,
+    ) -> None:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        self.device = torch.device(device)
+        self.batch_size = batch_size
+        self.bf16 = bool(bf16)
+        self.channels_last = self.bf16 if channels_last is None else bool(channels_last)
+        self.scene_model, self.scene_config = _resolve(scene, self.device, "scene encoder")
+        self.object_model, self.object_config = _resolve(objects, self.device, "object encoder")
+        fmt = torch.channels_last if self.channels_last else torch.contiguous_format
+        for m in (self.scene_model, self.object_model):
+            m.to(self.device, memory_format=fmt).eval()
+
+    @property
+    def feature_dim(self) -> int:
+        return self.scene_config.embedding_dim
+
+    @property
+    def object_feature_dim(self) -> int:
+        return self.object_config.embedding_dim
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if not self.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
+    def _run(
+        self, model: CSREncoder, rgb: torch.Tensor, masks: torch.Tensor, ii: np.ndarray, jj: np.ndarray
+    ) -> np.ndarray:
+        """Embeddings of pairs (ii[k], jj[k]), batch by batch; float32 (len(ii), D)."""
+        s = rgb.shape[-1]
+        out = np.empty((len(ii), model.embedding_dim), np.float32)
+        fmt = torch.channels_last if self.channels_last else torch.contiguous_format
+        for start in range(0, len(ii), self.batch_size):
+            bi = torch.from_numpy(ii[start : start + self.batch_size])
+            bj = torch.from_numpy(jj[start : start + self.batch_size])
+            x = torch.empty((len(bi), 5, s, s), dtype=torch.float32)
+            x[:, :3] = rgb
+            x[:, 3] = masks[bi]
+            x[:, 4] = masks[bj]
+            x = x.to(self.device, memory_format=fmt)
+            with self._autocast():
+                z = model(x)
+            out[start : start + len(bi)] = z.float().cpu().numpy()
+        return out
+
+    def encode_frame(self, image: np.ndarray, boxes: np.ndarray | list) -> FrameFeatures:
+        """Features of one (H, W, 3) uint8 frame and its (n, 4) boxes (pixels, exclusive max edges)."""
+        image = _check_image(image)
+        hw = (int(image.shape[0]), int(image.shape[1]))
+        clipped = clip_boxes(boxes, hw)
+        n = clipped.shape[0]
+        d, do = self.feature_dim, self.object_feature_dim
+        if n == 0:
+            empty = np.zeros((0, d), np.float32)
+            return FrameFeatures(empty, empty.copy(), np.zeros((0, do), np.float32), clipped)
+
+        inputs: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+        def prepared(size: int) -> tuple[torch.Tensor, torch.Tensor]:
+            # The scene and object encoders may use different input sizes; each size is prepared once.
+            if size not in inputs:
+                inputs[size] = (normalize_rgb(resize_rgb(image, size))[0], box_masks(clipped, hw, size))
+            return inputs[size]
+
+        with torch.inference_mode():
+            rgb, masks = prepared(self.scene_config.image_size)
+            k = np.arange(n * n, dtype=np.int64)
+            scene = self._run(self.scene_model, rgb, masks, k // n, k % n)
+            diag = np.arange(n, dtype=np.int64)
+            rgb, masks = prepared(self.object_config.image_size)
+            objects = self._run(self.object_model, rgb, masks, diag, diag)
+        pairs = edge_pairs(n)
+        nodes = scene[diag * n + diag]
+        edges = scene[pairs[:, 0] * n + pairs[:, 1]]
+        return FrameFeatures(nodes, edges, objects, clipped)
+
+
+def to_local_graph(
+    features: FrameFeatures, step: int, instance_ids: np.ndarray | list[int] | None = None
+) -> LocalGraph:
+    """The `LocalGraph` of one encoded frame (boxes are the clipped ones)."""
+    return LocalGraph(
+        features.boxes,
+        features.node_features,
+        features.edge_features,
+        features.object_features,
+        step,
+        instance_ids=instance_ids,
+    )

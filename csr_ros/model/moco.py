@@ -1,0 +1,347 @@
+"""MoCo v2 training of the CSR encoders (paper Sec. 3.1; He et al. 2020, Chen et al. 2020).
+
+A query encoder is trained by SGD; a key encoder follows it by momentum (0.999). Each sample is a positive
+pair (the same ordered pair of object instances seen from two poses for the scene encoder; the same instance
+in two room configurations for the object encoder); the negatives are earlier keys held in queues, one queue
+per sample kind (nodes and edges apart, as in the official code). The loss is InfoNCE at temperature 0.07.
+RGB is augmented (ColorJitter + RandomGrayscale, csr_ros.model.augment); the box masks are not.
+
+With one process there is no cross-GPU "shuffle BN"; keys are encoded in two shuffled halves instead, so a
+query's positive key never shares batch-norm statistics with the same batch composition (MoCo's guard
+against the network cheating through BN statistics).
+
+Training state (both encoders, optimiser, queues, RNG states, losses) is saved as a plain dict of tensors
+and numbers, loadable with torch.load(weights_only=True), so training resumes exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 - the usual torch alias
+
+from csr_ros.model.augment import ColorAugment
+from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, get_config, normalize_rgb, resize_rgb
+
+STATE_FORMAT = "csr_ros.moco_state"
+STATE_VERSION = 1
+NODE, EDGE = 0, 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters (defaults: the paper's MoCo v2 settings where it states them)."""
+
+    encoder: str = "fast"  # EncoderConfig name (csr_ros.model.encoder registry)
+    kind: str = "scene"  # "scene" (nodes and edges) or "object" (nodes across configurations)
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 0.03
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    temperature: float = 0.07
+    key_momentum: float = 0.999
+    queue_size: int = 1024  # per queue
+    warmup_steps: int = 50
+    seed: int = 0
+    bf16: bool = True
+    device: str = "auto"  # "auto": CUDA when present, else CPU
+    log_every: int = 20
+    checkpoint_every: int = 200
+    augment: dict[str, float] = field(default_factory=dict)  # ColorAugment overrides
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("scene", "object"):
+            raise ValueError(f"kind must be 'scene' or 'object', got {self.kind!r}")
+        for name in ("steps", "batch_size", "queue_size", "log_every", "checkpoint_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.batch_size < 2:
+            raise ValueError("batch_size must be >= 2 (keys are encoded in two halves)")
+        for name in ("lr", "temperature"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.key_momentum < 1.0:
+            raise ValueError(f"key_momentum must be in [0, 1), got {self.key_momentum}")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown training options {unknown}; known: {sorted(known)}")
+        return cls(**values)
+
+
+@dataclass
+class PairBatch:
+    """A batch of positive pairs. Images are uint8 (B, H, W, 3); boxes (B, 4) pixels of those images;
+    kind (B,) int: NODE or EDGE (which queue the sample's negatives come from)."""
+
+    query_images: np.ndarray
+    query_boxes_i: np.ndarray
+    query_boxes_j: np.ndarray
+    key_images: np.ndarray
+    key_boxes_i: np.ndarray
+    key_boxes_j: np.ndarray
+    kind: np.ndarray
+
+
+class PairSampler(Protocol):
+    def __call__(self, rng: np.random.Generator, batch: int) -> PairBatch: ...
+
+
+def choose_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class MocoTrainer:
+    """One MoCo v2 run: build with a sampler, call `train()`; `save`/`load` resume it exactly."""
+
+    def __init__(self, config: TrainConfig, sampler: PairSampler, log: Callable[[str], None] = print) -> None:
+        self.config = config
+        self.sampler = sampler
+        self.log = log
+        self.encoder_config: EncoderConfig = get_config(config.encoder)
+        self.device = choose_device(config.device)
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.query = CSREncoder(self.encoder_config).to(self.device)
+        self.key = copy.deepcopy(self.query)
+        for p in self.key.parameters():
+            p.requires_grad_(False)
+        if self.device.type == "cpu":
+            self.query = self.query.to(memory_format=torch.channels_last)
+            self.key = self.key.to(memory_format=torch.channels_last)
+        self.optimizer = torch.optim.SGD(
+            self.query.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+        )
+        dim = self.encoder_config.embedding_dim
+        self.queues = F.normalize(torch.randn(2, config.queue_size, dim, generator=self.generator), dim=2)
+        self.queue_ptr = [0, 0]
+        self.step = 0
+        self.losses: list[float] = []
+        self.augment = ColorAugment(**config.augment)
+
+    # ------------------------------------------------------------------------------------------ inputs
+    def _inputs(self, images: np.ndarray, boxes_i: np.ndarray, boxes_j: np.ndarray) -> torch.Tensor:
+        """Encoder inputs with the RGB augmented (after resizing: fewer pixels to augment)."""
+        size = self.encoder_config.image_size
+        rgb = self.augment(resize_rgb(images, size), self.generator)
+        hw = images.shape[1:3]
+        masks = [box_masks(boxes_i, hw, size), box_masks(boxes_j, hw, size)]
+        x = torch.cat([normalize_rgb(rgb), masks[0].unsqueeze(1), masks[1].unsqueeze(1)], dim=1).to(
+            self.device
+        )
+        return x.contiguous(memory_format=torch.channels_last) if self.device.type == "cpu" else x
+
+    def _autocast(self) -> Any:
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16)
+
+    def learning_rate(self, step: int) -> float:
+        """Linear warm-up, then the cosine schedule to 0 at the last step."""
+        c = self.config
+        if step < c.warmup_steps:
+            return c.lr * (step + 1) / c.warmup_steps
+        progress = (step - c.warmup_steps) / max(1, c.steps - c.warmup_steps)
+        return c.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    # -------------------------------------------------------------------------------------------- step
+    @torch.no_grad()
+    def _momentum_update(self) -> None:
+        m = self.config.key_momentum
+        for pk, pq in zip(self.key.parameters(), self.query.parameters(), strict=True):
+            pk.mul_(m).add_(pq.detach(), alpha=1.0 - m)
+        for bk, bq in zip(self.key.buffers(), self.query.buffers(), strict=True):
+            bk.copy_(bq)
+
+    @torch.no_grad()
+    def _encode_keys(self, x: torch.Tensor) -> torch.Tensor:
+        perm = torch.randperm(x.shape[0], generator=self.generator).to(self.device)
+        half = x.shape[0] // 2
+        with self._autocast():
+            parts = [self.key(x[perm[:half]]), self.key(x[perm[half:]])]
+        k = torch.cat(parts).float()
+        out = torch.empty_like(k)
+        out[perm] = k
+        return F.normalize(out, dim=1)
+
+    def train_step(self) -> float:
+        """One SGD step on one batch; returns the loss."""
+        c = self.config
+        batch = self.sampler(self.rng, c.batch_size)
+        x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
+        x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)
+        kind = torch.as_tensor(np.asarray(batch.kind, np.int64), device=self.device)
+
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate(self.step)
+        self.query.train()
+        self.key.train()
+        with self._autocast():
+            q = self.query(x_q)
+        q = F.normalize(q.float(), dim=1)
+        self._momentum_update()
+        k = self._encode_keys(x_k)
+
+        queues = self.queues.to(self.device)
+        l_pos = (q * k).sum(dim=1, keepdim=True)
+        # Each sample's negatives come from its own kind's queue.
+        l_neg = torch.where((kind == NODE).unsqueeze(1), q @ queues[NODE].T, q @ queues[EDGE].T)
+        logits = torch.cat([l_pos, l_neg], dim=1) / c.temperature
+        loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self._enqueue(k.detach().cpu(), kind.cpu())
+        self.step += 1
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise FloatingPointError(f"loss became {value} at step {self.step}")
+        self.losses.append(value)
+        return value
+
+    @torch.no_grad()
+    def evaluate(self, batch: PairBatch) -> tuple[float, float]:
+        """In-batch InfoNCE loss and top-1 accuracy of the query encoder (eval mode, no augmentation):
+        each query against all keys of the batch, its own key being the positive."""
+        self.query.eval()
+        identity = ColorAugment(0.0, 0.0, 0.0, 0.0, 0.0)
+        augment, self.augment = self.augment, identity
+        try:
+            q = F.normalize(
+                self.query(
+                    self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
+                ).float(),
+                dim=1,
+            )
+            k = F.normalize(
+                self.query(self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)).float(),
+                dim=1,
+            )
+        finally:
+            self.augment = augment
+        logits = q @ k.T / self.config.temperature
+        labels = torch.arange(len(q), device=logits.device)
+        loss = float(F.cross_entropy(logits, labels))
+        accuracy = float((logits.argmax(dim=1) == labels).float().mean())
+        return loss, accuracy
+
+    def _enqueue(self, keys: torch.Tensor, kind: torch.Tensor) -> None:
+        size = self.config.queue_size
+        for group in (NODE, EDGE):
+            rows = keys[kind == group]
+            for start in range(0, len(rows), size):
+                chunk = rows[start : start + size]
+                ptr = self.queue_ptr[group]
+                idx = (torch.arange(len(chunk)) + ptr) % size
+                self.queues[group, idx] = chunk
+                self.queue_ptr[group] = int((ptr + len(chunk)) % size)
+
+    # ---------------------------------------------------------------------------------------- training
+    def train(
+        self, checkpoint_path: str | os.PathLike[str] | None = None, stop_after: int | None = None
+    ) -> None:
+        """Train to `config.steps` (or `stop_after` more steps), logging and checkpointing on the way."""
+        c = self.config
+        end = c.steps if stop_after is None else min(c.steps, self.step + stop_after)
+        t0, start_step = time.perf_counter(), self.step
+        while self.step < end:
+            loss = self.train_step()
+            if self.step % c.log_every == 0 or self.step == end:
+                done = self.step - start_step
+                elapsed = time.perf_counter() - t0
+                rate = done * c.batch_size / elapsed
+                eta = (end - self.step) * elapsed / max(done, 1)
+                recent = float(np.mean(self.losses[-c.log_every :]))
+                self.log(
+                    f"[train {c.kind}] step {self.step}/{c.steps} loss {loss:.3f} (mean {recent:.3f}) "
+                    f"lr {self.learning_rate(self.step - 1):.4f} {rate:.0f} pairs/s eta {eta / 60:.1f} min"
+                )
+            if checkpoint_path is not None and (self.step % c.checkpoint_every == 0 or self.step == end):
+                self.save(checkpoint_path)
+
+    # -------------------------------------------------------------------------------------- save/load
+    def state(self) -> dict[str, Any]:
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "train_config": asdict(self.config),
+            "encoder_config": asdict(self.encoder_config),
+            "step": self.step,
+            "query": self.query.state_dict(),
+            "key": self.key.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "queues": self.queues.clone(),
+            "queue_ptr": list(self.queue_ptr),
+            "torch_rng": self.generator.get_state(),
+            "torch_global_rng": torch.get_rng_state(),
+            "numpy_rng": self.rng.bit_generator.state,
+            "losses": list(self.losses),
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Atomically write the training state (temp file + rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            torch.save(self.state(), tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def resume(
+        cls,
+        path: str | os.PathLike[str],
+        sampler: PairSampler,
+        log: Callable[[str], None] = print,
+        steps: int | None = None,
+    ) -> MocoTrainer:
+        """A trainer continuing exactly where the saved state stopped (optionally with a new step total)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"training state not found: {path}")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises assorted types for corrupt or foreign files
+            raise ValueError(f"{path} is not a readable training state: {exc}") from exc
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise ValueError(f"{path} is not a csr_ros MoCo training state")
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(
+                f"{path} has training state version {state.get('version')}; "
+                f"this csr_ros reads {STATE_VERSION}"
+            )
+        values = dict(state["train_config"])
+        if steps is not None:
+            values["steps"] = steps
+        trainer = cls(TrainConfig.from_dict(values), sampler, log)
+        trainer.query.load_state_dict(state["query"])
+        trainer.key.load_state_dict(state["key"])
+        trainer.optimizer.load_state_dict(state["optimizer"])
+        trainer.queues = state["queues"].clone()
+        trainer.queue_ptr = [int(v) for v in state["queue_ptr"]]
+        trainer.generator.set_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_global_rng"])
+        trainer.rng.bit_generator.state = state["numpy_rng"]
+        trainer.step = int(state["step"])
+        trainer.losses = [float(v) for v in state["losses"]]
+        return trainer

@@ -1,0 +1,134 @@
+"""MoCo v2 training: the loss falls on a learnable toy task, training resumes exactly, bad states fail."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from csr_ros.model.augment import ColorAugment, _shift_hue
+from csr_ros.model.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def toy_sampler(rng: np.random.Generator, batch: int) -> PairBatch:
+    """Positives: the same random colour-block image and boxes, the key shifted by 2 px, both augmented."""
+    grid = rng.integers(0, 256, size=(batch, 4, 4, 3), dtype=np.uint8)
+    images = np.repeat(np.repeat(grid, 12, axis=1), 12, axis=2)
+    x0 = rng.uniform(0, 30, size=(batch, 2))
+    boxes_i = np.hstack([x0, x0 + rng.uniform(8, 16, size=(batch, 2))]).astype(np.float32)
+    x1 = rng.uniform(0, 30, size=(batch, 2))
+    boxes_j = np.hstack([x1, x1 + rng.uniform(8, 16, size=(batch, 2))]).astype(np.float32)
+    kind = np.where(np.arange(batch) % 2 == 0, NODE, EDGE)
+    boxes_j[kind == NODE] = boxes_i[kind == NODE]
+    shift = np.array([0, 2, 0, 2], np.float32)
+    return PairBatch(
+        images, boxes_i, boxes_j, np.roll(images, 2, axis=1), boxes_i + shift, boxes_j + shift, kind
+    )
+
+
+MILD_AUGMENT = {"brightness": 0.2, "contrast": 0.2, "saturation": 0.2, "hue": 0.05, "grayscale_p": 0.0}
+
+
+def config(**overrides) -> TrainConfig:
+    values = dict(
+        encoder="tiny",
+        steps=30,
+        batch_size=32,
+        queue_size=256,
+        warmup_steps=10,
+        bf16=False,
+        log_every=10,
+        checkpoint_every=10,
+        lr=0.01,
+        key_momentum=0.9,
+        augment=MILD_AUGMENT,
+    )
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def test_training_lowers_the_loss_on_a_toy_task() -> None:
+    trainer = MocoTrainer(config(steps=150), toy_sampler, log=lambda s: None)
+    held_out = toy_sampler(np.random.default_rng(123), 64)
+    before, _ = trainer.evaluate(held_out)
+    trainer.train()
+    after, _ = trainer.evaluate(held_out)
+    losses = trainer.losses
+    assert len(losses) == 150 and all(np.isfinite(losses))
+    assert np.mean(losses[-10:]) < np.mean(losses[:10]) - 0.5
+    assert after < before - 0.3
+
+
+def test_resume_is_exact(tmp_path: Path) -> None:
+    straight = MocoTrainer(config(steps=6, warmup_steps=2), toy_sampler, log=lambda s: None)
+    straight.train()
+    interrupted = MocoTrainer(config(steps=6, warmup_steps=2), toy_sampler, log=lambda s: None)
+    interrupted.train(tmp_path / "state.pt", stop_after=3)
+    resumed = MocoTrainer.resume(tmp_path / "state.pt", toy_sampler, log=lambda s: None)
+    assert resumed.step == 3
+    resumed.train()
+    assert resumed.losses == straight.losses
+    for a, b in zip(resumed.query.state_dict().values(), straight.query.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert torch.equal(resumed.queues, straight.queues)
+
+
+def test_state_is_weights_only_loadable_and_bad_states_fail(tmp_path: Path) -> None:
+    trainer = MocoTrainer(config(steps=2), toy_sampler, log=lambda s: None)
+    trainer.train(tmp_path / "s.pt")
+    state = torch.load(tmp_path / "s.pt", weights_only=True)
+    assert state["format"] == "csr_ros.moco_state" and state["step"] == 2
+    with pytest.raises(FileNotFoundError, match="not found"):
+        MocoTrainer.resume(tmp_path / "missing.pt", toy_sampler)
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a readable training state"):
+        MocoTrainer.resume(tmp_path / "bad.pt", toy_sampler)
+    torch.save({"format": "something"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a csr_ros MoCo training state"):
+        MocoTrainer.resume(tmp_path / "other.pt", toy_sampler)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="kind"):
+        TrainConfig(kind="both")
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=1)
+    with pytest.raises(ValueError, match="unknown training options"):
+        TrainConfig.from_dict({"stepz": 3})
+
+
+def test_cosine_schedule() -> None:
+    trainer = MocoTrainer(config(steps=102, warmup_steps=2, lr=0.03), toy_sampler, log=lambda s: None)
+    assert trainer.learning_rate(0) == pytest.approx(0.015)
+    assert trainer.learning_rate(2) == pytest.approx(0.03)
+    assert trainer.learning_rate(52) == pytest.approx(0.015)
+    assert trainer.learning_rate(102) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_augmentation_keeps_range_and_hue_matches_a_reference() -> None:
+    import colorsys
+
+    x = torch.rand(3, 3, 4, 4, generator=torch.Generator().manual_seed(1))
+    shift = torch.tensor([0.1, -0.25, 0.5]).view(3, 1, 1)
+    out = _shift_hue(x, shift)
+    for b in range(3):
+        for i in range(4):
+            for j in range(4):
+                h, s, v = colorsys.rgb_to_hsv(*x[b, :, i, j].tolist())
+                ref = colorsys.hsv_to_rgb((h + float(shift[b])) % 1.0, s, v)
+                assert np.allclose(out[b, :, i, j].numpy(), ref, atol=1e-5)
+    aug = ColorAugment()(torch.rand(8, 3, 16, 16), torch.Generator().manual_seed(0))
+    assert aug.shape == (8, 3, 16, 16) and float(aug.min()) >= 0 and float(aug.max()) <= 1
+    gray = ColorAugment(brightness=0, contrast=0, saturation=0, hue=0, grayscale_p=1.0)(
+        torch.rand(2, 3, 4, 4)
+    )
+    assert torch.allclose(gray[:, 0], gray[:, 1]) and torch.allclose(gray[:, 1], gray[:, 2])
+    with pytest.raises(ValueError):
+        ColorAugment()(torch.rand(3, 4, 4))
