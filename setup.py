@@ -14,6 +14,8 @@ CONSOLE_SCRIPTS = [
     "build_dataset = csr_ros.model.dataset:main",
     "build_retrieval_set = csr_ros.model.heldout:retrieval_main",
     "build_probe_set = csr_ros.model.heldout:probe_main",
+    "train_encoder = csr_ros.model.train:main",
+    "eval_representation = csr_ros.eval.eval_representation:main",
 ]
 
 setup(

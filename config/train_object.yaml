@@ -1,0 +1,17 @@
+# MoCo v2 training of the object encoder (the same instance across room configurations).
+encoder: fast
+kind: object
+steps: 3000
+batch_size: 64
+lr: 0.03
+momentum: 0.9
+weight_decay: 0.0001
+temperature: 0.07
+key_momentum: 0.999
+queue_size: 4096       # the official code uses 65536 on a far larger data set
+warmup_steps: 100
+seed: 1
+bf16: true
+device: auto
+log_every: 50
+checkpoint_every: 250

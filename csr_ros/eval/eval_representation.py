@@ -1,0 +1,190 @@
+"""`eval_representation`: triplet retrieval and linear probes of a scene encoder on held-out rooms.
+
+- Retrieval (paper Sec. 5.1; CSR 84.3 vs 52.4 for random features): a triplet is correct when the query pair's
+  embedding is closer (cosine) to the same pair seen from another pose than to that view after one object of
+  the pair was moved.
+- Linear probes (CSR 85.3 vs 51.8 mean accuracy): a multinomial logistic regression on the features before the
+  head, trained on the probe set's train split and scored on its test split, for [support] (3 classes) and
+  [sibling] (2 classes); the mean over the two tasks is reported.
+
+The same numbers for a random-init encoder of the same architecture are the baseline.
+
+    eval_representation --checkpoint runs/scene/encoder.pt --retrieval data/val_retrieval.npz \
+                        --probes data/val_probes.npz [--json results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 - the usual torch alias
+
+from csr_ros.model.checkpoint import CheckpointError, load_checkpoint
+from csr_ros.model.dataset import DatasetError
+from csr_ros.model.encoder import CSREncoder, EncoderConfig, get_config, make_input
+from csr_ros.model.heldout import ProbeSet, RetrievalSet
+
+PROBE_TASKS = ("support", "sibling")
+
+
+@torch.no_grad()
+def embed(
+    model: CSREncoder,
+    config: EncoderConfig,
+    images: np.ndarray,
+    boxes_i: np.ndarray,
+    boxes_j: np.ndarray,
+    features: bool = False,
+    batch: int = 64,
+) -> np.ndarray:
+    """Embeddings (L2-normalised) or pre-head features of pairs, one row per (image, box i, box j)."""
+    model.eval()
+    out = []
+    for start in range(0, len(images), batch):
+        x = make_input(
+            images[start : start + batch],
+            boxes_i[start : start + batch],
+            boxes_j[start : start + batch],
+            config.image_size,
+        )
+        out.append((model.features(x) if features else model(x)).float().numpy())
+    width = config.feature_dim if features else config.embedding_dim
+    return np.concatenate(out) if out else np.zeros((0, width), np.float32)
+
+
+def retrieval_accuracy(model: CSREncoder, config: EncoderConfig, data: RetrievalSet) -> dict[str, float]:
+    """Fraction of triplets whose positive is closer to the query than the negative (nodes, edges, all)."""
+    roles = {}
+    for role in ("query", "positive", "negative"):
+        frames = getattr(data, f"{role}_frame")
+        boxes = getattr(data, f"{role}_boxes")
+        roles[role] = embed(model, config, data.decode(frames), boxes[:, 0], boxes[:, 1])
+    correct = (roles["query"] * roles["positive"]).sum(1) > (roles["query"] * roles["negative"]).sum(1)
+    nodes = data.is_node
+    return {
+        "accuracy": float(correct.mean()) if len(correct) else float("nan"),
+        "node_accuracy": float(correct[nodes].mean()) if nodes.any() else float("nan"),
+        "edge_accuracy": float(correct[~nodes].mean()) if (~nodes).any() else float("nan"),
+        "triplets": int(len(correct)),
+    }
+
+
+def fit_logistic_regression(
+    x: np.ndarray, y: np.ndarray, classes: int, weight_decay: float = 1e-3, steps: int = 200
+) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
+    """Multinomial logistic regression on standardised features (L-BFGS); returns weights and the scaler."""
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    xt = torch.from_numpy((x - mean) / std).float()
+    yt = torch.from_numpy(y).long()
+    w = torch.zeros(x.shape[1], classes, requires_grad=True)
+    b = torch.zeros(classes, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], lr=1.0, max_iter=steps, line_search_fn="strong_wolfe")
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad()
+        loss = F.cross_entropy(xt @ w + b, yt) + weight_decay * (w * w).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return w.detach(), b.detach(), mean, std
+
+
+def probe_accuracy(model: CSREncoder, config: EncoderConfig, data: ProbeSet) -> dict[str, float]:
+    """Test accuracy of a linear probe per task and their mean."""
+    result: dict[str, float] = {}
+    for task in PROBE_TASKS:
+        train, test = data.samples(task, "train"), data.samples(task, "test")
+        if not len(train) or not len(test):
+            result[task] = float("nan")
+            continue
+        f_train = embed(model, config, data.decode(train.frames), train.box_i, train.box_j, features=True)
+        f_test = embed(model, config, data.decode(test.frames), test.box_i, test.box_j, features=True)
+        w, b, mean, std = fit_logistic_regression(f_train, train.labels, data.num_classes(task))
+        predicted = (torch.from_numpy((f_test - mean) / std).float() @ w + b).argmax(1).numpy()
+        result[task] = float((predicted == test.labels).mean())
+    result["mean"] = float(np.mean([result[t] for t in PROBE_TASKS]))
+    return result
+
+
+def evaluate(
+    model: CSREncoder, config: EncoderConfig, retrieval: RetrievalSet | None, probes: ProbeSet | None
+) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if retrieval is not None:
+        out["retrieval"] = retrieval_accuracy(model, config, retrieval)
+    if probes is not None:
+        out["probes"] = probe_accuracy(model, config, probes)
+    return out
+
+
+def _row(name: str, r: dict[str, Any]) -> str:
+    ret = r.get("retrieval", {})
+    pr = r.get("probes", {})
+
+    def pct(v: float | None) -> str:
+        return "   -  " if v is None or not np.isfinite(v) else f"{100 * v:6.1f}"
+
+    retrieval = " ".join(pct(ret.get(k)) for k in ("accuracy", "node_accuracy", "edge_accuracy"))
+    probes = " ".join(pct(pr.get(k)) for k in ("support", "sibling", "mean"))
+    return f"{name:28s} {retrieval}   {probes}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="eval_representation", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=None, help="scene encoder checkpoint to evaluate")
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="encoder config of the random-init baseline (default: the checkpoint's)",
+    )
+    parser.add_argument(
+        "--retrieval", type=Path, default=None, help="retrieval triplets (build_retrieval_set)"
+    )
+    parser.add_argument("--probes", type=Path, default=None, help="probe sets (build_probe_set)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random-init baseline")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    args = parser.parse_args(argv)
+    if args.retrieval is None and args.probes is None:
+        parser.error("give --retrieval and/or --probes")
+    try:
+        retrieval = RetrievalSet.load(args.retrieval) if args.retrieval else None
+        probes = ProbeSet.load(args.probes) if args.probes else None
+        models: list[tuple[str, CSREncoder, EncoderConfig]] = []
+        if args.checkpoint is not None:
+            model, config, _ = load_checkpoint(args.checkpoint)
+            models.append((f"CSR ({args.checkpoint.parent.name or args.checkpoint.name})", model, config))
+        base_config = get_config(args.config) if args.config else (models[0][2] if models else None)
+        if base_config is None:
+            parser.error("give --checkpoint and/or --config")
+    except (FileNotFoundError, CheckpointError, DatasetError, KeyError) as exc:
+        print(f"[eval_representation] error: {exc}", file=sys.stderr)
+        return 1
+    torch.manual_seed(args.seed)
+    models.append((f"random init ({base_config.name})", CSREncoder(base_config), base_config))
+    results = {}
+    for name, model, config in models:
+        results[name] = evaluate(model, config, retrieval, probes)
+    print(f"{'encoder':28s} {'retrieval %':>20s}   {'linear probe %':>20s}")
+    print(f"{'':28s} {'all':>6s} {'nodes':>6s} {'edges':>6s}   {'supp.':>6s} {'sibl.':>6s} {'mean':>6s}")
+    for name, r in results.items():
+        print(_row(name, r))
+    counts = []
+    if retrieval is not None:
+        counts.append(f"{len(retrieval)} triplets")
+    if probes is not None:
+        counts.append(f"{len(probes)} probe samples")
+    print(f"held-out: {', '.join(counts)}; paper (AI2-THOR): retrieval 84.3 vs 52.4, probes 85.3 vs 51.8")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
