@@ -39,7 +39,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -58,6 +57,7 @@ from rosbags.interfaces import (
 )
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
+from csr_ros.atomic_file import atomic_write
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.core.types import Phase
 from csr_ros.sim.types import Observation
@@ -165,16 +165,8 @@ def to_jsonable(value: Any) -> Any:
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON so that readers see either the old file or the complete new one."""
     text = json.dumps(data, indent=1, sort_keys=True, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as stream:
-            stream.write(text + "\n")
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "w", encoding="utf-8") as stream:
+        stream.write(text + "\n")
 
 
 def _prepare_output(path: Path, overwrite: bool) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from csr_ros.atomic_file import atomic_write
 from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.state_graph import StateGraph
 
@@ -68,19 +68,9 @@ def save_graphs(
         raise ValueError(f"graph metadata is not plain JSON: {exc}") from exc
     arrays[_META_KEY] = np.frombuffer(meta_bytes, dtype=np.uint8)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        # The previous file at `path`, if any, is untouched: only the temporary file is removed.
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
-        raise
+    # The previous file at `path`, if any, stays untouched unless the whole write succeeds.
+    with atomic_write(path) as handle:
+        np.savez(handle, **arrays)
     return path
 
 

@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 import zipfile
 from collections import OrderedDict
@@ -31,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from csr_ros.atomic_file import atomic_write
 from csr_ros.sim.captures import DEFAULT_CONFIGURATIONS, DEFAULT_POSES, capture_room
 from csr_ros.sim.rooms import split_of
 
@@ -81,17 +80,8 @@ def write_npz_atomic(path: str | Path, arrays: dict[str, np.ndarray]) -> int:
     dataset under the final name.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as f:
+        np.savez(f, **arrays)
     return path.stat().st_size
 
 

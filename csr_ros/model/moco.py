@@ -19,7 +19,6 @@ from __future__ import annotations
 import copy
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
@@ -30,6 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 
+from csr_ros.atomic_file import atomic_write
 from csr_ros.model.augment import ColorAugment
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, get_config, normalize_rgb, resize_rgb
 
@@ -296,15 +296,8 @@ class MocoTrainer:
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Atomically write the training state (temp file + rename)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            torch.save(self.state(), tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_write(path) as f:
+            torch.save(self.state(), f)
         return path
 
     @classmethod
