@@ -331,3 +331,18 @@ def test_probe_refuses_train_rooms_and_cli(tmp_path: Path, capsys: pytest.Captur
         )
     assert "leave the val split" in capsys.readouterr().err
     assert not (tmp_path / "p.npz").exists()
+
+
+def test_room_focused_scene_batches(train_set: TrainingSet) -> None:
+    rng = np.random.default_rng(4)
+    for rooms in (1, 2):
+        q, k = train_set.sample_scene_pairs(rng, 12, rooms_per_batch=rooms)
+        assert len(set(train_set.frame_room[q.frames].tolist())) <= rooms
+        assert np.array_equal(train_set.frame_room[q.frames], train_set.frame_room[k.frames])
+        assert np.array_equal(
+            train_set.frame_configuration[q.frames], train_set.frame_configuration[k.frames]
+        )
+        assert np.all(q.frames != k.frames)
+        assert q.is_node.tolist() == [True, False] * 6
+    both = train_set.sample_scene_pairs(rng, 40, rooms_per_batch=5)[0]
+    assert len(set(train_set.frame_room[both.frames].tolist())) == len(TRAIN_SEEDS)

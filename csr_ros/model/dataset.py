@@ -553,10 +553,51 @@ class TrainingSet:
             group=group.astype(np.int64),
         )
 
-    def sample_scene_pairs(self, rng: np.random.Generator, batch: int) -> tuple[PairIndices, PairIndices]:
+    def _groups_by_room(self) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+        """Rooms of the set, and per room the ids of its node groups and of its edge groups."""
+        if not hasattr(self, "_room_groups"):
+            sc = self._scene
+            total = sc.offsets.size - 1
+            first_frames = sc.entries[sc.offsets[:total], 0] if total else np.zeros(0, np.int64)
+            group_room = self.frame_room[first_frames]
+            rooms = np.unique(group_room)
+            ids = np.arange(total)
+            nodes = [ids[(group_room == r) & (ids < self.num_node_groups)] for r in rooms]
+            edges = [ids[(group_room == r) & (ids >= self.num_node_groups)] for r in rooms]
+            self._room_groups = (rooms, nodes, edges)
+        return self._room_groups
+
+    def _draw_groups(
+        self, rng: np.random.Generator, n_nodes: int, n_edges: int, rooms_per_batch: int
+    ) -> np.ndarray:
+        """Group ids for a batch (nodes at even, edges at odd positions), from `rooms_per_batch` rooms."""
+        group = np.empty(n_nodes + n_edges, np.int64)
+        if rooms_per_batch <= 0:
+            group[0::2] = rng.integers(0, self.num_node_groups, n_nodes)
+            group[1::2] = self.num_node_groups + rng.integers(0, max(1, self.num_edge_groups), n_edges)
+            return group
+        rooms, nodes, edges = self._groups_by_room()
+        usable = [k for k in range(len(rooms)) if nodes[k].size and edges[k].size]
+        if not usable:
+            raise ValueError("no room has both node and edge groups")
+        chosen = rng.choice(usable, size=min(rooms_per_batch, len(usable)), replace=False)
+        slot_room = chosen[np.arange(group.size) % chosen.size]
+        for position, k in enumerate(slot_room):
+            pool = nodes[k] if position % 2 == 0 else edges[k]
+            group[position] = pool[rng.integers(0, pool.size)]
+        return group
+
+    def sample_scene_pairs(
+        self, rng: np.random.Generator, batch: int, rooms_per_batch: int = 0
+    ) -> tuple[PairIndices, PairIndices]:
         """Query and key batches of scene positives: the same ordered pair (i, j) in one configuration from
         two different frames. Even batch positions are nodes, odd positions edges (the paper's 50/50
-        alternation); groups are drawn uniformly, then two distinct frames of the group."""
+        alternation); groups are drawn uniformly, then two distinct frames of the group.
+
+        With rooms_per_batch > 0 the groups of a batch come from that many rooms only, so the negatives
+        queued next to a pair include the same rooms' other pairs and other configurations: the hard
+        negatives that make the embedding depend on where objects are, not only on what they look like.
+        """
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
         n_nodes = (batch + 1) // 2
@@ -566,9 +607,7 @@ class TrainingSet:
                 f"the set has {self.num_node_groups} node and {self.num_edge_groups} edge groups; "
                 "scene pairs need both (generate more poses or rooms)"
             )
-        group = np.empty(batch, np.int64)
-        group[0::2] = rng.integers(0, self.num_node_groups, n_nodes)
-        group[1::2] = self.num_node_groups + rng.integers(0, max(1, self.num_edge_groups), n_edges)
+        group = self._draw_groups(rng, n_nodes, n_edges, rooms_per_batch)
         start = self._scene.offsets[group]
         size = self._scene.offsets[group + 1] - start
         a = rng.integers(0, size)

@@ -59,6 +59,7 @@ class TrainConfig:
     log_every: int = 20
     checkpoint_every: int = 200
     augment: dict[str, float] = field(default_factory=dict)  # ColorAugment overrides
+    rooms_per_batch: int = 0  # scene pairs of a batch from this many rooms (0: uniform over all groups)
 
     def __post_init__(self) -> None:
         if self.kind not in ("scene", "object"):

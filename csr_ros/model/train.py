@@ -37,10 +37,10 @@ def _batch(data: TrainingSet, query: PairIndices, key: PairIndices) -> PairBatch
     )
 
 
-def make_sampler(data: TrainingSet, kind: str):  # noqa: ANN201 - a PairSampler
+def make_sampler(data: TrainingSet, kind: str, rooms_per_batch: int = 0):  # noqa: ANN201 - a PairSampler
     """The positive-pair sampler of a training set for the scene or the object encoder."""
     if kind == "scene":
-        return lambda rng, batch: _batch(data, *data.sample_scene_pairs(rng, batch))
+        return lambda rng, batch: _batch(data, *data.sample_scene_pairs(rng, batch, rooms_per_batch))
     return lambda rng, batch: _batch(data, *data.sample_object_pairs(rng, batch))
 
 
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"[train_encoder] error: {exc}", file=sys.stderr)
         return 1
-    sampler = make_sampler(data, config.kind)
+    sampler = make_sampler(data, config.kind, config.rooms_per_batch)
     state = args.out / "state.pt"
     if state.is_file():
         trainer = MocoTrainer.resume(state, sampler, steps=config.steps)
