@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from csr_ros.eval.report import format_table, positive_int_list
 from csr_ros.model.encoder import CONFIGS, CSREncoder, EncoderConfig, get_config
 from csr_ros.model.inference import FrameEncoder
 
@@ -44,16 +45,6 @@ class Row:
     min_ms: float
     pairs_per_s: float
     ratio_to_reference: float
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
-    if not values or any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return values
 
 
 def _cpu_name() -> str:
@@ -102,11 +93,7 @@ def _table(rows: list[Row]) -> str:
         )
         for r in rows
     ]
-    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
-    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
-    out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))]
-    out += [fmt.format(*line) for line in lines]
-    return "\n".join(out)
+    return format_table(head, lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench_encoder", description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="fast", help=f"shipped config, one of {sorted(CONFIGS)}")
     parser.add_argument("--reference", default="paper", help="reference config, timed in fp32 only")
-    parser.add_argument("--sizes", type=_int_list, default=None, help="boxes per frame (default 5,10,15)")
+    parser.add_argument(
+        "--sizes", type=positive_int_list, default=None, help="boxes per frame (default 5,10,15)"
+    )
     parser.add_argument("--repeats", type=int, default=None, help="timed rounds (default 5)")
     parser.add_argument("--batch-size", type=int, default=100, help="pairs per forward pass (official: 100)")
     parser.add_argument("--frame-size", type=int, default=224, help="side of the random source frame")

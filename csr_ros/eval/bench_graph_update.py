@@ -29,6 +29,7 @@ import numpy as np
 from csr_ros.config import load_node_params
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.scene_graph import AVERAGING_MODES, SceneGraph
+from csr_ros.eval.report import format_table, positive_int_list
 
 TARGET_NODES = 500
 TARGET_DETECTIONS = 20
@@ -50,16 +51,6 @@ class Row:
     matched_fraction: float
     graph_mb: float
     peak_update_mb: float
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
-    if not values or any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return values
 
 
 def _unit(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
@@ -176,20 +167,16 @@ def _table(rows: list[Row]) -> str:
         )
         for r in rows
     ]
-    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
-    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
-    out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))]
-    out += [fmt.format(*line) for line in lines]
-    return "\n".join(out)
+    return format_table(head, lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; prints a table and returns 0."""
     parser = argparse.ArgumentParser(prog="bench_graph_update", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--sizes", type=_int_list, default=[50, 100, 200, 500, 1000, 2000], help="graph sizes"
+        "--sizes", type=positive_int_list, default=[50, 100, 200, 500, 1000, 2000], help="graph sizes"
     )
-    parser.add_argument("--detections", type=_int_list, default=[10, 30], help="detections per frame")
+    parser.add_argument("--detections", type=positive_int_list, default=[10, 30], help="detections per frame")
     parser.add_argument("--dim", type=int, default=512, help="node/edge feature dim L")
     parser.add_argument("--object-dim", type=int, default=None, help="object feature dim (default: --dim)")
     parser.add_argument("--repeats", type=int, default=20, help="timed updates per line")
