@@ -16,6 +16,15 @@ CONSOLE_SCRIPTS = [
     "build_probe_set = csr_ros.model.heldout:probe_main",
     "train_encoder = csr_ros.model.train:main",
     "eval_representation = csr_ros.eval.eval_representation:main",
+    # The ROS nodes (csr_ros.nodes) and the tools that stand in for ros2cli/launch (csr_ros.tools).
+    "bag_player = csr_ros.nodes.bag_player:main",
+    "detector = csr_ros.nodes.detector:main",
+    "encoder = csr_ros.nodes.encoder:main",
+    "graph_builder = csr_ros.nodes.graph_builder:main",
+    "change_detector = csr_ros.nodes.change_detector:main",
+    "planner = csr_ros.nodes.planner:main",
+    "csr_launch = csr_ros.tools.launch:main",
+    "csr_echo = csr_ros.tools.echo:main",
 ]
 
 setup(
@@ -27,9 +36,10 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
     ],
+    package_data={"csr_ros.model": ["weights/*.pt", "weights/*.md"]},
     install_requires=["setuptools"],
     extras_require={"test": ["pytest", "hypothesis"]},
-    zip_safe=True,
+    zip_safe=False,
     maintainer="csr_ros developers",
     maintainer_email="csr-ros@example.org",
     description="Continuous Scene Representations (CSR) as a ROS 2 node graph",

@@ -1,6 +1,13 @@
 # csr_ros parameters, in ROS 2 --params-file format: one section per node.
 # The plain-Python commands (benchmarks, evaluation) read the same sections through csr_ros.config.
 
+detector:
+  ros__parameters:
+    # Boxes smaller than this many pixels are dropped (paper: 0.4 % of the image, 200 px at 224 x 224).
+    min_area: 200.0
+    # At most this many boxes per frame, best score first (0 = all). The encoder sees n^2 pairs per frame.
+    max_detections: 20
+
 graph_builder:
   ros__parameters:
     # M_CSR: a local node matches a global node when their cosine is strictly above this (paper: 0.5).

@@ -1,7 +1,7 @@
 # MoCo v2 training of the object encoder (the same instance across room configurations).
 encoder: fast
 kind: object
-steps: 3000
+steps: 2000
 batch_size: 64
 lr: 0.03
 momentum: 0.9
@@ -15,3 +15,7 @@ bf16: true
 device: auto
 log_every: 50
 checkpoint_every: 250
+# 16 frame pairs across two configurations per batch, with in-batch negatives (the other objects of the
+# other configuration's view): the change detector's matching problem.
+frame_pairs_per_batch: 16
+in_batch_negatives: true

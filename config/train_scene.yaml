@@ -1,7 +1,7 @@
 # MoCo v2 training of the scene encoder (nodes and edges). Options: csr_ros.model.moco.TrainConfig.
 encoder: fast          # 128 px, ResNet-18 at half width (see csr_ros.model.encoder CONFIGS)
 kind: scene
-steps: 6000
+steps: 3000
 batch_size: 64
 lr: 0.03               # the official code's effective value
 momentum: 0.9
@@ -18,3 +18,7 @@ checkpoint_every: 250
 # Draw each batch's pairs from 4 rooms, so the queue holds hard negatives (the same rooms' other pairs and
 # configurations). Test retrieval after 1,750 steps: 52.1 % with it, 48.3 % without (random init 45.1 %).
 rooms_per_batch: 4
+# Half of each batch as 8 frame pairs (every shared object of two views), scored against the batch's other
+# keys too: the negatives are then the other objects of the same image, which is the graph builder's choice.
+frame_pairs_per_batch: 8
+in_batch_negatives: true

@@ -53,9 +53,11 @@ from std_msgs.msg import Header
 from csr_ros.core.change_detection import ChangeReport
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.planner import RearrangementPlan
+from csr_ros.core.scene_graph import FORMAT_NAME as SCENE_GRAPH_FORMAT
+from csr_ros.core.scene_graph import FORMAT_VERSION as SCENE_GRAPH_FORMAT_VERSION
 from csr_ros.core.scene_graph import SceneEdge, SceneGraph, SceneNode, UpdateResult
 from csr_ros.core.state_graph import StateGraph
-from csr_ros.core.types import AgentPose, Phase
+from csr_ros.core.types import ACTIONS, AgentPose, Phase
 
 AVERAGING_TO_MSG = {"ema": SceneGraphMsg.AVERAGING_EMA, "mean": SceneGraphMsg.AVERAGING_MEAN}
 
@@ -333,3 +335,106 @@ def rearrangement_plan_to_msg(
         objects=objects,
         actions=list(plan.actions),
     )
+
+
+AVERAGING_FROM_MSG = {v: k for k, v in AVERAGING_TO_MSG.items()}
+
+
+def scene_graph_from_msg(msg: SceneGraphMsg) -> SceneGraph:
+    """A scene graph rebuilt from a snapshot, validated (ValueError with the reason).
+
+    A snapshot carries features, not the float64 sums of "mean" averaging; those are rebuilt as
+    feature * count, so a rebuilt "mean" graph reads exactly but continues its averages approximately.
+    """
+    averaging = AVERAGING_FROM_MSG.get(int(msg.averaging))
+    if averaging is None:
+        raise ValueError(f"unknown averaging constant {msg.averaging}")
+    dim, odim = int(msg.feature_dim), int(msg.object_feature_dim)
+    n, e = len(msg.nodes), len(msg.edges)
+    for k, node in enumerate(msg.nodes):
+        if int(node.id) != k:
+            raise ValueError(f"snapshot node {k} has id {node.id}; nodes must be ordered by id")
+
+    def rows(values: list, width: int, name: str) -> np.ndarray:
+        out = np.zeros((len(values), width), np.float32)
+        for k, v in enumerate(values):
+            if len(v) != width:
+                raise ValueError(f"{name} {k} has {len(v)} values, expected {width}")
+            out[k] = read_float_array(v, f"{name} {k}")
+        return out
+
+    arrays: dict[str, np.ndarray] = {
+        "node_features": rows([m.feature for m in msg.nodes], dim, "node feature"),
+        "node_object_features": rows([m.object_feature for m in msg.nodes], odim, "object feature"),
+        "node_observation_counts": np.array([m.observation_count for m in msg.nodes], np.int64),
+        "node_first_steps": np.array([m.first_step for m in msg.nodes], np.int64),
+        "node_last_steps": np.array([m.last_step for m in msg.nodes], np.int64),
+        "edge_sources": np.array([m.source_id for m in msg.edges], np.int64),
+        "edge_targets": np.array([m.target_id for m in msg.edges], np.int64),
+        "edge_features": rows([m.feature for m in msg.edges], dim, "edge feature"),
+        "edge_observation_counts": np.array([m.observation_count for m in msg.edges], np.int64),
+        "edge_first_steps": np.array([m.first_step for m in msg.edges], np.int64),
+        "edge_last_steps": np.array([m.last_step for m in msg.edges], np.int64),
+    }
+    if averaging == "mean":
+        for name, counts, out in (
+            ("node_features", "node_observation_counts", "node_feature_sums"),
+            ("node_object_features", "node_observation_counts", "node_object_feature_sums"),
+            ("edge_features", "edge_observation_counts", "edge_feature_sums"),
+        ):
+            arrays[out] = arrays[name].astype(np.float64) * arrays[counts][:, None]
+    meta = {
+        "format": SCENE_GRAPH_FORMAT,
+        "format_version": SCENE_GRAPH_FORMAT_VERSION,
+        "feature_dim": dim,
+        "object_feature_dim": odim,
+        "match_threshold": float(msg.match_threshold),
+        "averaging": averaging,
+        "revision": int(msg.revision),
+        "num_nodes": n,
+        "num_edges": e,
+    }
+    return SceneGraph.from_arrays(meta, arrays)
+
+
+def state_graph_from_msg(msg: StateGraphMsg) -> StateGraph:
+    """A state graph rebuilt from its message, validated (ValueError with the reason)."""
+    n = len(msg.states)
+    poses = np.zeros((n, 4), np.float64)
+    mask = np.zeros(n, np.uint8)
+    visible = {Phase.WALKTHROUGH: [], Phase.UNSHUFFLE: []}
+    for k, s in enumerate(msg.states):
+        if int(s.id) != k:
+            raise ValueError(f"state {k} has id {s.id}; states must be ordered by id")
+        poses[k] = (s.pose.x, s.pose.y, s.pose.yaw_deg, s.pose.horizon_deg)
+        for phase, ids in (
+            (Phase.WALKTHROUGH, s.walkthrough_visible_node_ids),
+            (Phase.UNSHUFFLE, s.unshuffle_visible_node_ids),
+        ):
+            visible[phase].append(sorted(int(i) for i in ids))
+            # A phase's set is kept when it has ids; the message cannot tell an empty set from none.
+            if len(ids):
+                mask[k] |= 1 << int(phase)
+    arrays: dict[str, np.ndarray] = {"poses": poses, "state_phase_mask": mask}
+    for phase, per_state in visible.items():
+        offsets = np.zeros(n + 1, np.int64)
+        offsets[1:] = np.cumsum([len(v) for v in per_state]) if n else []
+        arrays[f"visible_offsets_{phase.name.lower()}"] = offsets
+        arrays[f"visible_ids_{phase.name.lower()}"] = np.array([i for v in per_state for i in v], np.int64)
+    try:
+        index = {a: k for k, a in enumerate(ACTIONS)}
+        arrays["transitions"] = np.array(
+            [(t.source_state, t.target_state, index[t.action]) for t in msg.transitions], np.int64
+        ).reshape(-1, 3)
+    except KeyError as exc:
+        raise ValueError(f"state graph transition with unknown action {exc}") from None
+    arrays["transition_inferred"] = np.array([t.inferred for t in msg.transitions], np.uint8)
+    meta = {
+        "position_tolerance_m": float(msg.position_tolerance_m),
+        "rotation_tolerance_deg": float(msg.rotation_tolerance_deg),
+        "start_state": int(msg.start_state) if n else None,
+        "conflicts": 0,
+        "num_states": n,
+        "num_transitions": len(msg.transitions),
+    }
+    return StateGraph.from_arrays(meta, arrays)

@@ -184,3 +184,13 @@ def load_checkpoint(
     except RuntimeError as exc:  # dtype or other mismatch the shape check cannot see
         raise CheckpointError(f"{path}: cannot load weights: {exc}") from exc
     return model.to(device).eval(), config, content["extra"]
+
+
+SHIPPED_DIR = Path(__file__).resolve().parent / "weights"
+
+
+def shipped_checkpoint(kind: str) -> Path:
+    """The checkpoint shipped with the package for `kind` ("scene" or "object"); see weights/MODEL_CARD.md."""
+    if kind not in ("scene", "object"):
+        raise ValueError(f"kind must be 'scene' or 'object', got {kind!r}")
+    return SHIPPED_DIR / f"{kind}.pt"

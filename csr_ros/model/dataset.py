@@ -22,7 +22,7 @@ import time
 import zipfile
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -410,6 +410,12 @@ def _object_groups(a: dict[str, np.ndarray]) -> _ObjectGroups:
 # ---------------------------------------------------------------------------------------------- loading
 
 
+def _concat_pairs(a: PairIndices, b: PairIndices) -> PairIndices:
+    return PairIndices(
+        *(np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(PairIndices))
+    )
+
+
 @dataclass(frozen=True)
 class PairIndices:
     """A batch of (frame, box i, box j) samples: `box_i`/`box_j` index the set's box rows, `rect_i`/`rect_j`
@@ -649,6 +655,102 @@ class TrainingSet:
             self._batch(self.box_frame[rq], rq, rq, group),
             self._batch(self.box_frame[rk], rk, rk, group),
         )
+
+    def _common_rows(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Box rows of frames a and b that show the same instances, aligned (row_a[k] ~ row_b[k])."""
+        sa, ea = self.frame_box_start[a], self.frame_box_start[a + 1]
+        sb, eb = self.frame_box_start[b], self.frame_box_start[b + 1]
+        _, ia, ib = np.intersect1d(
+            self.box_instance[sa:ea], self.box_instance[sb:eb], assume_unique=True, return_indices=True
+        )
+        return sa + ia, sb + ib
+
+    def sample_frame_pairs(
+        self, rng: np.random.Generator, batch: int, frame_pairs: int, across_configurations: bool
+    ) -> tuple[PairIndices, PairIndices]:
+        """Positives drawn frame pair by frame pair, so a batch holds every object of two views at once.
+
+        Each of `frame_pairs` draws picks two frames of one room that share objects: in the same
+        configuration from two poses (scene encoder: nodes and edges of the shared instances), or in two
+        configurations (object encoder, across_configurations=True: nodes only). The batch's other keys are
+        then the other objects of the same view, the hardest negatives there are and exactly the choice the
+        graph builder (and the change detector) has to make. Slots a draw cannot fill are filled by the
+        uniform samplers. `group` is a key of (room, configuration, instance i, instance j) for scene
+        samples and (room, instance) for object samples, so equal samples are never each other's negative.
+        """
+        if batch < 1 or frame_pairs < 1:
+            raise ValueError(f"batch and frame_pairs must be >= 1, got {batch} and {frame_pairs}")
+        quota = -(-batch // frame_pairs)
+        q_rows: list[np.ndarray] = []
+        k_rows: list[np.ndarray] = []
+        filled = 0
+        for _ in range(frame_pairs):
+            if filled >= batch:
+                break
+            if across_configurations:
+                og = self._objects
+                if og.num_groups == 0:
+                    break
+                g = int(rng.integers(0, og.num_groups))
+                b0, nb = og.block_offsets[g], og.block_offsets[g + 1] - og.block_offsets[g]
+                x = int(rng.integers(0, nb))
+                y = int(rng.integers(0, nb - 1))
+                y += y >= x
+                rows = [og.rows[og.row_offsets[b0 + c] : og.row_offsets[b0 + c + 1]] for c in (x, y)]
+                fa, fb = (int(self.box_frame[r[rng.integers(0, r.size)]]) for r in rows)
+            else:
+                if self.num_node_groups == 0:
+                    break
+                entries = self.scene_group(int(rng.integers(0, self.num_node_groups)))
+                x = int(rng.integers(0, len(entries)))
+                y = int(rng.integers(0, len(entries) - 1))
+                y += y >= x
+                fa, fb = int(entries[x, 0]), int(entries[y, 0])
+            ra, rb = self._common_rows(fa, fb)
+            n = ra.size
+            take = min(quota, batch - filled)
+            if across_configurations:
+                pick = rng.permutation(n)[:take]
+                qi = qj = ra[pick]
+                ki = kj = rb[pick]
+            else:
+                # Nodes and edges of the shared instances, half and half where both exist.
+                nodes = rng.permutation(n)
+                edges = rng.permutation(n * n)
+                edges = edges[edges // n != edges % n] if n > 1 else edges[:0]
+                n_nodes = min(nodes.size, max((take + 1) // 2, take - edges.size))
+                n_edges = min(edges.size, take - n_nodes)
+                ii = np.concatenate([nodes[:n_nodes], edges[:n_edges] // n]).astype(np.int64)
+                jj = np.concatenate([nodes[:n_nodes], edges[:n_edges] % n]).astype(np.int64)
+                qi, qj, ki, kj = ra[ii], ra[jj], rb[ii], rb[jj]
+            q_rows.append(np.stack([np.full(qi.size, fa), qi, qj], axis=1))
+            k_rows.append(np.stack([np.full(ki.size, fb), ki, kj], axis=1))
+            filled += qi.size
+        q = np.concatenate(q_rows) if q_rows else np.zeros((0, 3), np.int64)
+        k = np.concatenate(k_rows) if k_rows else np.zeros((0, 3), np.int64)
+        query, key = (
+            self._batch(q[:, 0], q[:, 1], q[:, 2], q[:, 0]),
+            self._batch(k[:, 0], k[:, 1], k[:, 2], k[:, 0]),
+        )
+        if len(query) < batch:
+            rest = batch - len(query)
+            if across_configurations:
+                extra_q, extra_k = self.sample_object_pairs(rng, rest)
+            else:
+                extra_q, extra_k = self.sample_scene_pairs(rng, rest)
+            query, key = _concat_pairs(query, extra_q), _concat_pairs(key, extra_k)
+        group = self._sample_keys(query, across_configurations)
+        return replace(query, group=group), replace(key, group=group)
+
+    def _sample_keys(self, pairs: PairIndices, object_level: bool) -> np.ndarray:
+        frames = pairs.frames
+        room = self.frame_room[frames].astype(np.int64)
+        inst_i = self.box_instance[pairs.box_i].astype(np.int64)
+        inst_j = self.box_instance[pairs.box_j].astype(np.int64)
+        if object_level:
+            return room * 4096 + inst_i
+        config = self.frame_configuration[frames].astype(np.int64)
+        return ((room * 64 + config) * 4096 + inst_i) * 4096 + inst_j
 
     def decode(self, frame_indices: int | Sequence[int] | np.ndarray) -> np.ndarray:
         """RGB uint8 images (n, H, W, 3) of frames (LRU-cached decoding)."""

@@ -60,6 +60,10 @@ class TrainConfig:
     checkpoint_every: int = 200
     augment: dict[str, float] = field(default_factory=dict)  # ColorAugment overrides
     rooms_per_batch: int = 0  # scene pairs of a batch from this many rooms (0: uniform over all groups)
+    # Draw the batch as this many frame pairs (all shared objects of two views; 0: off), see
+    # TrainingSet.sample_frame_pairs; and score each query against the batch's other keys as well.
+    frame_pairs_per_batch: int = 0
+    in_batch_negatives: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in ("scene", "object"):
@@ -87,7 +91,8 @@ class TrainConfig:
 @dataclass
 class PairBatch:
     """A batch of positive pairs. Images are uint8 (B, H, W, 3); boxes (B, 4) pixels of those images;
-    kind (B,) int: NODE or EDGE (which queue the sample's negatives come from)."""
+    kind (B,) int: NODE or EDGE (which queue the sample's negatives come from). group (B,) int, optional:
+    samples with equal group are the same positive, never each other's in-batch negative."""
 
     query_images: np.ndarray
     query_boxes_i: np.ndarray
@@ -96,6 +101,7 @@ class PairBatch:
     key_boxes_i: np.ndarray
     key_boxes_j: np.ndarray
     kind: np.ndarray
+    group: np.ndarray | None = None
 
 
 class PairSampler(Protocol):
@@ -202,7 +208,10 @@ class MocoTrainer:
         l_pos = (q * k).sum(dim=1, keepdim=True)
         # Each sample's negatives come from its own kind's queue.
         l_neg = torch.where((kind == NODE).unsqueeze(1), q @ queues[NODE].T, q @ queues[EDGE].T)
-        logits = torch.cat([l_pos, l_neg], dim=1) / c.temperature
+        parts = [l_pos]
+        if c.in_batch_negatives:
+            parts.append(self._in_batch_logits(q, k, kind, batch.group))
+        logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
         loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -214,6 +223,18 @@ class MocoTrainer:
             raise FloatingPointError(f"loss became {value} at step {self.step}")
         self.losses.append(value)
         return value
+
+    def _in_batch_logits(
+        self, q: torch.Tensor, k: torch.Tensor, kind: torch.Tensor, group: np.ndarray | None
+    ) -> torch.Tensor:
+        """q against every other key of the batch of the same kind; the same positive is masked out."""
+        sims = q @ k.T
+        if group is None:
+            group = np.arange(len(q))
+        g = torch.as_tensor(np.asarray(group, np.int64), device=q.device)
+        invalid = (g.unsqueeze(0) == g.unsqueeze(1)) | (kind.unsqueeze(0) != kind.unsqueeze(1))
+        # -1/tau-scaled masking: a large negative logit, finite so an all-masked row stays finite.
+        return sims.masked_fill(invalid, -1e4)
 
     @torch.no_grad()
     def evaluate(self, batch: PairBatch) -> tuple[float, float]:

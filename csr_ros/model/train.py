@@ -34,11 +34,19 @@ def _batch(data: TrainingSet, query: PairIndices, key: PairIndices) -> PairBatch
         key.rect_i,
         key.rect_j,
         np.where(query.is_node, NODE, EDGE),
+        query.group,
     )
 
 
-def make_sampler(data: TrainingSet, kind: str, rooms_per_batch: int = 0):  # noqa: ANN201 - a PairSampler
+def make_sampler(  # noqa: ANN201 - a PairSampler
+    data: TrainingSet, kind: str, rooms_per_batch: int = 0, frame_pairs_per_batch: int = 0
+):
     """The positive-pair sampler of a training set for the scene or the object encoder."""
+    if frame_pairs_per_batch > 0:
+        across = kind == "object"
+        return lambda rng, batch: _batch(
+            data, *data.sample_frame_pairs(rng, batch, frame_pairs_per_batch, across)
+        )
     if kind == "scene":
         return lambda rng, batch: _batch(data, *data.sample_scene_pairs(rng, batch, rooms_per_batch))
     return lambda rng, batch: _batch(data, *data.sample_object_pairs(rng, batch))
@@ -71,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"[train_encoder] error: {exc}", file=sys.stderr)
         return 1
-    sampler = make_sampler(data, config.kind, config.rooms_per_batch)
+    sampler = make_sampler(data, config.kind, config.rooms_per_batch, config.frame_pairs_per_batch)
     state = args.out / "state.pt"
     if state.is_file():
         trainer = MocoTrainer.resume(state, sampler, steps=config.steps)

@@ -1,0 +1,1 @@
+"""The rclpy nodes, one small Node subclass per module: they translate messages, core and model compute."""

@@ -1,0 +1,150 @@
+"""encoder: image + detections (paired by stamp) -> csr_msgs/LocalGraph with the CSR features of the frame.
+
+Node, edge and object features of all n^2 ordered box pairs come from `FrameEncoder.encode_frame`. Pairing
+happens in the subscription callbacks; encoding runs in a worker thread fed by a bounded queue, so a slow
+frame never blocks the subscriptions and an overload drops the oldest frames (counted) instead of growing.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from collections import Counter, deque
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from csr_msgs.msg import DetectionArray, LocalGraph
+from rclpy.node import Node
+from sensor_msgs.msg import CompressedImage, Image
+
+from csr_ros.bag.reader import decode_image
+from csr_ros.conversions import boxes_from_msg, local_graph_to_msg
+from csr_ros.model.checkpoint import shipped_checkpoint
+from csr_ros.model.inference import FrameEncoder, to_local_graph
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node, stamp_ns
+from csr_ros.stamp_cache import StampPairer
+
+
+class Encoder(Node):
+    def __init__(self) -> None:
+        super().__init__("encoder")
+        compressed = declare(self, "compressed_image", True, "CompressedImage (true) or raw Image (false)")
+        image_topic = declare(self, "image_topic", "camera/image_raw/compressed", "camera image topic")
+        det_topic = declare(self, "detections_topic", "csr/detections", "DetectionArray topic")
+        out_topic = declare(self, "local_graph_topic", "csr/local_graph", "output LocalGraph topic")
+        scene = declare(self, "scene_checkpoint", "", "scene encoder checkpoint ('' = the shipped one)")
+        objects = declare(self, "object_checkpoint", "", "object encoder checkpoint ('' = the shipped one)")
+        device = declare(self, "device", "cpu", "torch device: cpu, cuda, cuda:1, ...")
+        bf16 = declare(self, "bf16", True, "bf16 autocast (fast on CPUs with AMX and on GPUs)")
+        batch = int(declare(self, "batch_size", 100, "box pairs per encoder forward pass"))
+        threads = int(declare(self, "threads", 0, "torch CPU threads (0: torch's default)"))
+        self.queue_size = int(declare(self, "queue_size", 8, "frames waiting for the encoder; beyond, "
+                                      "the oldest is dropped"))  # fmt: skip
+        cache = int(declare(self, "cache_size", 50, "unpaired messages held per stream"))
+        if self.queue_size < 1:
+            raise ValueError(f"queue_size must be >= 1, got {self.queue_size}")
+        if threads > 0:
+            torch.set_num_threads(threads)
+        scene_path = scene or str(shipped_checkpoint("scene"))
+        object_path = objects or str(shipped_checkpoint("object"))
+        self.encoder = FrameEncoder(scene_path, object_path, device=device, batch_size=batch, bf16=bool(bf16))
+        self.pairer = StampPairer(cache, ("image", "detections"))
+        self.queue: deque[tuple[Any, DetectionArray]] = deque()
+        self.ready = threading.Condition()
+        self.stopping = False
+        self.dropped_queue_full = 0
+        self.skipped: Counter[str] = Counter()
+        self.published = 0
+        self.pub = self.create_publisher(LocalGraph, out_topic, RELIABLE_QOS)
+        self.create_subscription(
+            CompressedImage if compressed else Image, image_topic, self.on_image, SENSOR_QOS
+        )
+        self.create_subscription(DetectionArray, det_topic, self.on_detections, RELIABLE_QOS)
+        self.worker = threading.Thread(target=self.work, name="encoder-worker", daemon=True)
+        self.worker.start()
+        self.create_timer(10.0, self.report)
+        self.get_logger().info(
+            f"{image_topic} + {det_topic} -> {out_topic}; scene {scene_path}, object {object_path}, "
+            f"device {device}, bf16 {bool(bf16)}, batch {batch}, queue {self.queue_size}"
+        )
+
+    def on_image(self, msg: Any) -> None:
+        self._paired(self.pairer.add("image", stamp_ns(msg.header.stamp), msg))
+
+    def on_detections(self, msg: DetectionArray) -> None:
+        self._paired(self.pairer.add("detections", stamp_ns(msg.header.stamp), msg))
+
+    def _paired(self, pair: tuple[Any, DetectionArray] | None) -> None:
+        if pair is None:
+            return
+        with self.ready:
+            self.queue.append(pair)
+            while len(self.queue) > self.queue_size:
+                self.queue.popleft()
+                self.dropped_queue_full += 1
+            self.ready.notify()
+
+    def skip(self, cause: str, detail: str) -> None:
+        """Count a skipped frame; log its cause the first time only."""
+        if self.skipped[cause] == 0:
+            self.get_logger().warning(f"skipping frame: {detail} (further '{cause}' frames are only counted)")
+        self.skipped[cause] += 1
+
+    def work(self) -> None:
+        while True:
+            with self.ready:
+                while not self.queue and not self.stopping:
+                    self.ready.wait()
+                if self.stopping:
+                    return
+                image_msg, detections = self.queue.popleft()
+            try:
+                self.encode(image_msg, detections)
+            except Exception as exc:  # keep the worker alive whatever one frame does
+                self.skip(type(exc).__name__, f"{type(exc).__name__}: {exc}")
+
+    def encode(self, image_msg: Any, detections: DetectionArray) -> None:
+        try:
+            rgb = decode_image(image_msg)
+        except ValueError as exc:
+            cause = getattr(image_msg, "encoding", None) or getattr(image_msg, "format", "?")
+            self.skip(f"image:{cause}", str(exc))
+            return
+        boxes = boxes_from_msg(detections)
+        if not np.all(np.isfinite(boxes)):
+            self.skip("nan-boxes", "detections hold NaN or infinite coordinates")
+            return
+        try:
+            features = self.encoder.encode_frame(rgb, boxes)
+        except ValueError as exc:  # degenerate boxes
+            self.skip("bad-boxes", str(exc))
+            return
+        ids = np.array([d.instance_id for d in detections.detections], np.int64)
+        local = to_local_graph(features, 0, instance_ids=ids)
+        self.pub.publish(local_graph_to_msg(local, detections))
+        self.published += 1
+
+    def report(self, final: bool = False) -> None:
+        skipped = ", ".join(f"{k} {v}" for k, v in sorted(self.skipped.items())) or "none"
+        log = final_log(self) if final else self.get_logger().info
+        log(
+            f"{self.published} local graphs; dropped: queue full {self.dropped_queue_full}, unpaired "
+            f"{sum(self.pairer.evicted.values())}; skipped: {skipped}"
+        )
+
+    def close(self) -> None:
+        with self.ready:
+            self.stopping = True
+            self.ready.notify_all()
+        self.worker.join(timeout=5.0)
+        self.report(final=True)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(Encoder, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

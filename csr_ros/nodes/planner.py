@@ -1,0 +1,121 @@
+"""planner: fused state graph + change report -> csr_msgs/RearrangementPlan on /csr/plan.
+
+For each moved object: the actions to reach a state where the unshuffle trajectory saw it, Pickup, the
+actions to a state where the walkthrough saw it, Place (core.planner). The csr/plan_to_node service plans
+from the start (or the agent's latest state) to any node of either phase.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+from csr_msgs.msg import AgentStep
+from csr_msgs.msg import ChangeReport as ChangeReportMsg
+from csr_msgs.msg import RearrangementPlan as RearrangementPlanMsg
+from csr_msgs.msg import StateGraph as StateGraphMsg
+from csr_msgs.srv import PlanToNode
+from rclpy.node import Node
+
+from csr_ros.conversions import make_header, pose_from_msg, rearrangement_plan_to_msg, state_graph_from_msg
+from csr_ros.core.planner import plan_rearrangement
+from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.types import Phase
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, run_node, stamp_ns
+
+
+class Planner(Node):
+    def __init__(self) -> None:
+        super().__init__("planner")
+        self.fused: dict[str, tuple[int, StateGraph]] = {}
+        self.changes: dict[str, ChangeReportMsg] = {}
+        self.planned: dict[str, tuple[int, int]] = {}  # episode -> (fused stamp, changes stamp) planned
+        self.latest_episode = ""
+        self.agent_pose = None
+        self.pub = self.create_publisher(RearrangementPlanMsg, "csr/plan", SNAPSHOT_QOS)
+        self.create_subscription(StateGraphMsg, "csr/state_graph", self.on_state_graph, SNAPSHOT_QOS)
+        self.create_subscription(ChangeReportMsg, "csr/changes", self.on_changes, SNAPSHOT_QOS)
+        self.create_subscription(AgentStep, "agent/step", self.on_step, RELIABLE_QOS)
+        self.create_service(PlanToNode, "csr/plan_to_node", self.on_plan_to_node)
+        self.get_logger().info("csr/state_graph (fused) + csr/changes -> csr/plan")
+
+    def on_step(self, msg: AgentStep) -> None:
+        try:
+            self.agent_pose = pose_from_msg(msg.pose)
+        except ValueError:
+            pass
+
+    def on_state_graph(self, msg: StateGraphMsg) -> None:
+        if int(msg.phase) != StateGraphMsg.PHASE_FUSED:
+            return
+        try:
+            graph = state_graph_from_msg(msg)
+        except ValueError as exc:
+            self.get_logger().error(f"fused state graph of {msg.episode_id!r} rejected: {exc}")
+            return
+        self.fused[msg.episode_id] = (stamp_ns(msg.header.stamp), graph)
+        self.latest_episode = msg.episode_id
+        self.try_plan(msg.episode_id)
+
+    def on_changes(self, msg: ChangeReportMsg) -> None:
+        self.changes[msg.episode_id] = msg
+        self.try_plan(msg.episode_id)
+
+    def try_plan(self, episode_id: str) -> None:
+        fused, changes = self.fused.get(episode_id), self.changes.get(episode_id)
+        if fused is None or changes is None:
+            return
+        key = (fused[0], stamp_ns(changes.header.stamp))
+        if self.planned.get(episode_id) == key:
+            return
+        moved = [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved]
+        try:
+            plan = plan_rearrangement(fused[1], moved)
+        except ValueError as exc:
+            self.get_logger().error(f"episode {episode_id!r}: cannot plan: {exc}")
+            return
+        self.planned[episode_id] = key
+        self.pub.publish(rearrangement_plan_to_msg(plan, make_header(key[1]), episode_id))
+        self.get_logger().info(
+            f"episode {episode_id}: plan for {len(plan.objects)} moved objects, {len(plan.actions)} actions, "
+            f"{len(plan.unreachable)} unreachable"
+        )
+
+    def on_plan_to_node(
+        self, request: PlanToNode.Request, response: PlanToNode.Response
+    ) -> PlanToNode.Response:
+        episode = request.episode_id or self.latest_episode
+        fused = self.fused.get(episode)
+        if fused is None:
+            response.success, response.message = False, f"no fused state graph for episode {episode!r}"
+            return response
+        graph = fused[1]
+        start = graph.start_state
+        if not request.from_start:
+            start = graph.find_state(self.agent_pose) if self.agent_pose is not None else None
+            if start is None:
+                response.success, response.message = False, "the agent's latest pose is not a known state"
+                return response
+        try:
+            goals = graph.states_seeing(int(request.node_id), Phase(int(request.phase)))
+            result = graph.shortest_path_states(start, goals) if goals else None
+        except ValueError as exc:
+            response.success, response.message = False, str(exc)
+            return response
+        if result is None:
+            response.success = False
+            response.message = f"node {request.node_id} was never seen in phase {request.phase}, or no path"
+            return response
+        actions, states = result
+        target = states[-1] if states else start
+        response.success, response.start_state, response.target_state = True, int(start), int(target)
+        response.actions = list(actions)
+        return response
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(Planner, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,210 @@
+"""csr_echo: subscribe to topics, print a one-line summary per message, optionally record them to mcap.
+
+    csr_echo /csr/graph_updates /csr/changes [--record out_dir] [--count N] [--until-topic T] [--timeout S]
+
+A stand-in for `ros2 topic echo` and `ros2 bag record`. The message type of each topic is discovered from the
+graph (so the topic must have a publisher) or given as TOPIC:pkg/msg/Type. Recording writes a rosbag2 (mcap)
+directory with the received CDR bytes, readable by rosbags and by `ros2 bag` on a native install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from csr_ros.bag.typestore import csr_typestore
+from csr_ros.nodes.bag_player import message_class
+
+
+def matching_qos(offered: list[QoSProfile]) -> QoSProfile:
+    """The strongest subscription QoS every publisher offers: reliable and transient-local (late snapshots)
+    where all publishers offer it, else best effort / volatile, so the subscription always matches."""
+    reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
+    latched = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
+    return QoSProfile(
+        depth=100,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def _stamp(msg: Any) -> str:
+    header = getattr(msg, "header", None)
+    if header is None:
+        return ""
+    return f"t={header.stamp.sec}.{header.stamp.nanosec:09d} "
+
+
+def summarize(msg: Any) -> str:
+    """One line about a message: the counts a user checks first, by message type."""
+    name = type(msg).__name__
+    s = _stamp(msg)
+    if name == "GraphUpdate":
+        new = sum(1 for v in msg.match_similarity if math.isnan(v))
+        return (
+            f"{s}{msg.episode_id} phase {msg.phase} step {msg.step_index} rev {msg.revision}: "
+            f"{len(msg.assignment)} local nodes ({new} new), +{len(msg.added_nodes)} nodes "
+            f"~{len(msg.updated_nodes)}, +{len(msg.added_edges)} edges ~{len(msg.updated_edges)}"
+        )
+    if name == "SceneGraph":
+        n, e = len(msg.nodes), len(msg.edges)
+        return f"{s}{msg.episode_id} phase {msg.phase} rev {msg.revision}: {n} nodes, {e} edges"
+    if name == "StateGraph":
+        return (
+            f"{s}{msg.episode_id} phase {msg.phase}: {len(msg.states)} states, "
+            f"{len(msg.transitions)} transitions"
+        )
+    if name == "ChangeReport":
+        moved = [m.walkthrough_node_id for m in msg.matches if m.moved]
+        return (
+            f"{s}{msg.episode_id}: {len(msg.matches)} matched, moved {moved}, unmatched "
+            f"{len(msg.unmatched_walkthrough_node_ids)}/{len(msg.unmatched_unshuffle_node_ids)}"
+        )
+    if name == "RearrangementPlan":
+        reachable = sum(o.reachable for o in msg.objects)
+        n, a = len(msg.objects), len(msg.actions)
+        return f"{s}{msg.episode_id}: {n} objects ({reachable} reachable), {a} actions"
+    if name in ("DetectionArray", "LocalGraph"):
+        dets = msg.detections if name == "DetectionArray" else msg.detections.detections
+        return f"{s}{len(dets)} detections"
+    if name == "AgentStep":
+        p = msg.pose
+        return (
+            f"{s}{msg.episode_id} phase {msg.phase} step {msg.step_index} {msg.action or '-'} "
+            f"{'ok' if msg.action_success else 'failed'} at ({p.x:.2f}, {p.y:.2f}, {p.yaw_deg:.0f})"
+            f"{' END' if msg.end_of_phase else ''}"
+        )
+    if name in ("Image", "CompressedImage"):
+        size = f"{msg.width}x{msg.height} {msg.encoding}" if name == "Image" else msg.format
+        return f"{s}{name} {size}, {len(msg.data)} bytes"
+    return f"{s}{name}"
+
+
+class Echo(Node):
+    def __init__(self, topics: list[str], record: Path | None, quiet: bool) -> None:
+        super().__init__("csr_echo")
+        self.requested = topics
+        self.types: dict[str, str] = {}
+        for t in topics:
+            if ":" in t:
+                topic, msgtype = t.split(":", 1)
+                self.types[topic] = msgtype
+        self.topics = [t.split(":", 1)[0] for t in topics]
+        self.counts = dict.fromkeys(self.topics, 0)
+        self.quiet = quiet
+        self.writer: Writer | None = None
+        self.connections: dict[str, Any] = {}
+        if record is not None:
+            if record.exists():
+                raise FileExistsError(f"{record} exists; choose a new directory for the recording")
+            self.writer = Writer(record, version=9, storage_plugin=StoragePlugin.MCAP)
+            self.writer.open()
+        self.subscribed: set[str] = set()
+        self.create_timer(0.2, self.subscribe_known)
+
+    def subscribe_known(self) -> None:
+        found = dict(self.get_topic_names_and_types())
+        for topic in self.topics:
+            if topic in self.subscribed:
+                continue
+            msgtype = self.types.get(topic) or (found.get(topic) or [None])[0]
+            if msgtype is None:
+                continue
+            cls = message_class(msgtype)
+            if cls is None:
+                self.get_logger().error(f"{topic}: type {msgtype} is not available here")
+                self.subscribed.add(topic)
+                continue
+            qos = matching_qos([i.qos_profile for i in self.get_publishers_info_by_topic(topic)])
+            self.create_subscription(
+                cls,
+                topic,
+                lambda raw, t=topic, c=cls, m=msgtype: self.on_message(t, c, m, raw),
+                qos,
+                raw=True,
+            )
+            if self.writer is not None:
+                self.connections[topic] = self.writer.add_connection(
+                    topic, msgtype, typestore=csr_typestore()
+                )
+            self.subscribed.add(topic)
+
+    def on_message(self, topic: str, cls: type, msgtype: str, raw: bytes) -> None:
+        self.counts[topic] += 1
+        if self.writer is not None:
+            self.writer.write(self.connections[topic], time.time_ns(), raw)
+        if not self.quiet:
+            print(f"{topic}: {summarize(deserialize_message(raw, cls))}", flush=True)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = argv[argv.index("--ros-args") :] if "--ros-args" in argv else []
+    argv = argv[: len(argv) - len(ros_args)]
+    parser = argparse.ArgumentParser(prog="csr_echo", description=__doc__.splitlines()[0])
+    parser.add_argument("topics", nargs="+", help="topics, optionally TOPIC:pkg/msg/Type")
+    parser.add_argument(
+        "--record", type=Path, help="also write everything received to this new mcap bag directory"
+    )
+    parser.add_argument(
+        "--count", type=int, default=0, help="exit after this many messages on --until-topic (or in all)"
+    )
+    parser.add_argument("--until-topic", help="topic whose messages --count counts (default: all topics)")
+    parser.add_argument(
+        "--timeout", type=float, default=0.0, help="exit non-zero after this many seconds (0: never)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="print nothing per message (recording only)")
+    args = parser.parse_args(argv)
+    rclpy.init(args=["csr_echo", *ros_args])
+    node: Echo | None = None
+    code = 0
+    try:
+        node = Echo(args.topics, args.record, args.quiet)
+        t0 = time.monotonic()
+        while True:
+            rclpy.spin_once(node, timeout_sec=0.1)
+            if args.count:
+                n = node.counts.get(args.until_topic, 0) if args.until_topic else sum(node.counts.values())
+                if n >= args.count:
+                    break
+            if args.timeout and time.monotonic() - t0 > args.timeout:
+                print(
+                    f"[csr_echo] timeout after {args.timeout:g} s: counts {node.counts}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                code = 1
+                break
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (FileExistsError, OSError, ValueError) as exc:
+        print(f"[csr_echo] error: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            node.close()
+            print(f"[csr_echo] received {node.counts}", file=sys.stderr, flush=True)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
