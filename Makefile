@@ -9,9 +9,9 @@ CMAKE_GENERATOR := $(if $(shell command -v ninja 2>/dev/null),Ninja,Unix Makefil
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv)
 PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) \
-	$(shell find csr_ros -name '*.py' 2>/dev/null)
+	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
-.PHONY: setup test lint bench bench-sim bags clean help
+.PHONY: setup test demo lint bench bench-sim bags clean help
 BAG_SEED := 200000
 BAG_EPISODES := 2
 .DEFAULT_GOAL := help
@@ -19,6 +19,7 @@ BAG_EPISODES := 2
 help:
 	@echo "make setup   create .venv, install pinned requirements, build csr_msgs, install csr_ros"
 	@echo "make test    setup (if needed), then run the test suite"
+	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
@@ -63,6 +64,9 @@ $(VENV)/.stamp-csr_ros: $(PKG_SOURCES) $(VENV)/.stamp-csr_msgs
 
 test: setup
 	$(BIN)/python -m pytest test
+
+demo: setup
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_demo --out runs/demo
 
 lint: setup
 	$(BIN)/ruff check .

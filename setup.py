@@ -25,6 +25,7 @@ CONSOLE_SCRIPTS = [
     "planner = csr_ros.nodes.planner:main",
     "csr_launch = csr_ros.tools.launch:main",
     "csr_echo = csr_ros.tools.echo:main",
+    "csr_demo = csr_ros.tools.demo:main",
 ]
 
 setup(

@@ -34,6 +34,7 @@ __all__ = [
     "load_pipeline_configs",
     "run_episode",
     "run_phase",
+    "score_run",
 ]
 
 
@@ -143,54 +144,70 @@ def run_episode(
     return EpisodeResult(w, u, fused, report, plan)
 
 
-def node_instances(result: PhaseResult) -> dict[int, int]:
+def node_instances(instance_ids: list[np.ndarray], assignments: list[np.ndarray]) -> dict[int, int]:
     """Ground-truth instance of each global node: the majority id of the boxes assigned to it."""
     votes: dict[int, Counter[int]] = {}
-    for ids, assignment in zip(result.instance_ids, result.assignments, strict=True):
-        for inst, node in zip(ids.tolist(), assignment.tolist(), strict=True):
+    for ids, assignment in zip(instance_ids, assignments, strict=True):
+        for inst, node in zip(np.asarray(ids).tolist(), np.asarray(assignment).tolist(), strict=True):
             votes.setdefault(int(node), Counter())[int(inst)] += 1
     return {node: counter.most_common(1)[0][0] for node, counter in votes.items()}
 
 
-def ground_truth_summary(episode: EpisodeResult, moved_instances: list[int]) -> dict[str, Any]:
-    """How the run compares with the bag's ground truth: nodes against instances seen, moved objects found."""
+def score_run(
+    frames: dict[str, tuple[list[np.ndarray], list[np.ndarray]]],
+    moved_pairs: list[tuple[int, int]],
+    matched_objects: int,
+    plan: RearrangementPlan | None,
+    moved_instances: list[int],
+) -> dict[str, Any]:
+    """A run against the bag's ground truth: nodes against instances seen, moved objects found, the plan.
+
+    frames maps "walkthrough"/"unshuffle" to (per frame: the kept boxes' instance ids, their global ids).
+    """
     summary: dict[str, Any] = {}
-    instance_of = {}
-    for name, result in (("walkthrough", episode.walkthrough), ("unshuffle", episode.unshuffle)):
-        seen = set(int(i) for ids in result.instance_ids for i in ids.tolist())
-        instance_of[name] = node_instances(result)
+    instance_of: dict[str, dict[int, int]] = {}
+    for name, (ids, assignments) in frames.items():
+        seen = {int(i) for a in ids for i in np.asarray(a).tolist()}
+        instance_of[name] = node_instances(ids, assignments)
+        nodes = {int(n) for a in assignments for n in np.asarray(a).tolist()}
         summary[name] = {
-            "nodes": result.phase_map.scene_graph.num_nodes,
+            "frames": len(assignments),
+            "nodes": len(nodes),
             "instances_seen": len(seen),
             "instances_with_a_node": len(set(instance_of[name].values())),
-            "frames": len(result.assignments),
         }
-    moved_truth = set(int(i) for i in moved_instances)
-    found = []
-    for m in episode.changes.moved:
-        w_inst = instance_of["walkthrough"].get(m.walkthrough_node)
-        u_inst = instance_of["unshuffle"].get(m.unshuffle_node)
-        found.append(
-            {
-                "walkthrough_node": m.walkthrough_node,
-                "unshuffle_node": m.unshuffle_node,
-                "walkthrough_instance": w_inst,
-                "unshuffle_instance": u_inst,
-                "correct": w_inst == u_inst and w_inst in moved_truth,
-            }
-        )
-    found_instances = {f["walkthrough_instance"] for f in found if f["correct"]}
+    truth = {int(i) for i in moved_instances}
+    pairs = []
+    for w, u in moved_pairs:
+        wi = instance_of.get("walkthrough", {}).get(int(w))
+        ui = instance_of.get("unshuffle", {}).get(int(u))
+        pairs.append({
+            "walkthrough_node": int(w), "unshuffle_node": int(u), "walkthrough_instance": wi,
+            "unshuffle_instance": ui, "correct": wi is not None and wi == ui and wi in truth,
+        })  # fmt: skip
+    found = {p["walkthrough_instance"] for p in pairs if p["correct"]}
     summary["moved"] = {
-        "ground_truth": sorted(moved_truth),
-        "flagged": len(found),
-        "true_positives": len(found_instances),
-        "missed": sorted(moved_truth - found_instances),
-        "pairs": found,
+        "ground_truth": sorted(truth),
+        "flagged": len(pairs),
+        "true_positives": len(found),
+        "missed": sorted(truth - found),
+        "pairs": pairs,
     }
-    summary["matched_objects"] = len(episode.changes.matches)
-    summary["plan"] = {
-        "objects": len(episode.plan.objects),
-        "reachable": len(episode.plan.objects) - len(episode.plan.unreachable),
-        "actions": len(episode.plan.actions),
-    }
+    summary["matched_objects"] = int(matched_objects)
+    if plan is not None:
+        summary["plan"] = {
+            "objects": len(plan.objects),
+            "reachable": len(plan.objects) - len(plan.unreachable),
+            "actions": len(plan.actions),
+        }
     return summary
+
+
+def ground_truth_summary(episode: EpisodeResult, moved_instances: list[int]) -> dict[str, Any]:
+    """`score_run` of an in-process episode."""
+    frames = {
+        "walkthrough": (episode.walkthrough.instance_ids, episode.walkthrough.assignments),
+        "unshuffle": (episode.unshuffle.instance_ids, episode.unshuffle.assignments),
+    }
+    moved = [(m.walkthrough_node, m.unshuffle_node) for m in episode.changes.moved]
+    return score_run(frames, moved, len(episode.changes.matches), episode.plan, moved_instances)

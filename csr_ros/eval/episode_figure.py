@@ -1,0 +1,111 @@
+"""One picture of a run: for each truly moved object, the walkthrough frame and the unshuffle frame that show
+it best, every box labelled with its global node id, flagged-moved nodes in red, the ground-truth moved
+object outlined in yellow; a text panel with the summary underneath. cv2 only (no plotting library)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+SCALE = 2
+RED, GREEN, YELLOW, WHITE, GREY = (220, 40, 40), (60, 200, 90), (255, 215, 0), (255, 255, 255), (40, 40, 40)
+
+
+@dataclass(frozen=True)
+class FrameView:
+    """One frame as the pipeline saw it: RGB, the kept boxes, their instance ids and global node ids."""
+
+    rgb: np.ndarray
+    boxes: np.ndarray
+    instance_ids: np.ndarray
+    node_ids: np.ndarray
+
+
+def _best_frame(frames: Sequence[FrameView], instance: int) -> int | None:
+    best, best_area = None, 0.0
+    for k, f in enumerate(frames):
+        for box, inst in zip(f.boxes, f.instance_ids, strict=True):
+            area = float((box[2] - box[0]) * (box[3] - box[1]))
+            if int(inst) == instance and area > best_area:
+                best, best_area = k, area
+    return best
+
+
+def _text(
+    img: np.ndarray, text: str, org: tuple[int, int], color: tuple[int, int, int], scale: float = 0.5,
+    outline: bool = True,
+) -> None:
+    if outline:  # readable on any image; plain text on the solid bands
+        cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+
+
+def draw_frame(view: FrameView | None, flagged: set[int], instance: int, title: str, size: int = 224) -> np.ndarray:
+    """The frame scaled up, boxes labelled with node ids; an empty tile when the object was never seen."""
+    if view is None:
+        tile = np.full((size * SCALE, size * SCALE, 3), 30, np.uint8)
+        _text(tile, "not seen in this phase", (10, size), WHITE, 0.8, outline=False)
+    else:
+        h, w = view.rgb.shape[:2]
+        tile = cv2.resize(view.rgb, (w * SCALE, h * SCALE), interpolation=cv2.INTER_NEAREST)
+        for box, inst, node in zip(view.boxes, view.instance_ids, view.node_ids, strict=True):
+            x0, y0, x1, y1 = (int(round(v * SCALE)) for v in box)
+            if int(inst) == instance:
+                cv2.rectangle(tile, (x0 - 3, y0 - 3), (x1 + 2, y1 + 2), YELLOW, 2)
+            color = RED if int(node) in flagged else GREEN
+            cv2.rectangle(tile, (x0, y0), (x1 - 1, y1 - 1), color, 2 if int(node) in flagged else 1)
+            _text(tile, str(int(node)), (x0 + 3, max(14, y0 + 14)), color)
+    band = np.full((28, tile.shape[1], 3), GREY, np.uint8)
+    _text(band, title, (6, 19), WHITE, outline=False)
+    return np.vstack([band, tile])
+
+
+def draw_summary(
+    walkthrough: Sequence[FrameView],
+    unshuffle: Sequence[FrameView],
+    moved_instances: Sequence[int],
+    flagged_walkthrough: set[int],
+    flagged_unshuffle: set[int],
+    found_instances: set[int],
+    lines: Sequence[str],
+    names: dict[int, str] | None = None,
+) -> np.ndarray:
+    """The whole picture (RGB uint8): one row per moved object (walkthrough | unshuffle), then the text."""
+    names = names or {}
+    rows = []
+    for inst in moved_instances:
+        wk, uk = _best_frame(walkthrough, inst), _best_frame(unshuffle, inst)
+        verdict = "FOUND" if inst in found_instances else "MISSED"
+        label = f"object {inst} {names.get(inst, '')}".strip()
+        left = draw_frame(
+            walkthrough[wk] if wk is not None else None, flagged_walkthrough, inst,
+            f"walkthrough: {label}" + (f", step {wk}" if wk is not None else ""),
+        )  # fmt: skip
+        right = draw_frame(
+            unshuffle[uk] if uk is not None else None, flagged_unshuffle, inst,
+            f"unshuffle: {verdict}" + (f", step {uk}" if uk is not None else ""),
+        )  # fmt: skip
+        gap = np.full((left.shape[0], 6, 3), 255, np.uint8)
+        rows.append(np.hstack([left, gap, right]))
+    width = rows[0].shape[1] if rows else 2 * 224 * SCALE + 6
+    legend = [
+        "red: node flagged as moved, green: other nodes, yellow outline: the truly moved object; "
+        "labels are global node ids",
+        *lines,
+    ]
+    panel = np.full((24 * len(legend) + 12, width, 3), GREY, np.uint8)
+    for k, line in enumerate(legend):
+        _text(panel, line, (8, 22 + 24 * k), WHITE, 0.5, outline=False)
+    spacer = [np.full((6, width, 3), 255, np.uint8)]
+    parts: list[np.ndarray] = []
+    for row in rows:
+        parts += [row, *spacer]
+    return np.vstack([*parts, panel])
+
+
+def save_png(path: str, rgb: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"cannot write {path}")

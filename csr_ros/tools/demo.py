@@ -1,0 +1,208 @@
+"""csr_demo: the main job. Replays a shipped episode (walkthrough, then unshuffle) through the CSR node graph,
+each node its own process, with the shipped checkpoints, and writes a result folder:
+
+    changes.json   the ChangeReport (matched objects, similarities, moved flags)
+    plan.json      the RearrangementPlan (per moved object: actions to it, Pickup, actions back, Place)
+    summary.json   the run against the bag's ground truth (nodes vs instances seen, moved found, plan)
+    summary.png    walkthrough vs unshuffle frames of every truly moved object, flagged nodes marked
+    graphs/        the saved scene + state graphs of both phases (graph_builder's autosave, npz + JSON)
+    recording/     everything the pipeline published on its output topics (mcap, readable by rosbags)
+
+    csr_demo [--episode bags/room200000] [--out runs/demo] [--rate 1.0] [--params config/csr.yaml]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csr_ros.atomic_file import atomic_write
+from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
+from csr_ros.config import default_config_path
+from csr_ros.core.types import Phase
+from csr_ros.eval.episode_figure import FrameView, draw_summary, save_png
+from csr_ros.model.checkpoint import shipped_checkpoint
+from csr_ros.pipeline import score_run
+from csr_ros.tools import launch
+
+RECORDED_TOPICS = ("/csr/plan", "/csr/changes", "/csr/graph_updates", "/csr/detections")
+
+
+def default_episode() -> Path:
+    here = Path(__file__).resolve().parents[2] / "bags" / "room200000"
+    return here if here.is_dir() else Path(sys.prefix) / "share" / "csr_ros" / "bags" / "room200000"
+
+
+def message_dict(msg: Any) -> Any:
+    """A decoded (rosbags) message as plain JSON data."""
+    if hasattr(msg, "__dataclass_fields__"):
+        return {k: message_dict(getattr(msg, k)) for k in msg.__dataclass_fields__ if k != "__msgtype__"}
+    if isinstance(msg, np.ndarray):
+        return msg.tolist()
+    if isinstance(msg, list | tuple):
+        return [message_dict(v) for v in msg]
+    if isinstance(msg, float) and not np.isfinite(msg):
+        return None
+    return msg
+
+
+def read_recording(path: Path) -> dict[str, list[Any]]:
+    """Decoded messages of the recording, by topic, in receive order."""
+    out: dict[str, list[Any]] = {t: [] for t in RECORDED_TOPICS}
+    with open_bag(path) as bag:
+        for message in bag.messages([t for t in RECORDED_TOPICS if t in bag.topics]):
+            out[message.topic].append(decode(message))
+    return out
+
+
+def _stamp(header: Any) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str, Any], np.ndarray]:
+    """Score the recorded run against the episode's ground truth; returns (summary, picture)."""
+    phases = {name: read_episode(episode / name) for name in ("walkthrough", "unshuffle")}
+    detections = {_stamp(d.header): d for d in recording["/csr/detections"]}
+    updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
+    frames: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    views: dict[str, list[FrameView]] = {}
+    for name, phase in phases.items():
+        ids, assignments, frame_views = [], [], []
+        for step in phase.steps:
+            update = updates.get((phase.episode_id, int(phase.phase), step.step_index))
+            det = detections.get(step.stamp_ns)
+            if update is None or det is None:
+                continue  # a frame the pipeline did not merge (counted by the frames number)
+            inst = np.array([d.instance_id for d in det.detections], np.int64)
+            boxes = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in det.detections], np.float32)
+            nodes = np.asarray(update.assignment, np.int64)
+            ids.append(inst)
+            assignments.append(nodes)
+            frame_views.append(FrameView(step.rgb, boxes.reshape(-1, 4), inst, nodes))
+        frames[name] = (ids, assignments)
+        views[name] = frame_views
+    changes = recording["/csr/changes"][-1] if recording["/csr/changes"] else None
+    plan = recording["/csr/plan"][-1] if recording["/csr/plan"] else None
+    moved_pairs = [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved] if changes else []
+    truth = [int(i) for i in phases["walkthrough"].metadata["episode"]["moved"]]
+    summary = score_run(frames, moved_pairs, len(changes.matches) if changes else 0, None, truth)
+    for name, phase in phases.items():
+        summary[name]["frames_in_bag"] = len(phase.steps)
+    if plan is not None:
+        summary["plan"] = {
+            "objects": len(plan.objects),
+            "reachable": sum(bool(o.reachable) for o in plan.objects),
+            "actions": len(plan.actions),
+            "actions_per_object": [len(o.actions_to_object) + len(o.actions_to_goal) + 2 for o in plan.objects],
+        }
+    objects = phases["walkthrough"].metadata["episode"].get("objects", {})
+    names = {int(k): v.get("family", "") for k, v in objects.items()}
+    found = {p["walkthrough_instance"] for p in summary["moved"]["pairs"] if p["correct"]}
+    picture = draw_summary(
+        views["walkthrough"], views["unshuffle"], truth,
+        {w for w, _ in moved_pairs}, {u for _, u in moved_pairs}, found, summary_lines(summary), names,
+    )  # fmt: skip
+    return summary, picture
+
+
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    lines = []
+    for name in ("walkthrough", "unshuffle"):
+        s = summary[name]
+        lines.append(
+            f"{name}: {s['nodes']} nodes for {s['instances_seen']} ground-truth instances seen "
+            f"({s['frames']}/{s.get('frames_in_bag', s['frames'])} frames merged)"
+        )
+    m = summary["moved"]
+    lines.append(
+        f"moved: {m['true_positives']} of {len(m['ground_truth'])} truly moved objects found "
+        f"({m['flagged']} flagged; missed {m['missed']})"
+    )
+    if "plan" in summary:
+        p = summary["plan"]
+        lines.append(f"plan: {p['objects']} objects, {p['reachable']} reachable, {p['actions']} actions in all")
+    else:
+        lines.append("plan: none received")
+    return lines
+
+
+def write_json(path: Path, data: Any) -> None:
+    with atomic_write(path, "w") as f:
+        json.dump(data, f, indent=1, allow_nan=False)
+        f.write("\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="csr_demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--episode", type=Path, default=None, help="episode folder with walkthrough/ and unshuffle/")
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="result folder (replaced)")
+    parser.add_argument("--rate", type=float, default=1.0, help="bag playback rate (1.0 = as recorded, 5 Hz)")
+    parser.add_argument("--params", type=Path, default=None, help="ROS parameter file (default: config/csr.yaml)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE.PARAM=VALUE")
+    parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the plan after the bag")
+    args = parser.parse_args(argv)
+    episode = args.episode or default_episode()
+    try:
+        for name in ("walkthrough", "unshuffle"):
+            if not (episode / name).exists():
+                raise FileNotFoundError(f"episode {episode} has no {name} bag")
+        for kind in ("scene", "object"):
+            if not shipped_checkpoint(kind).is_file() and not any(f"{kind}_checkpoint" in o for o in args.overrides):
+                raise FileNotFoundError(f"shipped {kind} checkpoint missing: {shipped_checkpoint(kind)}")
+    except FileNotFoundError as exc:
+        print(f"[csr_demo] error: {exc}", file=sys.stderr)
+        return 2
+    out = args.out
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matmuls: threads only add stalls (see README)
+    recorder = [sys.executable, "-m", "csr_ros.tools.echo", *RECORDED_TOPICS, "--record", str(out / "recording"),
+                "--count", "1", "--until-topic", "/csr/plan", "--quiet"]  # fmt: skip
+    launch_args = [
+        "--bags", str(episode / "walkthrough"), str(episode / "unshuffle"), "--rate", str(args.rate),
+        "--params", str(args.params or default_config_path()),
+        "--set", f"graph_builder.autosave_dir={out / 'graphs'}",
+        *[a for o in args.overrides for a in ("--set", o)],
+        "--until", "recorder", "--extra", f"recorder={shlex.join(recorder)}",
+        "--drain-timeout", str(args.timeout),
+    ]  # fmt: skip
+    print(f"[csr_demo] replaying {episode} through the node graph at {args.rate:g}x; results in {out}", flush=True)
+    t0 = time.monotonic()
+    code = launch.main(launch_args)
+    elapsed = time.monotonic() - t0
+    if code != 0:
+        print(f"[csr_demo] the node graph exited with code {code}", file=sys.stderr)
+        return code
+    try:
+        recording = read_recording(out / "recording")
+        summary, picture = summarize(episode, recording)
+    except (BagError, FileNotFoundError, KeyError, IndexError) as exc:
+        print(f"[csr_demo] cannot read the run's recording: {exc}", file=sys.stderr)
+        return 1
+    summary["wall_time_s"] = round(elapsed, 1)
+    summary["episode"] = str(episode)
+    write_json(out / "changes.json", message_dict(recording["/csr/changes"][-1]) if recording["/csr/changes"] else None)
+    write_json(out / "plan.json", message_dict(recording["/csr/plan"][-1]) if recording["/csr/plan"] else None)
+    write_json(out / "summary.json", summary)
+    save_png(str(out / "summary.png"), picture)
+    print(f"[csr_demo] done in {elapsed:.0f} s", flush=True)
+    for line in summary_lines(summary):
+        print(f"[csr_demo] {line}", flush=True)
+    print(f"[csr_demo] wrote {out}/changes.json, plan.json, summary.json, summary.png, graphs/, recording/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
