@@ -1,0 +1,133 @@
+"""Helpers for the multi-process node tests: start real node processes, read their logs, and talk to them from
+an rclpy node in the test process (its own context, on the test's isolated domain)."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+PARAMS = REPO_ROOT / "config" / "csr.yaml"
+
+
+# What the test peers use: reliable, volatile, deep enough that nothing is dropped.
+RELIABLE = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class NodeProcess:
+    """One node (or tool) process with its output in a log file."""
+
+    def __init__(self, name: str, command: list[str], env: dict[str, str], log_dir: Path) -> None:
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            command, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=REPO_ROOT
+        )
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_for_log(self, pattern: str, timeout: float = 60.0) -> re.Match:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            match = re.search(pattern, self.log())
+            if match:
+                return match
+            if self.proc.poll() is not None:
+                raise AssertionError(
+                    f"{self.name} exited ({self.proc.returncode}) before logging {pattern!r}:\n{self.log()}"
+                )
+            time.sleep(0.1)
+        raise AssertionError(f"{self.name} did not log {pattern!r} in {timeout} s:\n{self.log()}")
+
+    def wait(self, timeout: float = 60.0) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.name} still running after {timeout} s:\n{self.log()}") from None
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+
+def node_command(node: str, *params: str, params_file: Path | None = PARAMS) -> list[str]:
+    command = [sys.executable, "-m", f"csr_ros.nodes.{node}", "--ros-args"]
+    if params_file is not None:
+        command += ["--params-file", str(params_file)]
+    for p in params:
+        command += ["-p", p]
+    return command
+
+
+@contextmanager
+def processes(env: dict[str, str], log_dir: Path) -> Iterator[Callable[..., NodeProcess]]:
+    """Start processes with `start(name, command)`; every one still running is stopped at the end."""
+    started: list[NodeProcess] = []
+
+    def start(name: str, command: list[str]) -> NodeProcess:
+        p = NodeProcess(name, command, env, log_dir)
+        started.append(p)
+        return p
+
+    try:
+        yield start
+    finally:
+        for p in reversed(started):
+            p.stop()
+
+
+@contextmanager
+def ros_peer(env: dict[str, str], name: str = "ros_peer") -> Iterator[Any]:
+    """An rclpy node in this process on the test's domain (own context, so nothing leaks between tests)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    saved = {k: os.environ.get(k) for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    context = Context()
+    rclpy.init(context=context, domain_id=int(env["ROS_DOMAIN_ID"]))
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+
+    def spin_until(predicate: Callable[[], bool], timeout: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            executor.spin_once(timeout_sec=0.05)
+        return predicate()
+
+    node.spin_until = spin_until
+    try:
+        yield node
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
