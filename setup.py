@@ -23,6 +23,7 @@ CONSOLE_SCRIPTS = [
     "graph_builder = csr_ros.nodes.graph_builder:main",
     "change_detector = csr_ros.nodes.change_detector:main",
     "planner = csr_ros.nodes.planner:main",
+    "annotator = csr_ros.nodes.annotator:main",
     "csr_launch = csr_ros.tools.launch:main",
     "csr_echo = csr_ros.tools.echo:main",
     "csr_demo = csr_ros.tools.demo:main",

@@ -73,7 +73,10 @@ def test_bag_player_missing_and_corrupt_bag(ros_env: dict[str, str], tmp_path: P
     (corrupt / "metadata.yaml").write_text((BAG / "metadata.yaml").read_text())
     data = (BAG / "walkthrough.mcap").read_bytes()
     (corrupt / "walkthrough.mcap").write_bytes(data[: len(data) // 3])
-    for bag, expected in ((tmp_path / "nope", "bag not found"), (corrupt, "is not a readable bag (truncated or corrupt?)")):
+    for bag, expected in (
+        (tmp_path / "nope", "bag not found"),
+        (corrupt, "is not a readable bag (truncated or corrupt?)"),
+    ):
         result = subprocess.run(
             node_command("bag_player", f"bags:=[{bag}]"),
             env=ros_env,

@@ -35,7 +35,11 @@ def _best_frame(frames: Sequence[FrameView], instance: int) -> int | None:
 
 
 def _text(
-    img: np.ndarray, text: str, org: tuple[int, int], color: tuple[int, int, int], scale: float = 0.5,
+    img: np.ndarray,
+    text: str,
+    org: tuple[int, int],
+    color: tuple[int, int, int],
+    scale: float = 0.5,
     outline: bool = True,
 ) -> None:
     if outline:  # readable on any image; plain text on the solid bands
@@ -43,21 +47,37 @@ def _text(
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
 
 
-def draw_frame(view: FrameView | None, flagged: set[int], instance: int, title: str, size: int = 224) -> np.ndarray:
+def label_boxes(
+    rgb: np.ndarray,
+    boxes: np.ndarray,
+    labels: Sequence[str],
+    colors: Sequence[tuple[int, int, int]],
+    scale: int,
+) -> np.ndarray:
+    """The image scaled up by `scale` with each box drawn in its color and labelled."""
+    h, w = rgb.shape[:2]
+    out = cv2.resize(rgb, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+    for box, label, color in zip(boxes, labels, colors, strict=True):
+        x0, y0, x1, y1 = (int(round(float(v) * scale)) for v in box)
+        cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), color, 2 if color == RED else 1)
+        _text(out, label, (x0 + 3, max(14, y0 + 14)), color)
+    return out
+
+
+def draw_frame(
+    view: FrameView | None, flagged: set[int], instance: int, title: str, size: int = 224
+) -> np.ndarray:
     """The frame scaled up, boxes labelled with node ids; an empty tile when the object was never seen."""
     if view is None:
         tile = np.full((size * SCALE, size * SCALE, 3), 30, np.uint8)
         _text(tile, "not seen in this phase", (10, size), WHITE, 0.8, outline=False)
     else:
-        h, w = view.rgb.shape[:2]
-        tile = cv2.resize(view.rgb, (w * SCALE, h * SCALE), interpolation=cv2.INTER_NEAREST)
-        for box, inst, node in zip(view.boxes, view.instance_ids, view.node_ids, strict=True):
-            x0, y0, x1, y1 = (int(round(v * SCALE)) for v in box)
+        colors = [RED if int(n) in flagged else GREEN for n in view.node_ids]
+        tile = label_boxes(view.rgb, view.boxes, [str(int(n)) for n in view.node_ids], colors, SCALE)
+        for box, inst in zip(view.boxes, view.instance_ids, strict=True):
             if int(inst) == instance:
+                x0, y0, x1, y1 = (int(round(float(v) * SCALE)) for v in box)
                 cv2.rectangle(tile, (x0 - 3, y0 - 3), (x1 + 2, y1 + 2), YELLOW, 2)
-            color = RED if int(node) in flagged else GREEN
-            cv2.rectangle(tile, (x0, y0), (x1 - 1, y1 - 1), color, 2 if int(node) in flagged else 1)
-            _text(tile, str(int(node)), (x0 + 3, max(14, y0 + 14)), color)
     band = np.full((28, tile.shape[1], 3), GREY, np.uint8)
     _text(band, title, (6, 19), WHITE, outline=False)
     return np.vstack([band, tile])

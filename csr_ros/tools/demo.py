@@ -29,7 +29,6 @@ import numpy as np
 from csr_ros.atomic_file import atomic_write
 from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
 from csr_ros.config import default_config_path
-from csr_ros.core.types import Phase
 from csr_ros.eval.episode_figure import FrameView, draw_summary, save_png
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.pipeline import score_run
@@ -93,7 +92,9 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
         views[name] = frame_views
     changes = recording["/csr/changes"][-1] if recording["/csr/changes"] else None
     plan = recording["/csr/plan"][-1] if recording["/csr/plan"] else None
-    moved_pairs = [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved] if changes else []
+    moved_pairs = (
+        [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved] if changes else []
+    )
     truth = [int(i) for i in phases["walkthrough"].metadata["episode"]["moved"]]
     summary = score_run(frames, moved_pairs, len(changes.matches) if changes else 0, None, truth)
     for name, phase in phases.items():
@@ -103,7 +104,9 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
             "objects": len(plan.objects),
             "reachable": sum(bool(o.reachable) for o in plan.objects),
             "actions": len(plan.actions),
-            "actions_per_object": [len(o.actions_to_object) + len(o.actions_to_goal) + 2 for o in plan.objects],
+            "actions_per_object": [
+                len(o.actions_to_object) + len(o.actions_to_goal) + 2 for o in plan.objects
+            ],
         }
     objects = phases["walkthrough"].metadata["episode"].get("objects", {})
     names = {int(k): v.get("family", "") for k, v in objects.items()}
@@ -130,7 +133,9 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     )
     if "plan" in summary:
         p = summary["plan"]
-        lines.append(f"plan: {p['objects']} objects, {p['reachable']} reachable, {p['actions']} actions in all")
+        lines.append(
+            f"plan: {p['objects']} objects, {p['reachable']} reachable, {p['actions']} actions in all"
+        )
     else:
         lines.append("plan: none received")
     return lines
@@ -144,12 +149,18 @@ def write_json(path: Path, data: Any) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="csr_demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--episode", type=Path, default=None, help="episode folder with walkthrough/ and unshuffle/")
+    parser.add_argument(
+        "--episode", type=Path, default=None, help="episode folder with walkthrough/ and unshuffle/"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="result folder (replaced)")
     parser.add_argument("--rate", type=float, default=1.0, help="bag playback rate (1.0 = as recorded, 5 Hz)")
-    parser.add_argument("--params", type=Path, default=None, help="ROS parameter file (default: config/csr.yaml)")
+    parser.add_argument(
+        "--params", type=Path, default=None, help="ROS parameter file (default: config/csr.yaml)"
+    )
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE.PARAM=VALUE")
-    parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the plan after the bag")
+    parser.add_argument(
+        "--timeout", type=float, default=120.0, help="seconds to wait for the plan after the bag"
+    )
     args = parser.parse_args(argv)
     episode = args.episode or default_episode()
     try:
@@ -157,7 +168,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not (episode / name).exists():
                 raise FileNotFoundError(f"episode {episode} has no {name} bag")
         for kind in ("scene", "object"):
-            if not shipped_checkpoint(kind).is_file() and not any(f"{kind}_checkpoint" in o for o in args.overrides):
+            if not shipped_checkpoint(kind).is_file() and not any(
+                f"{kind}_checkpoint" in o for o in args.overrides
+            ):
                 raise FileNotFoundError(f"shipped {kind} checkpoint missing: {shipped_checkpoint(kind)}")
     except FileNotFoundError as exc:
         print(f"[csr_demo] error: {exc}", file=sys.stderr)
@@ -168,8 +181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.mkdir(parents=True)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matmuls: threads only add stalls (see README)
-    recorder = [sys.executable, "-m", "csr_ros.tools.echo", *RECORDED_TOPICS, "--record", str(out / "recording"),
-                "--count", "1", "--until-topic", "/csr/plan", "--quiet"]  # fmt: skip
+    recorder = [sys.executable, "-m", "csr_ros.tools.echo", *RECORDED_TOPICS, "--record",
+                str(out / "recording"), "--count", "1", "--until-topic", "/csr/plan", "--quiet"]  # fmt: skip
     launch_args = [
         "--bags", str(episode / "walkthrough"), str(episode / "unshuffle"), "--rate", str(args.rate),
         "--params", str(args.params or default_config_path()),
@@ -178,7 +191,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--until", "recorder", "--extra", f"recorder={shlex.join(recorder)}",
         "--drain-timeout", str(args.timeout),
     ]  # fmt: skip
-    print(f"[csr_demo] replaying {episode} through the node graph at {args.rate:g}x; results in {out}", flush=True)
+    print(
+        f"[csr_demo] replaying {episode} through the node graph at {args.rate:g}x; results in {out}",
+        flush=True,
+    )
     t0 = time.monotonic()
     code = launch.main(launch_args)
     elapsed = time.monotonic() - t0
@@ -193,8 +209,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     summary["wall_time_s"] = round(elapsed, 1)
     summary["episode"] = str(episode)
-    write_json(out / "changes.json", message_dict(recording["/csr/changes"][-1]) if recording["/csr/changes"] else None)
-    write_json(out / "plan.json", message_dict(recording["/csr/plan"][-1]) if recording["/csr/plan"] else None)
+    write_json(
+        out / "changes.json",
+        message_dict(recording["/csr/changes"][-1]) if recording["/csr/changes"] else None,
+    )
+    write_json(
+        out / "plan.json", message_dict(recording["/csr/plan"][-1]) if recording["/csr/plan"] else None
+    )
     write_json(out / "summary.json", summary)
     save_png(str(out / "summary.png"), picture)
     print(f"[csr_demo] done in {elapsed:.0f} s", flush=True)

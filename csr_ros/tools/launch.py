@@ -104,7 +104,23 @@ class Launcher:
     def finished(self) -> dict[str, int]:
         return {name: p.returncode for name, p in self.procs.items() if p.poll() is not None}
 
+    def usage(self) -> dict[str, dict[str, float]]:
+        """CPU seconds and peak resident memory (MB) of every process still running (Linux /proc)."""
+        out = {}
+        tick = os.sysconf("SC_CLK_TCK")
+        for name, proc in self.procs.items():
+            try:
+                stat = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                status = Path(f"/proc/{proc.pid}/status").read_text()
+            except OSError:
+                continue
+            peak = next((int(ln.split()[1]) for ln in status.splitlines() if ln.startswith("VmHWM:")), 0)
+            out[name] = {"cpu_s": (int(stat[11]) + int(stat[12])) / tick, "peak_rss_mb": peak / 1024}
+        return out
+
     def stop_all(self) -> None:
+        for name, u in self.usage().items():
+            self.log("launch", f"{name}: cpu {u['cpu_s']:.1f} s, peak memory {u['peak_rss_mb']:.0f} MB")
         running = [(n, p) for n, p in self.procs.items() if p.poll() is None]
         for name, proc in running:
             self.log("launch", f"stopping {name}")

@@ -1,0 +1,93 @@
+"""annotator: the camera image with every detection boxed and labelled with its global node id; objects the
+latest change report flags as moved are drawn in red. Publishes sensor_msgs/Image (rgb8) for rqt or Foxglove.
+
+Inputs are paired by stamp: image + csr/detections + csr/graph_updates (whose assignment is per detection).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from csr_msgs.msg import ChangeReport, DetectionArray, GraphUpdate
+from rclpy.node import Node
+from sensor_msgs.msg import CompressedImage, Image
+
+from csr_ros.bag.reader import decode_image
+from csr_ros.conversions import boxes_from_msg
+from csr_ros.eval.episode_figure import GREEN, RED, label_boxes
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, SNAPSHOT_QOS, declare, run_node, stamp_ns
+from csr_ros.stamp_cache import StampPairer
+
+
+class Annotator(Node):
+    def __init__(self) -> None:
+        super().__init__("annotator")
+        compressed = declare(self, "compressed_image", True, "CompressedImage (true) or raw Image (false)")
+        image_topic = declare(self, "image_topic", "camera/image_raw/compressed", "camera image topic")
+        out_topic = declare(self, "annotated_topic", "csr/annotated_image", "output image topic")
+        self.scale = int(declare(self, "scale", 2, "upscale factor of the output image"))
+        cache = int(declare(self, "cache_size", 50, "unpaired messages held per stream"))
+        if self.scale < 1:
+            raise ValueError(f"scale must be >= 1, got {self.scale}")
+        self.frames = StampPairer(cache, ("image", "detections"))
+        self.updates = StampPairer(cache, ("frame", "update"))
+        self.moved: dict[tuple[str, int], set[int]] = {}  # (episode, phase) -> node ids flagged as moved
+        self.skipped = 0
+        self.pub = self.create_publisher(Image, out_topic, SENSOR_QOS)
+        self.create_subscription(
+            CompressedImage if compressed else Image, image_topic, self.on_image, SENSOR_QOS
+        )
+        self.create_subscription(DetectionArray, "csr/detections", self.on_detections, RELIABLE_QOS)
+        self.create_subscription(GraphUpdate, "csr/graph_updates", self.on_update, RELIABLE_QOS)
+        self.create_subscription(ChangeReport, "csr/changes", self.on_changes, SNAPSHOT_QOS)
+        self.get_logger().info(f"{image_topic} + csr/detections + csr/graph_updates -> {out_topic}")
+
+    def on_image(self, msg: Any) -> None:
+        self._frame(self.frames.add("image", stamp_ns(msg.header.stamp), msg))
+
+    def on_detections(self, msg: DetectionArray) -> None:
+        self._frame(self.frames.add("detections", stamp_ns(msg.header.stamp), msg))
+
+    def _frame(self, pair: tuple[Any, DetectionArray] | None) -> None:
+        if pair is not None:
+            self._draw(self.updates.add("frame", stamp_ns(pair[0].header.stamp), pair))
+
+    def on_update(self, msg: GraphUpdate) -> None:
+        self._draw(self.updates.add("update", stamp_ns(msg.header.stamp), msg))
+
+    def on_changes(self, msg: ChangeReport) -> None:
+        self.moved[(msg.episode_id, 0)] = {m.walkthrough_node_id for m in msg.matches if m.moved}
+        self.moved[(msg.episode_id, 1)] = {m.unshuffle_node_id for m in msg.matches if m.moved}
+
+    def _draw(self, pair: tuple[tuple[Any, DetectionArray], GraphUpdate] | None) -> None:
+        if pair is None:
+            return
+        (image_msg, detections), update = pair
+        try:
+            rgb = decode_image(image_msg)
+        except ValueError as exc:
+            if self.skipped == 0:
+                self.get_logger().warning(f"cannot annotate: {exc} (further failures are only counted)")
+            self.skipped += 1
+            return
+        boxes = boxes_from_msg(detections)
+        nodes = np.asarray(update.assignment, np.int64)
+        if len(nodes) != len(boxes):
+            return  # the update belongs to another detection set: nothing sensible to draw
+        moved = self.moved.get((update.episode_id, int(update.phase)), set())
+        colors = [RED if int(n) in moved else GREEN for n in nodes]
+        out = label_boxes(rgb, boxes, [str(int(n)) for n in nodes], colors, self.scale)
+        msg = Image(header=image_msg.header, height=out.shape[0], width=out.shape[1], encoding="rgb8",
+                    step=out.shape[1] * 3, data=out.tobytes())  # fmt: skip
+        self.pub.publish(msg)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(Annotator, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""The main job end to end: the shipped episode through the node graph (every node its own process, 1x rate),
+checked against the ground truth and against the same work done in-process (parity)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from csr_ros.bag.reader import read_episode
+from csr_ros.core.phase_map import load_phase_map
+from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
+from csr_ros.core.types import NAVIGATION_ACTIONS, PICKUP, PLACE, Phase
+from csr_ros.model.checkpoint import shipped_checkpoint
+from csr_ros.model.inference import FrameEncoder
+from csr_ros.pipeline import load_pipeline_configs, run_episode
+from csr_ros.tools.demo import read_recording
+from test.ros_helpers import REPO_ROOT
+
+EPISODE = REPO_ROOT / "bags" / "room200000"
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory: pytest.TempPathFactory, worker_domain_id: int) -> tuple[Path, str]:
+    import os
+
+    out = tmp_path_factory.mktemp("demo") / "run"
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(worker_domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_LOG_DIR=str(out.parent / "ros_log"), PYTHONUNBUFFERED="1")  # fmt: skip
+    command = [sys.executable, "-m", "csr_ros.tools.demo", "--episode", str(EPISODE), "--out", str(out),
+               "--rate", "1.0", "--set", "encoder.threads=1"]  # fmt: skip
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-5000:] + result.stderr[-5000:]
+    return out, result.stdout
+
+
+def execute_plan(graph: StateGraph, plan: dict) -> list[str]:
+    """Walk the plan through the fused state graph; returns the problems found (none: valid)."""
+    problems = []
+    state = plan["start_state"]
+    for obj in plan["objects"]:
+        if not obj["reachable"]:
+            continue
+        for phase, node, actions in (
+            (Phase.UNSHUFFLE, obj["unshuffle_node_id"], obj["actions_to_object"]),
+            (Phase.WALKTHROUGH, obj["walkthrough_node_id"], obj["actions_to_goal"]),
+        ):
+            for action in actions:
+                assert action in NAVIGATION_ACTIONS
+                nxt = graph.successors(state).get(action)
+                if nxt is None:
+                    problems.append(f"no {action} from state {state}")
+                    break
+                state = nxt
+            if node not in graph.state(state).visible.get(phase, set()):
+                problems.append(f"node {node} ({phase.name}) is not visible from state {state}")
+    expected = [a for o in plan["objects"] if o["reachable"]
+                for a in (*o["actions_to_object"], PICKUP, *o["actions_to_goal"], PLACE)]  # fmt: skip
+    if plan["actions"] != expected:
+        problems.append("the flat action list does not match the per-object plans")
+    return problems
+
+
+def test_demo_writes_the_result_folder(demo_run: tuple[Path, str]) -> None:
+    out, stdout = demo_run
+    for name in ("changes.json", "plan.json", "summary.json", "summary.png"):
+        assert (out / name).is_file(), name
+    assert {p.name for p in (out / "graphs").iterdir()} == {
+        "room200000.walkthrough.npz",
+        "room200000.unshuffle.npz",
+    }
+    assert "moved:" in stdout and "plan:" in stdout and "nodes for" in stdout
+
+
+def test_revisions_are_monotonic_and_every_frame_is_merged(demo_run: tuple[Path, str]) -> None:
+    out, _ = demo_run
+    updates = read_recording(out / "recording")["/csr/graph_updates"]
+    for phase in (0, 1):
+        mine = [u for u in updates if u.phase == phase]
+        assert [u.step_index for u in mine] == list(range(151))
+        revisions = [u.revision for u in mine]
+        assert revisions == sorted(revisions) and revisions[-1] > 0
+
+
+def test_graph_sizes_and_moved_objects_against_ground_truth(demo_run: tuple[Path, str]) -> None:
+    out, _ = demo_run
+    summary = json.loads((out / "summary.json").read_text())
+    for phase in ("walkthrough", "unshuffle"):
+        s = summary[phase]
+        assert s["frames"] == 151
+        # Close to the instances seen: neither merging everything nor a node per frame.
+        assert 0.5 * s["instances_seen"] <= s["nodes"] <= 2.0 * s["instances_seen"], s
+    assert summary["moved"]["true_positives"] >= 1, summary["moved"]
+
+
+def test_plan_is_non_empty_and_valid_on_the_fused_state_graph(demo_run: tuple[Path, str]) -> None:
+    out, _ = demo_run
+    plan = json.loads((out / "plan.json").read_text())
+    walkthrough, _ = load_phase_map(out / "graphs" / "room200000.walkthrough.npz")
+    unshuffle, _ = load_phase_map(out / "graphs" / "room200000.unshuffle.npz")
+    fused = fuse_state_graphs(walkthrough.state_graph, unshuffle.state_graph)
+    assert plan["objects"] and plan["actions"]
+    assert execute_plan(fused, plan) == []
+
+
+def test_ros_pipeline_matches_the_in_process_run(demo_run: tuple[Path, str]) -> None:
+    out, _ = demo_run
+    recording = read_recording(out / "recording")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the encoder node ran
+    try:
+        encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=True)
+        detection, mapping, change = load_pipeline_configs()
+        w, u = read_episode(EPISODE / "walkthrough"), read_episode(EPISODE / "unshuffle")
+        reference = run_episode(w, u, encoder, detection, mapping, change)
+    finally:
+        torch.set_num_threads(threads)
+    updates = recording["/csr/graph_updates"]
+    for phase, result in ((0, reference.walkthrough), (1, reference.unshuffle)):
+        ros = [np.asarray(x.assignment) for x in updates if x.phase == phase]
+        assert len(ros) == len(result.assignments)
+        for k, (a, b) in enumerate(zip(ros, result.assignments, strict=True)):
+            assert a.tolist() == b.tolist(), (
+                f"phase {phase} frame {k}: ROS {a.tolist()} vs in-process {b.tolist()}"
+            )
+    report = recording["/csr/changes"][-1]
+    ros_matches = [(m.walkthrough_node_id, m.unshuffle_node_id, bool(m.moved)) for m in report.matches]
+    ref_matches = [(m.walkthrough_node, m.unshuffle_node, m.moved) for m in reference.changes.matches]
+    assert ros_matches == ref_matches
+    np.testing.assert_allclose(
+        [m.scene_similarity for m in report.matches], [m.scene_similarity for m in reference.changes.matches],
+        atol=1e-5,
+    )  # fmt: skip
+    plan = recording["/csr/plan"][-1]
+    assert list(plan.actions) == reference.plan.actions
