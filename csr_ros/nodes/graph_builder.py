@@ -118,7 +118,9 @@ class GraphBuilder(Node):
             arrived, step = self.pending_steps[0]
             stamp = stamp_ns(step.header.stamp)
             local = self.locals.pop(stamp, None)
-            if local is None and now - arrived < self.pair_timeout_s:
+            # The encoder publishes in stamp order: once a later local graph is here, this one was dropped.
+            overtaken = local is None and any(s > stamp for s in self.locals)
+            if local is None and not overtaken and now - arrived < self.pair_timeout_s:
                 break
             self.pending_steps.popleft()
             self.apply(step, local[1] if local else None)

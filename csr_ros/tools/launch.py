@@ -74,6 +74,7 @@ class Launcher:
         self.readers: list[threading.Thread] = []
         self.lock = threading.Lock()
         self.width = 12
+        self.final_usage: dict[str, dict[str, float]] = {}
 
     def log(self, name: str, line: str) -> None:
         with self.lock:
@@ -119,7 +120,8 @@ class Launcher:
         return out
 
     def stop_all(self) -> None:
-        for name, u in self.usage().items():
+        self.final_usage = self.usage()
+        for name, u in self.final_usage.items():
             self.log("launch", f"{name}: cpu {u['cpu_s']:.1f} s, peak memory {u['peak_rss_mb']:.0f} MB")
         running = [(n, p) for n, p in self.procs.items() if p.poll() is None]
         for name, proc in running:

@@ -1,0 +1,146 @@
+"""bench_pipeline: frames/s and per-stage latency of the CSR pipeline through ROS (separate processes) against
+the same work in-process, measured side by side in one run, plus CPU time and peak memory of every node.
+
+    bench_pipeline [--episode bags/room200000] [--phase walkthrough] [--rate 4.0] [--json out.json]
+
+In-process: detection filter, encode_frame and the M_CSR + state-graph update, frame by frame. Through ROS:
+the bag is replayed at `rate` x its 5 Hz into detector -> encoder -> graph_builder; a recorder stamps the
+arrival of every image, detection array, local graph and graph update, which gives each stage's latency per
+frame. A rate above what the encoder sustains shows the saturated throughput and the drops it causes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from csr_ros.bag.reader import decode, open_bag, read_episode
+from csr_ros.config import default_config_path
+from csr_ros.core.phase_map import PhaseMap, select_detections
+from csr_ros.eval.report import format_table
+from csr_ros.model.checkpoint import shipped_checkpoint
+from csr_ros.model.inference import FrameEncoder, to_local_graph
+from csr_ros.pipeline import load_pipeline_configs
+from csr_ros.tools import launch
+from csr_ros.tools.demo import default_episode
+
+TOPICS = ("/camera/image_raw/compressed", "/csr/detections", "/csr/local_graph", "/csr/graph_updates")
+
+
+def in_process(bag: Path, threads: int) -> dict[str, float]:
+    torch.set_num_threads(threads)
+    detection, mapping, _ = load_pipeline_configs()
+    encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=True)
+    phase = read_episode(bag)
+    phase_map = PhaseMap.create(phase.phase, mapping)
+    encode_ms, update_ms = [], []
+    t_start = time.perf_counter()
+    for step in phase.steps:
+        t0 = time.perf_counter()
+        keep = select_detections(step.boxes, step.scores, detection.min_area, detection.max_detections)
+        local = to_local_graph(encoder.encode_frame(step.rgb, step.boxes[keep]), step.step_index)
+        t1 = time.perf_counter()
+        phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
+        t2 = time.perf_counter()
+        encode_ms.append((t1 - t0) * 1e3)
+        update_ms.append((t2 - t1) * 1e3)
+    wall = time.perf_counter() - t_start
+    return {
+        "frames": len(phase.steps), "fps": len(phase.steps) / wall, "encode_ms": float(np.median(encode_ms)),
+        "update_ms": float(np.median(update_ms)), "total_ms": float(np.median(np.add(encode_ms, update_ms))),
+    }  # fmt: skip
+
+
+def through_ros(bag: Path, rate: float, threads: int, work: Path) -> tuple[dict[str, float], dict]:
+    recording = work / "recording"
+    recorder = [sys.executable, "-m", "csr_ros.tools.echo", *TOPICS, "--record", str(recording), "--quiet"]
+    launcher = launch.Launcher()
+    params = default_config_path()
+    specs = [
+        launch.ProcessSpec("detector", launch.node_command("detector", params)),
+        launch.ProcessSpec("encoder", launch.node_command("encoder", params, [f"threads:={threads}"])),
+        launch.ProcessSpec("graph_builder", launch.node_command("graph_builder", params)),
+        launch.ProcessSpec("recorder", recorder),
+    ]
+    wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1, /csr/gt/detections=1]"
+    player = launch.ProcessSpec(
+        "bag_player", launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait])
+    )
+    code = launch.run(launcher, specs, player, until=None, drain_timeout_s=5.0)
+    if code != 0:
+        raise RuntimeError(f"the node graph exited with code {code}")
+    arrivals: dict[str, dict[int, int]] = {t: {} for t in TOPICS}
+
+    with open_bag(recording) as rec:
+        for message in rec.messages([t for t in TOPICS if t in rec.topics]):
+            msg = decode(message)
+            stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            arrivals[message.topic].setdefault(stamp, message.timestamp_ns)
+    image, det, local, update = (arrivals[t] for t in TOPICS)
+    done = [s for s in update if s in image and s in det and s in local]
+    if not done:
+        raise RuntimeError("no frame made it through the pipeline")
+
+    def median_ms(a: dict[int, int], b: dict[int, int]) -> float:
+        return float(np.median([(b[s] - a[s]) / 1e6 for s in done]))
+
+    span = (max(update[s] for s in done) - min(image.values())) / 1e9
+    result = {
+        "frames_in": len(image), "frames": len(done), "fps": len(done) / span,
+        "detector_ms": median_ms(image, det), "encoder_ms": median_ms(det, local),
+        "graph_builder_ms": median_ms(local, update), "total_ms": median_ms(image, update),
+    }  # fmt: skip
+    return result, launcher.final_usage
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench_pipeline", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--episode", type=Path, default=None, help="episode folder (default: the shipped one)"
+    )
+    parser.add_argument("--phase", default="walkthrough", choices=("walkthrough", "unshuffle"))
+    parser.add_argument("--rate", type=float, default=4.0, help="ROS replay rate (x 5 Hz)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads, in-process and in the encoder node"
+    )
+    parser.add_argument("--json", type=Path, default=None, help="also save the numbers here")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    bag = (args.episode or default_episode()) / args.phase
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, CPU only"
+    print(f"[bench_pipeline] {bag}, {machine}", flush=True)
+    local = in_process(bag, args.threads)
+    with tempfile.TemporaryDirectory() as work:
+        ros, usage = through_ros(bag, args.rate, args.threads, Path(work))
+    rows = [
+        ["in-process", f"{local['frames']}/{local['frames']}", f"{local['fps']:.1f}", "-",
+         f"{local['encode_ms']:.1f}", f"{local['update_ms']:.1f}", f"{local['total_ms']:.1f}"],
+        [f"ROS at {args.rate:g}x", f"{ros['frames']}/{ros['frames_in']}", f"{ros['fps']:.1f}",
+         f"{ros['detector_ms']:.1f}", f"{ros['encoder_ms']:.1f}", f"{ros['graph_builder_ms']:.1f}",
+         f"{ros['total_ms']:.1f}"],
+    ]  # fmt: skip
+    headers = ["run", "frames merged", "frames/s", "detector ms", "encoder ms", "graph ms", "total ms"]
+    print(format_table(headers, rows))
+    print(f"ROS / in-process frames/s: {ros['fps'] / local['fps']:.2f} (median per-frame latency, same run)")
+    usage_rows = [[n, f"{u['cpu_s']:.1f}", f"{u['peak_rss_mb']:.0f}"] for n, u in usage.items()]
+    print(format_table(["process", "CPU s", "peak MB"], usage_rows))
+    if args.json:
+        args.json.write_text(
+            json.dumps({"machine": machine, "in_process": local, "ros": ros, "usage": usage}, indent=1)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
