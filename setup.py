@@ -15,8 +15,10 @@ CONSOLE_SCRIPTS = [
     "build_retrieval_set = csr_ros.model.heldout:retrieval_main",
     "build_probe_set = csr_ros.model.heldout:probe_main",
     "train_encoder = csr_ros.model.train:main",
+    "export_encoder = csr_ros.model.checkpoint:export_main",
     "eval_representation = csr_ros.eval.eval_representation:main",
     "bench_pipeline = csr_ros.eval.bench_pipeline:main",
+    "calibrate_thresholds = csr_ros.eval.calibrate:main",
     # The ROS nodes (csr_ros.nodes) and the tools that stand in for ros2cli/launch (csr_ros.tools).
     "bag_player = csr_ros.nodes.bag_player:main",
     "detector = csr_ros.nodes.detector:main",

@@ -346,3 +346,22 @@ def test_room_focused_scene_batches(train_set: TrainingSet) -> None:
         assert q.is_node.tolist() == [True, False] * 6
     both = train_set.sample_scene_pairs(rng, 40, rooms_per_batch=5)[0]
     assert len(set(train_set.frame_room[both.frames].tolist())) == len(TRAIN_SEEDS)
+
+
+@pytest.mark.parametrize("across", [False, True])
+def test_frame_pair_batches_hold_the_shared_objects_of_two_views(train_set: TrainingSet, across: bool) -> None:  # noqa: E501
+    rng = np.random.default_rng(9)
+    q, k = train_set.sample_frame_pairs(rng, 24, frame_pairs=3, across_configurations=across)
+    assert len(q) == len(k) == 24
+    # Every sample is a positive: the same ordered instance pair in the same room.
+    for a, b in ((q.box_i, k.box_i), (q.box_j, k.box_j)):
+        assert np.array_equal(train_set.box_instance[a], train_set.box_instance[b])
+    assert np.array_equal(train_set.frame_room[q.frames], train_set.frame_room[k.frames])
+    same_config = train_set.frame_configuration[q.frames] == train_set.frame_configuration[k.frames]
+    assert not same_config.any() if across else (same_config.all() and np.all(q.frames != k.frames))
+    if across:
+        assert q.is_node.all()
+    # Equal keys mark equal positives only; the first draw (a run of one query frame) holds distinct ones.
+    assert np.array_equal(q.group, k.group)
+    run = int(np.argmax(q.frames != q.frames[0])) or len(q)
+    assert len(set(q.group[:run].tolist())) == run

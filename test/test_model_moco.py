@@ -129,3 +129,15 @@ def test_augmentation_keeps_range_and_hue_rotation_properties() -> None:
     assert torch.allclose(gray[:, 0], gray[:, 1]) and torch.allclose(gray[:, 1], gray[:, 2])
     with pytest.raises(ValueError):
         ColorAugment()(torch.rand(3, 4, 4))
+
+
+def test_in_batch_negatives_mask_the_same_positive_and_the_other_kind() -> None:
+    trainer = MocoTrainer(config(in_batch_negatives=True), toy_sampler, log=lambda s: None)
+    q = torch.nn.functional.normalize(torch.randn(4, 8), dim=1)
+    kind = torch.tensor([NODE, NODE, EDGE, NODE])
+    logits = trainer._in_batch_logits(q, q, kind, np.array([5, 6, 7, 5]))
+    valid = logits > -1e3
+    # Only different positives of the same kind score: (0, 1), (1, 0), (1, 3), (3, 1).
+    assert valid.nonzero().tolist() == [[0, 1], [1, 0], [1, 3], [3, 1]]
+    trainer.train_step()  # and a step with them runs
+    assert np.isfinite(trainer.losses[-1])

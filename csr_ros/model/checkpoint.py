@@ -88,8 +88,11 @@ def save_checkpoint(
     model: nn.Module,
     config: EncoderConfig,
     extra: Mapping[str, Any] | None = None,
+    half: bool = False,
 ) -> Path:
     """Write `model`'s weights, `config` and JSON-able `extra` to `path` atomically; returns the path.
+
+    half=True stores floating-point tensors as float16 (half the file; loading casts them back to float32).
 
     ValueError when the model's parameters do not fit `config` (so a file never holds a config that cannot
     load its own weights).
@@ -101,6 +104,8 @@ def save_checkpoint(
         raise ValueError(f"model was built with config {model_config}, not {config}")
     # Contiguous CPU copies: channels_last or CUDA tensors would otherwise be stored with their layout/device.
     state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     problems = _shape_problems(config, state, strict=True)
     if problems:
         raise ValueError(f"model does not match config {config.name!r}: " + "; ".join(problems))
@@ -194,3 +199,24 @@ def shipped_checkpoint(kind: str) -> Path:
     if kind not in ("scene", "object"):
         raise ValueError(f"kind must be 'scene' or 'object', got {kind!r}")
     return SHIPPED_DIR / f"{kind}.pt"
+
+
+def export_main(argv: list[str] | None = None) -> int:
+    """`export_encoder`: copy an inference checkpoint, optionally with float16 storage (the shipped files)."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="export_encoder", description=export_main.__doc__.split(":", 1)[1])
+    parser.add_argument("checkpoint", type=Path, help="encoder.pt written by train_encoder")
+    parser.add_argument("--out", type=Path, required=True, help="where to write the copy")
+    parser.add_argument("--half", action="store_true", help="store the weights as float16")
+    args = parser.parse_args(argv)
+    try:
+        model, config, extra = load_checkpoint(args.checkpoint)
+    except (FileNotFoundError, CheckpointError) as exc:
+        print(f"[export_encoder] error: {exc}", file=sys.stderr)
+        return 1
+    out = save_checkpoint(args.out, model, config, extra, half=args.half)
+    storage = "float16" if args.half else "float32"
+    print(f"[export_encoder] wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {storage})")
+    return 0
