@@ -1,0 +1,137 @@
+"""eval_detector: the class-agnostic detector against classical proposals on held-out (test-split) episodes.
+
+    eval_detector --episodes data/test_episodes [--checkpoint runs/detector/detector.pt] [--json out.json]
+
+Ground truth: the recorded boxes of every frame (the simulator's instance masks, boxes >= 0.4 % of the
+image, the paper's inference cut). Metrics at IoU 0.5: AP50 (all-point interpolated precision-recall area,
+over all frames pooled), recall at 10, 20 and 50 boxes per frame, and ms per frame (one thread, this CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from csr_ros.bag.reader import read_episode
+from csr_ros.eval.report import format_table
+from csr_ros.model.detect import LearnedDetector, shipped_detector
+from csr_ros.model.detector import box_iou
+from csr_ros.model.proposals import propose
+from csr_ros.sim.rooms import SEED_SPLITS
+
+RECALL_AT = (10, 20, 50)
+
+
+def average_precision(scores: np.ndarray, matched: np.ndarray, num_truth: int) -> float:
+    """All-point interpolated AP of detections (score, is-a-true-positive) against num_truth boxes."""
+    if num_truth == 0:
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    tp = matched[order].astype(np.float64)
+    cum_tp, cum_fp = np.cumsum(tp), np.cumsum(1 - tp)
+    recall = cum_tp / num_truth
+    precision = cum_tp / np.maximum(cum_tp + cum_fp, 1e-12)
+    recall = np.concatenate([[0.0], recall, [recall[-1] if recall.size else 0.0]])
+    precision = np.concatenate([[1.0], precision, [0.0]])
+    precision = np.maximum.accumulate(precision[::-1])[::-1]
+    return float(np.sum((recall[1:] - recall[:-1]) * precision[1:]))
+
+
+def greedy_matches(boxes: np.ndarray, truth: np.ndarray, iou: float = 0.5) -> np.ndarray:
+    """Per detection (in score order): True when it is the first to cover a not yet matched true box."""
+    matched = np.zeros(len(boxes), bool)
+    if len(boxes) == 0 or len(truth) == 0:
+        return matched
+    overlaps = box_iou(boxes, truth)
+    taken = np.zeros(len(truth), bool)
+    for k in range(len(boxes)):
+        candidates = np.where(~taken & (overlaps[k] >= iou))[0]
+        if candidates.size:
+            taken[candidates[np.argmax(overlaps[k, candidates])]] = True
+            matched[k] = True
+    return matched
+
+
+def evaluate(frames: list[tuple[np.ndarray, np.ndarray]], detect: Callable) -> dict[str, float]:
+    scores, hits, recalls = [], [], {k: [] for k in RECALL_AT}
+    num_truth, elapsed = 0, 0.0
+    for rgb, truth in frames:
+        t0 = time.perf_counter()
+        boxes, sc = detect(rgb)
+        elapsed += time.perf_counter() - t0
+        order = np.argsort(-sc, kind="stable")
+        boxes, sc = boxes[order], sc[order]
+        num_truth += len(truth)
+        scores.append(sc)
+        hits.append(greedy_matches(boxes, truth))
+        for k in RECALL_AT:
+            if len(truth):
+                covered = (
+                    box_iou(truth, boxes[:k]).max(axis=1) >= 0.5 if len(boxes) else np.zeros(len(truth), bool)
+                )
+                recalls[k].extend(covered.tolist())
+    ap = average_precision(np.concatenate(scores), np.concatenate(hits), num_truth)
+    out = {"ap50": ap, "ms_per_frame": elapsed / len(frames) * 1e3, "frames": len(frames), "boxes": num_truth}
+    out.update({f"recall@{k}": float(np.mean(v)) for k, v in recalls.items()})
+    return out
+
+
+def load_frames(folder: Path, every: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    lo, hi = SEED_SPLITS["test"]
+    frames = []
+    for episode in sorted(p for p in folder.iterdir() if (p / "walkthrough").is_dir()):
+        for name in ("walkthrough", "unshuffle"):
+            phase = read_episode(episode / name)
+            seed = int(phase.metadata["episode"]["room_seed"])
+            if not lo <= seed < hi:
+                raise ValueError(f"{episode} is room {seed}, not a test-split room")
+            frames += [(s.rgb, s.boxes) for s in phase.steps[::every]]
+    return frames
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="eval_detector", description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=Path, required=True, help="folder of recorded test-split episodes")
+    parser.add_argument(
+        "--checkpoint", type=Path, default=None, help="detector checkpoint (default: shipped)"
+    )
+    parser.add_argument("--every", type=int, default=2, help="use every n-th frame")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    try:
+        frames = load_frames(args.episodes, args.every)
+        learned = LearnedDetector(
+            args.checkpoint or shipped_detector(), score_threshold=0.01, max_detections=100
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"[eval_detector] error: {exc}", file=sys.stderr)
+        return 2
+    print(f"[eval_detector] {len(frames)} frames of {args.episodes}", flush=True)
+    results = {
+        "learned (CenterNet)": evaluate(frames, learned.detect),
+        "classical proposals (OpenCV)": evaluate(frames, lambda rgb: propose(rgb)),
+    }
+    rows = []
+    for name, r in results.items():
+        recall = [f"{r[f'recall@{k}']:.3f}" for k in RECALL_AT]
+        rows.append([name, f"{r['ap50']:.3f}", *recall, f"{r['ms_per_frame']:.1f}"])
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, 1 thread"
+    print(f"{len(frames)} frames, {results['learned (CenterNet)']['boxes']} true boxes; {machine}")
+    print(format_table(["method", "AP50", *(f"R@{k}" for k in RECALL_AT), "ms/frame"], rows))
+    if args.json:
+        args.json.write_text(json.dumps({"machine": machine, "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
