@@ -11,7 +11,7 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
-.PHONY: setup test demo lint bench bench-sim bags clean help
+.PHONY: setup test demo weights lint bench bench-sim bench-pipeline bags clean help
 BAG_SEED := 200000
 BAG_EPISODES := 2
 .DEFAULT_GOAL := help
@@ -20,9 +20,11 @@ help:
 	@echo "make setup   create .venv, install pinned requirements, build csr_msgs, install csr_ros"
 	@echo "make test    setup (if needed), then run the test suite"
 	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
+	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 2 h on 2 CPU cores)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
+	@echo "make bench-pipeline  the node graph through ROS against the same work in-process"
 	@echo "make bags    regenerate the sample episodes in bags/ (seed $(BAG_SEED), $(BAG_EPISODES) episodes)"
 	@echo "make clean   remove .venv and build/"
 
@@ -68,6 +70,17 @@ test: setup
 demo: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_demo --out runs/demo
 
+# The shipped checkpoints, from seeds: the training set, the three trainings, the float16 exports.
+WEIGHTS := csr_ros/model/weights
+weights: setup
+	$(BIN)/build_dataset --rooms 120 --out data/train.npz --min-box-fraction 0.004
+	$(BIN)/train_encoder --config config/train_scene.yaml --data data/train.npz --out runs/scene
+	$(BIN)/train_encoder --config config/train_object.yaml --data data/train.npz --out runs/object
+	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 2500 --batch-size 16 --seed 0
+	$(BIN)/export_encoder runs/scene/encoder.pt --out $(WEIGHTS)/scene.pt --half
+	$(BIN)/export_encoder runs/object/encoder.pt --out $(WEIGHTS)/object.pt --half
+	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
+
 lint: setup
 	$(BIN)/ruff check .
 
@@ -76,6 +89,9 @@ bench: setup
 
 bench-sim: setup
 	$(BIN)/bench_sim
+
+bench-pipeline: setup
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/bench_pipeline
 
 bags: setup
 	$(BIN)/record --seed $(BAG_SEED) --episodes $(BAG_EPISODES) --out bags --overwrite

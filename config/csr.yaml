@@ -3,6 +3,11 @@
 
 detector:
   ros__parameters:
+    # Where boxes come from: "learned" (the shipped class-agnostic detector), "gt" (the bag's ground-truth
+    # boxes, the paper's GT-box ablation) or "proposals" (classical OpenCV proposals).
+    backend: "learned"
+    # learned backend: minimum objectness score of a box.
+    score_threshold: 0.3
     # Boxes smaller than this many pixels are dropped (paper: 0.4 % of the image, 200 px at 224 x 224).
     min_area: 200.0
     # At most this many boxes per frame, best score first (0 = all). The encoder sees n^2 pairs per frame.
@@ -10,8 +15,10 @@ detector:
 
 graph_builder:
   ros__parameters:
-    # M_CSR: a local node matches a global node when their cosine is strictly above this (paper: 0.5).
-    match_threshold: 0.5
+    # M_CSR: a local node matches a global node when their cosine is strictly above this. The paper uses 0.5;
+    # the shipped encoder's features are more concentrated (different objects of a room: cosine 0.72 on
+    # average), so calibrate_thresholds chose 0.85 on val episodes (best tracking ARI: 0.29 vs 0.23 at 0.5).
+    match_threshold: 0.85
     # How matched features are merged: "ema" = normalise((old + new) / 2), the official CSR code;
     # "mean" = normalise(sum of all observations), the count-weighted mean.
     averaging: "ema"
@@ -21,6 +28,11 @@ graph_builder:
 
 change_detector:
   ros__parameters:
+    # Where boxes come from: "learned" (the shipped class-agnostic detector), "gt" (the bag's ground-truth
+    # boxes, the paper's GT-box ablation) or "proposals" (classical OpenCV proposals).
+    backend: "learned"
+    # learned backend: minimum objectness score of a box.
+    score_threshold: 0.3
     # Walkthrough and unshuffle nodes are the same object when their object-feature cosine exceeds this.
     object_match_threshold: 0.4
     # A matched object moved when its scene-node cosine is below this.

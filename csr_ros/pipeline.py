@@ -16,19 +16,21 @@ from typing import Any
 
 import numpy as np
 
-from csr_ros.bag.reader import RecordedPhase
+from csr_ros.bag.reader import RecordedPhase, RecordedStep
 from csr_ros.config import load_node_params
 from csr_ros.core.change_detection import ChangeReport, detect_changes
 from csr_ros.core.phase_map import MapConfig, PhaseMap, select_detections
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import Phase
+from csr_ros.model.detector import greedy_assignment
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 
 __all__ = [
     "ChangeConfig",
     "DetectionConfig",
     "EpisodeResult",
+    "FrameDetector",
     "PhaseResult",
     "ground_truth_summary",
     "load_pipeline_configs",
@@ -40,10 +42,47 @@ __all__ = [
 
 @dataclass(frozen=True)
 class DetectionConfig:
-    """The detector node's box filter (min_area in pixels; max_detections <= 0 keeps all)."""
+    """The detector node's options: the backend and the box filter (min_area in pixels; max_detections <= 0
+    keeps all)."""
 
+    backend: str = "learned"
     min_area: float = 200.0
     max_detections: int = 20
+    score_threshold: float = 0.3
+    checkpoint: str = ""
+
+
+class FrameDetector:
+    """Boxes of a recorded step as the detector node would publish them, plus the ground-truth instance of
+    each box (for scoring only: a learned box takes the instance of the true box it overlaps with IoU >= 0.5,
+    else -1)."""
+
+    def __init__(self, config: DetectionConfig) -> None:
+        self.config = config
+        self.model = None
+        if config.backend == "learned":
+            from csr_ros.model.detect import LearnedDetector, shipped_detector
+
+            path = config.checkpoint or shipped_detector()
+            self.model = LearnedDetector(path, score_threshold=config.score_threshold, max_detections=0)
+        elif config.backend not in ("gt", "proposals"):
+            raise ValueError(f"unknown detector backend {config.backend!r}")
+
+    def __call__(self, step: RecordedStep) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        if c.backend == "gt":
+            keep = select_detections(step.boxes, step.scores, c.min_area, c.max_detections)
+            return step.boxes[keep], step.instance_ids[keep]
+        if self.model is not None:
+            boxes, scores = self.model.detect(step.rgb)
+        else:
+            from csr_ros.model.proposals import propose
+
+            boxes, scores = propose(step.rgb)
+        boxes = boxes[select_detections(boxes, scores, c.min_area, c.max_detections)]
+        return boxes, greedy_assignment(boxes, step.boxes, step.instance_ids)
+
+
 
 
 @dataclass(frozen=True)
@@ -76,6 +115,7 @@ class PhaseResult:
     phase_map: PhaseMap
     instance_ids: list[np.ndarray] = field(default_factory=list)
     assignments: list[np.ndarray] = field(default_factory=list)
+    instances_seen: set[int] = field(default_factory=set)
     revisions: list[int] = field(default_factory=list)
 
 
@@ -94,17 +134,20 @@ def run_phase(
     detection: DetectionConfig = DetectionConfig(),
     mapping: MapConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
+    detector: FrameDetector | None = None,
 ) -> PhaseResult:
-    """Build one phase's scene and state graphs from its recorded frames with ground-truth boxes."""
+    """Build one phase's scene and state graphs from its recorded frames (boxes from the backend)."""
     mapping = mapping or MapConfig()
+    detector = detector or FrameDetector(detection)
     phase_map = PhaseMap.create(recorded.phase, mapping)
     result = PhaseResult(phase_map)
     for k, step in enumerate(recorded.steps):
-        keep = select_detections(step.boxes, step.scores, detection.min_area, detection.max_detections)
-        features = encoder.encode_frame(step.rgb, step.boxes[keep])
-        local = to_local_graph(features, step.step_index, instance_ids=step.instance_ids[keep])
+        boxes, instance_ids = detector(step)
+        features = encoder.encode_frame(step.rgb, boxes)
+        local = to_local_graph(features, step.step_index, instance_ids=instance_ids)
         update = phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
-        result.instance_ids.append(step.instance_ids[keep])
+        result.instance_ids.append(instance_ids)
+        result.instances_seen.update(int(i) for i in step.instance_ids)
         result.assignments.append(update.assignment)
         result.revisions.append(update.revision)
         if progress is not None:
@@ -131,8 +174,9 @@ def run_episode(
     def phase_progress(name: str) -> Callable[[int, int], None] | None:
         return None if progress is None else (lambda done, total: progress(name, done, total))
 
-    w = run_phase(walkthrough, encoder, detection, mapping, phase_progress("walkthrough"))
-    u = run_phase(unshuffle, encoder, detection, mapping, phase_progress("unshuffle"))
+    detector = FrameDetector(detection)
+    w = run_phase(walkthrough, encoder, detection, mapping, phase_progress("walkthrough"), detector)
+    u = run_phase(unshuffle, encoder, detection, mapping, phase_progress("unshuffle"), detector)
     report = detect_changes(
         w.phase_map.scene_graph,
         u.phase_map.scene_graph,
@@ -159,16 +203,21 @@ def score_run(
     matched_objects: int,
     plan: RearrangementPlan | None,
     moved_instances: list[int],
+    instances_seen: dict[str, set[int]] | None = None,
 ) -> dict[str, Any]:
     """A run against the bag's ground truth: nodes against instances seen, moved objects found, the plan.
 
-    frames maps "walkthrough"/"unshuffle" to (per frame: the kept boxes' instance ids, their global ids).
+    frames maps "walkthrough"/"unshuffle" to (per frame: the kept boxes' instance ids, -1 for a box on no
+    object, and their global ids). instances_seen: the true instances in view per phase (default: those of
+    the boxes).
     """
     summary: dict[str, Any] = {}
     instance_of: dict[str, dict[int, int]] = {}
     for name, (ids, assignments) in frames.items():
-        seen = {int(i) for a in ids for i in np.asarray(a).tolist()}
-        instance_of[name] = node_instances(ids, assignments)
+        seen = {int(i) for a in ids for i in np.asarray(a).tolist() if i >= 0}
+        if instances_seen is not None:
+            seen = set(instances_seen[name])
+        instance_of[name] = {n: i for n, i in node_instances(ids, assignments).items() if i >= 0}
         nodes = {int(n) for a in assignments for n in np.asarray(a).tolist()}
         summary[name] = {
             "frames": len(assignments),
@@ -210,4 +259,5 @@ def ground_truth_summary(episode: EpisodeResult, moved_instances: list[int]) -> 
         "unshuffle": (episode.unshuffle.instance_ids, episode.unshuffle.assignments),
     }
     moved = [(m.walkthrough_node, m.unshuffle_node) for m in episode.changes.moved]
-    return score_run(frames, moved, len(episode.changes.matches), episode.plan, moved_instances)
+    seen = {"walkthrough": episode.walkthrough.instances_seen, "unshuffle": episode.unshuffle.instances_seen}
+    return score_run(frames, moved, len(episode.changes.matches), episode.plan, moved_instances, seen)

@@ -394,3 +394,26 @@ def test_pickled_objects_are_refused(tmp_path: Path, tiny_model: CSREncoder) -> 
     with pytest.raises(CheckpointError, match="pickled objects"):
         load_checkpoint(tmp_path / "plain.pkl")
     assert not marker.exists()
+
+
+def test_half_storage_checkpoint_loads_as_float32(tmp_path: Path, tiny_model: CSREncoder) -> None:
+    full = save_checkpoint(tmp_path / "full.pt", tiny_model, tiny_model.config)
+    half = save_checkpoint(tmp_path / "half.pt", tiny_model, tiny_model.config, half=True)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    model, _, _ = load_checkpoint(half)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    x = _batch()
+    with torch.no_grad():
+        assert torch.allclose(model(x), tiny_model.eval()(x), atol=2e-3)
+
+
+def test_shipped_checkpoints_load_with_weights_only() -> None:
+    from csr_ros.model.checkpoint import read_checkpoint, shipped_checkpoint
+
+    for kind in ("scene", "object"):
+        path = shipped_checkpoint(kind)
+        assert path.stat().st_size < 10_000_000
+        model, config, extra = load_checkpoint(path)
+        assert read_checkpoint(path)["config"] == config and extra["kind"] == kind
+        out = model(torch.zeros(1, 5, config.image_size, config.image_size))
+        assert torch.allclose(out.norm(dim=1), torch.ones(1), atol=1e-4)

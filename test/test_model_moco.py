@@ -141,3 +141,15 @@ def test_in_batch_negatives_mask_the_same_positive_and_the_other_kind() -> None:
     assert valid.nonzero().tolist() == [[0, 1], [1, 0], [1, 3], [3, 1]]
     trainer.train_step()  # and a step with them runs
     assert np.isfinite(trainer.losses[-1])
+
+
+def test_init_from_starts_both_encoders_from_a_checkpoint(tmp_path: Path) -> None:
+    from csr_ros.model.checkpoint import save_checkpoint
+
+    source = MocoTrainer(config(seed=5), toy_sampler, log=lambda s: None)
+    path = save_checkpoint(tmp_path / "start.pt", source.query.eval(), source.encoder_config)
+    trainer = MocoTrainer(config(init_from=str(path)), toy_sampler, log=lambda s: None)
+    params = zip(source.query.parameters(), trainer.query.parameters(), trainer.key.parameters(), strict=True)
+    assert all(torch.equal(a, b) and torch.equal(b, c) for a, b, c in params)
+    with pytest.raises(ValueError, match="init_from"):
+        MocoTrainer(config(encoder="fast", init_from=str(path)), toy_sampler, log=lambda s: None)

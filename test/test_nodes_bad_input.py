@@ -218,3 +218,46 @@ def test_each_node_starts_alone_with_its_parameter_file(
         proc.wait_for_log(r"waiting for subscribers" if node == "bag_player" else r"->", timeout=60)
         assert proc.stop() == 0, proc.log()
     assert "Traceback" not in proc.log()
+
+
+@pytest.mark.parametrize("backend", ["learned", "proposals"])
+def test_detector_image_backends_on_a_real_and_a_black_frame(
+    backend: str, ros_env: dict[str, str], tmp_path: Path
+) -> None:
+    from csr_msgs.msg import DetectionArray
+    from sensor_msgs.msg import Image
+
+    from csr_ros.bag.reader import read_episode
+
+    frame = read_episode(BAG).steps[60]
+    params = [f"backend:={backend}", "compressed_image:=false", "image_topic:=camera/image_raw"]
+    with processes(ros_env, tmp_path) as start:
+        detector = start("detector", node_command("detector", *params))
+        detector.wait_for_log(r"-> csr/detections")
+        with ros_peer(ros_env) as peer:
+            got: list[DetectionArray] = []
+            peer.create_subscription(DetectionArray, "csr/detections", got.append, RELIABLE)
+            pub = peer.create_publisher(Image, "camera/image_raw", RELIABLE)
+            assert peer.spin_until(lambda: pub.get_subscription_count() > 0)
+            real = Image(header=_header(5_000), height=224, width=224, encoding="rgb8", step=224 * 3,
+                         data=frame.rgb.tobytes())  # fmt: skip
+            black = Image(header=_header(6_000), height=224, width=224, encoding="rgb8", step=224 * 3,
+                          data=bytes(224 * 224 * 3))  # fmt: skip
+            pub.publish(real)
+            pub.publish(black)
+            pub.publish(_image(7_000, "yuv422"))
+            assert peer.spin_until(lambda: len(got) >= 2, timeout=60), detector.log()
+            peer.spin_until(lambda: False, timeout=1.0)
+    assert [m.header.stamp.nanosec for m in got] == [5_000, 6_000]  # the yuv422 image is skipped
+    boxes = got[0].detections
+    assert 1 <= len(boxes) <= 20 and all(d.instance_id == -1 for d in boxes)
+    assert all(0 <= d.x_min < d.x_max <= 224 and 0 <= d.y_min < d.y_max <= 224 for d in boxes)
+    assert len(got[1].detections) <= 1  # nothing object-like on a black frame
+    if backend == "learned":
+        assert all(d.score >= 0.3 for d in boxes)
+        from csr_ros.model.detector import box_iou
+
+        truth = frame.boxes
+        found = box_iou(truth, [[d.x_min, d.y_min, d.x_max, d.y_max] for d in boxes]).max(axis=1) >= 0.5
+        assert found.mean() >= 0.5, (truth, boxes)
+    assert "skipping image" in detector.log()

@@ -24,7 +24,7 @@ import torch
 from csr_ros.bag.reader import read_episode
 from csr_ros.eval.report import format_table
 from csr_ros.model.detect import LearnedDetector, shipped_detector
-from csr_ros.model.detector import box_iou
+from csr_ros.model.detector import box_iou, greedy_assignment
 from csr_ros.model.proposals import propose
 from csr_ros.sim.rooms import SEED_SPLITS
 
@@ -48,17 +48,7 @@ def average_precision(scores: np.ndarray, matched: np.ndarray, num_truth: int) -
 
 def greedy_matches(boxes: np.ndarray, truth: np.ndarray, iou: float = 0.5) -> np.ndarray:
     """Per detection (in score order): True when it is the first to cover a not yet matched true box."""
-    matched = np.zeros(len(boxes), bool)
-    if len(boxes) == 0 or len(truth) == 0:
-        return matched
-    overlaps = box_iou(boxes, truth)
-    taken = np.zeros(len(truth), bool)
-    for k in range(len(boxes)):
-        candidates = np.where(~taken & (overlaps[k] >= iou))[0]
-        if candidates.size:
-            taken[candidates[np.argmax(overlaps[k, candidates])]] = True
-            matched[k] = True
-    return matched
+    return greedy_assignment(boxes, truth, np.arange(len(truth)), iou) >= 0
 
 
 def evaluate(frames: list[tuple[np.ndarray, np.ndarray]], detect: Callable) -> dict[str, float]:
@@ -85,15 +75,46 @@ def evaluate(frames: list[tuple[np.ndarray, np.ndarray]], detect: Callable) -> d
     return out
 
 
-def load_frames(folder: Path, every: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    lo, hi = SEED_SPLITS["test"]
+def operating_points(
+    frames: list[tuple[np.ndarray, np.ndarray]],
+    detector: LearnedDetector,
+    thresholds: Sequence[float],
+    max_detections: int,
+) -> list[dict[str, float]]:
+    """Per score threshold: boxes per frame, the encoder's pairs per frame (n^2), recall and precision."""
+    raw = []
+    for rgb, truth in frames:
+        boxes, scores = detector.detect(rgb)
+        raw.append((boxes, scores, truth))
+    out = []
+    for t in thresholds:
+        n_boxes, pairs, hits, truths = 0, 0, 0, 0
+        for boxes, scores, truth in raw:
+            keep = (
+                np.flatnonzero(scores >= t)[:max_detections]
+                if max_detections > 0
+                else np.flatnonzero(scores >= t)
+            )
+            n = keep.size
+            n_boxes, pairs, truths = n_boxes + n, pairs + n * n, truths + len(truth)
+            hits += int((greedy_assignment(boxes[keep], truth, np.arange(len(truth))) >= 0).sum())
+        frames_n = len(raw)
+        out.append({
+            "score_threshold": t, "boxes_per_frame": n_boxes / frames_n, "pairs_per_frame": pairs / frames_n,
+            "recall": hits / max(1, truths), "precision": hits / max(1, n_boxes),
+        })  # fmt: skip
+    return out
+
+
+def load_frames(folder: Path, every: int, split: str = "test") -> list[tuple[np.ndarray, np.ndarray]]:
+    lo, hi = SEED_SPLITS[split]
     frames = []
     for episode in sorted(p for p in folder.iterdir() if (p / "walkthrough").is_dir()):
         for name in ("walkthrough", "unshuffle"):
             phase = read_episode(episode / name)
             seed = int(phase.metadata["episode"]["room_seed"])
             if not lo <= seed < hi:
-                raise ValueError(f"{episode} is room {seed}, not a test-split room")
+                raise ValueError(f"{episode} is room {seed}, not a {split}-split room")
             frames += [(s.rgb, s.boxes) for s in phase.steps[::every]]
     return frames
 
@@ -105,11 +126,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--checkpoint", type=Path, default=None, help="detector checkpoint (default: shipped)"
     )
     parser.add_argument("--every", type=int, default=2, help="use every n-th frame")
+    parser.add_argument(
+        "--split", default="test", choices=("test", "val"), help="split the episodes must be from"
+    )
+    parser.add_argument(
+        "--operating-points",
+        type=float,
+        nargs="*",
+        default=None,
+        metavar="SCORE",
+        help="instead: boxes, pairs, recall and precision per score threshold (choose on val)",
+    )
+    parser.add_argument("--max-detections", type=int, default=20, help="cap of --operating-points")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        frames = load_frames(args.episodes, args.every)
+        frames = load_frames(args.episodes, args.every, args.split)
         learned = LearnedDetector(
             args.checkpoint or shipped_detector(), score_threshold=0.01, max_detections=100
         )
@@ -117,6 +150,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"[eval_detector] error: {exc}", file=sys.stderr)
         return 2
     print(f"[eval_detector] {len(frames)} frames of {args.episodes}", flush=True)
+    if args.operating_points is not None:
+        points = operating_points(frames, learned, args.operating_points or [0.1, 0.2, 0.3, 0.4, 0.5],
+                                  args.max_detections)  # fmt: skip
+        rows = [[f"{p['score_threshold']:.2f}", f"{p['boxes_per_frame']:.2f}", f"{p['pairs_per_frame']:.1f}",
+                 f"{p['recall']:.3f}", f"{p['precision']:.3f}"] for p in points]  # fmt: skip
+        print(f"max_detections {args.max_detections}")
+        print(format_table(["score >=", "boxes/frame", "pairs/frame", "recall", "precision"], rows))
+        if args.json:
+            args.json.write_text(json.dumps(points, indent=1))
+        return 0
     results = {
         "learned (CenterNet)": evaluate(frames, learned.detect),
         "classical proposals (OpenCV)": evaluate(frames, lambda rgb: propose(rgb)),

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from csr_ros.atomic_file import atomic_write
-from csr_ros.model.checkpoint import SHIPPED_DIR, CheckpointError
+from csr_ros.model.checkpoint import SHIPPED_DIR, CheckpointError, _json_extra
 from csr_ros.model.detector import DetectorConfig, ObjectDetector, decode, normalize_images
 
 __all__ = ["LearnedDetector", "load_detector", "save_detector", "shipped_detector"]
@@ -22,7 +22,7 @@ VERSION = 1
 def save_detector(path: str | Path, model: ObjectDetector, extra: dict[str, Any] | None = None) -> Path:
     state = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
     payload = {"format": FORMAT, "version": VERSION, "config": model.config.to_dict(), "state_dict": state,
-               "extra": dict(extra or {})}  # fmt: skip
+               "extra": _json_extra(extra)}  # fmt: skip
     path = Path(path)
     with atomic_write(path) as f:
         torch.save(payload, f)

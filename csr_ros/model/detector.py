@@ -193,6 +193,24 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
 
 
+def greedy_assignment(
+    boxes: np.ndarray, truth: np.ndarray, truth_ids: np.ndarray, iou: float = 0.5
+) -> np.ndarray:
+    """Per box (in the given order): the id of the true box it first covers with IoU >= iou, else -1."""
+    out = np.full(len(boxes), -1, np.int64)
+    if len(boxes) == 0 or len(truth) == 0:
+        return out
+    overlaps = box_iou(boxes, truth)
+    taken = np.zeros(len(truth), bool)
+    for k in range(len(boxes)):
+        candidates = np.where(~taken & (overlaps[k] >= iou))[0]
+        if candidates.size:
+            best = candidates[np.argmax(overlaps[k, candidates])]
+            taken[best] = True
+            out[k] = int(truth_ids[best])
+    return out
+
+
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:
     """Greedy non-maximum suppression: indices kept, best score first (ties: lower index first)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)

@@ -64,6 +64,9 @@ class TrainConfig:
     # TrainingSet.sample_frame_pairs; and score each query against the batch's other keys as well.
     frame_pairs_per_batch: int = 0
     in_batch_negatives: bool = False
+    # Start from the weights of an encoder checkpoint of the same config ("" = random init), e.g. the object
+    # encoder from the scene encoder: it begins with features that already tell objects apart.
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         if self.kind not in ("scene", "object"):
@@ -127,6 +130,14 @@ class MocoTrainer:
         self.rng = np.random.default_rng(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.query = CSREncoder(self.encoder_config).to(self.device)
+        if config.init_from:
+            from csr_ros.model.checkpoint import load_checkpoint
+
+            start, start_config, _ = load_checkpoint(config.init_from)
+            if start_config != self.encoder_config:
+                found, wanted = start_config.name, config.encoder
+                raise ValueError(f"init_from {config.init_from}: config {found!r}, not {wanted!r}")
+            self.query.load_state_dict(start.state_dict())
         self.key = copy.deepcopy(self.query)
         for p in self.key.parameters():
             p.requires_grad_(False)

@@ -175,7 +175,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     extra = {"steps": trainer.step, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
              "data": str(args.data), "train_seconds_this_run": time.perf_counter() - t0,
              "final_loss_mean_100": float(np.mean(trainer.losses[-100:])),
-             "hardware": f"{platform.machine()}, {trainer.device}", "torch": torch.__version__}  # fmt: skip
+             "hardware": f"{platform.machine()}, {trainer.device}",
+             "torch": str(torch.__version__)}  # fmt: skip
     out = save_detector(args.out / "detector.pt", trainer.model.float().eval(), extra)
     print(f"[train_detector] wrote {out} after {trainer.step} steps")
     return 0

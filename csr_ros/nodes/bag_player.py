@@ -20,7 +20,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from csr_ros.bag.reader import Bag, BagError, open_bag
-from csr_ros.nodes.common import PLAYER_QOS, declare
+from csr_ros.nodes.common import PLAYER_QOS, declare, print_help, wants_help
 
 
 def message_class(msgtype: str) -> type | None:
@@ -61,6 +61,8 @@ class BagPlayer(Node):
             if not sep or not topic or not count.isdigit():
                 raise ValueError(f"wait_for items are TOPIC=COUNT, got {item!r}")
             self.wait_for[topic] = int(count)
+        settle = "once the subscribers are there, wait this long before the first message (discovery settles)"
+        self.settle_s = float(declare(self, "settle_s", 2.0, settle))
         self.wait_timeout_s = float(declare(self, "wait_timeout_s", 60.0, "give up waiting after this long"))
         self.publish_clock = bool(declare(self, "publish_clock", False, "publish bag time on /clock"))
         self.progress_period_s = float(declare(self, "progress_period_s", 5.0, "log progress this often"))
@@ -119,8 +121,9 @@ class BagPlayer(Node):
                     + ", ".join(f"{t} {pubs[t].get_subscription_count()}/{n}" for t, n in missing.items())
                 )
             rclpy.spin_once(self, timeout_sec=0.05)
-        # Discovery is per topic: give the other topics' matches a moment as well.
-        end = time.monotonic() + 0.5
+        # A match seen here may not be complete on the subscriber's side yet (a best-effort reader then loses
+        # the first message), and the nodes' own topics are still matching: give discovery a moment.
+        end = time.monotonic() + self.settle_s
         while time.monotonic() < end:
             rclpy.spin_once(self, timeout_sec=0.05)
 
@@ -172,7 +175,11 @@ class BagPlayer(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    rclpy.init(args=list(args) if args is not None else sys.argv)
+    argv = list(args) if args is not None else sys.argv
+    if wants_help(argv):
+        print_help("bag_player", __doc__)
+        return 0
+    rclpy.init(args=argv)
     node: BagPlayer | None = None
     code = 0
     try:

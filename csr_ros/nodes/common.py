@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -78,13 +79,31 @@ class NodeExit(Exception):  # noqa: N818 - a control-flow signal, not an error
         self.code = code
 
 
+def wants_help(args: Sequence[str]) -> bool:
+    """-h/--help before any --ros-args."""
+    head = list(args)[1:]
+    head = head[: head.index("--ros-args")] if "--ros-args" in head else head
+    return "-h" in head or "--help" in head
+
+
+def print_help(name: str, doc: str | None) -> None:
+    print(f"usage: {name} [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]\n")
+    print((doc or "").strip())
+    print("\nParameters, topics and services: README.md (The node graph); shipped values: config/csr.yaml.")
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
     """rclpy.init, build, spin; Ctrl-C and SIGTERM end it cleanly. Returns the process exit code.
 
     A node can end itself by raising NodeExit from a callback (bag_player at the end of the bag), or fail
     at start-up with ValueError/FileNotFoundError (a clear message, exit code 2).
     """
-    rclpy.init(args=list(args) if args is not None else sys.argv)
+    argv = list(args) if args is not None else sys.argv
+    if wants_help(argv):
+        module = sys.modules.get(getattr(factory, "__module__", ""), None)
+        print_help(Path(argv[0]).stem if argv else "node", getattr(module, "__doc__", ""))
+        return 0
+    rclpy.init(args=argv)
     node: Node | None = None
     code = 0
     try:

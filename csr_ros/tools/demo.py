@@ -31,6 +31,8 @@ from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
 from csr_ros.config import default_config_path
 from csr_ros.eval.episode_figure import FrameView, draw_summary, save_png
 from csr_ros.model.checkpoint import shipped_checkpoint
+from csr_ros.model.detect import shipped_detector
+from csr_ros.model.detector import greedy_assignment
 from csr_ros.pipeline import score_run
 from csr_ros.tools import launch
 
@@ -75,8 +77,12 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
     updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
     frames: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     views: dict[str, list[FrameView]] = {}
+    seen: dict[str, set[int]] = {}
+    detected = covered = truth_boxes = 0
     for name, phase in phases.items():
         ids, assignments, frame_views = [], [], []
+        seen[name] = {int(i) for step in phase.steps for i in step.instance_ids}
+        truth_boxes += sum(len(step.boxes) for step in phase.steps)
         for step in phase.steps:
             update = updates.get((phase.episode_id, int(phase.phase), step.step_index))
             det = detections.get(step.stamp_ns)
@@ -84,10 +90,15 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
                 continue  # a frame the pipeline did not merge (counted by the frames number)
             inst = np.array([d.instance_id for d in det.detections], np.int64)
             boxes = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in det.detections], np.float32)
+            boxes = boxes.reshape(-1, 4)
+            if np.any(inst < 0):  # a learned detector's boxes: their true instance by overlap, for scoring
+                inst = greedy_assignment(boxes, step.boxes, step.instance_ids)
+            detected += len(boxes)
+            covered += int((inst >= 0).sum())
             nodes = np.asarray(update.assignment, np.int64)
             ids.append(inst)
             assignments.append(nodes)
-            frame_views.append(FrameView(step.rgb, boxes.reshape(-1, 4), inst, nodes))
+            frame_views.append(FrameView(step.rgb, boxes, inst, nodes))
         frames[name] = (ids, assignments)
         views[name] = frame_views
     changes = recording["/csr/changes"][-1] if recording["/csr/changes"] else None
@@ -96,7 +107,11 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
         [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved] if changes else []
     )
     truth = [int(i) for i in phases["walkthrough"].metadata["episode"]["moved"]]
-    summary = score_run(frames, moved_pairs, len(changes.matches) if changes else 0, None, truth)
+    summary = score_run(frames, moved_pairs, len(changes.matches) if changes else 0, None, truth, seen)
+    summary["detection"] = {
+        "boxes": detected, "on_an_object": covered, "true_boxes": truth_boxes,
+        "precision": covered / max(1, detected), "recall": covered / max(1, truth_boxes),
+    }  # fmt: skip
     for name, phase in phases.items():
         summary[name]["frames_in_bag"] = len(phase.steps)
     if plan is not None:
@@ -125,6 +140,12 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         lines.append(
             f"{name}: {s['nodes']} nodes for {s['instances_seen']} ground-truth instances seen "
             f"({s['frames']}/{s.get('frames_in_bag', s['frames'])} frames merged)"
+        )
+    if "detection" in summary:
+        d = summary["detection"]
+        lines.append(
+            f"detection: {d['boxes']} boxes, {d['on_an_object']} on a true object (IoU >= 0.5): precision "
+            f"{d['precision']:.2f}, recall {d['recall']:.2f} of {d['true_boxes']} true boxes"
         )
     m = summary["moved"]
     lines.append(
@@ -167,11 +188,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in ("walkthrough", "unshuffle"):
             if not (episode / name).exists():
                 raise FileNotFoundError(f"episode {episode} has no {name} bag")
-        for kind in ("scene", "object"):
-            if not shipped_checkpoint(kind).is_file() and not any(
-                f"{kind}_checkpoint" in o for o in args.overrides
-            ):
-                raise FileNotFoundError(f"shipped {kind} checkpoint missing: {shipped_checkpoint(kind)}")
+        shipped = {
+            "scene_checkpoint": shipped_checkpoint("scene"),
+            "object_checkpoint": shipped_checkpoint("object"),
+            "detector.checkpoint": shipped_detector(),
+        }
+        for key, path in shipped.items():
+            if not path.is_file() and not any(key in o for o in args.overrides):
+                raise FileNotFoundError(f"shipped checkpoint missing: {path} (set {key} to use another)")
     except FileNotFoundError as exc:
         print(f"[csr_demo] error: {exc}", file=sys.stderr)
         return 2
