@@ -8,7 +8,7 @@ MSG_BUILD := $(CURDIR)/build/csr_msgs
 CMAKE_GENERATOR := $(if $(shell command -v ninja 2>/dev/null),Ninja,Unix Makefiles)
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv)
-PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) \
+PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) $(wildcard bags/room*/*/*) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
 .PHONY: setup test demo weights lint bench bench-sim bench-pipeline bags clean help
@@ -68,7 +68,7 @@ test: setup
 	$(BIN)/python -m pytest test
 
 demo: setup
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_demo --out runs/demo
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_demo --episode bags/room200000 --out runs/demo
 
 # The shipped checkpoints, from seeds: the training set, the three trainings, the float16 exports.
 WEIGHTS := csr_ros/model/weights

@@ -1,3 +1,4 @@
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -42,6 +43,11 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        # The sample episodes, so the demo and the benchmarks find them in an installed package too.
+        *[
+            (f"share/{PACKAGE}/{d.rstrip('/')}", sorted(f for f in glob(f"{d}*") if os.path.isfile(f)))
+            for d in sorted(glob("bags/room*/*/")) + sorted(glob("bags/room*/"))
+        ],
     ],
     package_data={"csr_ros.model": ["weights/*.pt", "weights/*.md"]},
     install_requires=["setuptools"],

@@ -38,6 +38,11 @@ def test_venv_install_layout(monkeypatch: pytest.MonkeyPatch) -> None:
     for cfg in (REPO_ROOT / "config").glob("*.yaml"):
         assert (share / "config" / cfg.name).read_bytes() == cfg.read_bytes()
     assert (PREFIX / "share" / "ament_index" / "resource_index" / "packages" / "csr_ros").is_file()
+    for phase in ("walkthrough", "unshuffle"):  # the sample episode, for csr_demo and the benchmarks
+        episode = share / "bags" / "room200000" / phase
+        assert (episode / "metadata.yaml").read_bytes() == (
+            REPO_ROOT / "bags" / "room200000" / phase / "metadata.yaml"
+        ).read_bytes()
 
     from ament_index_python.packages import get_package_share_directory
 
@@ -45,6 +50,15 @@ def test_venv_install_layout(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(PREFIX))
     assert Path(get_package_share_directory("csr_ros")) == share
     assert (Path(get_package_share_directory("csr_msgs")) / "msg" / "LocalGraph.msg").is_file()
+
+
+def test_demo_finds_the_shipped_episode_from_any_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from csr_ros.tools.demo import default_episode
+
+    monkeypatch.chdir(tmp_path)
+    assert (default_episode() / "walkthrough" / "metadata.yaml").is_file()
 
 
 @pytest.mark.parametrize("name", console_scripts())

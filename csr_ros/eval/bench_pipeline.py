@@ -26,11 +26,11 @@ import torch
 
 from csr_ros.bag.reader import decode, open_bag, read_episode
 from csr_ros.config import default_config_path
-from csr_ros.core.phase_map import PhaseMap, select_detections
+from csr_ros.core.phase_map import PhaseMap
 from csr_ros.eval.report import format_table
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
-from csr_ros.pipeline import load_pipeline_configs
+from csr_ros.pipeline import FrameDetector, load_pipeline_configs
 from csr_ros.tools import launch
 from csr_ros.tools.demo import default_episode
 
@@ -38,26 +38,32 @@ TOPICS = ("/camera/image_raw/compressed", "/csr/detections", "/csr/local_graph",
 
 
 def in_process(bag: Path, threads: int) -> dict[str, float]:
+    """The same work as the node graph (the detector backend of config/csr.yaml), frame by frame."""
     torch.set_num_threads(threads)
     detection, mapping, _ = load_pipeline_configs()
+    detector = FrameDetector(detection)
     encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=True)
     phase = read_episode(bag)
     phase_map = PhaseMap.create(phase.phase, mapping)
-    encode_ms, update_ms = [], []
+    detect_ms, encode_ms, update_ms = [], [], []
     t_start = time.perf_counter()
     for step in phase.steps:
         t0 = time.perf_counter()
-        keep = select_detections(step.boxes, step.scores, detection.min_area, detection.max_detections)
-        local = to_local_graph(encoder.encode_frame(step.rgb, step.boxes[keep]), step.step_index)
+        boxes, _ = detector(step)
         t1 = time.perf_counter()
-        phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
+        local = to_local_graph(encoder.encode_frame(step.rgb, boxes), step.step_index)
         t2 = time.perf_counter()
-        encode_ms.append((t1 - t0) * 1e3)
-        update_ms.append((t2 - t1) * 1e3)
+        phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
+        t3 = time.perf_counter()
+        detect_ms.append((t1 - t0) * 1e3)
+        encode_ms.append((t2 - t1) * 1e3)
+        update_ms.append((t3 - t2) * 1e3)
     wall = time.perf_counter() - t_start
+    total = np.add(np.add(detect_ms, encode_ms), update_ms)
     return {
-        "frames": len(phase.steps), "fps": len(phase.steps) / wall, "encode_ms": float(np.median(encode_ms)),
-        "update_ms": float(np.median(update_ms)), "total_ms": float(np.median(np.add(encode_ms, update_ms))),
+        "frames": len(phase.steps), "fps": len(phase.steps) / wall, "detect_ms": float(np.median(detect_ms)),
+        "encode_ms": float(np.median(encode_ms)), "update_ms": float(np.median(update_ms)),
+        "total_ms": float(np.median(total)), "backend": detection.backend,
     }  # fmt: skip
 
 
@@ -72,7 +78,7 @@ def through_ros(bag: Path, rate: float, threads: int, work: Path) -> tuple[dict[
         launch.ProcessSpec("graph_builder", launch.node_command("graph_builder", params)),
         launch.ProcessSpec("recorder", recorder),
     ]
-    wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1, /csr/gt/detections=1]"
+    wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1]"
     player = launch.ProcessSpec(
         "bag_player", launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait])
     )
@@ -119,13 +125,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     bag = (args.episode or default_episode()) / args.phase
     machine = f"{platform.machine()}, {os.cpu_count()} cores, CPU only"
-    print(f"[bench_pipeline] {bag}, {machine}", flush=True)
+    print(f"[bench_pipeline] {bag}, {machine}, detector backend from config/csr.yaml", flush=True)
     local = in_process(bag, args.threads)
     with tempfile.TemporaryDirectory() as work:
         ros, usage = through_ros(bag, args.rate, args.threads, Path(work))
     rows = [
-        ["in-process", f"{local['frames']}/{local['frames']}", f"{local['fps']:.1f}", "-",
-         f"{local['encode_ms']:.1f}", f"{local['update_ms']:.1f}", f"{local['total_ms']:.1f}"],
+        ["in-process", f"{local['frames']}/{local['frames']}", f"{local['fps']:.1f}",
+         f"{local['detect_ms']:.1f}", f"{local['encode_ms']:.1f}", f"{local['update_ms']:.1f}",
+         f"{local['total_ms']:.1f}"],
         [f"ROS at {args.rate:g}x", f"{ros['frames']}/{ros['frames_in']}", f"{ros['fps']:.1f}",
          f"{ros['detector_ms']:.1f}", f"{ros['encoder_ms']:.1f}", f"{ros['graph_builder_ms']:.1f}",
          f"{ros['total_ms']:.1f}"],

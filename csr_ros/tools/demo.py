@@ -40,8 +40,16 @@ RECORDED_TOPICS = ("/csr/plan", "/csr/changes", "/csr/graph_updates", "/csr/dete
 
 
 def default_episode() -> Path:
-    here = Path(__file__).resolve().parents[2] / "bags" / "room200000"
-    return here if here.is_dir() else Path(sys.prefix) / "share" / "csr_ros" / "bags" / "room200000"
+    """The shipped episode: ./bags/room200000 (a checkout), else the installed share/csr_ros/bags copy."""
+    candidates = [
+        Path.cwd() / "bags" / "room200000",
+        Path(__file__).resolve().parents[2] / "bags" / "room200000",
+        Path(sys.prefix) / "share" / "csr_ros" / "bags" / "room200000",
+    ]
+    for path in candidates:
+        if (path / "walkthrough").is_dir():
+            return path
+    return candidates[-1]
 
 
 def message_dict(msg: Any) -> Any:
