@@ -26,6 +26,7 @@ import torch
 
 from csr_ros.bag.reader import decode, open_bag, read_episode
 from csr_ros.config import default_config_path
+from csr_ros.conversions import stamp_to_ns
 from csr_ros.core.phase_map import PhaseMap
 from csr_ros.eval.report import format_table
 from csr_ros.model.checkpoint import shipped_checkpoint
@@ -90,7 +91,7 @@ def through_ros(bag: Path, rate: float, threads: int, work: Path) -> tuple[dict[
     with open_bag(recording) as rec:
         for message in rec.messages([t for t in TOPICS if t in rec.topics]):
             msg = decode(message)
-            stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            stamp = stamp_to_ns(msg.header.stamp)
             arrivals[message.topic].setdefault(stamp, message.timestamp_ns)
     image, det, local, update = (arrivals[t] for t in TOPICS)
     done = [s for s in update if s in image and s in det and s in local]

@@ -17,7 +17,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,11 +26,11 @@ import torch
 from csr_ros.bag.reader import RecordedPhase, read_episode
 from csr_ros.core.change_detection import detect_changes
 from csr_ros.core.local_graph import LocalGraph
-from csr_ros.core.phase_map import MapConfig, PhaseMap, select_detections
+from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.eval.report import format_table
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
-from csr_ros.pipeline import DetectionConfig, node_instances
+from csr_ros.pipeline import DetectionConfig, FrameDetector, node_instances
 from csr_ros.sim.rooms import SEED_SPLITS
 
 THRESHOLDS = ("match_threshold", "object_match_threshold", "moved_threshold")
@@ -65,11 +65,13 @@ class EncodedPhase:
 
 
 def encode_phase(phase: RecordedPhase, encoder: FrameEncoder, detection: DetectionConfig) -> EncodedPhase:
+    """Every frame's local graph, on the ground-truth boxes (the box filter of `detection`)."""
+    detect = FrameDetector(replace(detection, backend="gt"))
     out = []
     for step in phase.steps:
-        keep = select_detections(step.boxes, step.scores, detection.min_area, detection.max_detections)
-        features = encoder.encode_frame(step.rgb, step.boxes[keep])
-        out.append(to_local_graph(features, step.step_index, instance_ids=step.instance_ids[keep]))
+        boxes, instance_ids = detect(step)
+        features = encoder.encode_frame(step.rgb, boxes)
+        out.append(to_local_graph(features, step.step_index, instance_ids=instance_ids))
     return EncodedPhase(phase, out)
 
 

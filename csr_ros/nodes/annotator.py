@@ -16,9 +16,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.bag.reader import decode_image
-from csr_ros.conversions import boxes_from_msg
+from csr_ros.conversions import boxes_from_msg, stamp_to_ns
 from csr_ros.eval.episode_figure import GREEN, RED, label_boxes
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, SNAPSHOT_QOS, declare, run_node, stamp_ns
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, SNAPSHOT_QOS, declare, run_node
 from csr_ros.stamp_cache import StampPairer
 
 
@@ -46,17 +46,17 @@ class Annotator(Node):
         self.get_logger().info(f"{image_topic} + csr/detections + csr/graph_updates -> {out_topic}")
 
     def on_image(self, msg: Any) -> None:
-        self._frame(self.frames.add("image", stamp_ns(msg.header.stamp), msg))
+        self._frame(self.frames.add("image", stamp_to_ns(msg.header.stamp), msg))
 
     def on_detections(self, msg: DetectionArray) -> None:
-        self._frame(self.frames.add("detections", stamp_ns(msg.header.stamp), msg))
+        self._frame(self.frames.add("detections", stamp_to_ns(msg.header.stamp), msg))
 
     def _frame(self, pair: tuple[Any, DetectionArray] | None) -> None:
         if pair is not None:
-            self._draw(self.updates.add("frame", stamp_ns(pair[0].header.stamp), pair))
+            self._draw(self.updates.add("frame", stamp_to_ns(pair[0].header.stamp), pair))
 
     def on_update(self, msg: GraphUpdate) -> None:
-        self._draw(self.updates.add("update", stamp_ns(msg.header.stamp), msg))
+        self._draw(self.updates.add("update", stamp_to_ns(msg.header.stamp), msg))
 
     def on_changes(self, msg: ChangeReport) -> None:
         self.moved[(msg.episode_id, 0)] = {m.walkthrough_node_id for m in msg.matches if m.moved}

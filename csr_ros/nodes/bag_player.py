@@ -15,12 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from csr_ros.bag.reader import Bag, BagError, open_bag
-from csr_ros.nodes.common import PLAYER_QOS, declare, print_help, wants_help
+from csr_ros.bag.reader import Bag, open_bag
+from csr_ros.nodes.common import RELIABLE_QOS, declare, run_node
 
 
 def message_class(msgtype: str) -> type | None:
@@ -96,7 +95,7 @@ class BagPlayer(Node):
                 self.get_logger().warning(f"skipping {topic}: message type {msgtype} is not available here")
             return None
         # Topic names are recorded absolute; publishing them relative keeps them namespaceable.
-        self._topic_publishers[topic] = self.create_publisher(cls, topic.lstrip("/"), PLAYER_QOS)
+        self._topic_publishers[topic] = self.create_publisher(cls, topic.lstrip("/"), RELIABLE_QOS)
         return self._topic_publishers[topic]
 
     def _wait_for_subscribers(self, bag: Bag) -> None:
@@ -174,34 +173,16 @@ class BagPlayer(Node):
                 return
 
 
+def play_to_the_end(node: BagPlayer) -> None:
+    node.play()
+    # Let reliable subscribers drain the last messages before the publishers go away.
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+
+
 def main(args: Sequence[str] | None = None) -> int:
-    argv = list(args) if args is not None else sys.argv
-    if wants_help(argv):
-        print_help("bag_player", __doc__)
-        return 0
-    rclpy.init(args=argv)
-    node: BagPlayer | None = None
-    code = 0
-    try:
-        node = BagPlayer()
-        node.play()
-        # Let reliable subscribers drain the last messages before the publishers go away.
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
-    except (BagError, FileNotFoundError, ValueError, TimeoutError) as exc:
-        if node is not None:
-            node.get_logger().fatal(str(exc))
-        else:
-            print(f"[FATAL] [bag_player]: {exc}", file=sys.stderr, flush=True)
-        code = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(BagPlayer, args, run=play_to_the_end)
 
 
 if __name__ == "__main__":

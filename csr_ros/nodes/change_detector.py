@@ -17,12 +17,12 @@ from csr_msgs.msg import SceneGraph as SceneGraphMsg
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 
-from csr_ros.conversions import change_report_to_msg, make_header, scene_graph_from_msg
+from csr_ros.conversions import change_report_to_msg, make_header, scene_graph_from_msg, stamp_to_ns
 from csr_ros.core.change_detection import detect_changes
 from csr_ros.core.phase_map import load_phase_map
 from csr_ros.core.scene_graph import SceneGraph, validate_threshold
 from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node, stamp_ns
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
 
 WALKTHROUGH, UNSHUFFLE = int(Phase.WALKTHROUGH), int(Phase.UNSHUFFLE)
 
@@ -65,13 +65,13 @@ class ChangeDetector(Node):
         except ValueError as exc:
             self.get_logger().error(f"scene graph of {msg.episode_id!r} phase {msg.phase} rejected: {exc}")
             return
-        self.graphs[(msg.episode_id, int(msg.phase))] = (stamp_ns(msg.header.stamp), graph)
+        self.graphs[(msg.episode_id, int(msg.phase))] = (stamp_to_ns(msg.header.stamp), graph)
         self.latest_episode = msg.episode_id or self.latest_episode
         self.check(msg.episode_id)
 
     def on_step(self, msg: AgentStep) -> None:
         if msg.end_of_phase and int(msg.phase) == UNSHUFFLE:
-            self.waiting[msg.episode_id] = stamp_ns(msg.header.stamp)
+            self.waiting[msg.episode_id] = stamp_to_ns(msg.header.stamp)
             self.check(msg.episode_id)
 
     def check(self, episode_id: str) -> None:

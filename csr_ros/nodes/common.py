@@ -20,7 +20,8 @@ SENSOR_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
 )  # fmt: skip
-# Streams where every message counts: detections, local graphs, agent steps, updates, reports.
+# Streams where every message counts: detections, local graphs, agent steps, updates, reports; also the bag
+# player's publishers, so a reliable or a best-effort subscriber gets every frame.
 RELIABLE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
@@ -30,11 +31,6 @@ RELIABLE_QOS = QoSProfile(
 SNAPSHOT_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=4, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)  # fmt: skip
-# Publishers the bag player makes: reliable, so a reliable or a best-effort subscriber gets every frame.
-PLAYER_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
 )  # fmt: skip
 
 _ARRAY_TYPES = {
@@ -60,23 +56,10 @@ def declare(node: Node, name: str, default: Any, description: str, array_of: typ
     return list(value) if isinstance(value, list | tuple) else value
 
 
-def stamp_ns(stamp: Any) -> int:
-    """Nanoseconds of a builtin_interfaces/Time."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def final_log(node: Node) -> Callable[[str], None]:
     """A logger for the last words of a node: after Ctrl-C the context is gone and /rosout with it."""
     name = node.get_name()
     return lambda text: print(f"[INFO] [{name}]: {text}", file=sys.stderr, flush=True)
-
-
-class NodeExit(Exception):  # noqa: N818 - a control-flow signal, not an error
-    """Raised inside a node to end `main()` with an exit code (0: done, e.g. the bag ended)."""
-
-    def __init__(self, code: int, message: str = "") -> None:
-        super().__init__(message)
-        self.code = code
 
 
 def wants_help(args: Sequence[str]) -> bool:
@@ -92,11 +75,12 @@ def print_help(name: str, doc: str | None) -> None:
     print("\nParameters, topics and services: README.md (The node graph); shipped values: config/csr.yaml.")
 
 
-def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
-    """rclpy.init, build, spin; Ctrl-C and SIGTERM end it cleanly. Returns the process exit code.
-
-    A node can end itself by raising NodeExit from a callback (bag_player at the end of the bag), or fail
-    at start-up with ValueError/FileNotFoundError (a clear message, exit code 2).
+def run_node(
+    factory: Callable[[], Node], args: Sequence[str] | None = None, run: Callable[[Node], None] = rclpy.spin
+) -> int:
+    """rclpy.init, build, `run` (default: spin); Ctrl-C and SIGTERM end it cleanly. Returns the exit code:
+    0, or 2 with a clear message when start-up or `run` fails with ValueError or OSError (FileNotFoundError,
+    TimeoutError, ...). A node whose work ends by itself (bag_player) passes its own `run`.
     """
     argv = list(args) if args is not None else sys.argv
     if wants_help(argv):
@@ -108,18 +92,14 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     code = 0
     try:
         node = factory()
-        rclpy.spin(node)
-    except NodeExit as stop:
-        code = stop.code
-        if str(stop) and node is not None:
-            (node.get_logger().info if code == 0 else node.get_logger().error)(str(stop))
+        run(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, FileNotFoundError, OSError) as exc:
+    except (ValueError, OSError) as exc:
         if node is not None:
             node.get_logger().fatal(str(exc))
         else:
-            print(f"[FATAL] {exc}", file=sys.stderr, flush=True)
+            print(f"[FATAL] [{Path(argv[0]).stem if argv else 'node'}]: {exc}", file=sys.stderr, flush=True)
         code = 2
     finally:
         if node is not None:

@@ -21,10 +21,10 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.bag.reader import decode_image
-from csr_ros.conversions import detections_to_msg
+from csr_ros.conversions import detections_to_msg, stamp_to_ns
 from csr_ros.core.phase_map import select_detections
 from csr_ros.model.proposals import propose
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, run_node, stamp_ns
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, run_node
 from csr_ros.stamp_cache import StampPairer
 
 BACKENDS = ("learned", "gt", "proposals")
@@ -78,7 +78,7 @@ class Detector(Node):
         if self.backend != "gt":
             self.detect(msg)
             return
-        pair = self.pairer.add("image", stamp_ns(msg.header.stamp), msg)
+        pair = self.pairer.add("image", stamp_to_ns(msg.header.stamp), msg)
         if pair is not None:
             self.publish(*pair)
 
@@ -99,7 +99,7 @@ class Detector(Node):
         self.published += 1
 
     def on_gt(self, msg: DetectionArray) -> None:
-        pair = self.pairer.add("gt", stamp_ns(msg.header.stamp), msg)
+        pair = self.pairer.add("gt", stamp_to_ns(msg.header.stamp), msg)
         if pair is not None:
             self.publish(*pair)
 
@@ -108,7 +108,7 @@ class Detector(Node):
         boxes = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in dets], np.float64).reshape(-1, 4)
         if not np.all(np.isfinite(boxes)):
             self.get_logger().warning(
-                f"ground-truth boxes at {stamp_ns(gt.header.stamp)} ns hold NaN/inf; skipped"
+                f"ground-truth boxes at {stamp_to_ns(gt.header.stamp)} ns hold NaN/inf; skipped"
             )
             return
         keep = select_detections(boxes, [d.score for d in dets], self.min_area, self.max_detections)

@@ -20,10 +20,10 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.bag.reader import decode_image
-from csr_ros.conversions import boxes_from_msg, local_graph_to_msg
+from csr_ros.conversions import boxes_from_msg, local_graph_to_msg, stamp_to_ns
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node, stamp_ns
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
 from csr_ros.stamp_cache import StampPairer
 
 
@@ -71,10 +71,10 @@ class Encoder(Node):
         )
 
     def on_image(self, msg: Any) -> None:
-        self._paired(self.pairer.add("image", stamp_ns(msg.header.stamp), msg))
+        self._paired(self.pairer.add("image", stamp_to_ns(msg.header.stamp), msg))
 
     def on_detections(self, msg: DetectionArray) -> None:
-        self._paired(self.pairer.add("detections", stamp_ns(msg.header.stamp), msg))
+        self._paired(self.pairer.add("detections", stamp_to_ns(msg.header.stamp), msg))
 
     def _paired(self, pair: tuple[Any, DetectionArray] | None) -> None:
         if pair is None:

@@ -32,8 +32,10 @@ from std_msgs.msg import Header
 from csr_ros.conversions import (
     graph_update_to_msg,
     local_graph_from_msg,
+    make_header,
     pose_from_msg,
     scene_graph_to_msg,
+    stamp_to_ns,
     state_graph_to_msg,
 )
 from csr_ros.core.persistence import GraphFileError
@@ -41,7 +43,7 @@ from csr_ros.core.phase_map import MapConfig, PhaseMap, load_phase_map, save_pha
 from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, final_log, run_node, stamp_ns
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, final_log, run_node
 
 Slot = tuple[str, int]  # (episode_id, phase)
 
@@ -108,7 +110,7 @@ class GraphBuilder(Node):
         self.drain()
 
     def on_local_graph(self, msg: LocalGraphMsg) -> None:
-        self.locals[stamp_ns(msg.header.stamp)] = (time.monotonic(), msg)
+        self.locals[stamp_to_ns(msg.header.stamp)] = (time.monotonic(), msg)
         self.drain()
 
     def drain(self) -> None:
@@ -116,7 +118,7 @@ class GraphBuilder(Node):
         now = time.monotonic()
         while self.pending_steps:
             arrived, step = self.pending_steps[0]
-            stamp = stamp_ns(step.header.stamp)
+            stamp = stamp_to_ns(step.header.stamp)
             local = self.locals.pop(stamp, None)
             # The encoder publishes in stamp order: once a later local graph is here, this one was dropped.
             overtaken = local is None and any(s > stamp for s in self.locals)
@@ -164,7 +166,7 @@ class GraphBuilder(Node):
             )
             return
         self.latest_episode = step.episode_id
-        self.slot_stamp[key] = stamp_ns(step.header.stamp)
+        self.slot_stamp[key] = stamp_to_ns(step.header.stamp)
         self.counts["frames"] += 1
         self.counts["without_local_graph"] += local is None
         if self.autosave_dir is not None:
@@ -301,10 +303,7 @@ class GraphBuilder(Node):
         return response
 
     def _header(self, key: Slot) -> Header:
-        t = self.slot_stamp.get(key, 0)
-        header = Header()
-        header.stamp.sec, header.stamp.nanosec = t // 1_000_000_000, t % 1_000_000_000
-        return header
+        return make_header(self.slot_stamp.get(key, 0))
 
     def report(self, final: bool = False) -> None:
         c = self.counts

@@ -17,11 +17,17 @@ from csr_msgs.msg import StateGraph as StateGraphMsg
 from csr_msgs.srv import PlanToNode
 from rclpy.node import Node
 
-from csr_ros.conversions import make_header, pose_from_msg, rearrangement_plan_to_msg, state_graph_from_msg
+from csr_ros.conversions import (
+    make_header,
+    pose_from_msg,
+    rearrangement_plan_to_msg,
+    stamp_to_ns,
+    state_graph_from_msg,
+)
 from csr_ros.core.planner import plan_rearrangement
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, run_node, stamp_ns
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, run_node
 
 
 class Planner(Node):
@@ -53,7 +59,7 @@ class Planner(Node):
         except ValueError as exc:
             self.get_logger().error(f"fused state graph of {msg.episode_id!r} rejected: {exc}")
             return
-        self.fused[msg.episode_id] = (stamp_ns(msg.header.stamp), graph)
+        self.fused[msg.episode_id] = (stamp_to_ns(msg.header.stamp), graph)
         self.latest_episode = msg.episode_id
         self.try_plan(msg.episode_id)
 
@@ -65,7 +71,7 @@ class Planner(Node):
         fused, changes = self.fused.get(episode_id), self.changes.get(episode_id)
         if fused is None or changes is None:
             return
-        key = (fused[0], stamp_ns(changes.header.stamp))
+        key = (fused[0], stamp_to_ns(changes.header.stamp))
         if self.planned.get(episode_id) == key:
             return
         moved = [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved]

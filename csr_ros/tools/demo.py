@@ -14,7 +14,6 @@ each node its own process, with the shipped checkpoints, and writes a result fol
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import shutil
@@ -26,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from csr_ros.atomic_file import atomic_write
+from csr_ros.bag.episode_bag import write_json_atomic
 from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
 from csr_ros.config import default_config_path
+from csr_ros.conversions import stamp_to_ns
 from csr_ros.eval.episode_figure import FrameView, draw_summary, save_png
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.detect import shipped_detector
@@ -74,14 +74,10 @@ def read_recording(path: Path) -> dict[str, list[Any]]:
     return out
 
 
-def _stamp(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
 def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str, Any], np.ndarray]:
     """Score the recorded run against the episode's ground truth; returns (summary, picture)."""
     phases = {name: read_episode(episode / name) for name in ("walkthrough", "unshuffle")}
-    detections = {_stamp(d.header): d for d in recording["/csr/detections"]}
+    detections = {stamp_to_ns(d.header.stamp): d for d in recording["/csr/detections"]}
     updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
     frames: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     views: dict[str, list[FrameView]] = {}
@@ -170,12 +166,6 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
-def write_json(path: Path, data: Any) -> None:
-    with atomic_write(path, "w") as f:
-        json.dump(data, f, indent=1, allow_nan=False)
-        f.write("\n")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="csr_demo", description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -241,14 +231,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     summary["wall_time_s"] = round(elapsed, 1)
     summary["episode"] = str(episode)
-    write_json(
+    write_json_atomic(
         out / "changes.json",
         message_dict(recording["/csr/changes"][-1]) if recording["/csr/changes"] else None,
     )
-    write_json(
+    write_json_atomic(
         out / "plan.json", message_dict(recording["/csr/plan"][-1]) if recording["/csr/plan"] else None
     )
-    write_json(out / "summary.json", summary)
+    write_json_atomic(out / "summary.json", summary)
     save_png(str(out / "summary.png"), picture)
     print(f"[csr_demo] done in {elapsed:.0f} s", flush=True)
     for line in summary_lines(summary):
