@@ -11,7 +11,7 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) $(wildcard bags/room*/*/*) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
-.PHONY: setup test demo weights lint bench bench-sim bench-pipeline bags clean help
+.PHONY: setup test demo eval eval-full weights lint bench bench-sim bench-pipeline bags clean help
 BAG_SEED := 200000
 BAG_EPISODES := 2
 .DEFAULT_GOAL := help
@@ -20,6 +20,8 @@ help:
 	@echo "make setup   create .venv, install pinned requirements, build csr_msgs, install csr_ros"
 	@echo "make test    setup (if needed), then run the test suite"
 	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
+	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/, about 25 min)"
+	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
 	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 2 h on 2 CPU cores)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
@@ -69,6 +71,13 @@ test: setup
 
 demo: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_demo --episode bags/room200000 --out runs/demo
+
+# The evaluation suite (README "Results"): every table, results/report.md, results/report.json.
+eval: setup
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_eval --out results
+
+eval-full: setup
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_eval --out results-full --full
 
 # The shipped checkpoints, from seeds: the training set, the three trainings, the float16 exports.
 WEIGHTS := csr_ros/model/weights

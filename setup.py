@@ -33,6 +33,7 @@ CONSOLE_SCRIPTS = [
     "csr_launch = csr_ros.tools.launch:main",
     "csr_echo = csr_ros.tools.echo:main",
     "csr_demo = csr_ros.tools.demo:main",
+    "csr_eval = csr_ros.eval.suite:main",
 ]
 
 setup(

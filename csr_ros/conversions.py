@@ -59,7 +59,11 @@ from csr_ros.core.scene_graph import SceneEdge, SceneGraph, SceneNode, UpdateRes
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import ACTIONS, AgentPose, Phase
 
-AVERAGING_TO_MSG = {"ema": SceneGraphMsg.AVERAGING_EMA, "mean": SceneGraphMsg.AVERAGING_MEAN}
+AVERAGING_TO_MSG = {
+    "ema": SceneGraphMsg.AVERAGING_EMA,
+    "mean": SceneGraphMsg.AVERAGING_MEAN,
+    "first": SceneGraphMsg.AVERAGING_FIRST,
+}
 
 
 def float_array(values: np.ndarray | Sequence[float]) -> array.array:

@@ -69,20 +69,25 @@ class FrameDetector:
             raise ValueError(f"unknown detector backend {config.backend!r}")
 
     def __call__(self, step: RecordedStep) -> tuple[np.ndarray, np.ndarray]:
+        return self.detect(step.rgb, step.boxes, step.instance_ids, step.scores)
+
+    def detect(
+        self, rgb: np.ndarray, gt_boxes: np.ndarray, gt_ids: np.ndarray, gt_scores: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes of one frame (image + its ground truth: a recorded step or a live simulator observation)."""
         c = self.config
         if c.backend == "gt":
-            keep = select_detections(step.boxes, step.scores, c.min_area, c.max_detections)
-            return step.boxes[keep], step.instance_ids[keep]
+            scores = np.ones(len(gt_boxes), np.float32) if gt_scores is None else gt_scores
+            keep = select_detections(gt_boxes, scores, c.min_area, c.max_detections)
+            return gt_boxes[keep], gt_ids[keep]
         if self.model is not None:
-            boxes, scores = self.model.detect(step.rgb)
+            boxes, scores = self.model.detect(rgb)
         else:
             from csr_ros.model.proposals import propose
 
-            boxes, scores = propose(step.rgb)
+            boxes, scores = propose(rgb)
         boxes = boxes[select_detections(boxes, scores, c.min_area, c.max_detections)]
-        return boxes, greedy_assignment(boxes, step.boxes, step.instance_ids)
-
-
+        return boxes, greedy_assignment(boxes, gt_boxes, gt_ids)
 
 
 @dataclass(frozen=True)

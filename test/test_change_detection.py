@@ -135,3 +135,17 @@ def test_matched_pair_fields() -> None:
     (m,) = r.matches
     assert m == MatchedPair(0, 0, pytest.approx(1.0), pytest.approx(0.0), True)  # type: ignore[arg-type]
     assert isinstance(m.object_similarity, float) and isinstance(m.moved, bool)
+
+
+def test_oracle_object_matching_replaces_the_hungarian_one() -> None:
+    # Object features would pair 0-0 and 1-1; the oracle pairs 0-1 and leaves 1 unmatched.
+    w = build([e(0), e(1)], [e(0), e(1)])
+    u = build([e(0), unit2(0.5, axis=0)], [e(0), e(1)])
+    r = detect_changes(w, u, object_matching=np.array([1, -1]))
+    assert [(m.walkthrough_node, m.unshuffle_node) for m in r.matches] == [(0, 1)]
+    assert r.matches[0].object_similarity == pytest.approx(0.0, abs=1e-6)
+    assert r.matches[0].scene_similarity == pytest.approx(0.5, abs=1e-6) and r.matches[0].moved
+    assert r.unmatched_walkthrough == [1] and r.unmatched_unshuffle == [0]
+    for bad in ([1, 1], [2, -1], [0]):
+        with pytest.raises(ValueError, match="object_matching"):
+            detect_changes(w, u, object_matching=np.array(bad))

@@ -563,3 +563,35 @@ def test_benchmark_runs(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> N
     assert "target:" in text
     rows = json.loads(out.read_text())["rows"]
     assert [(r["nodes"], r["detections"]) for r in rows] == [(20, 3), (40, 3)]
+
+
+# ---------------------------------------------------------------- oracle matching and No-Update
+def test_oracle_assignment_overrides_the_features() -> None:
+    g = graph()
+    g.update(frame([e(0), e(1)]))
+    # Features say local 0 is node 0; the oracle says it is node 1, and local 1 is new.
+    r = g.update(frame([e(0), e(2)], step=1), assignment=np.array([1, -1]))
+    assert r.assignment.tolist() == [1, 2]
+    assert r.similarities[0] == pytest.approx(0.0, abs=1e-6) and math.isnan(r.similarities[1])
+    assert g.num_nodes == 3
+    np.testing.assert_allclose(g.node_features[1], unit([1, 1, 0, 0]), atol=1e-6)  # ema of e1 and e0
+
+
+@pytest.mark.parametrize("bad", [[0, 0], [5, -1], [-2, 0], [0], [0.0, 1.0]])
+def test_oracle_assignment_rejects(bad: list) -> None:
+    g = graph()
+    g.update(frame([e(0), e(1)]))
+    before = g.node_features.copy()
+    with pytest.raises(ValueError, match="assignment"):
+        g.update(frame([e(0), e(1)], step=1), assignment=np.array(bad))
+    np.testing.assert_array_equal(g.node_features, before)
+    assert g.revision == 1
+
+
+def test_first_averaging_freezes_features_at_first_sight() -> None:
+    g = graph(averaging="first", match_threshold=0.5)
+    g.update(frame([e(0)]))
+    r = g.update(frame([unit([1, 0.9, 0, 0])], step=1))
+    assert r.assignment.tolist() == [0]
+    np.testing.assert_array_equal(g.node_features[0], e(0).astype(np.float32))
+    assert g.observation_counts.tolist() == [2]

@@ -248,3 +248,11 @@ def test_episode_mismatched_ids_raise() -> None:
         episode_metrics(GOAL, fewer, GOAL)
     with pytest.raises(ValueError, match="end has ids not in goal \\[9\\]"):
         episode_metrics(GOAL, GOAL, {**GOAL, 9: GOAL[1]})
+
+
+def test_iou_with_a_box_parked_far_away_is_zero() -> None:
+    # A held object is parked far outside the room; the LP used to fail numerically on such pairs.
+    small = box([1.2, 3.4, 0.8], size=(0.1, 0.07, 0.12), rotation=Rotation.from_euler("z", 33, degrees=True))
+    parked = box([1000.0, 1000.0, -50.0], size=(0.1, 0.07, 0.12))
+    assert box_iou_3d(small, parked) == 0.0
+    assert object_energy(pose([1.2, 3.4, 0.8]), pose([1000.0, 1000.0, -50.0])) == pytest.approx(1.0)

@@ -119,3 +119,13 @@ def test_random_poses_are_distinct_valid_and_seeded(env) -> None:
     assert env.set_agent_pose(poses[0]).pose == poses[0]
     with pytest.raises(ValueError, match="not on a free grid cell"):
         random_poses(env.navigator, AgentPose(-5.0, -5.0, 0.0, 0.0), np.random.default_rng(0), 3)
+
+
+def test_heuristic_same_order_repeats_the_walkthrough_actions(env) -> None:
+    # The evaluation's GT-T rows take the same views in both phases, so unmoved objects look the same.
+    episode = make_episode(ROOMS[1])
+    env.reset(episode, Phase.WALKTHROUGH)
+    walk = heuristic_trajectory(env.navigator, episode, Phase.WALKTHROUGH, None, reverse_unshuffle=False)
+    unshuffle = heuristic_trajectory(env.navigator, episode, Phase.UNSHUFFLE, None, reverse_unshuffle=False)
+    assert walk == unshuffle and len(walk) > 0
+    assert heuristic_trajectory(env.navigator, episode, Phase.UNSHUFFLE, None) != walk

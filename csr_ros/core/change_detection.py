@@ -49,8 +49,13 @@ def detect_changes(
     unshuffle: SceneGraph,
     object_match_threshold: float = 0.4,
     moved_threshold: float = 0.8,
+    object_matching: np.ndarray | None = None,
 ) -> ChangeReport:
-    """Match the objects of two graphs and flag the matched ones whose scene feature changed."""
+    """Match the objects of two graphs and flag the matched ones whose scene feature changed.
+
+    object_matching: an oracle's matching instead of the Hungarian one (the evaluation's ground-truth
+    matching): per walkthrough node an unshuffle node id or -1, no unshuffle id twice.
+    """
     object_match_threshold = validate_threshold(object_match_threshold, "object_match_threshold")
     moved_threshold = validate_threshold(moved_threshold, "moved_threshold")
     if (
@@ -65,7 +70,26 @@ def detect_changes(
     w_obj = walkthrough.object_features
     u_obj = unshuffle.object_features
     similarity = w_obj @ u_obj.T  # (Nw, Nu); an empty operand gives an empty matrix
-    assignment, obj_sims = hungarian_match(similarity, object_match_threshold)
+    if object_matching is None:
+        assignment, obj_sims = hungarian_match(similarity, object_match_threshold)
+    else:
+        assignment = np.asarray(object_matching)
+        pairs = assignment[assignment >= 0]
+        if (
+            assignment.shape != (walkthrough.num_nodes,)
+            or assignment.dtype.kind not in "iu"
+            or (assignment < -1).any()
+            or (pairs >= unshuffle.num_nodes).any()
+            or np.unique(pairs).size != pairs.size
+        ):
+            raise ValueError(
+                f"object_matching must give each of the {walkthrough.num_nodes} walkthrough nodes a distinct "
+                f"unshuffle node below {unshuffle.num_nodes} or -1"
+            )
+        assignment = assignment.astype(np.int64)
+        obj_sims = np.full(assignment.shape, np.nan, np.float32)
+        rows = np.flatnonzero(assignment >= 0)
+        obj_sims[rows] = similarity[rows, assignment[rows]]
 
     w_rows = np.flatnonzero(assignment >= 0)  # ascending: matches come out sorted by walkthrough node
     u_rows = assignment[w_rows]

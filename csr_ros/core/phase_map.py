@@ -63,9 +63,11 @@ class PhaseMap:
         action: str | None = None,
         action_success: bool = True,
         step: int | None = None,
+        assignment: np.ndarray | None = None,
     ) -> UpdateResult | None:
         """Apply one frame: the M_CSR update (when there is a local graph), then the state graph observation
-        with the action that led here. Nothing changes when the update raises (bad features)."""
+        with the action that led here. Nothing changes when the update raises (bad features). assignment: an
+        oracle's matching (see `SceneGraph.update`); the first frame's must be all -1."""
         result = None
         if local is not None:
             if self.scene_graph is None:
@@ -73,10 +75,10 @@ class PhaseMap:
                 graph = SceneGraph(
                     local.feature_dim, local.object_feature_dim, c.match_threshold, c.averaging
                 )
-                result = graph.update(local)
+                result = graph.update(local, assignment)
                 self.scene_graph = graph
             else:
-                result = self.scene_graph.update(local)
+                result = self.scene_graph.update(local, assignment)
         previous = self.last_state
         self.last_state = self.state_graph.add_observation(
             pose,

@@ -44,7 +44,8 @@ __all__ = [
     "validate_threshold",
 ]
 
-AVERAGING_MODES: tuple[str, ...] = ("ema", "mean")
+# "first" freezes every feature at first sight: the No-Update baseline of the tracking evaluation.
+AVERAGING_MODES: tuple[str, ...] = ("ema", "mean", "first")
 FORMAT_NAME = "csr_scene_graph"
 FORMAT_VERSION = 1
 
@@ -369,8 +370,12 @@ class SceneGraph:
         return hungarian_match(similarity, self._match_threshold)
 
     # ------------------------------------------------------------------ update (M_CSR)
-    def update(self, local: LocalGraph) -> UpdateResult:
-        """Merge one frame into the graph (M_CSR). An empty frame changes nothing."""
+    def update(self, local: LocalGraph, assignment: np.ndarray | None = None) -> UpdateResult:
+        """Merge one frame into the graph (M_CSR). An empty frame changes nothing.
+
+        assignment: an oracle's matching instead of M_CSR's (the evaluation's ground-truth matching): per
+        local node an existing global id or -1 for a new node, no global id twice.
+        """
         if not isinstance(local, LocalGraph):
             raise TypeError(f"update expects a LocalGraph, got {type(local).__name__}")
         if local.feature_dim != self._feature_dim or local.object_feature_dim != self._object_feature_dim:
@@ -385,7 +390,10 @@ class SceneGraph:
 
         x = local.node_features
         xo = local.object_features
-        assignment, sims = self._match(x)
+        if assignment is None:
+            assignment, sims = self._match(x)
+        else:
+            assignment, sims = self._check_assignment(assignment, x)
 
         # Nodes: matched ones are averaged, the others appended.
         matched = np.flatnonzero(assignment >= 0)
@@ -454,8 +462,26 @@ class SceneGraph:
         self._revision += 1
         return UpdateResult(assignment, sims, delta, self._revision)
 
+    def _check_assignment(self, assignment: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.asarray(assignment)
+        if a.shape != (x.shape[0],) or a.dtype.kind not in "iu":
+            raise ValueError(f"assignment must be ({x.shape[0]},) integers, got {a.shape} {a.dtype}")
+        a = a.astype(np.int64)
+        known = a[a >= 0]
+        if (a < -1).any() or (known >= self._nodes.size).any() or np.unique(known).size != known.size:
+            raise ValueError(
+                f"assignment entries must be -1 or distinct node ids below {self._nodes.size}, "
+                f"got {a.tolist()}"
+            )
+        sims = np.full(a.shape, np.nan, np.float32)
+        if known.size:
+            sims[a >= 0] = np.einsum("ij,ij->i", x[a >= 0], self._node_col("feature")[known])
+        return a.copy(), sims
+
     def _average(self, store: dict[str, np.ndarray], name: str, rows: np.ndarray, obs: np.ndarray) -> None:
         """Average normalised observations `obs` into feature `name` at `rows` (rows are distinct)."""
+        if self._averaging == "first":
+            return
         if self._averaging == "ema":
             combined = (store[name][rows].astype(np.float64) + obs) * 0.5
         else:

@@ -60,7 +60,7 @@ class GraphBuilder(Node):
         self.config = MapConfig(
             match_threshold=float(declare(self, "match_threshold", 0.85, "M_CSR: a local node matches a "
                                           "global node when their cosine is strictly above this")),
-            averaging=declare(self, "averaging", "ema", "matched features: 'ema' or 'mean'"),
+            averaging=declare(self, "averaging", "ema", "'ema', 'mean' or 'first' (No-Update)"),
             position_tolerance_m=float(declare(self, "position_tolerance_m", 0.1, "same state within (m)")),
             rotation_tolerance_deg=float(declare(self, "rotation_tolerance_deg", 10.0, "same state (deg)")),
         )  # fmt: skip

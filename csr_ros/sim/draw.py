@@ -28,6 +28,7 @@ from csr_ros.sim.rooms import generate_room
 # BGR colours.
 WALKTHROUGH_COLOUR = (200, 110, 30)
 UNSHUFFLE_COLOUR = (30, 140, 240)
+PLAN_COLOUR = (40, 170, 40)  # BGR
 MOVED_COLOUR = (40, 40, 220)
 TEXT_COLOUR = (30, 30, 30)
 MARGIN_PX = 40
@@ -44,8 +45,9 @@ def draw_episode(
     unshuffle_poses: Sequence[AgentPose],
     px_per_m: float = 90.0,
     title: str = "",
+    plan_poses: Sequence[AgentPose] = (),
 ) -> np.ndarray:
-    """The top-down picture as a BGR uint8 image."""
+    """The top-down picture as a BGR uint8 image; plan_poses: an executed plan's path, drawn third."""
     spec = generate_room(episode.room_seed)
     width = int(spec.width * px_per_m) + 2 * MARGIN_PX
     height = int(spec.depth * px_per_m) + 2 * MARGIN_PX + LEGEND_PX
@@ -111,6 +113,7 @@ def draw_episode(
     for poses, colour, offset in (
         (walkthrough_poses, WALKTHROUGH_COLOUR, -2),
         (unshuffle_poses, UNSHUFFLE_COLOUR, 2),
+        (plan_poses, PLAN_COLOUR, 0),
     ):
         points = [(p[0] + offset, p[1] + offset) for p in (px(q.x, q.y) for q in poses)]
         if len(points) > 1:
@@ -127,7 +130,7 @@ def draw_episode(
         ("walkthrough", WALKTHROUGH_COLOUR),
         ("unshuffle", UNSHUFFLE_COLOUR),
         ("moved: goal -> shuffled", MOVED_COLOUR),
-    ]
+    ] + ([("executed plan", PLAN_COLOUR)] if len(plan_poses) else [])
     x = MARGIN_PX
     for text, colour in legend:
         cv2.line(image, (x, y - 4), (x + 24, y - 4), colour, 3, cv2.LINE_AA)

@@ -63,6 +63,11 @@ def box_iou_3d(corners_a: np.ndarray, corners_b: np.ndarray) -> float:
     """
     hull_a = _box_hull(corners_a, "corners_a")
     hull_b = _box_hull(corners_b, "corners_b")
+    # Disjoint axis-aligned extents: no LP (it can fail numerically for a box parked far away, e.g. held).
+    lo_a, hi_a = hull_a.points.min(axis=0), hull_a.points.max(axis=0)
+    lo_b, hi_b = hull_b.points.min(axis=0), hull_b.points.max(axis=0)
+    if (lo_a >= hi_b).any() or (lo_b >= hi_a).any():
+        return 0.0
     halfspaces = _unique_rows(np.vstack([_halfspaces(hull_a), _halfspaces(hull_b)]))
     normals, offsets = halfspaces[:, :3], halfspaces[:, 3]
     norms = np.linalg.norm(normals, axis=1)

@@ -38,16 +38,25 @@ def episode_id_of(room_seed: int) -> str:
 
 
 def simulate_phase(
-    env: RearrangementEnv, episode: Episode, phase: Phase, trajectory: str, steps: int
+    env: RearrangementEnv,
+    episode: Episode,
+    phase: Phase,
+    trajectory: str,
+    steps: int,
+    reverse_unshuffle: bool = True,
 ) -> tuple[list[Observation], list[str]]:
     """Plan the trajectory, reset to the phase's configuration and run it; returns observations, actions."""
     env.reset(episode, phase)
     if trajectory == "coverage":
         actions = coverage_trajectory(env.navigator, episode.start_pose, budget=steps)
-    else:
+    elif trajectory == "heuristic":
         # The GT-T ablation may look at the ground truth; the oracle changes the env, so reset afterwards.
         oracle = visibility_oracle(env, episode)
-        actions = heuristic_trajectory(env.navigator, episode, phase, budget=steps, can_see=oracle)
+        actions = heuristic_trajectory(
+            env.navigator, episode, phase, budget=steps, can_see=oracle, reverse_unshuffle=reverse_unshuffle
+        )
+    else:
+        raise ValueError(f"trajectory must be one of {TRAJECTORIES}, got {trajectory!r}")
     first = env.reset(episode, phase)
     return [first] + [env.step(action) for action in actions], actions
 

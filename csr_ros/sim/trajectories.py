@@ -10,7 +10,7 @@ replays exactly in the simulator.
   grid sees 0.2-1 objects per frame (../shared/PLATFORM.md); this sees several.
 - `heuristic_trajectory` is the "GT-T" ablation of the paper's appendix: it uses the ground truth to visit the
   grid cells nearest the shuffled objects (their walkthrough and unshuffle places) in greedy nearest-first
-  order, and the unshuffle phase visits them in the reverse of the walkthrough order.
+  order, and the unshuffle phase visits them in the reverse of the walkthrough order (or in the same order).
 - `random_poses` draws poses for training captures (the paper uses 20 per configuration).
 """
 
@@ -286,10 +286,12 @@ def heuristic_trajectory(
     phase: Phase,
     budget: int | None = DEFAULT_STEP_BUDGET,
     can_see: VisibilityOracle | None = None,
+    reverse_unshuffle: bool = True,
 ) -> list[str]:
-    """The GT-T trajectory: shuffled objects' places nearest-first; the unshuffle visits them reversed."""
+    """The GT-T trajectory: shuffled objects' places nearest-first; the unshuffle visits them reversed unless
+    reverse_unshuffle is False (then both phases take the same views, as the coverage explorer does)."""
     graph, order = heuristic_viewpoints(navigator, episode, can_see)
-    if Phase(phase) == Phase.UNSHUFFLE:
+    if Phase(phase) == Phase.UNSHUFFLE and reverse_unshuffle:
         order.reverse()
     return _tour(graph, episode.start_pose, [[v] for v in order], budget)
 

@@ -2,6 +2,7 @@
 
 uint8 AVERAGING_EMA = 0         # matched features: normalise((old + new) / 2) (official CSR code)
 uint8 AVERAGING_MEAN = 1        # matched features: normalise(sum of observations) (count-weighted mean)
+uint8 AVERAGING_FIRST = 2       # matched features frozen at first sight (the No-Update baseline)
 
 std_msgs/Header header          # stamp of the latest frame merged into the graph
 string episode_id               # episode of this graph
@@ -10,6 +11,6 @@ uint64 revision                 # +1 for every non-empty frame merged; 0 for an 
 uint32 feature_dim              # L of every node and edge feature
 uint32 object_feature_dim       # Lo of every object feature
 float32 match_threshold         # cosine a local node must strictly exceed to match (0.5 in the paper)
-uint8 averaging                 # AVERAGING_EMA or AVERAGING_MEAN
+uint8 averaging                 # AVERAGING_EMA, AVERAGING_MEAN or AVERAGING_FIRST
 SceneNode[] nodes               # ordered by id
 SceneEdge[] edges               # in insertion order

@@ -1,0 +1,653 @@
+"""Closed-loop 2-phase rearrangement on our simulator, in-process, with the paper's ablations (CSR Table 1).
+
+Each episode: walkthrough exploration, shuffle, unshuffle exploration, change detection, plan execution in the
+interactive simulator (replanning when an action fails), then the RoomR metrics. A setting fixes what is
+ground truth and what is inferred:
+
+- trajectory: "heuristic" (the GT-T views of the shuffled objects' places) or "coverage" (the explorer);
+- boxes: "gt" (the simulator's) or "learned" (the shipped detector);
+- matching: "gt" (the global node of a box is its instance's, and objects are paired across the phases by
+  instance) or "learned" (M_CSR within a phase, object-feature Hungarian across them). With either, which
+  matched object moved is decided by the scene features (similarity < moved_threshold);
+- encoder: "shipped" or "random" (a random-init encoder of the same architecture); averaging: ema or mean.
+
+Every frame of an episode is rendered once per trajectory and encoded once per (trajectory, boxes, encoder),
+so the settings that share them cost only their graph building and execution.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from csr_ros.core.change_detection import ChangeReport, detect_changes
+from csr_ros.core.phase_map import MapConfig, PhaseMap
+from csr_ros.core.planner import plan_rearrangement
+from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
+from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
+from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1
+from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
+from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector
+from csr_ros.sim.env import RearrangementEnv
+from csr_ros.sim.episode import Episode, make_episode
+from csr_ros.sim.metrics import RoomRMetrics, episode_metrics
+from csr_ros.sim.record import simulate_phase
+from csr_ros.sim.trajectories import DEFAULT_STEP_BUDGET
+from csr_ros.sim.types import Observation
+
+__all__ = [
+    "NO_OP",
+    "SETTINGS",
+    "EpisodeRunner",
+    "ExecutionResult",
+    "Setting",
+    "execute_plan",
+    "setting_by_name",
+    "summarize",
+]
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One row of the rearrangement table."""
+
+    name: str
+    trajectory: str = "coverage"
+    boxes: str = "learned"
+    matching: str = "learned"
+    encoder: str = "shipped"
+    averaging: str = "ema"
+    what: str = ""
+
+
+NO_OP = "no-op agent"
+SETTINGS: tuple[Setting, ...] = (
+    Setting("CSR (GT-MBT)", "heuristic", "gt", "gt", what="ground-truth matching, boxes and trajectories"),
+    Setting("CSR (GT-BT)", "heuristic", "gt", "learned", what="inferred matching"),
+    Setting("CSR (GT-T)", "heuristic", "learned", "learned", what="inferred boxes as well"),
+    Setting("CSR (full)", "coverage", "learned", "learned", what="the coverage explorer as well"),
+    # The baselines change one thing against GT-BT, where the encoder's matching is what is measured.
+    Setting(
+        "random features (GT-BT)",
+        "heuristic",
+        "gt",
+        "learned",
+        encoder="random",
+        what="GT-BT with a random-init encoder",
+    ),
+    Setting(
+        "mean averaging (GT-BT)",
+        "heuristic",
+        "gt",
+        "learned",
+        averaging="mean",
+        what="GT-BT with count-weighted mean instead of ema",
+    ),
+)
+
+
+def setting_by_name(name: str) -> Setting:
+    for s in SETTINGS:
+        if s.name == name:
+            return s
+    raise ValueError(f"unknown setting {name!r}; known: {[s.name for s in SETTINGS]}")
+
+
+@dataclass
+class Frame:
+    """One encoded observation: kept boxes, their ground-truth instance (-1: on no object), features."""
+
+    boxes: np.ndarray
+    instance_ids: np.ndarray
+    features: FrameFeatures
+
+
+@dataclass
+class BuiltPhase:
+    phase_map: PhaseMap
+    assignments: list[np.ndarray]
+    instance_ids: list[np.ndarray]
+    node_instance: dict[int, int]  # majority ground-truth instance of each global node
+
+
+def build_phase(
+    phase: Phase,
+    observations: Sequence[Observation],
+    frames: Sequence[Frame],
+    mapping: MapConfig,
+    gt_matching: bool,
+) -> BuiltPhase:
+    """The phase's CSR and state graph, with M_CSR or with the ground-truth matching."""
+    from csr_ros.pipeline import node_instances
+
+    phase_map = PhaseMap.create(phase, mapping)
+    node_of: dict[int, int] = {}
+    assignments, ids = [], []
+    for obs, frame in zip(observations, frames, strict=True):
+        local = to_local_graph(frame.features, obs.step, instance_ids=frame.instance_ids)
+        forced = None
+        if gt_matching:
+            forced = np.full(len(frame.instance_ids), -1, np.int64)
+            for k, inst in enumerate(frame.instance_ids.tolist()):
+                if inst >= 0 and inst in node_of and node_of[inst] not in forced:
+                    forced[k] = node_of[inst]
+        result = phase_map.add_frame(
+            local, obs.pose, obs.action or None, obs.action_success, obs.step, assignment=forced
+        )
+        assignment = result.assignment if result is not None else np.zeros(0, np.int64)
+        if gt_matching:
+            for inst, node in zip(frame.instance_ids.tolist(), assignment.tolist(), strict=True):
+                if inst >= 0:
+                    node_of.setdefault(inst, node)
+        assignments.append(assignment)
+        ids.append(frame.instance_ids)
+    return BuiltPhase(phase_map, assignments, ids, node_instances(ids, assignments))
+
+
+def phase_ari(built: BuiltPhase) -> float:
+    """Tracking ARI of a phase's node assignment against the boxes' instances (boxes on objects only)."""
+    truth = np.concatenate([np.zeros(0, np.int64), *built.instance_ids])
+    pred = np.concatenate([np.zeros(0, np.int64), *built.assignments])
+    on_object = truth >= 0
+    return adjusted_rand_index(truth[on_object], pred[on_object])
+
+
+def gt_object_matching(walk: BuiltPhase, unshuffle: BuiltPhase) -> np.ndarray:
+    """Per walkthrough node, the unshuffle node of the same instance (-1 when the instance has none)."""
+    node_of = {inst: node for node, inst in unshuffle.node_instance.items() if inst >= 0}
+    n = walk.phase_map.scene_graph.num_nodes
+    out = np.full(n, -1, np.int64)
+    used: set[int] = set()
+    for node, inst in walk.node_instance.items():
+        u = node_of.get(inst, -1)
+        if inst >= 0 and u >= 0 and u not in used:
+            out[node] = u
+            used.add(u)
+    return out
+
+
+# --------------------------------------------------------------------------------------- execution
+
+
+@dataclass
+class ExecutionResult:
+    """What the agent did with the plan: actions taken, failures, replans, objects picked and placed."""
+
+    actions: int = 0
+    failed_actions: int = 0
+    replans: int = 0
+    picked: int = 0
+    placed: int = 0
+    gave_up: int = 0
+    trace: list[tuple[str, bool]] = field(default_factory=list)
+    poses: list[AgentPose] = field(default_factory=list)  # the agent's pose after each action
+
+
+def execute_plan(
+    env: RearrangementEnv,
+    fused: StateGraph,
+    moved: Sequence[tuple[int, int]],
+    pickup_boxes: dict[tuple[int, int], np.ndarray],
+    place_boxes: dict[tuple[int, int], np.ndarray] | None = None,
+    max_actions: int = 500,
+    max_replans: int = 5,
+    tries_per_object: int = 3,
+) -> ExecutionResult:
+    """Run the rearrangement plan closed loop in `env`, from the agent's current pose.
+
+    Objects are served greedily as `plan_rearrangement` orders them, replanned from wherever the agent is.
+    A failed move is replanned from the state the agent is in. Pickup and Place are tried from the states
+    that saw the object largest first (nearest: Pickup reaches 1.5 m, Place snaps within 1.5 m of the goal),
+    up to tries_per_object states each. pickup_boxes[(fused state, unshuffle node)] is the node's box in the
+    frame seen from that state (Pickup's target); place_boxes the same for walkthrough nodes.
+    """
+    place_boxes = place_boxes or {}
+
+    def by_view_size(node: int, phase: Phase, boxes: dict[tuple[int, int], np.ndarray]) -> list[int]:
+        def area(s: int) -> float:
+            b = boxes.get((s, node))
+            return 0.0 if b is None else float((b[2] - b[0]) * (b[3] - b[1]))
+
+        return sorted(fused.states_seeing(node, phase), key=lambda s: -area(s))
+
+    result = ExecutionResult()
+
+    def act(action: str, target: np.ndarray | None = None) -> bool:
+        obs = env.step(action, target)
+        result.actions += 1
+        result.failed_actions += not obs.action_success
+        result.trace.append((action, obs.action_success))
+        result.poses.append(obs.pose)
+        return obs.action_success
+
+    def here() -> int | None:
+        return fused.find_state(env.pose)
+
+    def go_to(goals: list[int]) -> int | None:
+        """Walk to the nearest goal state, replanning after a failed move; the state reached or None."""
+        for _ in range(max_replans + 1):
+            start = here()
+            found = None if start is None else fused.shortest_path_states(start, goals)
+            if found is None:
+                return None
+            ok = True
+            for action in found[0]:
+                if result.actions >= max_actions:
+                    return None
+                if not act(action):
+                    ok = False
+                    break
+            if ok:
+                return here()
+            result.replans += 1
+        return None
+
+    remaining = list(moved)
+    while remaining and result.actions < max_actions:
+        start = here()
+        if start is None:
+            break
+        plan = plan_rearrangement(fused, remaining, start_state=start)
+        nxt = next((o for o in plan.objects if o.reachable), None)
+        if nxt is None:
+            result.gave_up += len(remaining)
+            break
+        pair = (nxt.walkthrough_node, nxt.unshuffle_node)
+        remaining.remove(pair)
+        picked = False
+        for goal in by_view_size(nxt.unshuffle_node, Phase.UNSHUFFLE, pickup_boxes)[:tries_per_object]:
+            state = go_to([goal])
+            if state is None:
+                continue
+            box = pickup_boxes.get((state, nxt.unshuffle_node))
+            if box is not None and act(PICKUP, box):
+                picked = True
+                break
+        if not picked:
+            result.gave_up += 1
+            continue
+        result.picked += 1
+        placed = False
+        for goal in by_view_size(nxt.walkthrough_node, Phase.WALKTHROUGH, place_boxes)[:tries_per_object]:
+            if go_to([goal]) is not None and act(PLACE):
+                placed = True
+                break
+        # Put it down near where the agent stands rather than hold it forever: look down, turn, retry.
+        for recover in ("LookDown", "RotateLeft", "RotateLeft", "RotateLeft"):
+            if placed or result.actions >= max_actions:
+                break
+            placed = act(PLACE) or (act(recover) and act(PLACE))
+        result.placed += placed
+    return result
+
+
+# ---------------------------------------------------------------------------------------- episodes
+
+
+@dataclass
+class EpisodeRunner:
+    """Everything one worker needs: the simulator, the detector, the encoders and the thresholds."""
+
+    mapping: MapConfig
+    change: ChangeConfig
+    detection: DetectionConfig = DetectionConfig()
+    steps: int = DEFAULT_STEP_BUDGET
+    max_actions: int = 500
+    random_seed: int = 0
+    bf16: bool = True
+
+    def __post_init__(self) -> None:
+        from csr_ros.model.checkpoint import load_checkpoint, shipped_checkpoint
+        from csr_ros.model.encoder import CSREncoder
+
+        self.env = RearrangementEnv()
+        self.detectors = {
+            "gt": FrameDetector(replace(self.detection, backend="gt")),
+            "learned": FrameDetector(replace(self.detection, backend="learned")),
+        }
+        scene, object_ = shipped_checkpoint("scene"), shipped_checkpoint("object")
+        _, config, _ = load_checkpoint(scene)
+        import torch
+
+        torch.manual_seed(self.random_seed)
+        random_scene, random_object = CSREncoder(config), CSREncoder(config)
+        self.encoders = {
+            "shipped": FrameEncoder(scene, object_, bf16=self.bf16),
+            "random": FrameEncoder(random_scene, random_object, bf16=self.bf16),
+        }
+
+    def close(self) -> None:
+        self.env.close()
+
+    def run(
+        self,
+        room_seed: int,
+        settings: Sequence[Setting],
+        moved_thresholds: dict[str, float] | None = None,
+        execute: bool = True,
+        sweep: Sequence[float] = (),
+        tracking_grid: Sequence[float] = (),
+        log: Callable[[str], None] = lambda _: None,
+        figure_setting: str | None = None,
+    ) -> dict[str, Any]:
+        """One episode under every setting. With execute=False only the change detection is scored (for the
+        val calibration), for each moved threshold in `sweep` as well. With a tracking_grid, also the tracking
+        evaluation on the coverage trajectories with ground-truth boxes (see `tracking`)."""
+        episode = make_episode(room_seed)
+        walk_goal = episode.poses(Phase.WALKTHROUGH)
+        start = episode.poses(Phase.UNSHUFFLE)
+        noop = episode_metrics(walk_goal, start, start)
+        out: dict[str, Any] = {
+            "room_seed": room_seed,
+            "shuffled": [int(i) for i in episode.shuffled],
+            "moved": [int(i) for i in episode.moved],
+            NO_OP: _metrics_dict(noop),
+            "settings": {},
+        }
+        rendered: dict[str, dict[Phase, list[Observation]]] = {}
+        encoded: dict[tuple[str, str, str], dict[Phase, list[Frame]]] = {}
+        for setting in settings:
+            if setting.trajectory not in rendered:
+                rendered[setting.trajectory] = {
+                    p: simulate_phase(self.env, episode, p, setting.trajectory, self.steps, False)[0]
+                    for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
+                }
+            key = (setting.trajectory, setting.boxes, setting.encoder)
+            if key not in encoded:
+                encoded[key] = {
+                    p: self._encode(obs, setting.boxes, setting.encoder)
+                    for p, obs in rendered[setting.trajectory].items()
+                }
+            threshold = (moved_thresholds or {}).get(setting.name, self.change.moved_threshold)
+            result = self._setting(
+                episode,
+                setting,
+                rendered[setting.trajectory],
+                encoded[key],
+                threshold,
+                execute,
+                sweep,
+                figure=setting.name == figure_setting,
+            )
+            out["settings"][setting.name] = result
+            log(f"    {setting.name:26s} {_short(result)}")
+        if tracking_grid:
+            if "coverage" not in rendered:
+                rendered["coverage"] = {
+                    p: simulate_phase(self.env, episode, p, "coverage", self.steps)[0]
+                    for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
+                }
+            key = ("coverage", "gt", "shipped")
+            if key not in encoded:
+                encoded[key] = {
+                    p: self._encode(obs, "gt", "shipped") for p, obs in rendered["coverage"].items()
+                }
+            out["tracking"] = {
+                p.name.lower(): self.tracking(p, rendered["coverage"][p], encoded[key][p], tracking_grid)
+                for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
+            }
+            t = out["tracking"]["walkthrough"]
+            log(
+                f"    tracking ARI (walkthrough) CSR {t['csr']:.3f}, No-Update {t['no_update']:.3f}, "
+                f"Opt {t['opt']:.3f} at {t['opt_threshold']:g}"
+            )
+        return out
+
+    def tracking(
+        self,
+        phase: Phase,
+        observations: Sequence[Observation],
+        frames: Sequence[Frame],
+        grid: Sequence[float],
+    ) -> dict[str, float]:
+        """Within-trajectory clustering ARI (ground-truth boxes): CSR at the configured threshold, No-Update
+        (features frozen at first sight) and Opt (the best threshold of `grid` for this sequence)."""
+
+        def ari(mapping: MapConfig) -> float:
+            return phase_ari(build_phase(phase, observations, frames, mapping, False))
+
+        by_threshold = {t: ari(replace(self.mapping, match_threshold=t)) for t in grid}
+        best = max(by_threshold, key=lambda t: by_threshold[t])
+        return {
+            "csr": ari(self.mapping),
+            "no_update": ari(replace(self.mapping, averaging="first")),
+            "opt": by_threshold[best],
+            "opt_threshold": best,
+            "boxes": int(sum(len(f.instance_ids) for f in frames)),
+            "instances": len({int(i) for f in frames for i in f.instance_ids.tolist()}),
+        }
+
+    def _encode(self, observations: Sequence[Observation], boxes: str, encoder: str) -> list[Frame]:
+        detect, enc = self.detectors[boxes], self.encoders[encoder]
+        frames = []
+        for obs in observations:
+            b, ids = detect.detect(obs.rgb, obs.boxes, obs.instance_ids)
+            frames.append(Frame(b, np.asarray(ids, np.int64), enc.encode_frame(obs.rgb, b)))
+        return frames
+
+    def _setting(
+        self,
+        episode: Episode,
+        setting: Setting,
+        observations: dict[Phase, list[Observation]],
+        frames: dict[Phase, list[Frame]],
+        moved_threshold: float,
+        execute: bool,
+        sweep: Sequence[float],
+        figure: bool = False,
+    ) -> dict[str, Any]:
+        mapping = replace(self.mapping, averaging=setting.averaging)
+        gt = setting.matching == "gt"
+        built = {
+            p: build_phase(p, observations[p], frames[p], mapping, gt)
+            for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
+        }
+        w, u = built[Phase.WALKTHROUGH], built[Phase.UNSHUFFLE]
+        moved_truth = {int(i) for i in episode.moved}
+        seen = {
+            p.name.lower(): {int(i) for o in observations[p] for i in o.instance_ids.tolist()} for p in built
+        }
+        out: dict[str, Any] = {
+            "frames": {p.name.lower(): len(observations[p]) for p in built},
+            "nodes": {p.name.lower(): _num_nodes(b) for p, b in built.items()},
+            "instances_seen": {k: len(v) for k, v in seen.items()},
+            "ari": {p.name.lower(): phase_ari(b) for p, b in built.items()},
+            "moved_seen_both": len(moved_truth & seen["walkthrough"] & seen["unshuffle"]),
+            "moved_threshold": moved_threshold,
+        }
+        if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
+            report = ChangeReport()
+        else:
+            report = self._changes(w, u, gt, moved_threshold)
+            if sweep:
+                out["sweep"] = {
+                    f"{t:g}": _moved_scores(self._changes(w, u, gt, t), w, u, moved_truth) for t in sweep
+                }
+        out["changes"] = _moved_scores(report, w, u, moved_truth)
+        if not execute:
+            return out
+        fused = fuse_state_graphs(w.phase_map.state_graph, u.phase_map.state_graph)
+        boxes: dict[Phase, dict[tuple[int, int], np.ndarray]] = {}
+        for p, b in built.items():  # per (fused state, node): the node's box seen from there
+            boxes[p] = {}
+            for obs, frame, assignment in zip(observations[p], frames[p], b.assignments, strict=True):
+                state = fused.find_state(obs.pose)
+                for node, box in zip(assignment.tolist(), frame.boxes, strict=True):
+                    boxes[p].setdefault((state, node), box)
+        # The agent starts where the unshuffle exploration left it, in the shuffled room.
+        self.env.reset(episode, Phase.UNSHUFFLE)
+        self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)
+        pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
+        execution = execute_plan(
+            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions
+        )
+        metrics = episode_metrics(
+            episode.poses(Phase.WALKTHROUGH), episode.poses(Phase.UNSHUFFLE), self.env.current_object_poses()
+        )
+        out["execution"] = {k: v for k, v in asdict(execution).items() if k not in ("trace", "poses")}
+        out["metrics"] = _metrics_dict(metrics)
+        if figure:
+            self.figure = episode_figure(
+                episode, setting, observations, frames, built, report, execution, out
+            )
+        return out
+
+    def _changes(self, w: BuiltPhase, u: BuiltPhase, gt: bool, moved_threshold: float) -> ChangeReport:
+        matching = gt_object_matching(w, u) if gt else None
+        return detect_changes(
+            w.phase_map.scene_graph,
+            u.phase_map.scene_graph,
+            self.change.object_match_threshold,
+            moved_threshold,
+            object_matching=matching,
+        )
+
+
+def episode_figure(
+    episode: Episode,
+    setting: Setting,
+    observations: dict[Phase, list[Observation]],
+    frames: dict[Phase, list[Frame]],
+    built: dict[Phase, BuiltPhase],
+    report: ChangeReport,
+    execution: ExecutionResult,
+    result: dict[str, Any],
+) -> np.ndarray:
+    """One episode as a picture (RGB): the top-down room with both trajectories and the executed plan, beside
+    the walkthrough and unshuffle frames of every moved object (found or missed)."""
+    import cv2
+
+    from csr_ros.eval.episode_figure import FrameView, draw_summary
+    from csr_ros.sim.draw import draw_episode
+
+    views = {
+        p: [
+            FrameView(o.rgb, f.boxes, f.instance_ids, a)
+            for o, f, a in zip(observations[p], frames[p], built[p].assignments, strict=True)
+        ]
+        for p in built
+    }
+    w, u = built[Phase.WALKTHROUGH], built[Phase.UNSHUFFLE]
+    found = {
+        w.node_instance.get(m.walkthrough_node)
+        for m in report.moved
+        if w.node_instance.get(m.walkthrough_node) == u.node_instance.get(m.unshuffle_node)
+    }
+    m = result["metrics"]
+    lines = [
+        f"room {episode.room_seed}, {setting.name}: {result['changes']['correct']} of "
+        f"{len(episode.moved)} moved "
+        f"found ({result['changes']['flagged']} flagged); plan executed in {execution.actions} actions",
+        f"end: {m['end_misplaced']} of {m['start_misplaced']} misplaced, Success {int(m['success'])}, "
+        f"%FixedStrict {100 * m['fixed_strict']:.0f}, %E {100 * m['energy']:.0f}",
+    ]
+    summary = draw_summary(
+        views[Phase.WALKTHROUGH],
+        views[Phase.UNSHUFFLE],
+        list(episode.moved),
+        {x.walkthrough_node for x in report.moved},
+        {x.unshuffle_node for x in report.moved},
+        found,
+        lines,
+    )
+    top = cv2.cvtColor(
+        draw_episode(
+            episode,
+            [o.pose for o in observations[Phase.WALKTHROUGH]],
+            [o.pose for o in observations[Phase.UNSHUFFLE]],
+            plan_poses=[observations[Phase.UNSHUFFLE][-1].pose, *execution.poses],
+        ),
+        cv2.COLOR_BGR2RGB,
+    )
+    height = max(top.shape[0], summary.shape[0])
+
+    def pad(img: np.ndarray) -> np.ndarray:
+        return np.vstack([img, np.full((height - img.shape[0], img.shape[1], 3), 255, np.uint8)])
+
+    return np.hstack([pad(top), np.full((height, 8, 3), 255, np.uint8), pad(summary)])
+
+
+def _num_nodes(built: BuiltPhase) -> int:
+    graph = built.phase_map.scene_graph
+    return 0 if graph is None else graph.num_nodes
+
+
+def _moved_scores(report: ChangeReport, w: BuiltPhase, u: BuiltPhase, truth: set[int]) -> dict[str, Any]:
+    flagged = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
+    precision, recall, f1 = moved_f1(flagged, w.node_instance, u.node_instance, truth)
+    correct = sum(
+        1
+        for a, b in flagged
+        if w.node_instance.get(a) == u.node_instance.get(b) and w.node_instance.get(a) in truth
+    )
+    return {
+        "matched": len(report.matches),
+        "flagged": len(flagged),
+        "correct": correct,
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+    }
+
+
+def _metrics_dict(m: RoomRMetrics) -> dict[str, Any]:
+    return {
+        "success": bool(m.success),
+        "fixed_strict": float(m.fixed_strict),
+        "misplaced": float(m.misplaced),
+        "energy": float(m.energy_fraction),
+        "start_misplaced": int(m.num_start_misplaced),
+        "end_misplaced": int(m.num_end_misplaced),
+        "fixed": int(sum(o.fixed for o in m.per_object.values())),
+        "newly_misplaced": len(m.newly_misplaced),
+    }
+
+
+def _short(r: dict[str, Any]) -> str:
+    c = r["changes"]
+    text = f"moved found {c['correct']}/{c['flagged']} flagged"
+    if "metrics" in r:
+        m = r["metrics"]
+        text += (
+            f", {r['execution']['actions']} actions, success {int(m['success'])}, "
+            f"fixed {m['fixed_strict']:.2f}, misplaced {m['misplaced']:.2f}, E {m['energy']:.2f}"
+        )
+    return text
+
+
+# ----------------------------------------------------------------------------------------- summary
+
+METRIC_COLUMNS = (
+    ("success", "Success"),
+    ("fixed_strict", "%FixedStrict"),
+    ("misplaced", "%Misplaced"),
+    ("energy", "%E"),
+)
+
+
+def summarize(episodes: Sequence[dict[str, Any]], settings: Sequence[Setting]) -> list[dict[str, Any]]:
+    """Mean RoomR metrics (in %) per row, as in the paper's Table 1, plus change-detection recall."""
+    rows = []
+    names = [NO_OP] + [s.name for s in settings]
+    for name in names:
+        per = [e[NO_OP] if name == NO_OP else e["settings"][name]["metrics"] for e in episodes]
+        row: dict[str, Any] = {"row": name, "episodes": len(per)}
+        for key, _ in METRIC_COLUMNS:
+            values = [float(m[key]) for m in per]
+            row[key] = 100.0 * float(np.mean(values)) if values else math.nan
+        if name != NO_OP:
+            ch = [e["settings"][name]["changes"] for e in episodes]
+            truth = sum(len(e["moved"]) for e in episodes)
+            row["moved_found"] = sum(c["correct"] for c in ch)
+            row["moved_total"] = truth
+            row["flagged"] = sum(c["flagged"] for c in ch)
+            row["ari"] = float(
+                np.mean([np.mean(list(e["settings"][name]["ari"].values())) for e in episodes])
+            )
+            row["actions"] = float(np.mean([e["settings"][name]["execution"]["actions"] for e in episodes]))
+        rows.append(row)
+    return rows

@@ -1,0 +1,145 @@
+"""The evaluation suite: the closed-loop rearrangement harness on a real simulated episode, the table and
+threshold helpers, and `csr_eval --tiny` producing every table (the harness, not the numbers)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from csr_ros.eval import suite
+from csr_ros.eval.rearrangement import NO_OP, SETTINGS, EpisodeRunner, setting_by_name, summarize
+from csr_ros.pipeline import load_pipeline_configs
+
+SEED = 201_000  # a test-split room the suite's reduced size also runs
+
+
+@pytest.fixture(scope="module")
+def runner() -> EpisodeRunner:
+    torch.set_num_threads(1)
+    detection, mapping, change = load_pipeline_configs()
+    r = EpisodeRunner(mapping, change, detection, steps=60)
+    yield r
+    r.close()
+
+
+def test_ground_truth_matching_with_every_object_flagged_fixes_the_room(runner: EpisodeRunner) -> None:
+    # Threshold 1.0 flags every matched object as moved: the plan then picks up and puts back everything the
+    # agent saw, so a truly moved object it reaches ends at its goal (Place snaps near the goal). Putting back
+    # everything may also misplace a little (a receptacle's box picks up what stands on it), so this only
+    # asks for a real fix.
+    name = "CSR (GT-MBT)"
+    out = runner.run(SEED, [setting_by_name(name)], moved_thresholds={name: 1.0}, figure_setting=name)
+    r = out["settings"][name]
+    assert r["ari"] == {"walkthrough": 1.0, "unshuffle": 1.0}  # ground-truth matching tracks perfectly
+    assert r["changes"]["flagged"] == r["changes"]["matched"] > 0
+    ex, m = r["execution"], r["metrics"]
+    assert ex["picked"] >= 1 and ex["placed"] == ex["picked"], ex
+    assert m["start_misplaced"] == len(out["moved"]) > 0
+    assert m["fixed"] >= 1 and m["energy"] < 1.0, (m, ex)
+    assert out[NO_OP]["end_misplaced"] == out[NO_OP]["start_misplaced"] and not out[NO_OP]["success"]
+    figure = runner.figure
+    assert figure.ndim == 3 and figure.shape[2] == 3 and figure.shape[0] > 200 and figure.std() > 10
+
+
+def test_a_threshold_that_flags_nothing_leaves_the_room_as_it_was(runner: EpisodeRunner) -> None:
+    name = "CSR (GT-MBT)"
+    out = runner.run(SEED, [setting_by_name(name)], moved_thresholds={name: -1.0})
+    r = out["settings"][name]
+    assert r["changes"]["flagged"] == 0 and r["execution"]["actions"] == 0
+    assert r["metrics"] == out[NO_OP]
+
+
+def _episode(moved: int, found: int, success: bool) -> dict:
+    metrics = {
+        "success": success,
+        "fixed_strict": 1.0 if success else 0.0,
+        "misplaced": 0.0 if success else 1.0,
+        "energy": 0.0 if success else 1.0,
+        "start_misplaced": moved,
+        "end_misplaced": 0 if success else moved,
+        "newly_misplaced": 0,
+    }
+    noop = dict(metrics, success=False, fixed_strict=0.0, misplaced=1.0, energy=1.0, end_misplaced=moved)
+    setting = {
+        "metrics": metrics,
+        "execution": {"actions": 10},
+        "ari": {"walkthrough": 0.5, "unshuffle": 0.7},
+        "changes": {"correct": found, "flagged": found + 1},
+        "sweep": {f"{t:g}": {"f1": 1.0 if t == 0.95 else 0.2} for t in suite.MOVED_GRID},
+    }
+    return {"moved": list(range(moved)), NO_OP: noop, "settings": {s.name: setting for s in SETTINGS}}
+
+
+def test_summary_means_and_threshold_choice() -> None:
+    episodes = [_episode(2, 1, True), _episode(4, 0, False)]
+    rows = summarize(episodes, SETTINGS)
+    assert [r["row"] for r in rows] == [NO_OP] + [s.name for s in SETTINGS]
+    assert rows[0]["success"] == 0.0 and rows[0]["misplaced"] == 100.0
+    full = rows[1]
+    assert full["success"] == 50.0 and full["fixed_strict"] == 50.0 and full["energy"] == 50.0
+    assert (full["moved_found"], full["moved_total"], full["flagged"]) == (1, 6, 3)
+    assert full["ari"] == pytest.approx(0.6) and full["actions"] == 10.0
+    chosen, table = suite.choose_thresholds(episodes, 0.8)
+    assert set(chosen.values()) == {0.95} and len(table) == len(SETTINGS)
+    text = suite.rearrangement_table(rows)
+    for s in SETTINGS:
+        assert s.name in text
+
+
+def test_tiny_suite_produces_every_table(tmp_path: Path, ros_env: dict[str, str]) -> None:
+    out = tmp_path / "results"
+    command = [sys.executable, "-m", "csr_ros.eval.suite", "--tiny", "--workers", "1", "--out", str(out)]
+    result = subprocess.run(command, env=ros_env, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    report = (out / "report.md").read_text()
+    for heading in (
+        "## Calibration",
+        "## Rearrangement",
+        "## Tracking",
+        "## Representation",
+        "## Speed and scale",
+        "Encoder (n^2",
+        "Graph update (M_CSR)",
+        "Pipeline (ROS / in-process",
+    ):
+        assert heading in report, heading
+    for row in [
+        NO_OP,
+        *(s.name for s in SETTINGS),
+        "No-Update",
+        "Opt (best threshold",
+        "random init",
+        "in-process",
+        "through ROS",
+    ]:
+        assert row in report, row
+    data = json.loads((out / "report.json").read_text())
+    assert set(data) >= {
+        "rearrangement",
+        "tracking",
+        "representation",
+        "speed",
+        "moved_thresholds",
+        "machine",
+    }
+    assert len(data["rearrangement"]) == len(SETTINGS) + 1
+    assert data["tracking"]["sequences"] == 2
+    lines = (out / "rearrangement_episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["room_seed"] == SEED
+    image = cv2.imread(str(out / "episode.png"))
+    assert image is not None and image.shape[0] > 200
+    assert os.path.getsize(out / "suite.log") > 0
+
+
+def test_bad_arguments_exit_with_a_usage_error(tmp_path: Path) -> None:
+    for args in (["--test-episodes", "0"], ["--skip", "everything"], ["--tiny", "--full"]):
+        with pytest.raises(SystemExit) as exc:
+            suite.main([*args, "--out", str(tmp_path)])
+        assert exc.value.code == 2
