@@ -20,7 +20,7 @@ help:
 	@echo "make setup   create .venv, install pinned requirements, build csr_msgs, install csr_ros"
 	@echo "make test    setup (if needed), then run the test suite"
 	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
-	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/, about 25 min)"
+	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
 	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 2 h on 2 CPU cores)"
 	@echo "make lint    ruff check"

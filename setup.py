@@ -30,6 +30,7 @@ CONSOLE_SCRIPTS = [
     "change_detector = csr_ros.nodes.change_detector:main",
     "planner = csr_ros.nodes.planner:main",
     "annotator = csr_ros.nodes.annotator:main",
+    "sim_robot = csr_ros.nodes.sim_robot:main",
     "csr_launch = csr_ros.tools.launch:main",
     "csr_echo = csr_ros.tools.echo:main",
     "csr_demo = csr_ros.tools.demo:main",

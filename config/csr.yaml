@@ -28,11 +28,6 @@ graph_builder:
 
 change_detector:
   ros__parameters:
-    # Where boxes come from: "learned" (the shipped class-agnostic detector), "gt" (the bag's ground-truth
-    # boxes, the paper's GT-box ablation) or "proposals" (classical OpenCV proposals).
-    backend: "learned"
-    # learned backend: minimum objectness score of a box.
-    score_threshold: 0.3
     # Walkthrough and unshuffle nodes are the same object when their object-feature cosine exceeds this.
     object_match_threshold: 0.4
     # A matched object moved when its scene-node cosine is below this.

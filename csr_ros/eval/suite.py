@@ -1,6 +1,6 @@
 """csr_eval: the evaluation suite. Every number of the README's Results comes from here.
 
-    csr_eval --out results/            # reduced size (under 30 min on 2 CPU cores)
+    csr_eval --out results/            # reduced size: 6 val + 12 test episodes
     csr_eval --out results/ --full     # 100 val + 100 test episodes, the full held-out sets
     csr_eval --out /tmp/r --tiny       # a few minutes: every table, numbers meaningless (the CI test)
 

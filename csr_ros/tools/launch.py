@@ -206,6 +206,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--bags", nargs="*", default=[], help="bags to replay, in order (none: no bag_player)"
     )
     parser.add_argument("--rate", type=float, default=1.0, help="bag playback rate multiplier")
+    parser.add_argument("--sim-room", type=int, default=None, metavar="SEED",
+                        help="instead of bags: the simulator as the robot (sim_robot) runs this room's "
+                        "episode closed loop, and the launch ends when it does")  # fmt: skip
     parser.add_argument(
         "--params", type=Path, default=None, help="ROS parameter file (default: config/csr.yaml)"
     )
@@ -232,6 +235,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"unknown nodes {unknown}; choose from {PIPELINE + OPTIONAL}")
         if any("=" not in e or not e.partition("=")[2].strip() for e in args.extra):
             raise ValueError("--extra expects NAME=COMMAND")
+        if args.bags and args.sim_room is not None:
+            raise ValueError("give --bags or --sim-room, not both")
         for bag in args.bags:
             if not Path(bag).exists():
                 raise FileNotFoundError(f"bag not found: {bag}")
@@ -253,11 +258,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"wait_for:=[{', '.join(wait)}]", *overrides.get(PLAYER, []),
         ]  # fmt: skip
         player = ProcessSpec(PLAYER, node_command(PLAYER, params, player_overrides))
+    until = args.until
+    if args.sim_room is not None:
+        image_subs = sum(n in ("detector", "encoder", "annotator") for n in args.nodes)
+        step_subs = sum(n in ("graph_builder", "change_detector", "planner") for n in args.nodes)
+        robot = [f"room_seed:={args.sim_room}", f"image_subscribers:={image_subs}",
+                 f"step_subscribers:={step_subs}", *overrides.get("sim_robot", [])]  # fmt: skip
+        player = ProcessSpec("sim_robot", node_command("sim_robot", params, robot))
+        until = until or "sim_robot"
     launcher = Launcher(args.stop_timeout)
     launcher.width = max(
         len(s.name) for s in [*specs, *([player] if player else [])] + [ProcessSpec("launch", [])]
     )
-    code = run(launcher, specs, player, args.until, args.drain_timeout)
+    code = run(launcher, specs, player, until, args.drain_timeout)
     launcher.log("launch", f"exit code {code}")
     return code
 

@@ -1,0 +1,269 @@
+"""sim_robot: the simulator as the robot, closed loop through the node graph.
+
+It runs one rearrangement episode live: the walkthrough and the unshuffle exploration are rendered and
+published as they happen (camera frames, agent steps and ground-truth boxes, on the topics and with the
+types of a recorded bag), then it waits for the planner's plan, executes it in the simulator (replanning when
+an action fails, the evaluation suite's `execute_plan`) and reports the RoomR metrics.
+
+To find what Pickup and Place refer to, it listens to the pipeline like any robot would: the detections and
+the graph updates of every frame it sent (which box became which global node) and the fused state graph.
+
+    sim_robot --ros-args -p room_seed:=201000 -p result_path:=/tmp/result.json
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import rclpy
+from csr_msgs.msg import AgentStep, DetectionArray, GraphUpdate
+from csr_msgs.msg import RearrangementPlan as RearrangementPlanMsg
+from csr_msgs.msg import StateGraph as StateGraphMsg
+from rclpy.node import Node
+from sensor_msgs.msg import CompressedImage
+
+from csr_ros.bag.episode_bag import JPEG_FORMAT
+from csr_ros.conversions import (
+    boxes_from_msg,
+    detections_to_msg,
+    make_header,
+    pose_to_msg,
+    stamp_to_ns,
+    state_graph_from_msg,
+)
+from csr_ros.core.types import Phase
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
+from csr_ros.sim.types import Observation
+
+PHASE_NAMES = {Phase.WALKTHROUGH: "walkthrough", Phase.UNSHUFFLE: "unshuffle"}
+
+
+class SimRobot(Node):
+    """One episode in the simulator, published live; then the plan, executed."""
+
+    def __init__(self) -> None:
+        super().__init__("sim_robot")
+        self.room_seed = int(declare(self, "room_seed", 201000, "room (and episode) seed of the episode"))
+        self.trajectory = declare(self, "trajectory", "coverage", "exploration: 'coverage' or 'heuristic'")
+        self.steps = int(declare(self, "steps", 150, "actions per exploration phase"))
+        self.rate_hz = float(declare(self, "rate_hz", 5.0, "frames per second published while exploring"))
+        self.image_subscribers = int(
+            declare(
+                self,
+                "image_subscribers",
+                2,
+                "before the first frame, wait for this many image subscribers (detector, encoder)",
+            )
+        )
+        self.step_subscribers = int(
+            declare(
+                self,
+                "step_subscribers",
+                3,
+                "and this many agent-step subscribers (graph_builder, change_detector, planner)",
+            )
+        )
+        self.settle_s = float(declare(self, "settle_s", 2.0, "then wait this long (discovery settles)"))
+        self.wait_timeout_s = float(declare(self, "wait_timeout_s", 60.0, "give up waiting for subscribers"))
+        self.plan_timeout_s = float(
+            declare(self, "plan_timeout_s", 120.0, "give up waiting for the plan after the unshuffle phase")
+        )
+        self.max_actions = int(declare(self, "max_actions", 500, "action budget of the plan execution"))
+        self.result_path = declare(self, "result_path", "", "write the episode's result here as JSON")
+        if self.trajectory not in ("coverage", "heuristic"):
+            raise ValueError(f"trajectory must be 'coverage' or 'heuristic', got {self.trajectory!r}")
+        if self.steps < 1 or not self.rate_hz > 0 or self.max_actions < 0:
+            raise ValueError("steps must be >= 1, rate_hz > 0 and max_actions >= 0")
+        from csr_ros.sim.env import RearrangementEnv
+        from csr_ros.sim.episode import make_episode
+        from csr_ros.sim.record import episode_id_of
+
+        self.episode = make_episode(self.room_seed)
+        self.episode_id = episode_id_of(self.room_seed)
+        self.env = RearrangementEnv()
+        self.image_pub = self.create_publisher(CompressedImage, "camera/image_raw/compressed", RELIABLE_QOS)
+        self.step_pub = self.create_publisher(AgentStep, "agent/step", RELIABLE_QOS)
+        self.gt_pub = self.create_publisher(DetectionArray, "csr/gt/detections", RELIABLE_QOS)
+        self.create_subscription(DetectionArray, "csr/detections", self.on_detections, RELIABLE_QOS)
+        self.create_subscription(GraphUpdate, "csr/graph_updates", self.on_update, RELIABLE_QOS)
+        self.create_subscription(StateGraphMsg, "csr/state_graph", self.on_state_graph, SNAPSHOT_QOS)
+        self.create_subscription(RearrangementPlanMsg, "csr/plan", self.on_plan, SNAPSHOT_QOS)
+        self.poses: dict[int, tuple[Phase, Any]] = {}  # stamp -> (phase, pose) of every frame sent
+        self.detections: dict[int, np.ndarray] = {}  # stamp -> boxes the pipeline used
+        self.updates: dict[int, np.ndarray] = {}  # stamp -> global node of each box
+        self.fused: StateGraphMsg | None = None
+        self.plan: RearrangementPlanMsg | None = None
+        self.result: dict[str, Any] = {}
+        self.get_logger().info(
+            f"room {self.room_seed} ({self.episode.split}), {len(self.episode.moved)} moved "
+            f"{list(self.episode.moved)}; {self.trajectory} exploration of {self.steps} steps at "
+            f"{self.rate_hz:g} Hz"
+        )
+
+    # ------------------------------------------------------------------------------------ callbacks
+
+    def on_detections(self, msg: DetectionArray) -> None:
+        self.detections[stamp_to_ns(msg.header.stamp)] = boxes_from_msg(msg)
+
+    def on_update(self, msg: GraphUpdate) -> None:
+        if msg.episode_id == self.episode_id:
+            self.updates[stamp_to_ns(msg.header.stamp)] = np.asarray(msg.assignment, np.int64)
+
+    def on_state_graph(self, msg: StateGraphMsg) -> None:
+        if msg.episode_id == self.episode_id and msg.phase == StateGraphMsg.PHASE_FUSED:
+            self.fused = msg
+
+    def on_plan(self, msg: RearrangementPlanMsg) -> None:
+        if msg.episode_id == self.episode_id:
+            self.plan = msg
+
+    # ------------------------------------------------------------------------------------- the run
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            rclpy.spin_once(self, timeout_sec=min(left, 0.05))
+
+    def wait_for_subscribers(self) -> None:
+        deadline = time.monotonic() + self.wait_timeout_s
+        pubs = ((self.image_pub, self.image_subscribers), (self.step_pub, self.step_subscribers))
+        while any(p.get_subscription_count() < n for p, n in pubs):
+            if time.monotonic() > deadline:
+                counts = ", ".join(f"{p.topic_name} {p.get_subscription_count()}/{n}" for p, n in pubs)
+                raise TimeoutError(f"subscribers still missing after {self.wait_timeout_s:.0f} s: {counts}")
+            rclpy.spin_once(self, timeout_sec=0.05)
+        self.spin_for(self.settle_s)
+
+    def publish(self, phase: Phase, obs: Observation, stamp_ns: int, end_of_phase: bool) -> None:
+        header = make_header(stamp_ns, "camera")
+        ok, jpeg = cv2.imencode(
+            ".jpg", cv2.cvtColor(obs.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90]
+        )
+        if not ok:
+            raise RuntimeError("OpenCV failed to JPEG-encode the frame")
+        h, w = obs.rgb.shape[:2]
+        self.image_pub.publish(CompressedImage(header=header, format=JPEG_FORMAT, data=jpeg.tobytes()))
+        self.gt_pub.publish(
+            detections_to_msg(
+                obs.boxes, header, w, h, instance_ids=obs.instance_ids, pickupable=obs.pickupable
+            )
+        )
+        self.step_pub.publish(
+            AgentStep(
+                header=make_header(stamp_ns),
+                episode_id=self.episode_id,
+                phase=int(phase),
+                step_index=int(obs.step),
+                action=obs.action,
+                action_success=bool(obs.action_success),
+                pose=pose_to_msg(obs.pose),
+                end_of_phase=end_of_phase,
+            )
+        )
+        self.poses[stamp_ns] = (phase, obs.pose)
+
+    def explore(self, phase: Phase, t0_ns: int) -> int:
+        """Plan the phase's trajectory, then act and publish each frame at rate_hz; returns the next stamp."""
+        from csr_ros.sim.record import simulate_phase
+
+        # simulate_phase renders the whole (open-loop) trajectory; publishing paces it like a camera would.
+        observations, _ = simulate_phase(self.env, self.episode, phase, self.trajectory, self.steps, False)
+        period = 1.0 / self.rate_hz
+        start = time.monotonic()
+        for k, obs in enumerate(observations):
+            while (delay := start + k * period - time.monotonic()) > 0:
+                rclpy.spin_once(self, timeout_sec=min(delay, 0.05))
+            self.publish(phase, obs, t0_ns + k * int(period * 1e9), k == len(observations) - 1)
+        self.get_logger().info(f"{PHASE_NAMES[phase]}: {len(observations)} frames published")
+        self.last_pose = observations[-1].pose
+        return t0_ns + len(observations) * int(period * 1e9)
+
+    def run(self) -> None:
+        from csr_ros.eval.rearrangement import execute_plan
+        from csr_ros.sim.metrics import episode_metrics
+
+        self.wait_for_subscribers()
+        t0 = time.time_ns()
+        stamp = self.explore(Phase.WALKTHROUGH, t0)
+        self.explore(Phase.UNSHUFFLE, stamp + 1_000_000_000)
+        deadline = time.monotonic() + self.plan_timeout_s
+        while self.plan is None or self.fused is None:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no plan for {self.episode_id} within {self.plan_timeout_s:.0f} s")
+            rclpy.spin_once(self, timeout_sec=0.05)
+        self.spin_for(0.5)  # the last graph updates
+        fused = state_graph_from_msg(self.fused)
+        boxes: dict[Phase, dict[tuple[int, int], np.ndarray]] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
+        for stamp_ns, (phase, pose) in self.poses.items():
+            det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
+            if det is None or assignment is None or len(det) != len(assignment):
+                continue
+            state = fused.find_state(pose)
+            for node, box in zip(assignment.tolist(), det, strict=True):
+                boxes[phase].setdefault((state, node), box)
+        pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects if o.reachable]
+        self.get_logger().info(
+            f"plan: {len(self.plan.objects)} objects ({len(pairs)} reachable), {len(self.plan.actions)} "
+            "actions; executing from the end of the unshuffle"
+        )
+        self.env.reset(self.episode, Phase.UNSHUFFLE)
+        self.env.set_agent_pose(self.last_pose)
+        execution = execute_plan(
+            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions
+        )
+        m = episode_metrics(
+            self.episode.poses(Phase.WALKTHROUGH),
+            self.episode.poses(Phase.UNSHUFFLE),
+            self.env.current_object_poses(),
+        )
+        self.result = {
+            "room_seed": self.room_seed,
+            "episode_id": self.episode_id,
+            "moved": list(self.episode.moved),
+            "frames_sent": len(self.poses),
+            "graph_updates": len(self.updates),
+            "plan_objects": len(self.plan.objects),
+            "actions": execution.actions,
+            "failed_actions": execution.failed_actions,
+            "picked": execution.picked,
+            "placed": execution.placed,
+            "success": bool(m.success),
+            "fixed_strict": m.fixed_strict,
+            "misplaced": m.misplaced,
+            "energy": m.energy_fraction,
+            "start_misplaced": m.num_start_misplaced,
+            "end_misplaced": m.num_end_misplaced,
+        }
+        self.get_logger().info(
+            f"executed {execution.actions} actions ({execution.failed_actions} failed, {execution.picked} "
+            f"picked, {execution.placed} placed): Success {int(m.success)}, "
+            f"%FixedStrict {100 * m.fixed_strict:.0f}, %Misplaced {100 * m.misplaced:.0f}, "
+            f"%E {100 * m.energy_fraction:.0f}"
+        )
+        if self.result_path:
+            from csr_ros.bag.episode_bag import write_json_atomic
+
+            write_json_atomic(Path(self.result_path), self.result)
+
+    def destroy_node(self) -> None:
+        self.env.close()
+        super().destroy_node()
+
+
+def run_episode(node: SimRobot) -> None:
+    node.run()
+    node.spin_for(0.5)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(SimRobot, args, run=run_episode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
