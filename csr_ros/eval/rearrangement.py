@@ -31,7 +31,7 @@ from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
 from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1
 from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
-from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector
+from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector, node_instances
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode
 from csr_ros.sim.metrics import RoomRMetrics, episode_metrics
@@ -122,8 +122,6 @@ def build_phase(
     gt_matching: bool,
 ) -> BuiltPhase:
     """The phase's CSR and state graph, with M_CSR or with the ground-truth matching."""
-    from csr_ros.pipeline import node_instances
-
     phase_map = PhaseMap.create(phase, mapping)
     node_of: dict[int, int] = {}
     assignments, ids = [], []

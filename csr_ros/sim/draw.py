@@ -125,17 +125,26 @@ def draw_episode(
         if points:
             cv2.circle(image, points[0], 8, colour, 2, cv2.LINE_AA)
 
-    y = height - LEGEND_PX + 22
     legend = [
         ("walkthrough", WALKTHROUGH_COLOUR),
         ("unshuffle", UNSHUFFLE_COLOUR),
         ("moved: goal -> shuffled", MOVED_COLOUR),
     ] + ([("executed plan", PLAN_COLOUR)] if len(plan_poses) else [])
-    x = MARGIN_PX
-    for text, colour in legend:
+    # Lay the legend out first: it wraps when a narrow room leaves no space on one line.
+    places, x, row = [], MARGIN_PX, 0
+    for text, _ in legend:
+        if x > MARGIN_PX and x + 40 + 9 * len(text) > width:
+            x, row = MARGIN_PX, row + 1
+        places.append((x, row))
+        x += 40 + 9 * len(text)
+    if row:
+        image = np.vstack([image, np.full((22 * row, width, 3), 250, np.uint8)])
+    y0 = height - LEGEND_PX + 22
+    for (text, colour), (x, r) in zip(legend, places, strict=True):
+        y = y0 + 22 * r
         cv2.line(image, (x, y - 4), (x + 24, y - 4), colour, 3, cv2.LINE_AA)
         cv2.putText(image, text, (x + 30, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, TEXT_COLOUR, 1, cv2.LINE_AA)
-        x += 40 + 9 * len(text)
+    y = y0 + 22 * row
     caption = title or (
         f"room {episode.room_seed} ({episode.split}): {len(moved)} moved "
         f"{sorted(moved)}, {len(walkthrough_poses)} + {len(unshuffle_poses)} poses"
