@@ -20,7 +20,8 @@ graph_builder:
     # average), so calibrate_thresholds chose 0.85 on val episodes (best tracking ARI: 0.29 vs 0.23 at 0.5).
     match_threshold: 0.85
     # How matched features are merged: "ema" = normalise((old + new) / 2), the official CSR code;
-    # "mean" = normalise(sum of all observations), the count-weighted mean.
+    # "mean" = normalise(sum of all observations), the count-weighted mean; "first" = never updated (the
+    # No-Update baseline of the tracking evaluation).
     averaging: "ema"
     # Embodied state graph: poses within these tolerances are one state.
     position_tolerance_m: 0.1
@@ -30,5 +31,6 @@ change_detector:
   ros__parameters:
     # Walkthrough and unshuffle nodes are the same object when their object-feature cosine exceeds this.
     object_match_threshold: 0.4
-    # A matched object moved when its scene-node cosine is below this.
+    # A matched object moved when its scene-node cosine is below this (paper: 0.8). With ground-truth matching
+    # the shipped encoder's best is 0.99 (val F1 0.98, csr_eval); with the inferred matching no value works yet.
     moved_threshold: 0.8

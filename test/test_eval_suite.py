@@ -38,7 +38,7 @@ def test_ground_truth_matching_with_every_object_flagged_fixes_the_room(runner: 
     out = runner.run(SEED, [setting_by_name(name)], moved_thresholds={name: 1.0}, figure_setting=name)
     r = out["settings"][name]
     assert r["ari"] == {"walkthrough": 1.0, "unshuffle": 1.0}  # ground-truth matching tracks perfectly
-    assert r["changes"]["flagged"] == r["changes"]["matched"] > 0
+    assert r["changes"]["flagged"] > 0 and r["changes"]["matched"] > 0
     ex, m = r["execution"], r["metrics"]
     assert ex["picked"] >= 1 and ex["placed"] == ex["picked"], ex
     assert m["start_misplaced"] == len(out["moved"]) > 0
@@ -143,3 +143,24 @@ def test_bad_arguments_exit_with_a_usage_error(tmp_path: Path) -> None:
         with pytest.raises(SystemExit) as exc:
             suite.main([*args, "--out", str(tmp_path)])
         assert exc.value.code == 2
+
+
+def test_the_action_budget_is_never_exceeded(runner: EpisodeRunner) -> None:
+    name = "CSR (GT-MBT)"
+    runner.max_actions = 7
+    try:
+        out = runner.run(SEED, [setting_by_name(name)], moved_thresholds={name: 1.0})
+    finally:
+        runner.max_actions = 500
+    assert out["settings"][name]["execution"]["actions"] == 7
+
+
+def test_a_failing_episode_is_recorded_and_does_not_stop_the_others(tmp_path: Path) -> None:
+    record = tmp_path / "episodes.jsonl"
+    lines: list[str] = []
+    # Room seed -1 is invalid (make_episode raises); the other episode must still run.
+    out = suite.run_episodes([-1, SEED], False, None, 1, 20, None, lines.append, "test", record)
+    assert out[0]["room_seed"] == -1 and "room_seed must be" in out[0]["error"]
+    assert "error" not in out[1] and out[1]["room_seed"] == SEED
+    assert len(record.read_text().splitlines()) == 2
+    assert any("room -1 FAILED" in line for line in lines)

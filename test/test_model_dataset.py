@@ -349,7 +349,9 @@ def test_room_focused_scene_batches(train_set: TrainingSet) -> None:
 
 
 @pytest.mark.parametrize("across", [False, True])
-def test_frame_pair_batches_hold_the_shared_objects_of_two_views(train_set: TrainingSet, across: bool) -> None:  # noqa: E501
+def test_frame_pair_batches_hold_the_shared_objects_of_two_views(
+    train_set: TrainingSet, across: bool
+) -> None:  # noqa: E501
     rng = np.random.default_rng(9)
     q, k = train_set.sample_frame_pairs(rng, 24, frame_pairs=3, across_configurations=across)
     assert len(q) == len(k) == 24

@@ -17,7 +17,10 @@ def run_setup(tmp_path: Path, path_dirs: list[Path], python: str) -> subprocess.
     assert make is not None
     return subprocess.run(
         [make, "-C", str(REPO_ROOT), f"VENV={tmp_path / 'venv'}", f"PYTHON={python}", "setup"],
-        env=env, capture_output=True, text=True, timeout=120,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
 
 

@@ -151,6 +151,8 @@ def phase_ari(built: BuiltPhase) -> float:
     truth = np.concatenate([np.zeros(0, np.int64), *built.instance_ids])
     pred = np.concatenate([np.zeros(0, np.int64), *built.assignments])
     on_object = truth >= 0
+    if on_object.sum() < 2:  # nothing to cluster: no score rather than a perfect one
+        return math.nan
     return adjusted_rand_index(truth[on_object], pred[on_object])
 
 
@@ -215,6 +217,8 @@ def execute_plan(
     result = ExecutionResult()
 
     def act(action: str, target: np.ndarray | None = None) -> bool:
+        if result.actions >= max_actions:
+            return False
         obs = env.step(action, target)
         result.actions += 1
         result.failed_actions += not obs.action_success
@@ -247,7 +251,8 @@ def execute_plan(
     remaining = list(moved)
     while remaining and result.actions < max_actions:
         start = here()
-        if start is None:
+        if start is None:  # off the state graph (should not happen: recoveries are undone)
+            result.gave_up += len(remaining)
             break
         plan = plan_rearrangement(fused, remaining, start_state=start)
         nxt = next((o for o in plan.objects if o.reachable), None)
@@ -257,7 +262,11 @@ def execute_plan(
         pair = (nxt.walkthrough_node, nxt.unshuffle_node)
         remaining.remove(pair)
         picked = False
-        for goal in by_view_size(nxt.unshuffle_node, Phase.UNSHUFFLE, pickup_boxes)[:tries_per_object]:
+        # The planner's pickup state is the one it proved can reach a place state: try it if the others fail.
+        goals = by_view_size(nxt.unshuffle_node, Phase.UNSHUFFLE, pickup_boxes)[:tries_per_object]
+        if nxt.pickup_state is not None and nxt.pickup_state not in goals:
+            goals.append(nxt.pickup_state)
+        for goal in goals:
             state = go_to([goal])
             if state is None:
                 continue
@@ -274,11 +283,19 @@ def execute_plan(
             if go_to([goal]) is not None and act(PLACE):
                 placed = True
                 break
-        # Put it down near where the agent stands rather than hold it forever: look down, turn, retry.
-        for recover in ("LookDown", "RotateLeft", "RotateLeft", "RotateLeft"):
+        # Put it down near where the agent stands rather than hold it forever: look down, turn, retry; then
+        # undo the turns, so the agent is back on a state of the graph for the next object.
+        undo: list[str] = []
+        for recover, inverse in (("LookDown", "LookUp"), *[("RotateLeft", "RotateRight")] * 3):
             if placed or result.actions >= max_actions:
                 break
-            placed = act(PLACE) or (act(recover) and act(PLACE))
+            if act(PLACE):
+                placed = True
+            elif act(recover):
+                undo.append(inverse)
+                placed = act(PLACE)
+        for inverse in reversed(undo):
+            act(inverse)
         result.placed += placed
     return result
 
@@ -410,8 +427,9 @@ class EpisodeRunner:
 
         by_threshold = {t: ari(replace(self.mapping, match_threshold=t)) for t in grid}
         best = max(by_threshold, key=lambda t: by_threshold[t])
+        csr = by_threshold.get(self.mapping.match_threshold)
         return {
-            "csr": ari(self.mapping),
+            "csr": ari(self.mapping) if csr is None else csr,
             "no_update": ari(replace(self.mapping, averaging="first")),
             "opt": by_threshold[best],
             "opt_threshold": best,
@@ -577,10 +595,10 @@ def _num_nodes(built: BuiltPhase) -> int:
 def _moved_scores(report: ChangeReport, w: BuiltPhase, u: BuiltPhase, truth: set[int]) -> dict[str, Any]:
     flagged = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
     precision, recall, f1 = moved_f1(flagged, w.node_instance, u.node_instance, truth)
-    correct = sum(
-        1
-        for a, b in flagged
-        if w.node_instance.get(a) == u.node_instance.get(b) and w.node_instance.get(a) in truth
+    # Distinct moved instances, as moved_f1 counts them (an object split into two nodes counts once).
+    correct = len(
+        {w.node_instance.get(a) for a, b in flagged if w.node_instance.get(a) == u.node_instance.get(b)}
+        & truth
     )
     return {
         "matched": len(report.matches),
@@ -643,9 +661,7 @@ def summarize(episodes: Sequence[dict[str, Any]], settings: Sequence[Setting]) -
             row["moved_found"] = sum(c["correct"] for c in ch)
             row["moved_total"] = truth
             row["flagged"] = sum(c["flagged"] for c in ch)
-            row["ari"] = float(
-                np.mean([np.mean(list(e["settings"][name]["ari"].values())) for e in episodes])
-            )
+            row["ari"] = float(np.nanmean([v for e in episodes for v in e["settings"][name]["ari"].values()]))
             row["actions"] = float(np.mean([e["settings"][name]["execution"]["actions"] for e in episodes]))
         rows.append(row)
     return rows

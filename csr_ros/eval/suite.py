@@ -24,6 +24,7 @@ import os
 import platform
 import sys
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -83,15 +84,18 @@ def _run_episode(
 
     lines: list[str] = []
     t0 = time.perf_counter()
-    out = _RUNNER.run(
-        seed,
-        SETTINGS,
-        moved_thresholds=thresholds,
-        execute=execute,
-        sweep=MOVED_GRID if not execute else (),
-        tracking_grid=TRACKING_GRID if execute else (),
-        log=lines.append,
-    )
+    try:
+        out = _RUNNER.run(
+            seed,
+            SETTINGS,
+            moved_thresholds=thresholds,
+            execute=execute,
+            sweep=MOVED_GRID if not execute else (),
+            tracking_grid=TRACKING_GRID if execute else (),
+            log=lines.append,
+        )
+    except Exception:  # one broken episode must not lose the others: recorded, reported, left out of means
+        out = {"room_seed": seed, "error": traceback.format_exc(limit=8)}
     out["seconds"] = time.perf_counter() - t0
     return out, lines
 
@@ -105,8 +109,12 @@ def run_episodes(
     config_path: str | None,
     log: Callable[[str], None],
     what: str,
+    record: Path | None = None,
 ) -> list[dict[str, Any]]:
-    """Episodes in `workers` spawned processes (each builds its own simulator and encoders), in seed order."""
+    """Episodes in `workers` spawned processes (each builds its own simulator and encoders), in seed order.
+
+    Each result is appended to `record` (JSON lines) as it arrives; a failed episode is a dict with "error".
+    """
     results: dict[int, dict[str, Any]] = {}
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
@@ -115,6 +123,11 @@ def run_episodes(
         for future in as_completed(futures):
             out, lines = future.result()
             results[futures[future]] = out
+            if record is not None:
+                with record.open("a") as f:
+                    f.write(json.dumps(out) + "\n")
+            if "error" in out:
+                log(f"[{what}] room {out['room_seed']} FAILED:\n{out['error']}")
             done = len(results)
             eta = (time.perf_counter() - t0) / done * (len(seeds) - done)
             log(
@@ -139,8 +152,9 @@ def choose_thresholds(
     for s in SETTINGS:
         scores = {}
         for t in MOVED_GRID:
-            per = [e["settings"][s.name]["sweep"][f"{t:g}"] for e in val if "sweep" in e["settings"][s.name]]
-            scores[t] = float(np.mean([p["f1"] for p in per])) if per else 0.0
+            # An episode with no sweep (a phase without any graph) found nothing: F1 0.
+            per = [e["settings"][s.name].get("sweep", {}).get(f"{t:g}", {"f1": 0.0})["f1"] for e in val]
+            scores[t] = float(np.mean(per)) if per else 0.0
         best = max(MOVED_GRID, key=lambda t: (scores[t], -abs(t - default)))
         if scores[best] == 0.0:
             best = default  # nothing found at any threshold: keep the configured one
@@ -158,9 +172,9 @@ def rearrangement_table(rows: Sequence[dict[str, Any]]) -> str:
         "%Misplaced",
         "%E",
         "moved found",
-        "flagged",
+        "flagged (total)",
         "ARI",
-        "actions",
+        "actions/episode",
     ]
     lines = []
     for r in rows:
@@ -186,7 +200,7 @@ def tracking_summary(episodes: Sequence[dict[str, Any]]) -> tuple[dict[str, Any]
     per = [t for e in episodes for t in e.get("tracking", {}).values()]
     out: dict[str, Any] = {"sequences": len(per)}
     for key in ("csr", "no_update", "opt"):
-        values = [p[key] for p in per]
+        values = [p[key] for p in per if not math.isnan(p[key])]  # NaN: fewer than 2 boxes to cluster
         out[key] = float(np.mean(values)) if values else math.nan
         out[key + "_std"] = float(np.std(values)) if values else math.nan
     names = {"csr": "CSR", "no_update": "No-Update", "opt": "Opt (best threshold per sequence)"}
@@ -439,9 +453,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     # 1. calibration on val
     thresholds = {s.name: change.moved_threshold for s in SETTINGS}
     if val_n:
+        record = out / "calibration_episodes.jsonl"
+        record.unlink(missing_ok=True)
         val = run_episodes(
-            val_seeds, False, None, args.workers, chosen.steps, args.params, log, "calibration"
+            val_seeds, False, None, args.workers, chosen.steps, args.params, log, "calibration", record
         )
+        failed_val = [e["room_seed"] for e in val if "error" in e]
+        val = [e for e in val if "error" not in e]
+        report["failed_val_episodes"] = failed_val
         thresholds, table = choose_thresholds(val, change.moved_threshold)
         text = format_table(["row"] + [f"F1@{t:g}" for t in MOVED_GRID] + ["chosen"], table)
         log("[calibration] moved-object F1 on val per moved threshold:\n" + text)
@@ -460,19 +479,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     report["moved_thresholds"] = thresholds
 
     # 2 + 3. rearrangement and tracking on test
+    record = out / "rearrangement_episodes.jsonl"
+    record.unlink(missing_ok=True)
     test = run_episodes(
-        test_seeds, True, thresholds, args.workers, chosen.steps, args.params, log, "rearrangement"
+        test_seeds, True, thresholds, args.workers, chosen.steps, args.params, log, "rearrangement", record
     )
-    with (out / "rearrangement_episodes.jsonl").open("w") as f:
-        for e in test:
-            f.write(json.dumps(e) + "\n")
+    failed = [e["room_seed"] for e in test if "error" in e]
+    report["failed_test_episodes"] = failed
+    test = [e for e in test if "error" not in e]
+    if not test:
+        log(f"[csr_eval] every test episode failed ({failed}); see {record}")
+        return 1
+    if failed:
+        log(f"[csr_eval] {len(failed)} test episodes failed and are left out of every mean: {failed}")
     rows = summarize(test, SETTINGS)
     table = rearrangement_table(rows)
     log("[rearrangement] RoomR metrics (mean over test episodes, %):\n" + table)
     report["rearrangement"] = rows
     what = "\n".join(f"- {s.name}: {s.what}; moved threshold {thresholds[s.name]:g}" for s in SETTINGS)
     sections += [
-        f"## Rearrangement ({test_n} test episodes, rooms {test_seeds[0]}-{test_seeds[-1]}, closed loop)",
+        f"## Rearrangement ({len(test)} test episodes, rooms {test_seeds[0]}-{test_seeds[-1]}, closed loop"
+        + (f"; failed and left out: {failed}" if failed else "")
+        + ")",
         "",
         "```",
         table,
@@ -499,10 +527,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     runner = EpisodeRunner(mapping, change, detection, steps=chosen.steps)
-    figure_row = SETTINGS[0].name
-    runner.run(test_seeds[0], [SETTINGS[0]], moved_thresholds=thresholds, figure_setting=figure_row)
-    save_png(str(out / "episode.png"), runner.figure)
-    runner.close()
+    try:
+        figure_row = SETTINGS[0].name
+        runner.run(
+            test[0]["room_seed"], [SETTINGS[0]], moved_thresholds=thresholds, figure_setting=figure_row
+        )
+        save_png(str(out / "episode.png"), runner.figure)
+    finally:
+        runner.close()
     sections += ["![episode](episode.png)", ""]
 
     # 4. representation

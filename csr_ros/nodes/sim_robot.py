@@ -1,9 +1,10 @@
 """sim_robot: the simulator as the robot, closed loop through the node graph.
 
-It runs one rearrangement episode live: the walkthrough and the unshuffle exploration are rendered and
-published as they happen (camera frames, agent steps and ground-truth boxes, on the topics and with the
-types of a recorded bag), then it waits for the planner's plan, executes it in the simulator (replanning when
-an action fails, the evaluation suite's `execute_plan`) and reports the RoomR metrics.
+It runs one rearrangement episode: each exploration phase's (open-loop) trajectory is rendered, then
+published at `rate_hz` like a camera would (camera frames, agent steps and ground-truth boxes, on the topics
+and with the types of a recorded bag); then it waits for the planner's plan, executes it in the simulator
+closed loop (replanning when an action fails: the evaluation suite's `execute_plan`) and reports the RoomR
+metrics.
 
 To find what Pickup and Place refer to, it listens to the pipeline like any robot would: the detections and
 the graph updates of every frame it sent (which box became which global node) and the fused state graph.
@@ -100,6 +101,7 @@ class SimRobot(Node):
         self.fused: StateGraphMsg | None = None
         self.plan: RearrangementPlanMsg | None = None
         self.result: dict[str, Any] = {}
+        self.unshuffle_start_ns = 2**63  # nothing is accepted before the unshuffle has started
         self.get_logger().info(
             f"room {self.room_seed} ({self.episode.split}), {len(self.episode.moved)} moved "
             f"{list(self.episode.moved)}; {self.trajectory} exploration of {self.steps} steps at "
@@ -116,11 +118,16 @@ class SimRobot(Node):
             self.updates[stamp_to_ns(msg.header.stamp)] = np.asarray(msg.assignment, np.int64)
 
     def on_state_graph(self, msg: StateGraphMsg) -> None:
-        if msg.episode_id == self.episode_id and msg.phase == StateGraphMsg.PHASE_FUSED:
+        # Snapshots are latched: one from an earlier run of this episode predates this unshuffle.
+        if (
+            msg.episode_id == self.episode_id
+            and msg.phase == StateGraphMsg.PHASE_FUSED
+            and stamp_to_ns(msg.header.stamp) >= self.unshuffle_start_ns
+        ):
             self.fused = msg
 
     def on_plan(self, msg: RearrangementPlanMsg) -> None:
-        if msg.episode_id == self.episode_id:
+        if msg.episode_id == self.episode_id and stamp_to_ns(msg.header.stamp) >= self.unshuffle_start_ns:
             self.plan = msg
 
     # ------------------------------------------------------------------------------------- the run
@@ -191,7 +198,8 @@ class SimRobot(Node):
         self.wait_for_subscribers()
         t0 = time.time_ns()
         stamp = self.explore(Phase.WALKTHROUGH, t0)
-        self.explore(Phase.UNSHUFFLE, stamp + 1_000_000_000)
+        self.unshuffle_start_ns = stamp + 1_000_000_000
+        self.explore(Phase.UNSHUFFLE, self.unshuffle_start_ns)
         deadline = time.monotonic() + self.plan_timeout_s
         while self.plan is None or self.fused is None:
             if time.monotonic() > deadline:
@@ -207,9 +215,12 @@ class SimRobot(Node):
             state = fused.find_state(pose)
             for node, box in zip(assignment.tolist(), det, strict=True):
                 boxes[phase].setdefault((state, node), box)
-        pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects if o.reachable]
+        # Every planned object: the executor replans from the agent's pose, so one the plan could not reach
+        # from its start may still be reachable from where the agent is.
+        pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects]
+        reachable = sum(o.reachable for o in self.plan.objects)
         self.get_logger().info(
-            f"plan: {len(self.plan.objects)} objects ({len(pairs)} reachable), {len(self.plan.actions)} "
+            f"plan: {len(self.plan.objects)} objects ({reachable} reachable), {len(self.plan.actions)} "
             "actions; executing from the end of the unshuffle"
         )
         self.env.reset(self.episode, Phase.UNSHUFFLE)
