@@ -22,7 +22,7 @@ help:
 	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
 	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
-	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 2 h on 2 CPU cores)"
+	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 2.5 h on 2 CPU cores)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
@@ -84,9 +84,10 @@ WEIGHTS := csr_ros/model/weights
 weights: setup
 	$(BIN)/build_dataset --rooms 120 --out data/train.npz --min-box-fraction 0.004
 	$(BIN)/train_encoder --config config/train_scene.yaml --data data/train.npz --out runs/scene
+	$(BIN)/train_encoder --config config/train_scene_continue.yaml --data data/train.npz --out runs/scene_continue
 	$(BIN)/train_encoder --config config/train_object.yaml --data data/train.npz --out runs/object
 	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 2500 --batch-size 16 --seed 0
-	$(BIN)/export_encoder runs/scene/encoder.pt --out $(WEIGHTS)/scene.pt --half
+	$(BIN)/export_encoder runs/scene_continue/encoder.pt --out $(WEIGHTS)/scene.pt --half
 	$(BIN)/export_encoder runs/object/encoder.pt --out $(WEIGHTS)/object.pt --half
 	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
 

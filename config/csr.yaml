@@ -16,9 +16,9 @@ detector:
 graph_builder:
   ros__parameters:
     # M_CSR: a local node matches a global node when their cosine is strictly above this. The paper uses 0.5;
-    # the shipped encoder's features are more concentrated (different objects of a room: cosine 0.72 on
-    # average), so calibrate_thresholds chose 0.85 on val episodes (best tracking ARI: 0.29 vs 0.23 at 0.5).
-    match_threshold: 0.85
+    # the shipped encoder's features are more concentrated (different objects of a room are far above 0.5),
+    # so calibrate_thresholds chose 0.8 on val episodes (best tracking ARI: 0.337 vs 0.336 at 0.7).
+    match_threshold: 0.8
     # How matched features are merged: "ema" = normalise((old + new) / 2), the official CSR code;
     # "mean" = normalise(sum of all observations), the count-weighted mean; "first" = never updated (the
     # No-Update baseline of the tracking evaluation).
