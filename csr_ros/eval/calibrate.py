@@ -90,15 +90,24 @@ def tracking_ari(encoded: EncodedPhase, assignments: list[np.ndarray]) -> float:
     return adjusted_rand_index(truth, pred)
 
 
+def moved_found(
+    flagged: list[tuple[int, int]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
+) -> set[int]:
+    """The truly moved instances among flagged (walkthrough, unshuffle) node pairs: both nodes that instance
+    (an object split into two nodes counts once)."""
+    found = set()
+    for w, u in flagged:
+        inst = w_inst.get(w)
+        if inst is not None and inst == u_inst.get(u) and inst in truth:
+            found.add(inst)
+    return found
+
+
 def moved_f1(
     flagged: list[tuple[int, int]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
 ) -> tuple[float, float, float]:
     """Precision, recall and F1 of flagged (walkthrough, unshuffle) node pairs against the moved instances."""
-    correct = set()
-    for w, u in flagged:
-        inst = w_inst.get(w)
-        if inst is not None and inst == u_inst.get(u) and inst in truth:
-            correct.add(inst)
+    correct = moved_found(flagged, w_inst, u_inst, truth)
     precision = len(correct) / len(flagged) if flagged else 0.0
     recall = len(correct) / len(truth) if truth else 1.0
     f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0

@@ -29,7 +29,7 @@ from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
-from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1
+from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1, moved_found
 from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
 from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector, node_instances
 from csr_ros.sim.env import RearrangementEnv
@@ -43,6 +43,8 @@ __all__ = [
     "NO_OP",
     "SETTINGS",
     "EpisodeRunner",
+    "ViewIndex",
+    "add_views",
     "ExecutionResult",
     "Setting",
     "execute_plan",
@@ -187,12 +189,25 @@ class ExecutionResult:
     poses: list[AgentPose] = field(default_factory=list)  # the agent's pose after each action
 
 
+ViewIndex = dict[tuple[int, int], np.ndarray]  # (fused state, global node) -> the node's box seen from there
+
+
+def add_views(
+    views: ViewIndex, fused: StateGraph, pose: AgentPose, assignment: np.ndarray, boxes: np.ndarray
+) -> None:
+    """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
+    from a state wins. These are Pickup's targets and what orders the states by view size."""
+    state = fused.find_state(pose)
+    for node, box in zip(np.asarray(assignment).tolist(), boxes, strict=True):
+        views.setdefault((state, node), box)
+
+
 def execute_plan(
     env: RearrangementEnv,
     fused: StateGraph,
     moved: Sequence[tuple[int, int]],
-    pickup_boxes: dict[tuple[int, int], np.ndarray],
-    place_boxes: dict[tuple[int, int], np.ndarray] | None = None,
+    pickup_boxes: ViewIndex,
+    place_boxes: ViewIndex | None = None,
     max_actions: int = 500,
     max_replans: int = 5,
     tries_per_object: int = 3,
@@ -365,24 +380,29 @@ class EpisodeRunner:
         }
         rendered: dict[str, dict[Phase, list[Observation]]] = {}
         encoded: dict[tuple[str, str, str], dict[Phase, list[Frame]]] = {}
-        for setting in settings:
-            if setting.trajectory not in rendered:
-                rendered[setting.trajectory] = {
-                    p: simulate_phase(self.env, episode, p, setting.trajectory, self.steps, False)[0]
+
+        def frames_of(trajectory: str, boxes: str, encoder: str) -> dict[Phase, list[Frame]]:
+            """Both phases' frames, rendered once per trajectory and encoded once per (boxes, encoder)."""
+            if trajectory not in rendered:
+                rendered[trajectory] = {
+                    p: simulate_phase(self.env, episode, p, trajectory, self.steps, False)[0]
                     for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
                 }
-            key = (setting.trajectory, setting.boxes, setting.encoder)
+            key = (trajectory, boxes, encoder)
             if key not in encoded:
                 encoded[key] = {
-                    p: self._encode(obs, setting.boxes, setting.encoder)
-                    for p, obs in rendered[setting.trajectory].items()
+                    p: self._encode(obs, boxes, encoder) for p, obs in rendered[trajectory].items()
                 }
+            return encoded[key]
+
+        for setting in settings:
+            frames = frames_of(setting.trajectory, setting.boxes, setting.encoder)
             threshold = (moved_thresholds or {}).get(setting.name, self.change.moved_threshold)
             result = self._setting(
                 episode,
                 setting,
                 rendered[setting.trajectory],
-                encoded[key],
+                frames,
                 threshold,
                 execute,
                 sweep,
@@ -391,18 +411,9 @@ class EpisodeRunner:
             out["settings"][setting.name] = result
             log(f"    {setting.name:26s} {_short(result)}")
         if tracking_grid:
-            if "coverage" not in rendered:
-                rendered["coverage"] = {
-                    p: simulate_phase(self.env, episode, p, "coverage", self.steps)[0]
-                    for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
-                }
-            key = ("coverage", "gt", "shipped")
-            if key not in encoded:
-                encoded[key] = {
-                    p: self._encode(obs, "gt", "shipped") for p, obs in rendered["coverage"].items()
-                }
+            frames = frames_of("coverage", "gt", "shipped")
             out["tracking"] = {
-                p.name.lower(): self.tracking(p, rendered["coverage"][p], encoded[key][p], tracking_grid)
+                p.name.lower(): self.tracking(p, rendered["coverage"][p], frames[p], tracking_grid)
                 for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
             }
             t = out["tracking"]["walkthrough"]
@@ -487,13 +498,10 @@ class EpisodeRunner:
         if not execute:
             return out
         fused = fuse_state_graphs(w.phase_map.state_graph, u.phase_map.state_graph)
-        boxes: dict[Phase, dict[tuple[int, int], np.ndarray]] = {}
-        for p, b in built.items():  # per (fused state, node): the node's box seen from there
-            boxes[p] = {}
+        boxes: dict[Phase, ViewIndex] = {p: {} for p in built}
+        for p, b in built.items():
             for obs, frame, assignment in zip(observations[p], frames[p], b.assignments, strict=True):
-                state = fused.find_state(obs.pose)
-                for node, box in zip(assignment.tolist(), frame.boxes, strict=True):
-                    boxes[p].setdefault((state, node), box)
+                add_views(boxes[p], fused, obs.pose, assignment, frame.boxes)
         # The agent starts where the unshuffle exploration left it, in the shuffled room.
         self.env.reset(episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)
@@ -595,11 +603,7 @@ def _num_nodes(built: BuiltPhase) -> int:
 def _moved_scores(report: ChangeReport, w: BuiltPhase, u: BuiltPhase, truth: set[int]) -> dict[str, Any]:
     flagged = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
     precision, recall, f1 = moved_f1(flagged, w.node_instance, u.node_instance, truth)
-    # Distinct moved instances, as moved_f1 counts them (an object split into two nodes counts once).
-    correct = len(
-        {w.node_instance.get(a) for a, b in flagged if w.node_instance.get(a) == u.node_instance.get(b)}
-        & truth
-    )
+    correct = len(moved_found(flagged, w.node_instance, u.node_instance, truth))
     return {
         "matched": len(report.matches),
         "flagged": len(flagged),
