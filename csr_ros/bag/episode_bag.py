@@ -162,6 +162,16 @@ def to_jsonable(value: Any) -> Any:
     )
 
 
+def encode_jpeg(rgb: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY) -> np.ndarray:
+    """JPEG bytes (uint8) of an RGB image, as the bags store it (OpenCV encodes BGR: "compressed bgr8")."""
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    )
+    if not ok:
+        raise RuntimeError("OpenCV failed to JPEG-encode the image")
+    return buf.reshape(-1)
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON so that readers see either the old file or the complete new one."""
     text = json.dumps(data, indent=1, sort_keys=True, allow_nan=False)
@@ -330,13 +340,8 @@ class EpisodeBagWriter:
                 step=width * 3,
                 data=np.ascontiguousarray(rgb).reshape(-1),
             )
-        # OpenCV encodes BGR; image_transport's "compressed bgr8" says exactly that.
-        ok, buf = cv2.imencode(
-            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality]
-        )
-        if not ok:
-            raise RuntimeError("OpenCV failed to JPEG-encode the image")
-        return self._types[COMPRESSED_IMAGE_TYPE](header=header, format=JPEG_FORMAT, data=buf.reshape(-1))
+        data = encode_jpeg(rgb, self.jpeg_quality)
+        return self._types[COMPRESSED_IMAGE_TYPE](header=header, format=JPEG_FORMAT, data=data)
 
     def _detections(self, stamp_ns: int, obs: Observation, boxes: np.ndarray, width: int, height: int) -> Any:
         t = self._types
