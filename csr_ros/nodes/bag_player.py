@@ -19,7 +19,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from csr_ros.bag.reader import Bag, open_bag
-from csr_ros.nodes.common import RELIABLE_QOS, declare, run_node
+from csr_ros.nodes.common import RELIABLE_QOS, declare, run_node, spin_for, wait_for_subscriptions
 
 
 def message_class(msgtype: str) -> type | None:
@@ -108,23 +108,12 @@ class BagPlayer(Node):
         targets = {t: n for t, n in targets.items() if pubs[t] is not None}
         if not targets:
             return
-        deadline = time.monotonic() + self.wait_timeout_s
         self.get_logger().info(
             "waiting for subscribers: " + ", ".join(f"{t} {n}" for t, n in targets.items())
         )
-        while missing := {t: n for t, n in targets.items() if pubs[t].get_subscription_count() < n}:
-            if time.monotonic() > deadline:
-                raise TimeoutError(
-                    "subscribers still missing after "
-                    f"{self.wait_timeout_s:.0f} s: "
-                    + ", ".join(f"{t} {pubs[t].get_subscription_count()}/{n}" for t, n in missing.items())
-                )
-            rclpy.spin_once(self, timeout_sec=0.05)
-        # A match seen here may not be complete on the subscriber's side yet (a best-effort reader then loses
-        # the first message), and the nodes' own topics are still matching: give discovery a moment.
-        end = time.monotonic() + self.settle_s
-        while time.monotonic() < end:
-            rclpy.spin_once(self, timeout_sec=0.05)
+        wait_for_subscriptions(
+            self, [(t, pubs[t], n) for t, n in targets.items()], self.wait_timeout_s, self.settle_s
+        )
 
     def play_bag(self, path: Path) -> None:
         with open_bag(path) as bag:
@@ -175,10 +164,7 @@ class BagPlayer(Node):
 
 def play_to_the_end(node: BagPlayer) -> None:
     node.play()
-    # Let reliable subscribers drain the last messages before the publishers go away.
-    end = time.monotonic() + 1.0
-    while time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.05)
+    spin_for(node, 1.0)  # let reliable subscribers drain the last messages before the publishers go away
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,29 @@ def declare(node: Node, name: str, default: Any, description: str, array_of: typ
         return [] if value is None else list(value)
     value = node.declare_parameter(name, default, descriptor).value
     return list(value) if isinstance(value, list | tuple) else value
+
+
+def spin_for(node: Node, seconds: float) -> None:
+    """Serve the node's callbacks for `seconds` of wall time."""
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        rclpy.spin_once(node, timeout_sec=min(left, 0.05))
+
+
+def wait_for_subscriptions(
+    node: Node, targets: Sequence[tuple[str, Any, int]], timeout_s: float, settle_s: float
+) -> None:
+    """Spin until every (name, publisher, count) has `count` matched subscriptions (TimeoutError naming the
+    missing ones after timeout_s), then settle_s more: a match seen here may not be complete on the
+    subscriber's side yet (a best-effort reader then loses the first message), and the nodes' own topics are
+    still matching."""
+    deadline = time.monotonic() + timeout_s
+    while missing := [(t, p, n) for t, p, n in targets if p.get_subscription_count() < n]:
+        if time.monotonic() > deadline:
+            counts = ", ".join(f"{t} {p.get_subscription_count()}/{n}" for t, p, n in missing)
+            raise TimeoutError(f"subscribers still missing after {timeout_s:.0f} s: {counts}")
+        rclpy.spin_once(node, timeout_sec=0.05)
+    spin_for(node, settle_s)
 
 
 def final_log(node: Node) -> Callable[[str], None]:

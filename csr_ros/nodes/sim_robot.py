@@ -20,7 +20,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import rclpy
 from csr_msgs.msg import AgentStep, DetectionArray, GraphUpdate
@@ -29,7 +28,7 @@ from csr_msgs.msg import StateGraph as StateGraphMsg
 from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage
 
-from csr_ros.bag.episode_bag import JPEG_FORMAT
+from csr_ros.bag.episode_bag import JPEG_FORMAT, encode_jpeg
 from csr_ros.conversions import (
     boxes_from_msg,
     detections_to_msg,
@@ -39,7 +38,14 @@ from csr_ros.conversions import (
     state_graph_from_msg,
 )
 from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
+from csr_ros.nodes.common import (
+    RELIABLE_QOS,
+    SNAPSHOT_QOS,
+    declare,
+    run_node,
+    spin_for,
+    wait_for_subscriptions,
+)
 from csr_ros.sim.types import Observation
 
 PHASE_NAMES = {Phase.WALKTHROUGH: "walkthrough", Phase.UNSHUFFLE: "unshuffle"}
@@ -132,28 +138,9 @@ class SimRobot(Node):
 
     # ------------------------------------------------------------------------------------- the run
 
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while (left := end - time.monotonic()) > 0:
-            rclpy.spin_once(self, timeout_sec=min(left, 0.05))
-
-    def wait_for_subscribers(self) -> None:
-        deadline = time.monotonic() + self.wait_timeout_s
-        pubs = ((self.image_pub, self.image_subscribers), (self.step_pub, self.step_subscribers))
-        while any(p.get_subscription_count() < n for p, n in pubs):
-            if time.monotonic() > deadline:
-                counts = ", ".join(f"{p.topic_name} {p.get_subscription_count()}/{n}" for p, n in pubs)
-                raise TimeoutError(f"subscribers still missing after {self.wait_timeout_s:.0f} s: {counts}")
-            rclpy.spin_once(self, timeout_sec=0.05)
-        self.spin_for(self.settle_s)
-
     def publish(self, phase: Phase, obs: Observation, stamp_ns: int, end_of_phase: bool) -> None:
         header = make_header(stamp_ns, "camera")
-        ok, jpeg = cv2.imencode(
-            ".jpg", cv2.cvtColor(obs.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90]
-        )
-        if not ok:
-            raise RuntimeError("OpenCV failed to JPEG-encode the frame")
+        jpeg = encode_jpeg(obs.rgb)
         h, w = obs.rgb.shape[:2]
         self.image_pub.publish(CompressedImage(header=header, format=JPEG_FORMAT, data=jpeg.tobytes()))
         self.gt_pub.publish(
@@ -192,10 +179,14 @@ class SimRobot(Node):
         return t0_ns + len(observations) * int(period * 1e9)
 
     def run(self) -> None:
-        from csr_ros.eval.rearrangement import execute_plan
+        from csr_ros.eval.rearrangement import ViewIndex, add_views, execute_plan
         from csr_ros.sim.metrics import episode_metrics
 
-        self.wait_for_subscribers()
+        targets = [
+            (p.topic_name, p, n)
+            for p, n in ((self.image_pub, self.image_subscribers), (self.step_pub, self.step_subscribers))
+        ]
+        wait_for_subscriptions(self, targets, self.wait_timeout_s, self.settle_s)
         t0 = time.time_ns()
         stamp = self.explore(Phase.WALKTHROUGH, t0)
         self.unshuffle_start_ns = stamp + 1_000_000_000
@@ -205,16 +196,13 @@ class SimRobot(Node):
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no plan for {self.episode_id} within {self.plan_timeout_s:.0f} s")
             rclpy.spin_once(self, timeout_sec=0.05)
-        self.spin_for(0.5)  # the last graph updates
+        spin_for(self, 0.5)  # the last graph updates
         fused = state_graph_from_msg(self.fused)
-        boxes: dict[Phase, dict[tuple[int, int], np.ndarray]] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
+        boxes: dict[Phase, ViewIndex] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
-            if det is None or assignment is None or len(det) != len(assignment):
-                continue
-            state = fused.find_state(pose)
-            for node, box in zip(assignment.tolist(), det, strict=True):
-                boxes[phase].setdefault((state, node), box)
+            if det is not None and assignment is not None and len(det) == len(assignment):
+                add_views(boxes[phase], fused, pose, assignment, det)
         # Every planned object: the executor replans from the agent's pose, so one the plan could not reach
         # from its start may still be reachable from where the agent is.
         pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects]
@@ -269,7 +257,7 @@ class SimRobot(Node):
 
 def run_episode(node: SimRobot) -> None:
     node.run()
-    node.spin_for(0.5)
+    spin_for(node, 0.5)
 
 
 def main(args: Sequence[str] | None = None) -> int:
