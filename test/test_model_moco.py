@@ -153,3 +153,51 @@ def test_init_from_starts_both_encoders_from_a_checkpoint(tmp_path: Path) -> Non
     assert all(torch.equal(a, b) and torch.equal(b, c) for a, b, c in params)
     with pytest.raises(ValueError, match="init_from"):
         MocoTrainer(config(encoder="fast", init_from=str(path)), toy_sampler, log=lambda s: None)
+
+
+def test_hard_negatives_score_only_their_own_rows() -> None:
+    trainer = MocoTrainer(config(), toy_sampler, log=lambda s: None)
+    batch = toy_sampler(np.random.default_rng(4), 8)
+    batch.negative_images = batch.key_images[:3]
+    batch.negative_boxes_i, batch.negative_boxes_j = batch.key_boxes_i[:3], batch.key_boxes_j[:3]
+    q = torch.nn.functional.normalize(torch.randn(8, trainer.encoder_config.embedding_dim), dim=1)
+    column = trainer._hard_negative_logits(q, batch)
+    assert column.shape == (8, 1)
+    assert (column[3:] == -1e4).all() and (column[:3].abs() <= 1.0 + 1e-5).all()
+    one = toy_sampler(np.random.default_rng(5), 4)
+    one.negative_images, one.negative_boxes_i, one.negative_boxes_j = (
+        one.key_images[:1],
+        one.key_boxes_i[:1],
+        one.key_boxes_j[:1],
+    )
+    assert (trainer._hard_negative_logits(q[:4], one)[1:] == -1e4).all()
+    trainer.sampler = lambda rng, n: batch
+    trainer.train_step()  # a step with them runs
+    assert np.isfinite(trainer.losses[-1])
+
+
+def test_hard_negatives_raise_the_loss_when_they_equal_the_positive() -> None:
+    """The column enters the loss: a 'negative' that is the positive key's own input costs log(1 + p) more,
+    p the positive's softmax probability (about 0.06 for this untrained encoder)."""
+    batch = toy_sampler(np.random.default_rng(6), 16)
+    twin = PairBatch(**{**batch.__dict__})
+    twin.negative_images, twin.negative_boxes_i, twin.negative_boxes_j = (
+        batch.key_images,
+        batch.key_boxes_i,
+        batch.key_boxes_j,
+    )
+    losses = []
+    for b in (batch, twin):
+        still = config(augment=dict.fromkeys(MILD_AUGMENT, 0.0))
+        trainer = MocoTrainer(still, lambda rng, n, b=b: b, log=lambda s: None)
+        losses.append(trainer.train_step())
+    assert losses[1] > losses[0] + 0.02
+
+
+def test_hard_negative_options_are_checked() -> None:
+    with pytest.raises(ValueError, match="hard_negatives_per_batch"):
+        TrainConfig(hard_negatives_per_batch=4)
+    with pytest.raises(ValueError, match="hard_negatives_per_batch"):
+        TrainConfig(hard_negatives="x.npz", hard_negatives_per_batch=4, kind="object")
+    with pytest.raises(ValueError, match="hard_negatives_per_batch"):
+        TrainConfig(hard_negatives="x.npz", hard_negatives_per_batch=65, batch_size=64)

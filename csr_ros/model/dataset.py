@@ -299,6 +299,7 @@ class _SceneGroups:
     offsets: np.ndarray
     entries: np.ndarray  # (E, 3) int64: frame, box row i, box row j
     num_nodes: int
+    keys: np.ndarray  # (G, 4) int64: room, configuration, instance i, instance j of each group
 
     @property
     def num_edges(self) -> int:
@@ -349,7 +350,7 @@ def _scene_groups(a: dict[str, np.ndarray]) -> _SceneGroups:
         axis=1,
     )
     if keys.shape[0] == 0:
-        return _SceneGroups(np.zeros(1, np.int64), np.zeros((0, 3), np.int64), 0)
+        return _SceneGroups(np.zeros(1, np.int64), np.zeros((0, 3), np.int64), 0, np.zeros((0, 4), np.int64))
     uniq, inverse, sizes = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     # An instance appears once per frame, so a group's size is its number of distinct frames.
@@ -363,7 +364,7 @@ def _scene_groups(a: dict[str, np.ndarray]) -> _SceneGroups:
     offsets = np.zeros(int(good.sum()) + 1, np.int64)
     offsets[1:] = np.cumsum(sizes[good])
     num_nodes = int((uniq[good, 0] == 0).sum())
-    return _SceneGroups(offsets, entries, num_nodes)
+    return _SceneGroups(offsets, entries, num_nodes, uniq[good, 1:].astype(np.int64))
 
 
 def _object_groups(a: dict[str, np.ndarray]) -> _ObjectGroups:
@@ -477,6 +478,7 @@ class TrainingSet:
         self.frame_box_start = _frame_box_starts(self.box_frame, f)
         self._scene = _scene_groups(arrays)
         self._objects = _object_groups(arrays)
+        self._group_index: dict[tuple[int, ...], int] | None = None
 
     @classmethod
     def load(cls, path: str | Path, cache_frames: int = DEFAULT_CACHE_FRAMES) -> TrainingSet:
@@ -514,6 +516,21 @@ class TrainingSet:
         """(n, 3) int64 rows (frame, box row i, box row j) of one scene group (node groups come first)."""
         o = self._scene.offsets
         return self._scene.entries[o[group] : o[group + 1]]
+
+    def scene_group_ids(
+        self, room: np.ndarray, configuration: np.ndarray, inst_i: np.ndarray, inst_j: np.ndarray
+    ) -> np.ndarray:
+        """The scene group of each (room, configuration, instance i, instance j), -1 where there is none."""
+        if self._group_index is None:
+            self._group_index = {tuple(k): g for g, k in enumerate(self._scene.keys.tolist())}
+        rows = zip(
+            np.asarray(room).tolist(),
+            np.asarray(configuration).tolist(),
+            np.asarray(inst_i).tolist(),
+            np.asarray(inst_j).tolist(),
+            strict=True,
+        )
+        return np.asarray([self._group_index.get(r, -1) for r in rows], np.int64)
 
     def object_group(self, group: int) -> list[np.ndarray]:
         """Box rows of one object group, one array per configuration it was seen in."""

@@ -253,6 +253,7 @@ def build_retrieval_triplets(
     max_per_pair: int = 2,
     seed: int = 0,
     progress: Progress | None = print,
+    splits: set[str] = HELDOUT_SPLITS,
 ) -> dict:
     """Up to `per_room` triplets per held-out room (a fraction `node_fraction` of them nodes, i == j), written
     to `out_path`; returns the metadata. A room with too few co-visible pairs gives fewer triplets (reported).
@@ -260,7 +261,7 @@ def build_retrieval_triplets(
     Candidates are (A, B, i, j) with i and j visible in both frames and at least one of them pickupable; an
     ordered pair is used at most `max_per_pair` times so that a room's triplets are not all one view.
     """
-    seeds = check_split(room_seeds, HELDOUT_SPLITS, "build_retrieval_triplets")
+    seeds = check_split(room_seeds, splits, "build_retrieval_triplets")
     if per_room < 1 or not 0.0 <= node_fraction <= 1.0:
         raise ValueError(f"need per_room >= 1 and node_fraction in [0, 1], got {per_room}, {node_fraction}")
     say = progress or (lambda _msg: None)
@@ -709,11 +710,12 @@ __all__ = [
 
 
 def _seeds_arg(
-    prog: str, description: str, argv: Sequence[str] | None
+    prog: str, description: str, argv: Sequence[str] | None, splits: set[str] = HELDOUT_SPLITS
 ) -> tuple[argparse.Namespace, list[int]]:
     p = argparse.ArgumentParser(prog=prog, description=description)
-    p.add_argument("--split", choices=sorted(HELDOUT_SPLITS), required=True)
-    p.add_argument("--rooms", type=int, required=True, help="number of held-out rooms")
+    extra = "; train: hard negatives for the scene encoder's training" if "train" in splits else ""
+    p.add_argument("--split", choices=sorted(splits), required=True, help="val/test: held-out sets" + extra)
+    p.add_argument("--rooms", type=int, required=True, help="number of rooms")
     p.add_argument(
         "--first-seed", type=int, default=None, help="first room seed (default: the split's first)"
     )
@@ -740,12 +742,18 @@ def _seeds_arg(
 
 
 def retrieval_main(argv: Sequence[str] | None = None) -> int:
-    """build_retrieval_set --split val|test --rooms N --out PATH [--per-room 20 --poses 20 --seed 0]."""
-    args, seeds = _seeds_arg("build_retrieval_set", "Generate held-out retrieval triplets.", argv)
+    """build_retrieval_set --split val|test|train --rooms N --out PATH [--per-room 20 --poses 20 --seed 0].
+
+    On the train split the triplets are hard negatives for the scene encoder's training (TrainConfig
+    hard_negatives_per_batch): the same views, with one object of the pair moved.
+    """
+    splits = HELDOUT_SPLITS | {"train"}
+    args, seeds = _seeds_arg("build_retrieval_set", "Generate retrieval triplets.", argv, splits)
     try:
         build_retrieval_triplets(
             seeds,
             args.out,
+            splits=splits,
             per_room=args.per_room,
             poses=args.poses,
             seed=args.seed,

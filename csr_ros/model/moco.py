@@ -67,6 +67,12 @@ class TrainConfig:
     # Start from the weights of an encoder checkpoint of the same config ("" = random init), e.g. the object
     # encoder from the scene encoder: it begins with features that already tell objects apart.
     init_from: str = ""
+    # Explicit hard negatives (scene encoder): this many samples of each batch are triplets of a training
+    # triplet set (`build_retrieval_set --split train`, path in `hard_negatives`): the same view as the
+    # positive key with one object of the pair moved. Queue negatives come from other rooms and
+    # configurations, whose floor, walls and light differ, so they never ask for the pair's relation.
+    hard_negatives: str = ""
+    hard_negatives_per_batch: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in ("scene", "object"):
@@ -79,6 +85,12 @@ class TrainConfig:
         for name in ("lr", "temperature"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.hard_negatives_per_batch < 0 or self.hard_negatives_per_batch > self.batch_size:
+            raise ValueError(
+                f"hard_negatives_per_batch must be in [0, batch_size], got {self.hard_negatives_per_batch}"
+            )
+        if self.hard_negatives_per_batch and (self.kind != "scene" or not self.hard_negatives):
+            raise ValueError("hard_negatives_per_batch needs kind 'scene' and a hard_negatives triplet set")
         if not 0.0 <= self.key_momentum < 1.0:
             raise ValueError(f"key_momentum must be in [0, 1), got {self.key_momentum}")
 
@@ -95,7 +107,8 @@ class TrainConfig:
 class PairBatch:
     """A batch of positive pairs. Images are uint8 (B, H, W, 3); boxes (B, 4) pixels of those images;
     kind (B,) int: NODE or EDGE (which queue the sample's negatives come from). group (B,) int, optional:
-    samples with equal group are the same positive, never each other's in-batch negative."""
+    samples with equal group are the same positive, never each other's in-batch negative.
+    negative_*, optional: one hard negative for each of the batch's FIRST len(negative_images) samples."""
 
     query_images: np.ndarray
     query_boxes_i: np.ndarray
@@ -105,6 +118,9 @@ class PairBatch:
     key_boxes_j: np.ndarray
     kind: np.ndarray
     group: np.ndarray | None = None
+    negative_images: np.ndarray | None = None
+    negative_boxes_i: np.ndarray | None = None
+    negative_boxes_j: np.ndarray | None = None
 
 
 class PairSampler(Protocol):
@@ -222,6 +238,8 @@ class MocoTrainer:
         parts = [l_pos]
         if c.in_batch_negatives:
             parts.append(self._in_batch_logits(q, k, kind, batch.group))
+        if batch.negative_images is not None and len(batch.negative_images):
+            parts.append(self._hard_negative_logits(q, batch))
         logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
         loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
         self.optimizer.zero_grad(set_to_none=True)
@@ -246,6 +264,27 @@ class MocoTrainer:
         invalid = (g.unsqueeze(0) == g.unsqueeze(1)) | (kind.unsqueeze(0) != kind.unsqueeze(1))
         # -1/tau-scaled masking: a large negative logit, finite so an all-masked row stays finite.
         return sims.masked_fill(invalid, -1e4)
+
+    def _hard_negative_logits(self, q: torch.Tensor, batch: PairBatch) -> torch.Tensor:
+        """(B, 1): each of the first T queries against its own hard negative (a key-encoder key, like the
+        positive); the other rows get a large negative logit (no hard negative)."""
+        assert batch.negative_images is not None
+        t = len(batch.negative_images)
+        x_n = self._inputs(batch.negative_images, batch.negative_boxes_i, batch.negative_boxes_j)
+        # Shuffled halves need >= 2 rows each for batch-norm statistics; fewer are encoded in eval mode.
+        n = self._encode_keys(x_n) if t >= 4 else self._encode_few_keys(x_n)
+        column = torch.full((len(q), 1), -1e4, device=q.device)
+        column[:t, 0] = (q[:t] * n).sum(dim=1)
+        return column
+
+    @torch.no_grad()
+    def _encode_few_keys(self, x: torch.Tensor) -> torch.Tensor:
+        self.key.eval()
+        try:
+            with self._autocast():
+                return F.normalize(self.key(x).float(), dim=1)
+        finally:
+            self.key.train()
 
     @torch.no_grad()
     def evaluate(self, batch: PairBatch) -> tuple[float, float]:

@@ -22,6 +22,7 @@ import yaml
 
 from csr_ros.model.checkpoint import save_checkpoint
 from csr_ros.model.dataset import PairIndices, TrainingSet
+from csr_ros.model.heldout import RetrievalSet
 from csr_ros.model.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
 
 
@@ -52,6 +53,69 @@ def make_sampler(  # noqa: ANN201 - a PairSampler
     return lambda rng, batch: _batch(data, *data.sample_object_pairs(rng, batch))
 
 
+def with_hard_negatives(  # noqa: ANN201 - a PairSampler
+    base,  # noqa: ANN001 - a PairSampler
+    data: TrainingSet,
+    triplets: RetrievalSet,
+    per_batch: int,
+):
+    """`base` with its batch's first `per_batch` samples replaced by triplets (query, positive key, hard
+    negative) drawn uniformly from `triplets`. A triplet's group is the training set's group of the same
+    pair and configuration, so a base sample of that pair is never its in-batch negative."""
+    groups = data.scene_group_ids(
+        triplets.room, np.zeros(len(triplets), np.int64), triplets.instance_i, triplets.instance_j
+    )
+    # Pairs the training set has no group for (a box under its cut) get ids no base sample uses.
+    groups = np.where(groups >= 0, groups, -1 - np.arange(len(triplets)))
+    kind = np.where(triplets.is_node, NODE, EDGE)
+
+    def sample(rng: np.random.Generator, batch: int) -> PairBatch:
+        rest = base(rng, batch - per_batch) if batch > per_batch else None
+        t = rng.integers(len(triplets), size=per_batch)
+        head = PairBatch(
+            triplets.decode(triplets.query_frame[t]),
+            triplets.query_boxes[t, 0],
+            triplets.query_boxes[t, 1],
+            triplets.decode(triplets.positive_frame[t]),
+            triplets.positive_boxes[t, 0],
+            triplets.positive_boxes[t, 1],
+            kind[t],
+            groups[t],
+            triplets.decode(triplets.negative_frame[t]),
+            triplets.negative_boxes[t, 0],
+            triplets.negative_boxes[t, 1],
+        )
+        if rest is None:
+            return head
+        if rest.query_images.shape[1:] != head.query_images.shape[1:]:
+            raise ValueError(
+                f"hard-negative frames are {head.query_images.shape[1:3]}, training frames "
+                f"{rest.query_images.shape[1:3]}: build both at one image size"
+            )
+        group_rest = rest.group if rest.group is not None else -1 - len(groups) - np.arange(len(rest.kind))
+        joined = {
+            name: np.concatenate([getattr(head, name), getattr(rest, name)])
+            for name in (
+                "query_images",
+                "query_boxes_i",
+                "query_boxes_j",
+                "key_images",
+                "key_boxes_i",
+                "key_boxes_j",
+                "kind",
+            )
+        }
+        return PairBatch(
+            **joined,
+            group=np.concatenate([head.group, group_rest]),
+            negative_images=head.negative_images,
+            negative_boxes_i=head.negative_boxes_i,
+            negative_boxes_j=head.negative_boxes_j,
+        )
+
+    return sample
+
+
 def load_train_config(path: Path, overrides: dict[str, Any]) -> TrainConfig:
     try:
         values = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
@@ -80,6 +144,26 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[train_encoder] error: {exc}", file=sys.stderr)
         return 1
     sampler = make_sampler(data, config.kind, config.rooms_per_batch, config.frame_pairs_per_batch)
+    if config.hard_negatives_per_batch:
+        try:
+            triplets = RetrievalSet.load(config.hard_negatives)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"[train_encoder] error: hard negatives: {exc}", file=sys.stderr)
+            return 1
+        unseen = sorted(set(np.unique(triplets.room).tolist()) - set(data.room_seeds))
+        if unseen:
+            print(
+                f"[train_encoder] error: hard negatives {config.hard_negatives} come from rooms "
+                f"{unseen[:5]} that are not in the training set {args.data}",
+                file=sys.stderr,
+            )
+            return 1
+        sampler = with_hard_negatives(sampler, data, triplets, config.hard_negatives_per_batch)
+        print(
+            f"[train_encoder] {config.hard_negatives_per_batch} hard-negative triplets per batch from "
+            f"{config.hard_negatives} ({len(triplets)} triplets)",
+            flush=True,
+        )
     state = args.out / "state.pt"
     if state.is_file():
         trainer = MocoTrainer.resume(state, sampler, steps=config.steps)

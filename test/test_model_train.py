@@ -1,0 +1,126 @@
+"""train_encoder: hard-negative triplets from training rooms join the scene encoder's batches."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from csr_ros.model.checkpoint import load_checkpoint
+from csr_ros.model.dataset import TrainingSet, build_training_set
+from csr_ros.model.heldout import RetrievalSet, build_retrieval_triplets, retrieval_main
+from csr_ros.model.moco import EDGE, NODE
+from csr_ros.model.train import main, make_sampler, with_hard_negatives
+
+ROOMS, CONFS, POSES = [0, 1], 2, 6
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("hard")
+    train = root / "train.npz"
+    build_training_set(ROOMS, train, configurations=CONFS, poses=POSES, progress=None)
+    triplets = root / "triplets.npz"
+    build_retrieval_triplets([0], triplets, per_room=8, poses=POSES, splits={"train"}, progress=None)
+    return train, triplets
+
+
+def test_scene_group_ids_find_the_group_of_a_pair(files: tuple[Path, Path]) -> None:
+    data = TrainingSet.load(files[0])
+    g = np.arange(data.num_node_groups + data.num_edge_groups)
+    first = np.array([data.scene_group(int(k))[0] for k in g])  # (frame, box row i, box row j)
+    found = data.scene_group_ids(
+        data.frame_room[first[:, 0]],
+        data.frame_configuration[first[:, 0]],
+        data.box_instance[first[:, 1]],
+        data.box_instance[first[:, 2]],
+    )
+    np.testing.assert_array_equal(found, g)
+    assert data.scene_group_ids([0], [0], [10**6], [10**6]).tolist() == [-1]
+
+
+def test_hard_negative_batches_put_the_triplets_first(files: tuple[Path, Path]) -> None:
+    data, trip = TrainingSet.load(files[0]), RetrievalSet.load(files[1])
+    sampler = with_hard_negatives(make_sampler(data, "scene"), data, trip, 3)
+    batch = sampler(np.random.default_rng(0), 10)
+    assert len(batch.kind) == 10 and len(batch.negative_images) == 3
+    assert batch.query_images.shape == batch.key_images.shape and batch.negative_images.shape[0] == 3
+    # Each head row is one triplet: its query, positive and negative images and boxes belong together.
+    for r in range(3):
+        rows = np.stack([batch.query_boxes_i[r], batch.query_boxes_j[r], batch.key_boxes_i[r]])
+        known = np.concatenate([trip.query_boxes, trip.positive_boxes[:, :1]], axis=1)
+        same = (known == rows).all(axis=(1, 2))
+        t = int(np.nonzero(same)[0][0])
+        np.testing.assert_array_equal(batch.key_boxes_j[r], trip.positive_boxes[t, 1])
+        np.testing.assert_array_equal(batch.negative_boxes_i[r], trip.negative_boxes[t, 0])
+        np.testing.assert_array_equal(batch.negative_boxes_j[r], trip.negative_boxes[t, 1])
+        np.testing.assert_array_equal(batch.query_images[r], trip.decode(trip.query_frame[t]))
+        np.testing.assert_array_equal(batch.negative_images[r], trip.decode(trip.negative_frame[t]))
+        assert batch.kind[r] == (NODE if trip.is_node[t] else EDGE)
+        own = data.scene_group_ids([trip.room[t]], [0], [trip.instance_i[t]], [trip.instance_j[t]])[0]
+        assert batch.group[r] == own if own >= 0 else batch.group[r] < 0  # never a base sample's group
+    only = with_hard_negatives(make_sampler(data, "scene"), data, trip, 4)(np.random.default_rng(1), 4)
+    assert len(only.kind) == 4 and len(only.negative_images) == 4
+
+
+def _config(tmp_path: Path, triplets: Path, **extra: object) -> Path:
+    values = dict(
+        encoder="tiny",
+        kind="scene",
+        steps=3,
+        batch_size=8,
+        queue_size=32,
+        warmup_steps=1,
+        bf16=False,
+        log_every=1,
+        checkpoint_every=10,
+        hard_negatives=str(triplets),
+        hard_negatives_per_batch=4,
+    )
+    values.update(extra)
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(values), encoding="utf-8")
+    return path
+
+
+def test_train_encoder_with_hard_negatives(
+    tmp_path: Path, files: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    train, triplets = files
+    out = tmp_path / "run"
+    assert main(["--config", str(_config(tmp_path, triplets)), "--data", str(train), "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert "4 hard-negative triplets per batch" in log and "step 3/3" in log
+    model, _, extra = load_checkpoint(out / "encoder.pt")
+    assert extra["train_config"]["hard_negatives_per_batch"] == 4 and extra["steps"] == 3
+
+
+def test_train_encoder_refuses_bad_hard_negatives(
+    tmp_path: Path, files: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    train, triplets = files
+    missing = _config(tmp_path, tmp_path / "none.npz")
+    assert main(["--config", str(missing), "--data", str(train), "--out", str(tmp_path / "a")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+    room_1 = tmp_path / "room_1.npz"  # a training set without room 0, the triplets' room
+    build_training_set([1], room_1, configurations=1, poses=2, progress=None)
+    cfg = _config(tmp_path, triplets)
+    assert main(["--config", str(cfg), "--data", str(room_1), "--out", str(tmp_path / "b")]) == 1
+    assert "not in the training set" in capsys.readouterr().err
+
+
+def test_retrieval_cli_builds_train_triplets_only_on_request(tmp_path: Path) -> None:
+    out = tmp_path / "t.npz"
+    args = ["--rooms", "1", "--per-room", "2", "--poses", "6", "--out", str(out)]
+    assert retrieval_main(["--split", "train", *args]) == 0
+    assert RetrievalSet.load(out).room.tolist()[0] == 0
+    with pytest.raises(ValueError, match="test/val split only"):
+        build_retrieval_triplets([0], out, per_room=2, poses=6, progress=None)
