@@ -110,11 +110,11 @@ def test_train_encoder_refuses_bad_hard_negatives(
     missing = _config(tmp_path, tmp_path / "none.npz")
     assert main(["--config", str(missing), "--data", str(train), "--out", str(tmp_path / "a")]) == 1
     assert "does not exist" in capsys.readouterr().err
-    room_1 = tmp_path / "room_1.npz"  # a training set without room 0, the triplets' room
-    build_training_set([1], room_1, configurations=1, poses=2, progress=None)
-    cfg = _config(tmp_path, triplets)
-    assert main(["--config", str(cfg), "--data", str(room_1), "--out", str(tmp_path / "b")]) == 1
-    assert "not in the training set" in capsys.readouterr().err
+    held_out = tmp_path / "val.npz"  # val triplets must never train
+    build_retrieval_triplets([100_000], held_out, per_room=2, poses=12, progress=None)
+    cfg = _config(tmp_path, held_out)
+    assert main(["--config", str(cfg), "--data", str(train), "--out", str(tmp_path / "b")]) == 1
+    assert "held-out rooms [100000]" in capsys.readouterr().err
 
 
 def test_retrieval_cli_builds_train_triplets_only_on_request(tmp_path: Path) -> None:

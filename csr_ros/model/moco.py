@@ -73,6 +73,9 @@ class TrainConfig:
     # configurations, whose floor, walls and light differ, so they never ask for the pair's relation.
     hard_negatives: str = ""
     hard_negatives_per_batch: int = 0
+    # Weight of a second, two-way InfoNCE term (the positive against its own hard negative only). In the full
+    # softmax a hard negative is one of ~1,000 logits and gets a small share of the gradient.
+    hard_negative_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("scene", "object"):
@@ -91,6 +94,8 @@ class TrainConfig:
             )
         if self.hard_negatives_per_batch and (self.kind != "scene" or not self.hard_negatives):
             raise ValueError("hard_negatives_per_batch needs kind 'scene' and a hard_negatives triplet set")
+        if not self.hard_negative_weight >= 0.0:
+            raise ValueError(f"hard_negative_weight must be >= 0, got {self.hard_negative_weight}")
         if not 0.0 <= self.key_momentum < 1.0:
             raise ValueError(f"key_momentum must be in [0, 1), got {self.key_momentum}")
 
@@ -238,10 +243,18 @@ class MocoTrainer:
         parts = [l_pos]
         if c.in_batch_negatives:
             parts.append(self._in_batch_logits(q, k, kind, batch.group))
+        hard = None
         if batch.negative_images is not None and len(batch.negative_images):
-            parts.append(self._hard_negative_logits(q, batch))
+            hard = self._hard_negative_logits(q, batch)
+            parts.append(hard)
         logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
         loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
+        if hard is not None and c.hard_negative_weight > 0:
+            t = len(batch.negative_images)
+            two_way = torch.cat([l_pos[:t], hard[:t]], dim=1) / c.temperature
+            loss = loss + c.hard_negative_weight * F.cross_entropy(
+                two_way, torch.zeros(t, dtype=torch.long, device=self.device)
+            )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

@@ -24,6 +24,7 @@ from csr_ros.model.checkpoint import save_checkpoint
 from csr_ros.model.dataset import PairIndices, TrainingSet
 from csr_ros.model.heldout import RetrievalSet
 from csr_ros.model.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
+from csr_ros.sim.rooms import split_of
 
 
 def _batch(data: TrainingSet, query: PairIndices, key: PairIndices) -> PairBatch:
@@ -150,11 +151,12 @@ def main(argv: list[str] | None = None) -> int:
         except (FileNotFoundError, ValueError) as exc:
             print(f"[train_encoder] error: hard negatives: {exc}", file=sys.stderr)
             return 1
-        unseen = sorted(set(np.unique(triplets.room).tolist()) - set(data.room_seeds))
-        if unseen:
+        # Hard negatives may come from more training rooms than the MoCo pairs, never from val or test.
+        held_out = sorted(r for r in set(triplets.room.tolist()) if split_of(int(r)) != "train")
+        if held_out:
             print(
-                f"[train_encoder] error: hard negatives {config.hard_negatives} come from rooms "
-                f"{unseen[:5]} that are not in the training set {args.data}",
+                f"[train_encoder] error: hard negatives {config.hard_negatives} come from held-out rooms "
+                f"{held_out[:5]} (val/test); build them with build_retrieval_set --split train",
                 file=sys.stderr,
             )
             return 1
