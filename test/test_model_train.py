@@ -13,7 +13,7 @@ from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.model.dataset import TrainingSet, build_training_set
 from csr_ros.model.heldout import RetrievalSet, build_retrieval_triplets, retrieval_main
 from csr_ros.model.moco import EDGE, NODE
-from csr_ros.model.train import main, make_sampler, with_hard_negatives
+from csr_ros.model.train import load_train_config, main, make_sampler, with_hard_negatives
 
 ROOMS, CONFS, POSES = [0, 1], 2, 6
 
@@ -124,3 +124,28 @@ def test_retrieval_cli_builds_train_triplets_only_on_request(tmp_path: Path) -> 
     assert RetrievalSet.load(out).room.tolist()[0] == 0
     with pytest.raises(ValueError, match="test/val split only"):
         build_retrieval_triplets([0], out, per_room=2, poses=6, progress=None)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_make_weights_builds_what_each_shipped_training_config_needs() -> None:
+    """Every config/train_*.yaml parses, and `make weights` runs it after what it starts from and reads."""
+    recipe = (REPO / "Makefile").read_text(encoding="utf-8").split("\nweights:", 1)[1].split("\n\n", 1)[0]
+    made: list[str] = []  # outputs, in recipe order
+    trained: set[str] = set()
+    for line in recipe.splitlines():
+        words = line.split()
+        out = words[words.index("--out") + 1] if "--out" in words else None
+        if "--config" in words:
+            name = words[words.index("--config") + 1]
+            config = load_train_config(REPO / name, {})
+            for need in (config.init_from, config.hard_negatives):
+                if need:
+                    built = any(need == m or need.startswith(m + "/") for m in made)
+                    assert built, f"{name} needs {need}, which make weights has not built yet"
+            trained.add(Path(name).name)
+        if out:
+            made.append(out)
+    shipped = {p.name for p in (REPO / "config").glob("train_*.yaml")}
+    assert shipped == trained, f"configs make weights does not train: {sorted(shipped - trained)}"
