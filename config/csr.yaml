@@ -17,8 +17,9 @@ graph_builder:
   ros__parameters:
     # M_CSR: a local node matches a global node when their cosine is strictly above this. The paper uses 0.5;
     # the shipped encoder's features are more concentrated (different objects of a room are far above 0.5),
-    # so calibrate_thresholds chose 0.8 on val episodes (best tracking ARI: 0.337 vs 0.336 at 0.7).
-    match_threshold: 0.8
+    # so calibrate_thresholds chose 0.7 on val episodes (best tracking ARI: 0.419, vs 0.407 at 0.75 and 0.363
+    # at 0.65).
+    match_threshold: 0.7
     # How matched features are merged: "ema" = normalise((old + new) / 2), the official CSR code;
     # "mean" = normalise(sum of all observations), the count-weighted mean; "first" = never updated (the
     # No-Update baseline of the tracking evaluation).
