@@ -1,7 +1,7 @@
-# Fourth and last stage of the shipped scene encoder: 3,000 more steps from the third stage
+# Fourth stage of the shipped scene encoder: 3,000 more steps from the third stage
 # (config/train_scene_hard.yaml) with three times as many training triplets (360 training rooms instead of 120)
 # and half of each batch a hard-negative query. On val rooms (never test) this stage took retrieval from 54.7
-# to 59.5 % and tracking ARI (each at its best match threshold) from 0.381 to 0.420.
+# to 59.5 % and tracking ARI (each at its best match threshold) from 0.381 to 0.419.
 # Options: csr_ros.model.moco.TrainConfig.
 encoder: fast          # 128 px, ResNet-18 at half width (see csr_ros.model.encoder CONFIGS)
 kind: scene
