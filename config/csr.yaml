@@ -16,10 +16,10 @@ detector:
 graph_builder:
   ros__parameters:
     # M_CSR: a local node matches a global node when their cosine is strictly above this. The paper uses 0.5;
-    # the shipped encoder's features are more concentrated (different objects of a room are far above 0.5),
-    # so calibrate_thresholds chose 0.7 on val episodes (best tracking ARI: 0.419, vs 0.407 at 0.75 and 0.363
-    # at 0.65).
-    match_threshold: 0.7
+    # calibrate_thresholds chose 0.6 on 18 val episodes for the shipped encoder (best tracking ARI 0.390, 0.387
+    # at 0.65, 0.381 at 0.55). Earlier encoders, whose features were more concentrated, needed 0.7-0.85:
+    # recalibrate with every new encoder, on enough episodes (6 chose 0.5, which did not hold up).
+    match_threshold: 0.6
     # How matched features are merged: "ema" = normalise((old + new) / 2), the official CSR code;
     # "mean" = normalise(sum of all observations), the count-weighted mean; "first" = never updated (the
     # No-Update baseline of the tracking evaluation).
@@ -33,5 +33,5 @@ change_detector:
     # Walkthrough and unshuffle nodes are the same object when their object-feature cosine exceeds this.
     object_match_threshold: 0.4
     # A matched object moved when its scene-node cosine is below this (paper: 0.8). With ground-truth matching
-    # the shipped encoder's best is 0.99 (val F1 0.98, csr_eval); with the inferred matching no value works yet.
+    # the shipped encoder's best is 0.97 (val F1 0.98, csr_eval); with the inferred matching no value works yet.
     moved_threshold: 0.8
