@@ -15,6 +15,7 @@ CONSOLE_SCRIPTS = [
     "build_dataset = csr_ros.model.dataset:main",
     "build_retrieval_set = csr_ros.model.heldout:retrieval_main",
     "build_probe_set = csr_ros.model.heldout:probe_main",
+    "build_object_set = csr_ros.model.heldout:object_matching_main",
     "train_encoder = csr_ros.model.train:main",
     "export_encoder = csr_ros.model.checkpoint:export_main",
     "train_detector = csr_ros.model.train_detector:main",

@@ -116,6 +116,8 @@ def test_tiny_suite_produces_every_table(tmp_path: Path, ros_env: dict[str, str]
         "No-Update",
         "Opt (best threshold",
         "random init",
+        "CSR object",
+        "object matching %",
         "in-process",
         "through ROS",
     ]:

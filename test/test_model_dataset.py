@@ -8,18 +8,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from csr_ros.core.types import AgentPose
+from csr_ros.core.types import AgentPose, Phase
 from csr_ros.model.dataset import DatasetError, TrainingSet, build_training_set, main, pack_jpegs
 from csr_ros.model.heldout import (
     PROBE_TASKS,
+    ObjectMatchingSet,
     ProbeSet,
     RetrievalSet,
+    build_object_matching_set,
     build_probe_sets,
     build_retrieval_triplets,
+    object_matching_main,
     probe_main,
 )
 from csr_ros.sim.boxes import boxes_from_mask
 from csr_ros.sim.captures import capture_room
+from csr_ros.sim.episode import make_episode
 from csr_ros.sim.rooms import configure_room, generate_room
 from csr_ros.sim.world import RoomWorld
 
@@ -331,6 +335,77 @@ def test_probe_refuses_train_rooms_and_cli(tmp_path: Path, capsys: pytest.Captur
         )
     assert "leave the val split" in capsys.readouterr().err
     assert not (tmp_path / "p.npz").exists()
+
+
+@pytest.fixture(scope="module")
+def object_views(tmp_path_factory: pytest.TempPathFactory) -> ObjectMatchingSet:
+    path = tmp_path_factory.mktemp("objects") / "objects.npz"
+    build_object_matching_set([100_000], path, poses=10, views=2, progress=None)
+    return ObjectMatchingSet.load(path)
+
+
+def test_object_views_are_the_episode_walkthrough_and_unshuffle(object_views: ObjectMatchingSet) -> None:
+    ov = object_views
+    episode = make_episode(100_000)
+    assert ov.meta["across"] == "unshuffle" and len(ov) >= 10
+    state0, state1 = ov.configuration == 0, ov.configuration == 1
+    # Every instance has views in both states, at most 2 in each, each view in a frame of its own state.
+    for state in (state0, state1):
+        assert set(ov.instance[state].tolist()) == set(ov.instance.tolist())
+        assert np.bincount(ov.instance[state]).max() <= 2
+    np.testing.assert_array_equal(ov.frame_configuration[ov.frame], ov.configuration)
+    np.testing.assert_array_equal(ov.moved, np.isin(ov.instance, episode.moved))
+    world = RoomWorld(generate_room(100_000))
+    try:
+        assert set(ov.instance[ov.pickupable].tolist()) <= set(world.object_ids)
+        for state, phase in ((state0, Phase.WALKTHROUGH), (state1, Phase.UNSHUFFLE)):
+            placed = episode.poses(phase)
+            world.set_object_poses(placed)
+            for inst in world.object_ids:
+                if inst not in placed:
+                    world.park(inst)
+            for v in np.flatnonzero(state)[:4]:
+                got, ids = boxes_from_mask(world.render(_pose(ov.frame_pose[ov.frame[v]]))[1], 0.004)
+                np.testing.assert_array_equal(got[ids == ov.instance[v]][0], ov.box[v])
+    finally:
+        world.close()
+
+
+def test_object_views_across_configurations_and_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "conf.npz"
+    assert (
+        object_matching_main(
+            [
+                "--split",
+                "test",
+                "--rooms",
+                "1",
+                "--across",
+                "configurations",
+                "--poses",
+                "6",
+                "--out",
+                str(path),
+            ]
+        )
+        == 0
+    )
+    ov = ObjectMatchingSet.load(path)
+    assert ov.meta["across"] == "configurations" and (ov.frame_room == 200_000).all()
+    np.testing.assert_array_equal(ov.moved, ov.pickupable)  # a new configuration re-places every object
+    with pytest.raises(ValueError, match="test/val split only"):
+        build_object_matching_set([7], tmp_path / "o.npz", progress=None)
+    with pytest.raises(ValueError, match="across must be one of"):
+        build_object_matching_set([100_000], tmp_path / "o.npz", across="poses", progress=None)
+    with pytest.raises(DatasetError, match="does not exist"):
+        ObjectMatchingSet.load(tmp_path / "o.npz")
+    with pytest.raises(DatasetError):
+        ProbeSet.load(path)  # another format
+    with pytest.raises(SystemExit):
+        object_matching_main(["--split", "val", "--rooms", "1", "--across", "x", "--out", str(tmp_path)])
+    assert "invalid choice" in capsys.readouterr().err
 
 
 def test_room_focused_scene_batches(train_set: TrainingSet) -> None:

@@ -7,10 +7,16 @@
   head, trained on the probe set's train split and scored on its test split, for [support] (3 classes) and
   [sibling] (2 classes); the mean over the two tasks is reported.
 
+- Object matching (no paper number): each view of an instance in configuration 0 must be nearest to a view
+  of the same instance in configuration 1 among all of that room's instances there, the object encoder's
+  job in change detection. The scene encoder (its node embedding) is scored too, as the check that the object
+  encoder is worth its own weights.
+
 The same numbers for a random-init encoder of the same architecture are the baseline.
 
     eval_representation --checkpoint runs/scene/encoder.pt --retrieval data/val_retrieval.npz \
-                        --probes data/val_probes.npz [--json results.json]
+                        --probes data/val_probes.npz [--object-checkpoint runs/object/encoder.pt \
+                        --objects data/val_objects.npz] [--json results.json]
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 from csr_ros.model.checkpoint import CheckpointError, load_checkpoint
 from csr_ros.model.dataset import DatasetError
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, get_config, make_input
-from csr_ros.model.heldout import ProbeSet, RetrievalSet
+from csr_ros.model.heldout import ObjectMatchingSet, ProbeSet, RetrievalSet
 
 PROBE_TASKS = ("support", "sibling")
 
@@ -75,6 +81,44 @@ def retrieval_accuracy(model: CSREncoder, config: EncoderConfig, data: Retrieval
     }
 
 
+def object_matching_accuracy(
+    model: CSREncoder, config: EncoderConfig, data: ObjectMatchingSet
+) -> dict[str, float]:
+    """Fraction of state-0 views whose nearest state-1 view of the same room (cosine of the (i, i) embeddings,
+    as the object features are made) shows the same instance: all, objects, receptacles, moved objects."""
+    return object_matching_scores(embed(model, config, data.decode(data.frame), data.box, data.box), data)
+
+
+def object_matching_scores(emb: np.ndarray, data: ObjectMatchingSet) -> dict[str, float]:
+    """`object_matching_accuracy` from given unit embeddings (n, L), one per view of `data`."""
+    if emb.shape[0] != len(data):
+        raise ValueError(f"{emb.shape[0]} embeddings for {len(data)} views")
+    correct = np.zeros(len(data), bool)
+    query = data.configuration == 0
+    candidates = []
+    for room in np.unique(data.room):
+        q = np.flatnonzero((data.room == room) & query)
+        g = np.flatnonzero((data.room == room) & ~query)
+        if not q.size or not g.size:
+            continue
+        nearest = g[np.argmax(emb[q] @ emb[g].T, axis=1)]
+        correct[q] = data.instance[nearest] == data.instance[q]
+        candidates.append(np.unique(data.instance[g]).size)
+    pick = data.pickupable
+
+    def mean(m: np.ndarray) -> float:
+        return float(correct[m].mean()) if m.any() else float("nan")
+
+    return {
+        "accuracy": mean(query),
+        "object_accuracy": mean(query & pick),
+        "receptacle_accuracy": mean(query & ~pick),
+        "moved_accuracy": mean(query & data.moved),
+        "chance": float(np.mean([1.0 / c for c in candidates])) if candidates else float("nan"),
+        "queries": int(query.sum()),
+    }
+
+
 def fit_logistic_regression(
     x: np.ndarray, y: np.ndarray, classes: int, weight_decay: float = 1e-3, steps: int = 200
 ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
@@ -114,13 +158,20 @@ def probe_accuracy(model: CSREncoder, config: EncoderConfig, data: ProbeSet) -> 
 
 
 def evaluate(
-    model: CSREncoder, config: EncoderConfig, retrieval: RetrievalSet | None, probes: ProbeSet | None
+    model: CSREncoder,
+    config: EncoderConfig,
+    retrieval: RetrievalSet | None,
+    probes: ProbeSet | None,
+    objects: ObjectMatchingSet | None = None,
 ) -> dict[str, Any]:
+    """The metrics of the sets given (None: skipped)."""
     out: dict[str, Any] = {}
     if retrieval is not None:
         out["retrieval"] = retrieval_accuracy(model, config, retrieval)
     if probes is not None:
         out["probes"] = probe_accuracy(model, config, probes)
+    if objects is not None:
+        out["object_matching"] = object_matching_accuracy(model, config, objects)
     return out
 
 
@@ -133,12 +184,20 @@ def _row(name: str, r: dict[str, Any]) -> str:
 
     retrieval = " ".join(pct(ret.get(k)) for k in ("accuracy", "node_accuracy", "edge_accuracy"))
     probes = " ".join(pct(pr.get(k)) for k in ("support", "sibling", "mean"))
-    return f"{name:28s} {retrieval}   {probes}"
+    om = r.get("object_matching", {})
+    objects = " ".join(pct(om.get(k)) for k in ("accuracy", "object_accuracy", "moved_accuracy"))
+    return f"{name:28s} {retrieval}   {probes}   {objects}"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="eval_representation", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=None, help="scene encoder checkpoint to evaluate")
+    parser.add_argument(
+        "--object-checkpoint",
+        type=Path,
+        default=None,
+        help="object encoder checkpoint, scored on --objects only (the scene encoder is scored there too)",
+    )
     parser.add_argument(
         "--config",
         default=None,
@@ -148,31 +207,44 @@ def main(argv: list[str] | None = None) -> int:
         "--retrieval", type=Path, default=None, help="retrieval triplets (build_retrieval_set)"
     )
     parser.add_argument("--probes", type=Path, default=None, help="probe sets (build_probe_set)")
+    parser.add_argument("--objects", type=Path, default=None, help="object-matching views (build_object_set)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random-init baseline")
     parser.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     args = parser.parse_args(argv)
-    if args.retrieval is None and args.probes is None:
-        parser.error("give --retrieval and/or --probes")
+    if args.retrieval is None and args.probes is None and args.objects is None:
+        parser.error("give --retrieval, --probes and/or --objects")
+    if args.object_checkpoint is not None and args.objects is None:
+        parser.error("--object-checkpoint is scored on --objects; give that set too")
     try:
         retrieval = RetrievalSet.load(args.retrieval) if args.retrieval else None
         probes = ProbeSet.load(args.probes) if args.probes else None
-        models: list[tuple[str, CSREncoder, EncoderConfig]] = []
-        if args.checkpoint is not None:
-            model, config, _ = load_checkpoint(args.checkpoint)
-            models.append((f"CSR ({args.checkpoint.parent.name or args.checkpoint.name})", model, config))
+        objects = ObjectMatchingSet.load(args.objects) if args.objects else None
+        # (name, model, config, scored on the retrieval and probe sets too)
+        models: list[tuple[str, CSREncoder, EncoderConfig, bool]] = []
+        for path, scene in ((args.checkpoint, True), (args.object_checkpoint, False)):
+            if path is not None:
+                model, config, _ = load_checkpoint(path)
+                name = f"CSR{'' if scene else ' object'} ({path.parent.name or path.name})"
+                models.append((name, model, config, scene))
         base_config = get_config(args.config) if args.config else (models[0][2] if models else None)
         if base_config is None:
-            parser.error("give --checkpoint and/or --config")
+            parser.error("give --checkpoint, --object-checkpoint and/or --config")
     except (FileNotFoundError, CheckpointError, DatasetError, KeyError) as exc:
         print(f"[eval_representation] error: {exc}", file=sys.stderr)
         return 1
     torch.manual_seed(args.seed)
-    models.append((f"random init ({base_config.name})", CSREncoder(base_config), base_config))
+    models.append((f"random init ({base_config.name})", CSREncoder(base_config), base_config, True))
     results = {}
-    for name, model, config in models:
-        results[name] = evaluate(model, config, retrieval, probes)
-    print(f"{'encoder':28s} {'retrieval %':>20s}   {'linear probe %':>20s}")
-    print(f"{'':28s} {'all':>6s} {'nodes':>6s} {'edges':>6s}   {'supp.':>6s} {'sibl.':>6s} {'mean':>6s}")
+    for name, model, config, scene in models:
+        if scene:
+            results[name] = evaluate(model, config, retrieval, probes, objects)
+        else:
+            results[name] = evaluate(model, config, None, None, objects)
+    print(f"{'encoder':28s} {'retrieval %':>20s}   {'linear probe %':>20s}   {'object matching %':>20s}")
+    print(
+        f"{'':28s} {'all':>6s} {'nodes':>6s} {'edges':>6s}   {'supp.':>6s} {'sibl.':>6s} {'mean':>6s}   "
+        f"{'all':>6s} {'objs.':>6s} {'moved':>6s}"
+    )
     for name, r in results.items():
         print(_row(name, r))
     counts = []
@@ -180,6 +252,10 @@ def main(argv: list[str] | None = None) -> int:
         counts.append(f"{len(retrieval)} triplets")
     if probes is not None:
         counts.append(f"{len(probes)} probe samples")
+    if objects is not None:
+        chance = next(iter(results.values()))["object_matching"]["chance"]
+        queries = int((objects.configuration == 0).sum())
+        counts.append(f"{queries} object queries (chance {100 * chance:.1f} %)")
     print(f"held-out: {', '.join(counts)}; paper (AI2-THOR): retrieval 84.3 vs 52.4, probes 85.3 vs 51.8")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))

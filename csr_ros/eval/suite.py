@@ -215,9 +215,10 @@ def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[st
 
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)
-    retrieval, probes = (
+    retrieval, probes, objects = (
         data / f"test_retrieval_{size.representation_rooms}.npz",
         data / f"test_probes_{size.representation_rooms}.npz",
+        data / f"test_objects_{size.representation_rooms}.npz",
     )
     rooms = str(size.representation_rooms)
     if not retrieval.exists():
@@ -248,6 +249,9 @@ def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[st
                 str(size.probe_max_per_class),
             ]
         )
+    if not objects.exists():
+        log(f"[representation] building object-matching views (walkthrough, unshuffle) on {rooms} test rooms")
+        heldout.object_matching_main(["--split", "test", "--rooms", rooms, "--out", str(objects)])
     path = out / "representation.json"
     from csr_ros.model.checkpoint import shipped_checkpoint
 
@@ -255,10 +259,14 @@ def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[st
         [
             "--checkpoint",
             str(shipped_checkpoint("scene")),
+            "--object-checkpoint",
+            str(shipped_checkpoint("object")),
             "--retrieval",
             str(retrieval),
             "--probes",
             str(probes),
+            "--objects",
+            str(objects),
             "--json",
             str(path),
         ]
@@ -308,6 +316,7 @@ def representation_table(results: dict[str, Any]) -> str:
         if not isinstance(r, dict):
             continue
         probes = r.get("probes", {})
+        objects = r.get("object_matching", {})
         rows.append(
             [
                 name,
@@ -315,11 +324,12 @@ def representation_table(results: dict[str, Any]) -> str:
                 _pct(probes.get("support")),
                 _pct(probes.get("sibling")),
                 _pct(probes.get("mean")),
+                _pct(objects.get("accuracy")),
+                _pct(objects.get("moved_accuracy")),
             ]
         )
-    return format_table(
-        ["encoder", "retrieval %", "support probe %", "sibling probe %", "probe mean %"], rows
-    )
+    headers = ["encoder", "retrieval %", "support probe %", "sibling probe %", "probe mean %"]
+    return format_table(headers + ["object matching %", "moved objects %"], rows)
 
 
 def speed_tables(results: dict[str, Any]) -> str:

@@ -9,7 +9,12 @@
   [sibling] 0 = i and j rest on the same receptacle, 1 = on different ones. Each task is balanced by seeded
   subsampling and split 80/20 (stratified by class) into train/test.
 
-Both are one .npz (no pickle) in the style of `model.dataset`: JPEG bytes + offsets, per-frame and
+- Object-matching views (`build_object_matching_set`): views of every instance seen in two states of a room
+  (the walkthrough and unshuffle of its episode, or two configurations); the object encoder must match each
+  state-0 view to a view of the same instance in state 1 among all of that room's instances there (change
+  detection's matching across trajectories).
+
+All are one .npz (no pickle) in the style of `model.dataset`: JPEG bytes + offsets, per-frame and
 per-sample arrays, and a JSON metadata member.
 """
 
@@ -25,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from csr_ros.core.types import AgentPose
+from csr_ros.core.types import AgentPose, Phase
 from csr_ros.model.dataset import (
     DEFAULT_CACHE_FRAMES,
     DEFAULT_JPEG_QUALITY,
@@ -42,11 +47,13 @@ from csr_ros.model.dataset import (
 from csr_ros.sim.agent import GridNavigator
 from csr_ros.sim.boxes import DEFAULT_MIN_FRACTION, boxes_from_mask
 from csr_ros.sim.captures import training_poses
+from csr_ros.sim.episode import make_episode
 from csr_ros.sim.rooms import SEED_SPLITS, configure_room, generate_room
 from csr_ros.sim.world import RoomWorld, yaw_quat
 
 RETRIEVAL_FORMAT = "csr_ros.retrieval_triplets"
 PROBE_FORMAT = "csr_ros.probe_sets"
+OBJECT_MATCHING_FORMAT = "csr_ros.object_matching"
 HELDOUT_VERSION = 1
 HELDOUT_SPLITS = {"val", "test"}
 
@@ -117,6 +124,34 @@ def _configurations(
             yield world, c, frames
         finally:
             world.close()
+
+
+def _episode_phases(
+    seed: int, poses: int, min_box_fraction: float, image_size: int
+) -> Iterator[tuple[RoomWorld, int, list[_Frame], set[int]]]:
+    """The walkthrough (0) and unshuffle (1) states of the room's rearrangement episode (`make_episode(seed)`:
+    the same room and light, 1-5 objects moved), each with its random-pose frames and the moved instances."""
+    episode = make_episode(seed)
+    base = generate_room(seed)
+    navigator = GridNavigator(base)
+    floor = navigator.largest_component()
+    if not floor:
+        raise ValueError(f"room {seed} has no free floor")
+    world = RoomWorld(base, image_size=image_size)
+    try:
+        for phase in (Phase.WALKTHROUGH, Phase.UNSHUFFLE):
+            placed = episode.poses(phase)
+            world.set_object_poses(placed)
+            for inst in world.object_ids:
+                if inst not in placed:
+                    world.park(inst)
+            rng = np.random.default_rng([seed, int(phase), 61])
+            frames = [
+                _render(world, p, min_box_fraction) for p in training_poses(navigator, floor, rng, poses)
+            ]
+            yield world, int(phase), frames, set(episode.moved)
+    finally:
+        world.close()
 
 
 class _FrameStore:
@@ -693,13 +728,179 @@ class ProbeSet:
         return self.frames.decode(frame_indices)
 
 
+# ------------------------------------------------------------------------------------- object matching
+
+
+OBJECT_MATCHING_ACROSS = ("unshuffle", "configurations")
+
+
+def build_object_matching_set(
+    room_seeds: Sequence[int],
+    out_path: str | Path,
+    across: str = "unshuffle",
+    poses: int = 20,
+    views: int = 2,
+    min_box_fraction: float = DEFAULT_MIN_FRACTION,
+    jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+    image_size: int = 224,
+    seed: int = 0,
+    progress: Progress | None = print,
+) -> dict:
+    """Views of every instance seen in both states (0 and 1) of each held-out room; returns the metadata.
+
+    The object encoder's task in change detection: a view of an instance in state 0 must be closer to a view
+    of the same instance in state 1 than to a view of any other instance of that room in state 1.
+    across: "unshuffle" (state 0 the walkthrough and state 1 the unshuffle of the room's rearrangement
+    episode: 1-5 objects moved, as change detection sees it) or "configurations" (configurations 0 and 1:
+    every object re-placed, new floor, walls and light, as the object encoder is trained). Up to `views`
+    random views per instance and state are kept, drawn with a generator seeded by `seed`.
+    """
+    seeds = check_split(room_seeds, HELDOUT_SPLITS, "build_object_matching_set")
+    if poses < 1 or views < 1:
+        raise ValueError(f"need poses >= 1 and views >= 1, got {poses}, {views}")
+    if across not in OBJECT_MATCHING_ACROSS:
+        raise ValueError(f"across must be one of {OBJECT_MATCHING_ACROSS}, got {across!r}")
+    say = progress or (lambda _msg: None)
+    start = time.monotonic()
+    store = _FrameStore(jpeg_quality)
+    columns = ("room", "configuration", "instance", "pickupable", "moved", "frame", "box")
+    rows: dict[str, list] = {k: [] for k in columns}
+    for r, room in enumerate(seeds):
+        rng = np.random.default_rng([seed, room, 59])
+        seen: dict[int, dict[int, list[tuple[int, int]]]] = {}  # state -> instance -> (frame, row)
+        frames_of: dict[int, list[_Frame]] = {}
+        pick: set[int] = set()
+        moved: set[int] = set()
+        if across == "unshuffle":
+            states = _episode_phases(room, poses, min_box_fraction, image_size)
+        else:
+            states = (
+                (world, conf, frames, set(world.object_ids))
+                for world, conf, frames in _configurations(room, [0, 1], poses, min_box_fraction, image_size)
+            )
+        for world, conf, frames, moved_here in states:
+            pick, moved = set(world.object_ids), moved_here
+            frames_of[conf] = frames
+            seen[conf] = {}
+            for f, fr in enumerate(frames):
+                for k, inst in enumerate(fr.ids.tolist()):
+                    seen[conf].setdefault(int(inst), []).append((f, k))
+        shared = sorted(set(seen[0]) & set(seen[1]))
+        stored: dict[tuple[int, int], int] = {}
+        for inst in shared:
+            for conf in (0, 1):
+                where = seen[conf][inst]
+                for w in rng.permutation(len(where))[:views]:
+                    f, k = where[int(w)]
+                    if (conf, f) not in stored:
+                        stored[(conf, f)] = store.add(room, conf, frames_of[conf][f])
+                    rows["room"].append(room)
+                    rows["configuration"].append(conf)
+                    rows["instance"].append(inst)
+                    rows["pickupable"].append(inst in pick)
+                    rows["moved"].append(inst in moved)
+                    rows["frame"].append(stored[(conf, f)])
+                    rows["box"].append(frames_of[conf][f].boxes[k])
+        elapsed = time.monotonic() - start
+        say(
+            f"build_object_matching_set: room {r + 1}/{len(seeds)} (seed {room}): {len(shared)} instances in "
+            f"both states (total views {len(rows['room'])}), elapsed {elapsed:.1f} s, "
+            f"ETA {elapsed / (r + 1) * (len(seeds) - r - 1):.1f} s"
+        )
+    if not rows["room"]:
+        raise ValueError(f"no instance was seen in both states of rooms {seeds}; use more poses")
+    arrays = store.arrays()
+    arrays["room"] = np.asarray(rows["room"], np.int64)
+    arrays["configuration"] = np.asarray(rows["configuration"], np.int32)
+    arrays["instance"] = np.asarray(rows["instance"], np.int64)
+    arrays["pickupable"] = np.asarray(rows["pickupable"], bool)
+    arrays["moved"] = np.asarray(rows["moved"], bool)
+    arrays["frame"] = np.asarray(rows["frame"], np.int64)
+    arrays["box"] = np.asarray(rows["box"], np.float32).reshape(-1, 4)
+    n = int(arrays["room"].size)
+    instances = len(set(zip(rows["room"], rows["instance"], strict=True)))
+    meta = _meta(
+        OBJECT_MATCHING_FORMAT,
+        seeds,
+        start,
+        across=across,
+        poses=poses,
+        views=views,
+        min_box_fraction=min_box_fraction,
+        image_size=image_size,
+        jpeg_quality=jpeg_quality,
+        seed=seed,
+        num_views=n,
+        num_instances=instances,
+        num_frames=len(store.blobs),
+    )
+    arrays["metadata"] = metadata_array(meta)
+    size = write_npz_atomic(out_path, arrays)
+    meta["file_bytes"] = size
+    say(
+        f"build_object_matching_set: wrote {out_path}: {n} views of {instances} instances from {len(seeds)} "
+        f"rooms, {len(store.blobs)} frames, {size / 1e6:.1f} MB, in {meta['generation_s']:.1f} s"
+    )
+    return meta
+
+
+_OBJECT_MATCHING_MEMBERS = (
+    "jpeg",
+    "jpeg_offsets",
+    "frame_room",
+    "frame_configuration",
+    "frame_pose",
+    "frame_moved",
+    "room",
+    "configuration",
+    "instance",
+    "pickupable",
+    "moved",
+    "frame",
+    "box",
+)
+
+
+class ObjectMatchingSet:
+    """Loaded object-matching views: per view its room, state (`configuration`, 0 or 1), instance, whether it
+    is pickupable and whether it moved between the states, frame (for `decode`) and box (4,) float32 px."""
+
+    def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = DEFAULT_CACHE_FRAMES):
+        self.meta = meta
+        for name in _OBJECT_MATCHING_MEMBERS[2:]:
+            setattr(self, name, arrays[name])
+        n = self.room.shape[0]
+        lengths = {getattr(self, k).shape[0] for k in _OBJECT_MATCHING_MEMBERS[6:]}
+        if lengths != {n} or self.box.shape != (n, 4):
+            raise DatasetError("object matching set: per-view arrays have inconsistent shapes")
+        self.frames = JpegFrames(arrays["jpeg"], arrays["jpeg_offsets"].astype(np.int64), cache_frames)
+        if n and (self.frame.min() < 0 or self.frame.max() >= len(self.frames)):
+            raise DatasetError("object matching set: a view references a frame that is not stored")
+
+    @classmethod
+    def load(cls, path: str | Path, cache_frames: int = DEFAULT_CACHE_FRAMES) -> ObjectMatchingSet:
+        """Read a `build_object_matching_set` file; DatasetError if missing, corrupt or of another version."""
+        meta, arrays = read_npz(path, OBJECT_MATCHING_FORMAT, HELDOUT_VERSION, _OBJECT_MATCHING_MEMBERS)
+        return cls(meta, arrays, cache_frames)
+
+    def __len__(self) -> int:
+        return int(self.room.shape[0])
+
+    def decode(self, frame_indices: int | Sequence[int] | np.ndarray) -> np.ndarray:
+        """RGB uint8 images (n, H, W, 3)."""
+        return self.frames.decode(frame_indices)
+
+
 __all__ = [
     "PROBE_TASKS",
+    "ObjectMatchingSet",
     "ProbeSamples",
     "ProbeSet",
     "RetrievalSet",
+    "build_object_matching_set",
     "build_probe_sets",
     "build_retrieval_triplets",
+    "object_matching_main",
     "probe_labels",
     "probe_main",
     "retrieval_main",
@@ -727,6 +928,15 @@ def _seeds_arg(
     )
     if prog == "build_retrieval_set":
         p.add_argument("--per-room", type=int, default=20, help="triplets per room")
+    elif prog == "build_object_set":
+        p.add_argument(
+            "--across",
+            choices=OBJECT_MATCHING_ACROSS,
+            default="unshuffle",
+            help="unshuffle: walkthrough vs unshuffle of the room's episode (1-5 objects moved); "
+            "configurations: configurations 0 vs 1 (everything re-placed, new materials and light)",
+        )
+        p.add_argument("--views", type=int, default=2, help="views per instance and state")
     else:
         p.add_argument("--configurations", type=int, default=2)
         p.add_argument("--max-per-class", type=int, default=2000)
@@ -786,10 +996,32 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def object_matching_main(argv: Sequence[str] | None = None) -> int:
+    """build_object_set --split val|test --rooms N --out PATH [--across unshuffle --views 2 --seed 0]."""
+    args, seeds = _seeds_arg(
+        "build_object_set", "Generate held-out object-matching views (two states per room).", argv
+    )
+    try:
+        build_object_matching_set(
+            seeds,
+            args.out,
+            across=args.across,
+            poses=args.poses,
+            views=args.views,
+            seed=args.seed,
+            min_box_fraction=args.min_box_fraction,
+            progress=lambda m: print(m, flush=True),
+        )
+    except ValueError as exc:
+        print(f"build_object_set: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    # python -m csr_ros.model.heldout retrieval|probe ARGS...
-    commands = {"retrieval": retrieval_main, "probe": probe_main}
+    # python -m csr_ros.model.heldout retrieval|probe|objects ARGS...
+    commands = {"retrieval": retrieval_main, "probe": probe_main, "objects": object_matching_main}
     if len(sys.argv) < 2 or sys.argv[1] not in commands:
-        print("usage: python -m csr_ros.model.heldout retrieval|probe ARGS...", file=sys.stderr)
+        print("usage: python -m csr_ros.model.heldout retrieval|probe|objects ARGS...", file=sys.stderr)
         sys.exit(2)
     sys.exit(commands[sys.argv[1]](sys.argv[2:]))
