@@ -2,26 +2,9 @@
 # (config/train_scene_hard.yaml) with three times as many training triplets (360 training rooms instead of 120)
 # and half of each batch a hard-negative query. On val rooms (never test) this stage took retrieval from 54.7
 # to 59.5 % and tracking ARI (each at its best match threshold) from 0.381 to 0.419.
-# Options: csr_ros.model.moco.TrainConfig.
-encoder: fast          # 128 px, ResNet-18 at half width (see csr_ros.model.encoder CONFIGS)
-kind: scene
-steps: 3000
-batch_size: 64
-lr: 0.01
-momentum: 0.9
-weight_decay: 0.0001
-temperature: 0.07
-key_momentum: 0.999
-queue_size: 1024       # per queue (nodes, edges), as in the paper
-warmup_steps: 50
+# It states only what differs from its base (csr_ros.model.moco.TrainConfig for every option).
+base: train_scene_hard.yaml
 seed: 4
-bf16: true
-device: auto
-log_every: 50
-checkpoint_every: 250
-rooms_per_batch: 4
-frame_pairs_per_batch: 8
-in_batch_negatives: true
 hard_negatives: data/train_triplets_360.npz
 hard_negatives_per_batch: 32
 init_from: runs/scene_hard/encoder.pt

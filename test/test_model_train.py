@@ -149,3 +149,22 @@ def test_make_weights_builds_what_each_shipped_training_config_needs() -> None:
             made.append(out)
     shipped = {p.name for p in (REPO / "config").glob("train_*.yaml")}
     assert shipped == trained, f"configs make weights does not train: {sorted(shipped - trained)}"
+
+
+def test_a_config_base_is_read_first_and_overridden(tmp_path: Path) -> None:
+    (tmp_path / "stage1.yaml").write_text("kind: scene\nsteps: 7\nlr: 0.5\nseed: 1\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "stage2.yaml").write_text("base: ../stage1.yaml\nseed: 2\n")
+    (tmp_path / "stage3.yaml").write_text("base: sub/stage2.yaml\nlr: 0.1\n")
+    config = load_train_config(tmp_path / "stage3.yaml", {"steps": 9, "seed": None})
+    assert (config.steps, config.lr, config.seed) == (9, 0.1, 2)
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(ValueError, match="chain loops back"):
+        load_train_config(tmp_path / "a.yaml", {})
+    (tmp_path / "c.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(FileNotFoundError, match="missing.yaml"):
+        load_train_config(tmp_path / "c.yaml", {})
+    (tmp_path / "d.yaml").write_text("base: [1]\n")
+    with pytest.raises(ValueError, match="'base' must name another config file"):
+        load_train_config(tmp_path / "d.yaml", {})

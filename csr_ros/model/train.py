@@ -117,13 +117,30 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     return sample
 
 
-def load_train_config(path: Path, overrides: dict[str, Any]) -> TrainConfig:
+def _config_values(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The options of a YAML config; `base: other.yaml` (relative to this file) is read first, then these
+    override it, so a training stage states only what differs from the stage it extends."""
+    if path.resolve() in chain:
+        raise ValueError(f"{path}: 'base' chain loops back: {' -> '.join(str(p) for p in (*chain, path))}")
     try:
         values = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     except FileNotFoundError:
         raise FileNotFoundError(f"training config not found: {path}") from None
     if not isinstance(values, dict):
         raise ValueError(f"{path}: expected a mapping of training options")
+    base = values.pop("base", None)
+    if base is None:
+        return values
+    if not isinstance(base, str) or not base:
+        raise ValueError(f"{path}: 'base' must name another config file, got {base!r}")
+    merged = _config_values(path.parent / base, (*chain, path.resolve()))
+    merged.update(values)
+    return merged
+
+
+def load_train_config(path: Path, overrides: dict[str, Any]) -> TrainConfig:
+    """The TrainConfig of a YAML file (see `_config_values` for its `base` key), with overrides not None."""
+    values = _config_values(path)
     values.update({k: v for k, v in overrides.items() if v is not None})
     return TrainConfig.from_dict(values)
 
