@@ -114,7 +114,8 @@ def test_train_encoder_refuses_bad_hard_negatives(
     build_retrieval_triplets([100_000], held_out, per_room=2, poses=12, progress=None)
     cfg = _config(tmp_path, held_out)
     assert main(["--config", str(cfg), "--data", str(train), "--out", str(tmp_path / "b")]) == 1
-    assert "held-out rooms [100000]" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "train split only, not seed 100000 (val)" in err and "--split train" in err
 
 
 def test_retrieval_cli_builds_train_triplets_only_on_request(tmp_path: Path) -> None:

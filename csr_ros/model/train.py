@@ -21,10 +21,9 @@ import torch
 import yaml
 
 from csr_ros.model.checkpoint import save_checkpoint
-from csr_ros.model.dataset import PairIndices, TrainingSet
+from csr_ros.model.dataset import PairIndices, TrainingSet, check_split
 from csr_ros.model.heldout import RetrievalSet
 from csr_ros.model.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
-from csr_ros.sim.rooms import split_of
 
 
 def _batch(data: TrainingSet, query: PairIndices, key: PairIndices) -> PairBatch:
@@ -169,11 +168,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[train_encoder] error: hard negatives: {exc}", file=sys.stderr)
             return 1
         # Hard negatives may come from more training rooms than the MoCo pairs, never from val or test.
-        held_out = sorted(r for r in set(triplets.room.tolist()) if split_of(int(r)) != "train")
-        if held_out:
+        try:
+            check_split(
+                sorted(set(triplets.room.tolist())), {"train"}, f"hard negatives {config.hard_negatives}"
+            )
+        except ValueError as exc:
             print(
-                f"[train_encoder] error: hard negatives {config.hard_negatives} come from held-out rooms "
-                f"{held_out[:5]} (val/test); build them with build_retrieval_set --split train",
+                f"[train_encoder] error: {exc}; build them with build_retrieval_set --split train",
                 file=sys.stderr,
             )
             return 1
