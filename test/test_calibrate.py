@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1
+from csr_ros.eval.calibrate import adjusted_rand_index, moved_breakdown, moved_f1
 
 
 def test_ari_known_values_and_invariances() -> None:
@@ -25,3 +25,14 @@ def test_moved_f1_counts_each_true_instance_once() -> None:
     p, r, f = moved_f1([(0, 5), (2, 7)], w_inst, u_inst, {10, 11})  # one right, one wrong pair
     assert (p, r) == (0.5, 0.5) and f == pytest.approx(0.5)
     assert moved_f1([], w_inst, u_inst, {10}) == (0.0, 0.0, 0.0)
+
+
+def test_moved_breakdown_says_where_each_moved_object_was_lost() -> None:
+    # Walkthrough nodes 0-3 and unshuffle nodes 5-8 by majority instance; 13 has no unshuffle node.
+    w_inst, u_inst = {0: 10, 1: 11, 2: 12, 3: 13}, {5: 10, 6: 11, 7: 12, 8: 14}
+    matches = [(0, 5, True), (1, 6, False), (2, 8, True)]  # 12 is paired with 14's node
+    counts = moved_breakdown(matches, w_inst, u_inst, {10, 11, 12, 13, 15})
+    assert counts == {"found": 1, "matched, not flagged": 1, "mismatched": 1, "no node": 2}
+    # An object split into two nodes is found when any pair of its nodes is flagged, and counted once.
+    split = moved_breakdown([(0, 5, False), (4, 5, True)], {0: 10, 4: 10}, {5: 10}, {10})
+    assert split == {"found": 1, "matched, not flagged": 0, "mismatched": 0, "no node": 0}

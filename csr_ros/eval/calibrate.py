@@ -7,7 +7,8 @@ Every frame is encoded once; the graphs are then rebuilt for each candidate thre
 - tracking: the adjusted Rand index (ARI) between the global node ids and the ground-truth instance ids of all
   boxes of a trajectory (1 = perfect, 0 = chance), the paper's tracking measure;
 - change detection: F1 of the moved objects found (a flagged pair is correct when both nodes are the same
-  truly moved instance, by majority vote of their boxes).
+  truly moved instance, by majority vote of their boxes), and where the moved objects that were not found
+  were lost (`moved_breakdown`: paired but not flagged, paired with the wrong node, or no node of their own).
 The paper's values (0.5 / 0.4 / 0.8) are one row of the table, for comparison.
 """
 
@@ -103,6 +104,31 @@ def moved_found(
     return found
 
 
+MOVED_OUTCOMES = ("found", "matched, not flagged", "mismatched", "no node")
+
+
+def moved_breakdown(
+    matches: list[tuple[int, int, bool]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
+) -> dict[str, int]:
+    """Where each truly moved instance ends, from the change detector's (walkthrough node, unshuffle node,
+    flagged) matches: found (a flagged pair of its nodes), matched, not flagged (its nodes were paired but
+    looked unmoved), mismatched (it has a node in both graphs, none paired with the other), no node (no node
+    of either graph is it by majority: never seen, or merged into another object's node)."""
+    counts = dict.fromkeys(MOVED_OUTCOMES, 0)
+    w_nodes, u_nodes = set(w_inst.values()), set(u_inst.values())
+    for inst in truth:
+        pairs = [flag for w, u, flag in matches if w_inst.get(w) == inst and u_inst.get(u) == inst]
+        if any(pairs):
+            counts["found"] += 1
+        elif pairs:
+            counts["matched, not flagged"] += 1
+        elif inst in w_nodes and inst in u_nodes:
+            counts["mismatched"] += 1
+        else:
+            counts["no node"] += 1
+    return counts
+
+
 def moved_f1(
     flagged: list[tuple[int, int]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
 ) -> tuple[float, float, float]:
@@ -160,14 +186,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         for obj in args.object_match:
             for moved_t in args.moved:
                 scores = []
+                outcomes = dict.fromkeys(MOVED_OUTCOMES, 0)
                 for wm, um, w_inst, u_inst, moved in built:
                     report = detect_changes(wm.scene_graph, um.scene_graph, obj, moved_t)
                     flagged = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
                     scores.append(moved_f1(flagged, w_inst, u_inst, moved))
+                    pairs = [(m.walkthrough_node, m.unshuffle_node, m.moved) for m in report.matches]
+                    for k, v in moved_breakdown(pairs, w_inst, u_inst, moved).items():
+                        outcomes[k] += v
                 p, r, f = (float(np.mean(x)) for x in zip(*scores, strict=True))
                 row = dict(zip(THRESHOLDS, (match, obj, moved_t), strict=True))
                 row.update(ari=float(np.mean(aris)), nodes_per_instance=float(np.mean(ratios)),
                            moved_precision=p, moved_recall=r, moved_f1=f)  # fmt: skip
+                row["moved_outcomes"] = outcomes
                 results.append(row)
 
     def key(r: dict) -> tuple[float, float]:
@@ -191,6 +222,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_table(["match", "object", "moved", "ARI", "nodes/inst", "P", "R", "F1"], rows))
     print(f"chosen: match_threshold {best['match_threshold']}, object_match_threshold "
           f"{best['object_match_threshold']}, moved_threshold {best['moved_threshold']}")  # fmt: skip
+    outcomes = best["moved_outcomes"]
+    print(f"the {sum(outcomes.values())} moved objects at the chosen thresholds: "
+          + ", ".join(f"{k} {v}" for k, v in outcomes.items()))  # fmt: skip
     if args.json:
         names = [p.name for p in episodes]
         out = {"episodes": names, "results": results, "chosen": best, "paper": paper}
