@@ -112,8 +112,8 @@ def moved_breakdown(
 ) -> dict[str, int]:
     """Where each truly moved instance ends, from the change detector's (walkthrough node, unshuffle node,
     flagged) matches: found (a flagged pair of its nodes), matched, not flagged (its nodes were paired but
-    looked unmoved), mismatched (it has a node in both graphs, none paired with the other), no node (no node
-    of either graph is it by majority: never seen, or merged into another object's node)."""
+    looked unmoved), mismatched (it has a node in both graphs, none paired with the other), no node (in one
+    graph or both, no node is it by majority: never seen there, or merged into another object's node)."""
     counts = dict.fromkeys(MOVED_OUTCOMES, 0)
     w_nodes, u_nodes = set(w_inst.values()), set(u_inst.values())
     for inst in truth:
