@@ -32,7 +32,7 @@ def test_moved_breakdown_says_where_each_moved_object_was_lost() -> None:
     w_inst, u_inst = {0: 10, 1: 11, 2: 12, 3: 13}, {5: 10, 6: 11, 7: 12, 8: 14}
     matches = [(0, 5, True), (1, 6, False), (2, 8, True)]  # 12 is paired with 14's node
     counts = moved_breakdown(matches, w_inst, u_inst, {10, 11, 12, 13, 15})
-    assert counts == {"found": 1, "matched, not flagged": 1, "mismatched": 1, "no node": 2}
+    assert counts == {"found": 1, "paired_not_flagged": 1, "not_paired": 1, "no_node": 2}
     # An object split into two nodes is found when any pair of its nodes is flagged, and counted once.
     split = moved_breakdown([(0, 5, False), (4, 5, True)], {0: 10, 4: 10}, {5: 10}, {10})
-    assert split == {"found": 1, "matched, not flagged": 0, "mismatched": 0, "no node": 0}
+    assert split == {"found": 1, "paired_not_flagged": 0, "not_paired": 0, "no_node": 0}

@@ -12,6 +12,7 @@ import torch
 from csr_ros.eval import eval_representation
 from csr_ros.eval.eval_representation import fit_logistic_regression, object_matching_scores
 from csr_ros.model.checkpoint import save_checkpoint
+from csr_ros.model.dataset import DatasetError, encode_jpeg, pack_jpegs
 from csr_ros.model.encoder import CSREncoder, get_config
 from csr_ros.model.heldout import (
     ObjectMatchingSet,
@@ -30,7 +31,63 @@ def heldout(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]
     return root / "r.npz", root / "p.npz", root / "o.npz"
 
 
-def test_object_matching_scores_count_the_nearest_view_of_the_same_room(heldout) -> None:
+def _views(room, state, instance, pickupable, moved) -> ObjectMatchingSet:
+    """A hand-made object-matching set: one stored 8 x 8 frame, every view on it."""
+    data, offsets = pack_jpegs([encode_jpeg(np.zeros((8, 8, 3), np.uint8), 90)])
+    n = len(room)
+    arrays = {
+        "jpeg": data,
+        "jpeg_offsets": offsets,
+        "frame_room": np.zeros(1, np.int64),
+        "frame_configuration": np.zeros(1, np.int32),
+        "frame_pose": np.zeros((1, 4), np.float32),
+        "frame_moved": np.zeros(1, bool),
+        "room": np.asarray(room, np.int64),
+        "configuration": np.asarray(state, np.int32),
+        "instance": np.asarray(instance, np.int64),
+        "pickupable": np.asarray(pickupable, bool),
+        "moved": np.asarray(moved, bool),
+        "frame": np.zeros(n, np.int64),
+        "box": np.tile(np.asarray([0, 0, 4, 4], np.float32), (n, 1)),
+    }
+    return ObjectMatchingSet({}, arrays)
+
+
+def test_object_matching_scores_compare_a_query_with_its_own_rooms_other_state_only() -> None:
+    e = np.eye(4, dtype=np.float32)
+    views = _views(
+        room=[10, 10, 10, 10, 20, 20],
+        state=[0, 0, 1, 1, 0, 1],
+        instance=[1, 2, 1, 2, 5, 5],
+        pickupable=[True, True, True, True, False, False],
+        moved=[True, False, True, False, False, False],
+    )
+    emb = np.stack(
+        [
+            e[0],  # room 10, state 0, instance 1
+            e[0],  # room 10, state 0, instance 2: identical to the query above, but in the query's own state
+            0.8 * e[0] + 0.6 * e[1],  # room 10, state 1, instance 1: nearest to both room-10 queries
+            e[2],  # room 10, state 1, instance 2
+            e[3],  # room 20, state 0, instance 5
+            e[0],  # room 20, state 1, instance 5: identical to room 10's queries, but another room
+        ]
+    )
+    scores = object_matching_scores(emb, views)
+    # Room 10: instance 1 right (not its state-0 twin, not room 20's copy), instance 2 wrong; room 20 right.
+    assert scores["accuracy"] == pytest.approx(2 / 3) and scores["queries"] == 3
+    assert scores["object_accuracy"] == 0.5 and scores["receptacle_accuracy"] == 1.0
+    assert scores["moved_accuracy"] == 1.0
+    assert scores["chance"] == pytest.approx((2 * 0.5 + 1 * 1.0) / 3)  # per query: 2 queries of 2, 1 of 1
+    with pytest.raises(ValueError, match="embeddings for"):
+        object_matching_scores(emb[:-1], views)
+
+
+def test_object_matching_set_rejects_bad_flags() -> None:
+    with pytest.raises(DatasetError, match="states 0 or 1"):
+        _views(room=[1, 1], state=[0, 2], instance=[1, 1], pickupable=[1, 1], moved=[0, 0])
+
+
+def test_object_matching_scores_on_built_views(heldout) -> None:
     views = ObjectMatchingSet.load(heldout[2])
     rng = np.random.default_rng(0)
     # One random unit vector per (room, instance): every view finds its own instance.
@@ -43,8 +100,6 @@ def test_object_matching_scores_count_the_nearest_view_of_the_same_room(heldout)
     # The same vector for every view: argmax takes the room's first state-1 view, right only by chance.
     same = object_matching_scores(np.ones((len(views), 16), np.float32) / 4, views)
     assert same["accuracy"] < 0.5 and 0.0 < same["chance"] < 0.2
-    with pytest.raises(ValueError, match="embeddings for"):
-        object_matching_scores(perfect[:-1], views)
 
 
 def test_logistic_regression_separates_separable_classes() -> None:

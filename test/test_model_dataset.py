@@ -355,18 +355,31 @@ def test_object_views_are_the_episode_walkthrough_and_unshuffle(object_views: Ob
         assert np.bincount(ov.instance[state]).max() <= 2
     np.testing.assert_array_equal(ov.frame_configuration[ov.frame], ov.configuration)
     np.testing.assert_array_equal(ov.moved, np.isin(ov.instance, episode.moved))
+    assert ov.moved.any()  # room 100000's episode moves an object that both states show
     world = RoomWorld(generate_room(100_000))
+
+    def boxes_in(phase: Phase, v: int) -> tuple[np.ndarray, np.ndarray]:
+        placed = episode.poses(phase)
+        world.set_object_poses(placed)
+        for inst in world.object_ids:
+            if inst not in placed:
+                world.park(inst)
+        return boxes_from_mask(world.render(_pose(ov.frame_pose[ov.frame[v]]))[1], 0.004)
+
     try:
-        assert set(ov.instance[ov.pickupable].tolist()) <= set(world.object_ids)
-        for state, phase in ((state0, Phase.WALKTHROUGH), (state1, Phase.UNSHUFFLE)):
-            placed = episode.poses(phase)
-            world.set_object_poses(placed)
-            for inst in world.object_ids:
-                if inst not in placed:
-                    world.park(inst)
-            for v in np.flatnonzero(state)[:4]:
-                got, ids = boxes_from_mask(world.render(_pose(ov.frame_pose[ov.frame[v]]))[1], 0.004)
+        np.testing.assert_array_equal(ov.pickupable, [world.is_pickupable(int(i)) for i in ov.instance])
+        for state, phase, other in (
+            (state0, Phase.WALKTHROUGH, Phase.UNSHUFFLE),
+            (state1, Phase.UNSHUFFLE, Phase.WALKTHROUGH),
+        ):
+            # A few views of each state and every moved view: the box is the instance's in that state only.
+            for v in [*np.flatnonzero(state)[:3], *np.flatnonzero(state & ov.moved)]:
+                got, ids = boxes_in(phase, int(v))
                 np.testing.assert_array_equal(got[ids == ov.instance[v]][0], ov.box[v])
+                if ov.moved[v]:
+                    got, ids = boxes_in(other, int(v))
+                    there = got[ids == ov.instance[v]]
+                    assert not there.size or not np.array_equal(there[0], ov.box[v])
     finally:
         world.close()
 
@@ -394,9 +407,12 @@ def test_object_views_across_configurations_and_bad_input(
     )
     ov = ObjectMatchingSet.load(path)
     assert ov.meta["across"] == "configurations" and (ov.frame_room == 200_000).all()
-    np.testing.assert_array_equal(ov.moved, ov.pickupable)  # a new configuration re-places every object
-    with pytest.raises(ValueError, match="test/val split only"):
-        build_object_matching_set([7], tmp_path / "o.npz", progress=None)
+    # By construction (a new configuration re-places every object): the documented meaning of `moved` there.
+    np.testing.assert_array_equal(ov.moved, ov.pickupable)
+    with pytest.raises(ValueError, match="test/val split only, not seeds 7 \\(train\\), 8 \\(train\\)"):
+        build_object_matching_set([7, 8], tmp_path / "o.npz", progress=None)
+    with pytest.raises(ValueError, match="build_object_matching_set: room seed 150000 is in no split"):
+        build_object_matching_set([150_000], tmp_path / "o.npz", progress=None)
     with pytest.raises(ValueError, match="across must be one of"):
         build_object_matching_set([100_000], tmp_path / "o.npz", across="poses", progress=None)
     with pytest.raises(DatasetError, match="does not exist"):

@@ -169,3 +169,9 @@ def test_a_config_base_is_read_first_and_overridden(tmp_path: Path) -> None:
     (tmp_path / "d.yaml").write_text("base: [1]\n")
     with pytest.raises(ValueError, match="'base' must name another config file"):
         load_train_config(tmp_path / "d.yaml", {})
+    (tmp_path / "e.yaml").write_text("base: sub\n")  # a folder
+    with pytest.raises(ValueError, match="not a readable YAML config"):
+        load_train_config(tmp_path / "e.yaml", {})
+    (tmp_path / "f.yaml").write_text("steps: [1\n")
+    with pytest.raises(ValueError, match="not a readable YAML config"):
+        load_train_config(tmp_path / "f.yaml", {})

@@ -8,7 +8,8 @@ Every frame is encoded once; the graphs are then rebuilt for each candidate thre
   boxes of a trajectory (1 = perfect, 0 = chance), the paper's tracking measure;
 - change detection: F1 of the moved objects found (a flagged pair is correct when both nodes are the same
   truly moved instance, by majority vote of their boxes), and where the moved objects that were not found
-  were lost (`moved_breakdown`: paired but not flagged, paired with the wrong node, or no node of their own).
+  were lost (`moved_breakdown`: paired but not flagged, nodes in both graphs not paired together, or no node
+  of their own).
 The paper's values (0.5 / 0.4 / 0.8) are one row of the table, for comparison.
 """
 
@@ -104,16 +105,17 @@ def moved_found(
     return found
 
 
-MOVED_OUTCOMES = ("found", "matched, not flagged", "mismatched", "no node")
+MOVED_OUTCOMES = ("found", "paired_not_flagged", "not_paired", "no_node")
 
 
 def moved_breakdown(
     matches: list[tuple[int, int, bool]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
 ) -> dict[str, int]:
     """Where each truly moved instance ends, from the change detector's (walkthrough node, unshuffle node,
-    flagged) matches: found (a flagged pair of its nodes), matched, not flagged (its nodes were paired but
-    looked unmoved), mismatched (it has a node in both graphs, none paired with the other), no node (in one
-    graph or both, no node is it by majority: never seen there, or merged into another object's node)."""
+    flagged) matches: found (a flagged pair of its nodes), paired_not_flagged (its nodes were paired but
+    looked unmoved), not_paired (it has a node in both graphs, but they were not paired with each other:
+    paired with other nodes or left unmatched), no_node (in one graph or both, no node is it by majority:
+    never seen there, or merged into another object's node)."""
     counts = dict.fromkeys(MOVED_OUTCOMES, 0)
     w_nodes, u_nodes = set(w_inst.values()), set(u_inst.values())
     for inst in truth:
@@ -121,11 +123,11 @@ def moved_breakdown(
         if any(pairs):
             counts["found"] += 1
         elif pairs:
-            counts["matched, not flagged"] += 1
+            counts["paired_not_flagged"] += 1
         elif inst in w_nodes and inst in u_nodes:
-            counts["mismatched"] += 1
+            counts["not_paired"] += 1
         else:
-            counts["no node"] += 1
+            counts["no_node"] += 1
     return counts
 
 
@@ -224,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{best['object_match_threshold']}, moved_threshold {best['moved_threshold']}")  # fmt: skip
     outcomes = best["moved_outcomes"]
     print(f"the {sum(outcomes.values())} moved objects at the chosen thresholds: "
-          + ", ".join(f"{k} {v}" for k, v in outcomes.items()))  # fmt: skip
+          + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in outcomes.items()))  # fmt: skip
     if args.json:
         names = [p.name for p in episodes]
         out = {"episodes": names, "results": results, "chosen": best, "paper": paper}

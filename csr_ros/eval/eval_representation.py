@@ -1,4 +1,4 @@
-"""`eval_representation`: triplet retrieval and linear probes of a scene encoder on held-out rooms.
+"""`eval_representation`: triplet retrieval, linear probes and object matching of encoders on held-out rooms.
 
 - Retrieval (paper Sec. 5.1; CSR 84.3 vs 52.4 for random features): a triplet is correct when the query pair's
   embedding is closer (cosine) to the same pair seen from another pose than to that view after one object of
@@ -7,10 +7,10 @@
   head, trained on the probe set's train split and scored on its test split, for [support] (3 classes) and
   [sibling] (2 classes); the mean over the two tasks is reported.
 
-- Object matching (no paper number): each view of an instance in configuration 0 must be nearest to a view
-  of the same instance in configuration 1 among all of that room's instances there, the object encoder's
-  job in change detection. The scene encoder (its node embedding) is scored too, as the check that the object
-  encoder is worth its own weights.
+- Object matching (no paper number): each view of an instance in state 0 (the walkthrough, or configuration
+  0) must be nearest to a view of the same instance in state 1 among the views of that room's instances seen
+  in both states, the object encoder's job in change detection. The scene encoder (its node embedding) is
+  scored too, as the check that the object encoder is worth its own weights.
 
 The same numbers for a random-init encoder of the same architecture are the baseline.
 
@@ -90,7 +90,8 @@ def object_matching_accuracy(
 
 
 def object_matching_scores(emb: np.ndarray, data: ObjectMatchingSet) -> dict[str, float]:
-    """`object_matching_accuracy` from given unit embeddings (n, L), one per view of `data`."""
+    """`object_matching_accuracy` from given unit embeddings (n, L), one per view of `data`. Across
+    configurations every object moved, so moved_accuracy equals object_accuracy there."""
     if emb.shape[0] != len(data):
         raise ValueError(f"{emb.shape[0]} embeddings for {len(data)} views")
     correct = np.zeros(len(data), bool)
@@ -103,7 +104,7 @@ def object_matching_scores(emb: np.ndarray, data: ObjectMatchingSet) -> dict[str
             continue
         nearest = g[np.argmax(emb[q] @ emb[g].T, axis=1)]
         correct[q] = data.instance[nearest] == data.instance[q]
-        candidates.append(np.unique(data.instance[g]).size)
+        candidates.append((q.size, np.unique(data.instance[g]).size))
     pick = data.pickupable
 
     def mean(m: np.ndarray) -> float:
@@ -114,7 +115,10 @@ def object_matching_scores(emb: np.ndarray, data: ObjectMatchingSet) -> dict[str
         "object_accuracy": mean(query & pick),
         "receptacle_accuracy": mean(query & ~pick),
         "moved_accuracy": mean(query & data.moved),
-        "chance": float(np.mean([1.0 / c for c in candidates])) if candidates else float("nan"),
+        # A uniform guess among the room's instances, weighted like the accuracy: per query.
+        "chance": float(np.average([1.0 / c for _, c in candidates], weights=[q for q, _ in candidates]))
+        if candidates
+        else float("nan"),
         "queries": int(query.sum()),
     }
 

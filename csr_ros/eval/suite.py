@@ -251,7 +251,8 @@ def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[st
         )
     if not objects.exists():
         log(f"[representation] building object-matching views (walkthrough, unshuffle) on {rooms} test rooms")
-        heldout.object_matching_main(["--split", "test", "--rooms", rooms, "--out", str(objects)])
+        if heldout.object_matching_main(["--split", "test", "--rooms", rooms, "--out", str(objects)]) != 0:
+            raise RuntimeError("build_object_set failed")
     path = out / "representation.json"
     from csr_ros.model.checkpoint import shipped_checkpoint
 

@@ -175,13 +175,17 @@ def check_split(room_seeds: Sequence[int], allowed: set[str], what: str) -> list
         raise ValueError(f"{what} needs at least one room seed")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"{what}: duplicate room seeds in {seeds}")
-    outside = {s: split_of(s) for s in seeds}
+    try:
+        outside = {s: split_of(s) for s in seeds}
+    except ValueError as exc:
+        raise ValueError(f"{what}: {exc}") from None
     outside = {s: split for s, split in outside.items() if split not in allowed}
     if outside:
         listed = ", ".join(f"{s} ({split})" for s, split in list(outside.items())[:5])
         more = f" and {len(outside) - 5} more" if len(outside) > 5 else ""
+        noun = "seed" if len(outside) == 1 else "seeds"
         raise ValueError(
-            f"{what} takes rooms of the {'/'.join(sorted(allowed))} split only, not seed {listed}{more}"
+            f"{what} takes rooms of the {'/'.join(sorted(allowed))} split only, not {noun} {listed}{more}"
         )
     return seeds
 

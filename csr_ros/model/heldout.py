@@ -11,8 +11,8 @@
 
 - Object-matching views (`build_object_matching_set`): views of every instance seen in two states of a room
   (the walkthrough and unshuffle of its episode, or two configurations); the object encoder must match each
-  state-0 view to a view of the same instance in state 1 among all of that room's instances there (change
-  detection's matching across trajectories).
+  state-0 view to a view of the same instance in state 1 among the views of that room's instances seen in
+  both states (change detection's matching across trajectories).
 
 All are one .npz (no pickle) in the style of `model.dataset`: JPEG bytes + offsets, per-frame and
 per-sample arrays, and a JSON metadata member.
@@ -873,6 +873,12 @@ class ObjectMatchingSet:
         lengths = {getattr(self, k).shape[0] for k in _OBJECT_MATCHING_MEMBERS[6:]}
         if lengths != {n} or self.box.shape != (n, 4):
             raise DatasetError("object matching set: per-view arrays have inconsistent shapes")
+        if (
+            self.pickupable.dtype != bool
+            or self.moved.dtype != bool
+            or not np.isin(self.configuration, (0, 1)).all()
+        ):
+            raise DatasetError("object matching set: pickupable/moved must be bool and states 0 or 1")
         self.frames = JpegFrames(arrays["jpeg"], arrays["jpeg_offsets"].astype(np.int64), cache_frames)
         if n and (self.frame.min() < 0 or self.frame.max() >= len(self.frames)):
             raise DatasetError("object matching set: a view references a frame that is not stored")

@@ -125,6 +125,8 @@ def _config_values(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
         values = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     except FileNotFoundError:
         raise FileNotFoundError(f"training config not found: {path}") from None
+    except (IsADirectoryError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: not a readable YAML config ({type(exc).__name__})") from None
     if not isinstance(values, dict):
         raise ValueError(f"{path}: expected a mapping of training options")
     base = values.pop("base", None)
