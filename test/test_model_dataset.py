@@ -359,11 +359,7 @@ def test_object_views_are_the_episode_walkthrough_and_unshuffle(object_views: Ob
     world = RoomWorld(generate_room(100_000))
 
     def boxes_in(phase: Phase, v: int) -> tuple[np.ndarray, np.ndarray]:
-        placed = episode.poses(phase)
-        world.set_object_poses(placed)
-        for inst in world.object_ids:
-            if inst not in placed:
-                world.park(inst)
+        world.arrange_objects(episode.poses(phase))
         return boxes_from_mask(world.render(_pose(ov.frame_pose[ov.frame[v]]))[1], 0.004)
 
     try:

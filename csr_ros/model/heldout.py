@@ -101,27 +101,35 @@ def _render(world: RoomWorld, pose: AgentPose, min_box_fraction: float) -> _Fram
     return _Frame(pose, rgb, boxes, ids)
 
 
+class _RoomViews:
+    """A room's free floor and its random-pose frames. Poses are drawn as `sim.captures.capture_room` draws
+    them, so these are the same kind of views the encoders are trained on, from rooms they never saw."""
+
+    def __init__(self, seed: int) -> None:
+        self.base = generate_room(seed)
+        self.navigator = GridNavigator(self.base)
+        self.floor = self.navigator.largest_component()
+        if not self.floor:
+            raise ValueError(f"room {seed} has no free floor")
+
+    def frames(
+        self, world: RoomWorld, rng: np.random.Generator, poses: int, min_box_fraction: float
+    ) -> list[_Frame]:
+        return [
+            _render(world, p, min_box_fraction)
+            for p in training_poses(self.navigator, self.floor, rng, poses)
+        ]
+
+
 def _configurations(
     seed: int, configurations: Sequence[int], poses: int, min_box_fraction: float, image_size: int
 ) -> Iterator[tuple[RoomWorld, int, list[_Frame]]]:
-    """Per configuration: the settled world (closed after the caller's step) and its random-pose frames.
-
-    Poses are drawn as `sim.captures.capture_room` draws them, so these are the same kind of views the
-    encoders are trained on, from rooms they never saw.
-    """
-    base = generate_room(seed)
-    navigator = GridNavigator(base)
-    floor = navigator.largest_component()
-    if not floor:
-        raise ValueError(f"room {seed} has no free floor")
+    """Per configuration: the settled world (closed after the caller's step) and its random-pose frames."""
+    room = _RoomViews(seed)
     for c in configurations:
-        world = RoomWorld(configure_room(base, c), image_size=image_size)
+        world = RoomWorld(configure_room(room.base, c), image_size=image_size)
         try:
-            rng = np.random.default_rng([seed, c, 7])
-            frames = [
-                _render(world, p, min_box_fraction) for p in training_poses(navigator, floor, rng, poses)
-            ]
-            yield world, c, frames
+            yield world, c, room.frames(world, np.random.default_rng([seed, c, 7]), poses, min_box_fraction)
         finally:
             world.close()
 
@@ -132,24 +140,13 @@ def _episode_phases(
     """The walkthrough (0) and unshuffle (1) states of the room's rearrangement episode (`make_episode(seed)`:
     the same room and light, 1-5 objects moved), each with its random-pose frames and the moved instances."""
     episode = make_episode(seed)
-    base = generate_room(seed)
-    navigator = GridNavigator(base)
-    floor = navigator.largest_component()
-    if not floor:
-        raise ValueError(f"room {seed} has no free floor")
-    world = RoomWorld(base, image_size=image_size)
+    room = _RoomViews(seed)
+    world = RoomWorld(room.base, image_size=image_size)
     try:
         for phase in (Phase.WALKTHROUGH, Phase.UNSHUFFLE):
-            placed = episode.poses(phase)
-            world.set_object_poses(placed)
-            for inst in world.object_ids:
-                if inst not in placed:
-                    world.park(inst)
+            world.arrange_objects(episode.poses(phase))
             rng = np.random.default_rng([seed, int(phase), 61])
-            frames = [
-                _render(world, p, min_box_fraction) for p in training_poses(navigator, floor, rng, poses)
-            ]
-            yield world, int(phase), frames, set(episode.moved)
+            yield world, int(phase), room.frames(world, rng, poses, min_box_fraction), set(episode.moved)
     finally:
         world.close()
 

@@ -79,11 +79,7 @@ class RearrangementEnv:
             )
             self.navigator = GridNavigator(self.world.spec)
         world = self.world
-        poses = episode.poses(phase)
-        world.set_object_poses(poses)
-        for inst in world.object_ids:
-            if inst not in poses:
-                world.park(inst)
+        world.arrange_objects(episode.poses(phase))
         self.episode, self.phase = episode, phase
         self.pose = episode.start_pose
         self.held = -1

@@ -337,6 +337,14 @@ class RoomWorld:
             self._set_parked(int(inst), False)
         mujoco.mj_forward(self.model, self.data)
 
+    def arrange_objects(self, poses: dict[int, ObjectPose]) -> None:
+        """Put the room in one arrangement (an episode phase): these objects at these poses, every other
+        object parked."""
+        self.set_object_poses(poses)
+        for inst in self.object_ids:
+            if inst not in poses:
+                self.park(inst)
+
     def park(self, instance_id: int) -> None:
         """Take an object out of the scene (held or removed): far outside the walls, floating, no contacts."""
         if not self.is_pickupable(instance_id):
