@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -954,6 +954,26 @@ def _seeds_arg(
     return args, seeds
 
 
+def _run_builder(
+    prog: str, build: Callable[..., dict], args: argparse.Namespace, seeds: list[int], **options
+) -> int:
+    """One builder with the options every command has; a ValueError is a one-line error and exit code 2."""
+    try:
+        build(
+            seeds,
+            args.out,
+            poses=args.poses,
+            seed=args.seed,
+            min_box_fraction=args.min_box_fraction,
+            progress=lambda m: print(m, flush=True),
+            **options,
+        )
+    except ValueError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def retrieval_main(argv: Sequence[str] | None = None) -> int:
     """build_retrieval_set --split val|test|train --rooms N --out PATH [--per-room 20 --poses 20 --seed 0].
 
@@ -962,41 +982,22 @@ def retrieval_main(argv: Sequence[str] | None = None) -> int:
     """
     splits = HELDOUT_SPLITS | {"train"}
     args, seeds = _seeds_arg("build_retrieval_set", "Generate retrieval triplets.", argv, splits)
-    try:
-        build_retrieval_triplets(
-            seeds,
-            args.out,
-            splits=splits,
-            per_room=args.per_room,
-            poses=args.poses,
-            seed=args.seed,
-            min_box_fraction=args.min_box_fraction,
-            progress=lambda m: print(m, flush=True),
-        )
-    except ValueError as exc:
-        print(f"build_retrieval_set: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return _run_builder(
+        "build_retrieval_set", build_retrieval_triplets, args, seeds, splits=splits, per_room=args.per_room
+    )
 
 
 def probe_main(argv: Sequence[str] | None = None) -> int:
     """build_probe_set --split val|test --rooms N --out PATH [--configurations 2 --poses 20 --seed 0]."""
     args, seeds = _seeds_arg("build_probe_set", "Generate held-out linear-probe sets.", argv)
-    try:
-        build_probe_sets(
-            seeds,
-            args.out,
-            configurations=args.configurations,
-            poses=args.poses,
-            max_per_class=args.max_per_class,
-            seed=args.seed,
-            min_box_fraction=args.min_box_fraction,
-            progress=lambda m: print(m, flush=True),
-        )
-    except ValueError as exc:
-        print(f"build_probe_set: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return _run_builder(
+        "build_probe_set",
+        build_probe_sets,
+        args,
+        seeds,
+        configurations=args.configurations,
+        max_per_class=args.max_per_class,
+    )
 
 
 def object_matching_main(argv: Sequence[str] | None = None) -> int:
@@ -1004,21 +1005,9 @@ def object_matching_main(argv: Sequence[str] | None = None) -> int:
     args, seeds = _seeds_arg(
         "build_object_set", "Generate held-out object-matching views (two states per room).", argv
     )
-    try:
-        build_object_matching_set(
-            seeds,
-            args.out,
-            across=args.across,
-            poses=args.poses,
-            views=args.views,
-            seed=args.seed,
-            min_box_fraction=args.min_box_fraction,
-            progress=lambda m: print(m, flush=True),
-        )
-    except ValueError as exc:
-        print(f"build_object_set: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return _run_builder(
+        "build_object_set", build_object_matching_set, args, seeds, across=args.across, views=args.views
+    )
 
 
 if __name__ == "__main__":
