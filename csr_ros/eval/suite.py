@@ -221,38 +221,17 @@ def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[st
         data / f"test_objects_{size.representation_rooms}.npz",
     )
     rooms = str(size.representation_rooms)
-    if not retrieval.exists():
-        log(f"[representation] building retrieval triplets on {rooms} test rooms")
-        heldout.retrieval_main(
-            [
-                "--split",
-                "test",
-                "--rooms",
-                rooms,
-                "--out",
-                str(retrieval),
-                "--per-room",
-                str(size.retrieval_per_room),
-            ]
-        )
-    if not probes.exists():
-        log(f"[representation] building probe sets on {rooms} test rooms")
-        heldout.probe_main(
-            [
-                "--split",
-                "test",
-                "--rooms",
-                rooms,
-                "--out",
-                str(probes),
-                "--max-per-class",
-                str(size.probe_max_per_class),
-            ]
-        )
-    if not objects.exists():
-        log(f"[representation] building object-matching views (walkthrough, unshuffle) on {rooms} test rooms")
-        if heldout.object_matching_main(["--split", "test", "--rooms", rooms, "--out", str(objects)]) != 0:
-            raise RuntimeError("build_object_set failed")
+    per_room, per_class = str(size.retrieval_per_room), str(size.probe_max_per_class)
+    sets = (
+        (retrieval, "retrieval triplets", heldout.retrieval_main, ["--per-room", per_room]),
+        (probes, "probe sets", heldout.probe_main, ["--max-per-class", per_class]),
+        (objects, "object-matching views (walkthrough, unshuffle)", heldout.object_matching_main, []),
+    )
+    for path, what, build, options in sets:
+        if not path.exists():
+            log(f"[representation] building {what} on {rooms} test rooms")
+            if build(["--split", "test", "--rooms", rooms, "--out", str(path), *options]) != 0:
+                raise RuntimeError(f"building the {what} failed")
     path = out / "representation.json"
     from csr_ros.model.checkpoint import shipped_checkpoint
 
