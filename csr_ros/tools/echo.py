@@ -27,6 +27,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.nodes.bag_player import message_class
 
+DRAIN_S = 0.5  # after --count is reached, seconds to keep taking messages already delivered
+
 
 def matching_qos(offered: list[QoSProfile]) -> QoSProfile:
     """The strongest subscription QoS every publisher offers: reliable and transient-local (late snapshots)
@@ -183,6 +185,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.count:
                 n = node.counts.get(args.until_topic, 0) if args.until_topic else sum(node.counts.values())
                 if n >= args.count:
+                    # Messages on the other topics that arrived just before (the change report before the
+                    # plan) may still wait in the queue, and one spin takes one callback: take them too.
+                    end = time.monotonic() + DRAIN_S
+                    while time.monotonic() < end:
+                        rclpy.spin_once(node, timeout_sec=0.05)
                     break
             if args.timeout and time.monotonic() - t0 > args.timeout:
                 print(
