@@ -119,7 +119,26 @@ def ros_peer(env: dict[str, str], name: str = "ros_peer") -> Iterator[Any]:
             executor.spin_once(timeout_sec=0.05)
         return predicate()
 
+    def wait_connected(*endpoints: Any, timeout: float = 30.0, settle: float = 1.0) -> bool:
+        """Spin until every publisher has a subscriber and every subscription a publisher, then `settle` s
+        more: a match seen on this side may not be complete on the node's side yet, and a volatile reader
+        that matches late never gets what was published before (the product waits the same way:
+        nodes.common.wait_for_subscriptions)."""
+
+        def peers(e: Any) -> int:  # a publisher counts subscribers, a subscription publishers
+            count = getattr(e, "get_subscription_count", None) or e.get_publisher_count
+            return count()
+
+        def matched() -> bool:
+            return all(peers(e) > 0 for e in endpoints)
+
+        if not spin_until(matched, timeout):
+            return False
+        spin_until(lambda: False, settle)
+        return True
+
     node.spin_until = spin_until
+    node.wait_connected = wait_connected
     try:
         yield node
     finally:

@@ -100,12 +100,10 @@ def test_encoder_survives_wrong_encoding_lone_detections_and_empty_frames(
         encoder.wait_for_log(r"-> csr/local_graph")
         with ros_peer(ros_env) as peer:
             got: list[LocalGraph] = []
-            peer.create_subscription(LocalGraph, "csr/local_graph", got.append, RELIABLE)
+            sub = peer.create_subscription(LocalGraph, "csr/local_graph", got.append, RELIABLE)
             image_pub = peer.create_publisher(Image, "camera/image_raw", RELIABLE)
             det_pub = peer.create_publisher(DetectionArray, "csr/detections", RELIABLE)
-            assert peer.spin_until(
-                lambda: image_pub.get_subscription_count() and det_pub.get_subscription_count()
-            )
+            assert peer.wait_connected(image_pub, det_pub, sub)
             # A wrong encoding: skipped and logged once, with its cause.
             for k in range(3):
                 image_pub.publish(_image(1_000 + k, "yuv422"))
@@ -139,12 +137,10 @@ def test_graph_builder_rejects_nan_features_and_keeps_going(ros_env: dict[str, s
         builder.wait_for_log(r"-> csr/graph_updates")
         with ros_peer(ros_env) as peer:
             updates: list[GraphUpdate] = []
-            peer.create_subscription(GraphUpdate, "csr/graph_updates", updates.append, RELIABLE)
+            sub = peer.create_subscription(GraphUpdate, "csr/graph_updates", updates.append, RELIABLE)
             local_pub = peer.create_publisher(LocalGraph, "csr/local_graph", RELIABLE)
             step_pub = peer.create_publisher(AgentStep, "agent/step", RELIABLE)
-            assert peer.spin_until(
-                lambda: local_pub.get_subscription_count() and step_pub.get_subscription_count()
-            )
+            assert peer.wait_connected(local_pub, step_pub, sub)
             local_pub.publish(_local_graph(100, 3, nan=True))
             step_pub.publish(_step(100, 0))
             local_pub.publish(_local_graph(200, 0))  # an empty frame
@@ -236,9 +232,9 @@ def test_detector_image_backends_on_a_real_and_a_black_frame(
         detector.wait_for_log(r"-> csr/detections")
         with ros_peer(ros_env) as peer:
             got: list[DetectionArray] = []
-            peer.create_subscription(DetectionArray, "csr/detections", got.append, RELIABLE)
+            sub = peer.create_subscription(DetectionArray, "csr/detections", got.append, RELIABLE)
             pub = peer.create_publisher(Image, "camera/image_raw", RELIABLE)
-            assert peer.spin_until(lambda: pub.get_subscription_count() > 0)
+            assert peer.wait_connected(pub, sub)
             real = Image(header=_header(5_000), height=224, width=224, encoding="rgb8", step=224 * 3,
                          data=frame.rgb.tobytes())  # fmt: skip
             black = Image(header=_header(6_000), height=224, width=224, encoding="rgb8", step=224 * 3,
