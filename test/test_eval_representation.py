@@ -10,12 +10,19 @@ import pytest
 import torch
 
 from csr_ros.eval import eval_representation
-from csr_ros.eval.eval_representation import fit_logistic_regression, object_matching_scores
+from csr_ros.eval.eval_representation import (
+    SHIFT_BINS_PX,
+    DecodedFrames,
+    fit_logistic_regression,
+    object_matching_scores,
+    retrieval_scores,
+)
 from csr_ros.model.checkpoint import save_checkpoint
 from csr_ros.model.dataset import DatasetError, encode_jpeg, pack_jpegs
 from csr_ros.model.encoder import CSREncoder, get_config
 from csr_ros.model.heldout import (
     ObjectMatchingSet,
+    RetrievalSet,
     build_object_matching_set,
     build_probe_sets,
     build_retrieval_triplets,
@@ -102,6 +109,53 @@ def test_object_matching_scores_on_built_views(heldout) -> None:
     assert same["accuracy"] < 0.5 and 0.0 < same["chance"] < 0.2
 
 
+def test_retrieval_scores_break_down_by_box_shift_and_move_distance(heldout) -> None:
+    data = RetrievalSet.load(heldout[0])
+    shift = data.moved_box_shift
+    # The shift is the moved object's box, positive vs negative view: recompute one triplet by hand.
+    t = 0
+    k = 0 if data.moved_instance[t] == data.instance_i[t] else 1
+    pos, neg = data.positive_boxes[t, k], data.negative_boxes[t, k]
+    dx, dy = (pos[0] + pos[2] - neg[0] - neg[2]) / 2, (pos[1] + pos[3] - neg[1] - neg[3]) / 2
+    assert shift[t] == pytest.approx(np.hypot(dx, dy), rel=1e-5)
+    assert (shift > 0).all()  # a negative always moves the box (IoU < 0.5)
+    # Outcomes that depend on the shift alone: right from 20 px on, wrong below.
+    correct = shift >= SHIFT_BINS_PX[1]
+    scores = retrieval_scores(correct, data)
+    assert scores["accuracy"] == pytest.approx(correct.mean())
+    bins = scores["by_box_shift"]
+    assert [b["min_px"] for b in bins] == list(SHIFT_BINS_PX[:-1])
+    assert sum(b["triplets"] for b in bins) == len(data)
+    for b in bins:
+        if b["triplets"]:
+            assert b["accuracy"] == (0.0 if b["max_px"] <= SHIFT_BINS_PX[1] else 1.0)
+    far = data.moved_distance >= 0.3
+    assert scores["episode_move_triplets"] == int(far.sum())
+    if far.any():
+        assert scores["episode_move_accuracy"] == pytest.approx(correct[far].mean())
+    nodes = data.is_node
+    assert scores["node_accuracy"] == pytest.approx(correct[nodes].mean())
+
+
+def test_decoded_frames_decode_each_frame_once_and_slice_like_the_array() -> None:
+    stored = np.arange(6, dtype=np.uint8)[:, None, None, None] * np.ones((1, 2, 2, 3), np.uint8)
+    calls: list[np.ndarray] = []
+
+    def decode(frames: np.ndarray) -> np.ndarray:
+        calls.append(frames)
+        return stored[frames]
+
+    a, b = np.array([4, 1, 4, 4]), np.array([1, 5])
+    got_a, got_b = DecodedFrames.of(decode, a, b)
+    assert len(calls) == 1 and calls[0].tolist() == [1, 4, 5]
+    assert len(got_a) == 4 and len(got_b) == 2
+    np.testing.assert_array_equal(got_a[0:4], stored[a])
+    np.testing.assert_array_equal(got_a[1:3], stored[a[1:3]])
+    np.testing.assert_array_equal(got_b[0:64], stored[b])
+    (empty,) = DecodedFrames.of(decode, np.zeros(0, np.int64))
+    assert len(empty) == 0
+
+
 def test_logistic_regression_separates_separable_classes() -> None:
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.normal(-2, 1, size=(50, 4)), rng.normal(2, 1, size=(50, 4))])
@@ -129,10 +183,12 @@ def test_cli_reports_checkpoint_and_random_baseline(heldout, tmp_path: Path, cap
     assert eval_representation.main(args) == 0
     printed = capsys.readouterr().out
     assert "random init (tiny)" in printed and "paper (AI2-THOR)" in printed
+    assert "retrieval % by the moved box's shift" in printed and ">= 80 px" in printed
     results = json.loads(out.read_text())
     assert len(results) == 2
     for r in results.values():
         assert 0.0 <= r["retrieval"]["accuracy"] <= 1.0 and r["retrieval"]["triplets"] > 0
+        assert sum(b["triplets"] for b in r["retrieval"]["by_box_shift"]) == r["retrieval"]["triplets"]
         assert 0.0 <= r["probes"]["mean"] <= 1.0
     # An object encoder is scored on the object-matching views only; the scene encoder there too.
     args += ["--object-checkpoint", str(checkpoint), "--objects", str(heldout[2])]

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -35,15 +36,40 @@ from csr_ros.model.checkpoint import CheckpointError, load_checkpoint
 from csr_ros.model.dataset import DatasetError
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, get_config, make_input
 from csr_ros.model.heldout import ObjectMatchingSet, ProbeSet, RetrievalSet
+from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 
 PROBE_TASKS = ("support", "sibling")
+# Bins of the moved object's box shift between the positive and negative views (px of the source image).
+SHIFT_BINS_PX = (0.0, 20.0, 40.0, 80.0, float("inf"))
+
+
+class DecodedFrames:
+    """The images of a list of stored frames, each decoded once however often it is listed: `embed` slices
+    it like the (n, H, W, 3) array it stands for (a set lists a frame once per sample that uses it)."""
+
+    def __init__(self, images: np.ndarray, index: np.ndarray) -> None:
+        self.images, self.index = images, index
+
+    @classmethod
+    def of(cls, decode: Callable[[np.ndarray], np.ndarray], *frame_lists: np.ndarray) -> list[DecodedFrames]:
+        """One DecodedFrames per list, all sharing one decode of the frames any of them lists."""
+        unique, inverse = np.unique(np.concatenate(frame_lists), return_inverse=True)
+        images = decode(unique)
+        bounds = np.cumsum([0] + [len(f) for f in frame_lists])
+        return [cls(images, inverse[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, rows: slice) -> np.ndarray:
+        return self.images[self.index[rows]]
 
 
 @torch.no_grad()
 def embed(
     model: CSREncoder,
     config: EncoderConfig,
-    images: np.ndarray,
+    images: np.ndarray | DecodedFrames,
     boxes_i: np.ndarray,
     boxes_j: np.ndarray,
     features: bool = False,
@@ -66,18 +92,37 @@ def embed(
 
 def retrieval_accuracy(model: CSREncoder, config: EncoderConfig, data: RetrievalSet) -> dict[str, float]:
     """Fraction of triplets whose positive is closer to the query than the negative (nodes, edges, all)."""
+    names = ("query", "positive", "negative")
+    images = DecodedFrames.of(data.decode, *(getattr(data, f"{role}_frame") for role in names))
     roles = {}
-    for role in ("query", "positive", "negative"):
-        frames = getattr(data, f"{role}_frame")
+    for role, frames in zip(names, images, strict=True):
         boxes = getattr(data, f"{role}_boxes")
-        roles[role] = embed(model, config, data.decode(frames), boxes[:, 0], boxes[:, 1])
+        roles[role] = embed(model, config, frames, boxes[:, 0], boxes[:, 1])
     correct = (roles["query"] * roles["positive"]).sum(1) > (roles["query"] * roles["negative"]).sum(1)
-    nodes = data.is_node
+    return retrieval_scores(correct, data)
+
+
+def retrieval_scores(correct: np.ndarray, data: RetrievalSet) -> dict[str, Any]:
+    """Accuracy of per-triplet outcomes, over all, nodes, edges, moves of at least the episodes' minimum
+    (a smaller move never happens in a rearrangement episode), and by how far the moved box shifted."""
+
+    def mean(m: np.ndarray) -> float:
+        return float(correct[m].mean()) if m.any() else float("nan")
+
+    shift = data.moved_box_shift
+    bins = []
+    for lo, hi in zip(SHIFT_BINS_PX[:-1], SHIFT_BINS_PX[1:], strict=True):
+        m = (shift >= lo) & (shift < hi)
+        bins.append({"min_px": lo, "max_px": hi, "triplets": int(m.sum()), "accuracy": mean(m)})
+    far = data.moved_distance >= SAME_RECEPTACLE_MIN_DISTANCE
     return {
-        "accuracy": float(correct.mean()) if len(correct) else float("nan"),
-        "node_accuracy": float(correct[nodes].mean()) if nodes.any() else float("nan"),
-        "edge_accuracy": float(correct[~nodes].mean()) if (~nodes).any() else float("nan"),
+        "accuracy": mean(np.ones(len(correct), bool)),
+        "node_accuracy": mean(data.is_node),
+        "edge_accuracy": mean(~data.is_node),
         "triplets": int(len(correct)),
+        "episode_move_accuracy": mean(far),
+        "episode_move_triplets": int(far.sum()),
+        "by_box_shift": bins,
     }
 
 
@@ -86,7 +131,8 @@ def object_matching_accuracy(
 ) -> dict[str, float]:
     """Fraction of state-0 views whose nearest state-1 view of the same room (cosine of the (i, i) embeddings,
     as the object features are made) shows the same instance: all, objects, receptacles, moved objects."""
-    return object_matching_scores(embed(model, config, data.decode(data.frame), data.box, data.box), data)
+    (images,) = DecodedFrames.of(data.decode, data.frame)
+    return object_matching_scores(embed(model, config, images, data.box, data.box), data)
 
 
 def object_matching_scores(emb: np.ndarray, data: ObjectMatchingSet) -> dict[str, float]:
@@ -152,8 +198,9 @@ def probe_accuracy(model: CSREncoder, config: EncoderConfig, data: ProbeSet) -> 
         if not len(train) or not len(test):
             result[task] = float("nan")
             continue
-        f_train = embed(model, config, data.decode(train.frames), train.box_i, train.box_j, features=True)
-        f_test = embed(model, config, data.decode(test.frames), test.box_i, test.box_j, features=True)
+        train_images, test_images = DecodedFrames.of(data.decode, train.frames, test.frames)
+        f_train = embed(model, config, train_images, train.box_i, train.box_j, features=True)
+        f_test = embed(model, config, test_images, test.box_i, test.box_j, features=True)
         w, b, mean, std = fit_logistic_regression(f_train, train.labels, data.num_classes(task))
         predicted = (torch.from_numpy((f_test - mean) / std).float() @ w + b).argmax(1).numpy()
         result[task] = float((predicted == test.labels).mean())
@@ -191,6 +238,31 @@ def _row(name: str, r: dict[str, Any]) -> str:
     om = r.get("object_matching", {})
     objects = " ".join(pct(om.get(k)) for k in ("accuracy", "object_accuracy", "moved_accuracy"))
     return f"{name:28s} {retrieval}   {probes}   {objects}"
+
+
+def _shift_table(retrieval: dict[str, dict[str, Any]]) -> str:
+    """Retrieval by how far the moved box shifted, and over moves an episode could make."""
+    first = next(iter(retrieval.values()))
+    heads = [
+        f"{b['min_px']:.0f}-{b['max_px']:.0f} px" if np.isfinite(b["max_px"]) else f">= {b['min_px']:.0f} px"
+        for b in first["by_box_shift"]
+    ]
+    far = f">= {SAME_RECEPTACLE_MIN_DISTANCE} m"
+    lines = [
+        "retrieval % by the moved box's shift (positive vs negative view), and over moves of "
+        f">= {SAME_RECEPTACLE_MIN_DISTANCE} m (an episode's smallest):",
+        f"{'encoder':28s} " + " ".join(f"{h:>10s}" for h in heads) + f" {far:>10s}",
+        f"{'triplets':28s} "
+        + " ".join(f"{b['triplets']:>10d}" for b in first["by_box_shift"])
+        + f" {first['episode_move_triplets']:>10d}",
+    ]
+    for name, r in retrieval.items():
+        cells = [b["accuracy"] for b in r["by_box_shift"]] + [r["episode_move_accuracy"]]
+        lines.append(
+            f"{name:28s} "
+            + " ".join(f"{'-':>10s}" if not np.isfinite(v) else f"{100 * v:10.1f}" for v in cells)
+        )
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -261,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
         queries = int((objects.configuration == 0).sum())
         counts.append(f"{queries} object queries (chance {100 * chance:.1f} %)")
     print(f"held-out: {', '.join(counts)}; paper (AI2-THOR): retrieval 84.3 vs 52.4, probes 85.3 vs 51.8")
+    if retrieval is not None:
+        print(_shift_table({n: r["retrieval"] for n, r in results.items() if "retrieval" in r}))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from csr_ros.eval.report import format_table
+from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 from csr_ros.sim.rooms import SEED_SPLITS
 
 TRACKING_GRID = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97)
@@ -301,6 +302,7 @@ def representation_table(results: dict[str, Any]) -> str:
             [
                 name,
                 _pct(r.get("retrieval", {}).get("accuracy")),
+                _pct(r.get("retrieval", {}).get("episode_move_accuracy")),
                 _pct(probes.get("support")),
                 _pct(probes.get("sibling")),
                 _pct(probes.get("mean")),
@@ -308,8 +310,9 @@ def representation_table(results: dict[str, Any]) -> str:
                 _pct(objects.get("moved_accuracy")),
             ]
         )
-    headers = ["encoder", "retrieval %", "support probe %", "sibling probe %", "probe mean %"]
-    return format_table(headers + ["object matching %", "moved objects %"], rows)
+    headers = ["encoder", "retrieval %", f"moves >= {SAME_RECEPTACLE_MIN_DISTANCE} m %", "support probe %"]
+    headers += ["sibling probe %", "probe mean %", "object matching %", "moved objects %"]
+    return format_table(headers, rows)
 
 
 def speed_tables(results: dict[str, Any]) -> str:

@@ -475,6 +475,15 @@ class RetrievalSet:
     def is_node(self) -> np.ndarray:
         return self.instance_i == self.instance_j
 
+    @property
+    def moved_box_shift(self) -> np.ndarray:
+        """(T,) px: how far the moved object's box centre shifted between the positive and the negative
+        view, the change the encoder has to see (source image pixels)."""
+        k = np.where(self.moved_instance == self.instance_i, 0, 1)
+        rows = np.arange(len(self))
+        pos, neg = self.positive_boxes[rows, k], self.negative_boxes[rows, k]
+        return np.linalg.norm((pos[:, :2] + pos[:, 2:] - neg[:, :2] - neg[:, 2:]) / 2, axis=1)
+
     def decode(self, frame_indices: int | Sequence[int] | np.ndarray) -> np.ndarray:
         """RGB uint8 images (n, H, W, 3)."""
         return self.frames.decode(frame_indices)
