@@ -153,7 +153,7 @@ def test_decoded_frames_decode_each_frame_once_and_slice_like_the_array() -> Non
     np.testing.assert_array_equal(got_a[1:3], stored[a[1:3]])
     np.testing.assert_array_equal(got_b[0:64], stored[b])
     (empty,) = DecodedFrames.of(decode, np.zeros(0, np.int64))
-    assert len(empty) == 0
+    assert len(empty) == 0 and len(calls) == 1  # nothing to decode
 
 
 def test_logistic_regression_separates_separable_classes() -> None:

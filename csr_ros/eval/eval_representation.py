@@ -54,7 +54,7 @@ class DecodedFrames:
     def of(cls, decode: Callable[[np.ndarray], np.ndarray], *frame_lists: np.ndarray) -> list[DecodedFrames]:
         """One DecodedFrames per list, all sharing one decode of the frames any of them lists."""
         unique, inverse = np.unique(np.concatenate(frame_lists), return_inverse=True)
-        images = decode(unique)
+        images = decode(unique) if unique.size else np.zeros((0, 1, 1, 3), np.uint8)  # decode needs a frame
         bounds = np.cumsum([0] + [len(f) for f in frame_lists])
         return [cls(images, inverse[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
