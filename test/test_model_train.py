@@ -71,6 +71,90 @@ def test_hard_negative_batches_put_the_triplets_first(files: tuple[Path, Path]) 
     assert len(only.kind) == 4 and len(only.negative_images) == 4
 
 
+@pytest.fixture(scope="module")
+def turned(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The fixture's triplets built again with the query's pose rendered after the move too."""
+    root = tmp_path_factory.mktemp("turned")
+    plain, moved = root / "plain.npz", root / "moved.npz"
+    for path, flag in ((plain, False), (moved, True)):
+        build_retrieval_triplets(
+            [0], path, per_room=8, poses=POSES, splits={"train"}, progress=None, moved_query=flag
+        )
+    return plain, moved
+
+
+def test_moved_query_renders_the_query_pose_after_the_move_and_keeps_the_triplets(turned) -> None:
+    plain, moved = RetrievalSet.load(turned[0]), RetrievalSet.load(turned[1])
+    assert plain.moved_query_frame is None and len(moved) == len(plain) > 0
+    for role in ("query", "positive", "negative"):  # the same triplets, only more frames stored
+        np.testing.assert_array_equal(getattr(moved, f"{role}_boxes"), getattr(plain, f"{role}_boxes"))
+    np.testing.assert_array_equal(moved.moved_instance, plain.moved_instance)
+    shown = moved.moved_query_frame >= 0
+    assert shown.any() and moved.meta["num_moved_queries"] == int(shown.sum())
+    for t in np.nonzero(shown)[0]:
+        f, q, n = moved.moved_query_frame[t], moved.query_frame[t], moved.negative_frame[t]
+        np.testing.assert_array_equal(moved.frame_pose[f], moved.frame_pose[q])  # the query's pose
+        assert moved.frame_moved[f] and not moved.frame_moved[q]
+        assert (moved.moved_query_boxes[t, :, 2:] > moved.moved_query_boxes[t, :, :2]).all()
+        # The moved object's box changed between the two views of pose B; from A it is another image.
+        assert not np.array_equal(moved.decode(f), moved.decode(q)) and f != n
+
+
+def test_a_moved_query_set_with_missing_or_misshaped_arrays_is_refused(turned) -> None:
+    from csr_ros.model.dataset import DatasetError
+
+    with np.load(turned[1]) as z:
+        arrays = {k: z[k] for k in z.files}
+    for broken in ({"moved_query_boxes": None}, {"moved_query_frame": arrays["moved_query_frame"][:-1]}):
+        bad = {k: v for k, v in {**arrays, **broken}.items() if v is not None}
+        with pytest.raises(DatasetError, match="moved-query arrays do not match"):
+            RetrievalSet({}, bad)
+    bad = {**arrays, "moved_query_frame": np.full_like(arrays["moved_query_frame"], 10**6)}
+    with pytest.raises(DatasetError, match="not stored"):
+        RetrievalSet({}, bad)
+
+
+def test_turned_triplets_swap_positive_and_negative_for_the_moved_query(files, turned) -> None:
+    data, trip = TrainingSet.load(files[0]), RetrievalSet.load(turned[1])
+    plain = with_hard_negatives(make_sampler(data, "scene"), data, trip, 6)(np.random.default_rng(3), 6)
+    turned_batch = with_hard_negatives(make_sampler(data, "scene"), data, trip, 6, turn_round=1.0)(
+        np.random.default_rng(3), 6
+    )
+    shown = trip.moved_query_frame >= 0
+    drawn = np.random.default_rng(3).integers(len(trip), size=6)  # the sampler's first draw: its triplets
+    swapped = 0
+    for r, t in enumerate(drawn):
+        np.testing.assert_array_equal(plain.key_boxes_i[r], trip.positive_boxes[t, 0])
+        if not shown[t]:
+            np.testing.assert_array_equal(turned_batch.query_images[r], plain.query_images[r])
+            continue
+        swapped += 1
+        np.testing.assert_array_equal(turned_batch.query_images[r], trip.decode(trip.moved_query_frame[t]))
+        np.testing.assert_array_equal(turned_batch.query_boxes_i[r], trip.moved_query_boxes[t, 0])
+        np.testing.assert_array_equal(turned_batch.key_images[r], plain.negative_images[r])
+        np.testing.assert_array_equal(turned_batch.key_boxes_j[r], plain.negative_boxes_j[r])
+        np.testing.assert_array_equal(turned_batch.negative_images[r], plain.key_images[r])
+        np.testing.assert_array_equal(turned_batch.negative_boxes_i[r], plain.key_boxes_i[r])
+    assert swapped > 0
+    with pytest.raises(ValueError, match="--moved-query"):
+        with_hard_negatives(
+            make_sampler(data, "scene"), data, RetrievalSet.load(turned[0]), 2, turn_round=0.5
+        )
+
+
+def test_turn_round_fraction_is_checked(tmp_path: Path, files, capsys: pytest.CaptureFixture[str]) -> None:
+    from csr_ros.model.moco import TrainConfig
+
+    with pytest.raises(ValueError, match="turn_round_fraction must be in"):
+        TrainConfig(turn_round_fraction=1.5)
+    with pytest.raises(ValueError, match="needs hard negatives"):
+        TrainConfig(turn_round_fraction=0.5)
+    train, triplets = files  # built without --moved-query
+    cfg = _config(tmp_path, triplets, turn_round_fraction=0.5)
+    assert main(["--config", str(cfg), "--data", str(train), "--out", str(tmp_path / "run")]) == 1
+    assert "built with --moved-query" in capsys.readouterr().err
+
+
 def _config(tmp_path: Path, triplets: Path, **extra: object) -> Path:
     values = dict(
         encoder="tiny",

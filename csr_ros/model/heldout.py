@@ -218,9 +218,11 @@ def _make_negative(
     moved: int,
     rng: np.random.Generator,
     min_box_fraction: float,
-) -> tuple[_Frame, float] | None:
-    """Pose B re-rendered after `moved` (i or j) was moved to a free spot: the frame and the distance moved,
-    or None when no move within the budget keeps both visible, moves the box and leaves the rest in place.
+    query_pose: AgentPose | None = None,
+) -> tuple[_Frame, float, _Frame | None] | None:
+    """Pose B re-rendered after `moved` (i or j) was moved to a free spot: the frame, the distance moved and,
+    with `query_pose`, that pose re-rendered after the move too (None unless both objects show there); or None
+    when no move within the budget keeps both visible, moves the box and leaves the rest in place.
     The world is restored to its state before the call in every case."""
     state = world.snapshot()
     before = {k: p.position.copy() for k, p in world.object_poses().items()}
@@ -266,7 +268,10 @@ def _make_negative(
                     and _iou(nb_moved, frame_b.box_of(moved)) < MOVED_MAX_IOU
                     and (moved == kept or _iou(nb_kept, frame_b.box_of(kept)) >= KEPT_MIN_IOU)
                 ):
-                    return neg, float(np.linalg.norm(after[moved][:2] - old[:2]))
+                    query = None if query_pose is None else _render(world, query_pose, min_box_fraction)
+                    if query is not None and (query.box_of(i) is None or query.box_of(j) is None):
+                        query = None
+                    return neg, float(np.linalg.norm(after[moved][:2] - old[:2])), query
             world.restore(state)
         return None
     finally:
@@ -286,12 +291,17 @@ def build_retrieval_triplets(
     seed: int = 0,
     progress: Progress | None = print,
     splits: set[str] = HELDOUT_SPLITS,
+    moved_query: bool = False,
 ) -> dict:
     """Up to `per_room` triplets per held-out room (a fraction `node_fraction` of them nodes, i == j), written
     to `out_path`; returns the metadata. A room with too few co-visible pairs gives fewer triplets (reported).
 
     Candidates are (A, B, i, j) with i and j visible in both frames and at least one of them pickupable; an
     ordered pair is used at most `max_per_pair` times so that a room's triplets are not all one view.
+
+    With `moved_query`, pose A is also rendered after the move (`moved_query_frame`, -1 where the pair does
+    not show there, and `moved_query_boxes`), so that training can turn a triplet round: query and positive
+    after the move, negative before. The triplets themselves are the same as without it.
     """
     seeds = check_split(room_seeds, splits, "build_retrieval_triplets")
     if per_room < 1 or not 0.0 <= node_fraction <= 1.0:
@@ -314,6 +324,7 @@ def build_retrieval_triplets(
             "moved_instance",
             "moved_distance",
         )
+        + (("moved_query_frame", "moved_query_boxes") if moved_query else ())
     }
     for r, room in enumerate(seeds):
         rng = np.random.default_rng([seed, room, 31])
@@ -352,11 +363,12 @@ def build_retrieval_triplets(
                     if used.get((i, j), 0) >= max_per_pair or failed.get((b, moved), 0) >= 2:
                         continue
                     attempts += 1
-                    res = _make_negative(world, frames[b], i, j, moved, rng, min_box_fraction)
+                    query_pose = frames[a].pose if moved_query else None
+                    res = _make_negative(world, frames[b], i, j, moved, rng, min_box_fraction, query_pose)
                     if res is None:
                         failed[(b, moved)] = failed.get((b, moved), 0) + 1
                         continue
-                    neg, dist = res
+                    neg, dist, moved_view = res
                     for x in (a, b):
                         if x not in stored:
                             stored[x] = store.add(room, conf, frames[x])
@@ -374,6 +386,16 @@ def build_retrieval_triplets(
                     rows["instance_j"].append(j)
                     rows["moved_instance"].append(moved)
                     rows["moved_distance"].append(dist)
+                    if moved_query:
+                        shown = moved_view is not None
+                        rows["moved_query_frame"].append(
+                            store.add(room, conf, moved_view, moved=True) if shown else -1
+                        )
+                        rows["moved_query_boxes"].append(
+                            np.stack([moved_view.box_of(i), moved_view.box_of(j)])
+                            if shown
+                            else np.zeros((2, 4))
+                        )
                     used[(i, j)] = used.get((i, j), 0) + 1
                     got += 1
                 made += got
@@ -409,6 +431,7 @@ def build_retrieval_triplets(
         num_triplets=n,
         num_node_triplets=nodes,
         num_frames=len(store.blobs),
+        **({"num_moved_queries": int((arrays["moved_query_frame"] >= 0).sum())} if moved_query else {}),
     )
     arrays["metadata"] = metadata_array(meta)
     size = write_npz_atomic(out_path, arrays)
@@ -457,8 +480,18 @@ class RetrievalSet:
                 4,
             ):
                 raise DatasetError(f"retrieval set: {role} arrays do not match {t} triplets")
+        # Optional (`moved_query`): the query's pose after the move, -1 where the pair does not show there.
+        self.moved_query_frame: np.ndarray | None = arrays.get("moved_query_frame")
+        self.moved_query_boxes: np.ndarray | None = arrays.get("moved_query_boxes")
+        if (self.moved_query_frame is None) != (self.moved_query_boxes is None) or (
+            self.moved_query_frame is not None
+            and (self.moved_query_frame.shape != (t,) or self.moved_query_boxes.shape != (t, 2, 4))
+        ):
+            raise DatasetError(f"retrieval set: moved-query arrays do not match {t} triplets")
         self.frames = JpegFrames(arrays["jpeg"], arrays["jpeg_offsets"].astype(np.int64), cache_frames)
         used = np.concatenate([self.query_frame, self.positive_frame, self.negative_frame])
+        if self.moved_query_frame is not None:
+            used = np.concatenate([used, self.moved_query_frame[self.moved_query_frame >= 0]])
         if used.size and (used.min() < 0 or used.max() >= len(self.frames)):
             raise DatasetError("retrieval set: a triplet references a frame that is not stored")
 
@@ -940,6 +973,11 @@ def _seeds_arg(
     )
     if prog == "build_retrieval_set":
         p.add_argument("--per-room", type=int, default=20, help="triplets per room")
+        p.add_argument(
+            "--moved-query",
+            action="store_true",
+            help="also render the query's pose after the move, so that training can turn triplets round",
+        )
     elif prog == "build_object_set":
         p.add_argument(
             "--across",
@@ -992,7 +1030,13 @@ def retrieval_main(argv: Sequence[str] | None = None) -> int:
     splits = HELDOUT_SPLITS | {"train"}
     args, seeds = _seeds_arg("build_retrieval_set", "Generate retrieval triplets.", argv, splits)
     return _run_builder(
-        "build_retrieval_set", build_retrieval_triplets, args, seeds, splits=splits, per_room=args.per_room
+        "build_retrieval_set",
+        build_retrieval_triplets,
+        args,
+        seeds,
+        splits=splits,
+        per_room=args.per_room,
+        moved_query=args.moved_query,
     )
 
 

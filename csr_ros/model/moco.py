@@ -76,6 +76,11 @@ class TrainConfig:
     # Weight of a second, two-way InfoNCE term (the positive against its own hard negative only). In the full
     # softmax a hard negative is one of ~1,000 logits and gets a small share of the gradient.
     hard_negative_weight: float = 0.0
+    # Share of hard-negative triplets turned round (query and positive after the move, negative before; needs
+    # a set built with --moved-query). Unturned, every negative moves an object away from where the room's
+    # queries show it, so an encoder that has seen the room can score how typical a layout is instead of
+    # comparing the views.
+    turn_round_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("scene", "object"):
@@ -96,6 +101,10 @@ class TrainConfig:
             raise ValueError("hard_negatives_per_batch needs kind 'scene' and a hard_negatives triplet set")
         if not self.hard_negative_weight >= 0.0:
             raise ValueError(f"hard_negative_weight must be >= 0, got {self.hard_negative_weight}")
+        if not 0.0 <= self.turn_round_fraction <= 1.0:
+            raise ValueError(f"turn_round_fraction must be in [0, 1], got {self.turn_round_fraction}")
+        if self.turn_round_fraction and not self.hard_negatives_per_batch:
+            raise ValueError("turn_round_fraction needs hard negatives (hard_negatives_per_batch > 0)")
         if not 0.0 <= self.key_momentum < 1.0:
             raise ValueError(f"key_momentum must be in [0, 1), got {self.key_momentum}")
 

@@ -58,10 +58,16 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     data: TrainingSet,
     triplets: RetrievalSet,
     per_batch: int,
+    turn_round: float = 0.0,
 ):
     """`base` with its batch's first `per_batch` samples replaced by triplets (query, positive key, hard
     negative) drawn uniformly from `triplets`. A triplet's group is the training set's group of the same
-    pair and configuration, so a base sample of that pair is never its in-batch negative."""
+    pair and configuration, so a base sample of that pair is never its in-batch negative.
+
+    A share `turn_round` of the triplets that have a moved query is turned round: the query's pose after the
+    move, keyed to the negative's view, against the positive's view (the pair before the move)."""
+    if turn_round and triplets.moved_query_frame is None:
+        raise ValueError("turning triplets round needs a triplet set built with --moved-query")
     groups = data.scene_group_ids(
         triplets.room, np.zeros(len(triplets), np.int64), triplets.instance_i, triplets.instance_j
     )
@@ -72,18 +78,30 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     def sample(rng: np.random.Generator, batch: int) -> PairBatch:
         rest = base(rng, batch - per_batch) if batch > per_batch else None
         t = rng.integers(len(triplets), size=per_batch)
+        q_frame, q_boxes = triplets.query_frame[t], triplets.query_boxes[t]
+        k_frame, k_boxes = triplets.positive_frame[t], triplets.positive_boxes[t]
+        n_frame, n_boxes = triplets.negative_frame[t], triplets.negative_boxes[t]
+        if turn_round:
+            turn = (triplets.moved_query_frame[t] >= 0) & (rng.random(per_batch) < turn_round)
+            q_frame = np.where(turn, triplets.moved_query_frame[t], q_frame)
+            q_boxes = np.where(turn[:, None, None], triplets.moved_query_boxes[t], q_boxes)
+            k_frame, n_frame = np.where(turn, n_frame, k_frame), np.where(turn, k_frame, n_frame)
+            k_boxes, n_boxes = (
+                np.where(turn[:, None, None], n_boxes, k_boxes),
+                np.where(turn[:, None, None], k_boxes, n_boxes),
+            )
         head = PairBatch(
-            triplets.decode(triplets.query_frame[t]),
-            triplets.query_boxes[t, 0],
-            triplets.query_boxes[t, 1],
-            triplets.decode(triplets.positive_frame[t]),
-            triplets.positive_boxes[t, 0],
-            triplets.positive_boxes[t, 1],
+            triplets.decode(q_frame),
+            q_boxes[:, 0],
+            q_boxes[:, 1],
+            triplets.decode(k_frame),
+            k_boxes[:, 0],
+            k_boxes[:, 1],
             kind[t],
             groups[t],
-            triplets.decode(triplets.negative_frame[t]),
-            triplets.negative_boxes[t, 0],
-            triplets.negative_boxes[t, 1],
+            triplets.decode(n_frame),
+            n_boxes[:, 0],
+            n_boxes[:, 1],
         )
         if rest is None:
             return head
@@ -180,7 +198,13 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 1
-        sampler = with_hard_negatives(sampler, data, triplets, config.hard_negatives_per_batch)
+        try:
+            sampler = with_hard_negatives(
+                sampler, data, triplets, config.hard_negatives_per_batch, config.turn_round_fraction
+            )
+        except ValueError as exc:
+            print(f"[train_encoder] error: hard negatives {config.hard_negatives}: {exc}", file=sys.stderr)
+            return 1
         print(
             f"[train_encoder] {config.hard_negatives_per_batch} hard-negative triplets per batch from "
             f"{config.hard_negatives} ({len(triplets)} triplets)",
