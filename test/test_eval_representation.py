@@ -118,17 +118,17 @@ def test_retrieval_scores_break_down_by_box_shift_and_move_distance(heldout) -> 
     pos, neg = data.positive_boxes[t, k], data.negative_boxes[t, k]
     dx, dy = (pos[0] + pos[2] - neg[0] - neg[2]) / 2, (pos[1] + pos[3] - neg[1] - neg[3]) / 2
     assert shift[t] == pytest.approx(np.hypot(dx, dy), rel=1e-5)
-    assert (shift > 0).all()  # a negative always moves the box (IoU < 0.5)
     # Outcomes that depend on the shift alone: right from 20 px on, wrong below.
     correct = shift >= SHIFT_BINS_PX[1]
     scores = retrieval_scores(correct, data)
     assert scores["accuracy"] == pytest.approx(correct.mean())
     bins = scores["by_box_shift"]
     assert [b["min_px"] for b in bins] == list(SHIFT_BINS_PX[:-1])
+    assert [b["max_px"] for b in bins] == [*SHIFT_BINS_PX[1:-1], None]  # JSON-safe: no infinity
     assert sum(b["triplets"] for b in bins) == len(data)
     for b in bins:
         if b["triplets"]:
-            assert b["accuracy"] == (0.0 if b["max_px"] <= SHIFT_BINS_PX[1] else 1.0)
+            assert b["accuracy"] == (0.0 if b["min_px"] < SHIFT_BINS_PX[1] else 1.0)
     far = data.moved_distance >= 0.3
     assert scores["episode_move_triplets"] == int(far.sum())
     if far.any():

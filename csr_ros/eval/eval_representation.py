@@ -90,7 +90,7 @@ def embed(
     return np.concatenate(out) if out else np.zeros((0, width), np.float32)
 
 
-def retrieval_accuracy(model: CSREncoder, config: EncoderConfig, data: RetrievalSet) -> dict[str, float]:
+def retrieval_accuracy(model: CSREncoder, config: EncoderConfig, data: RetrievalSet) -> dict[str, Any]:
     """Fraction of triplets whose positive is closer to the query than the negative (nodes, edges, all)."""
     names = ("query", "positive", "negative")
     images = DecodedFrames.of(data.decode, *(getattr(data, f"{role}_frame") for role in names))
@@ -103,8 +103,9 @@ def retrieval_accuracy(model: CSREncoder, config: EncoderConfig, data: Retrieval
 
 
 def retrieval_scores(correct: np.ndarray, data: RetrievalSet) -> dict[str, Any]:
-    """Accuracy of per-triplet outcomes, over all, nodes, edges, moves of at least the episodes' minimum
-    (a smaller move never happens in a rearrangement episode), and by how far the moved box shifted."""
+    """Accuracy of per-triplet outcomes, over all, nodes, edges, moves of at least 0.3 m (the minimum of a
+    move on the same receptacle, and in practice of every episode's move: 133 moved objects of the 40 test
+    episodes moved 0.30 m or more), and by how far the moved box shifted (the last bin has max_px None)."""
 
     def mean(m: np.ndarray) -> float:
         return float(correct[m].mean()) if m.any() else float("nan")
@@ -113,7 +114,8 @@ def retrieval_scores(correct: np.ndarray, data: RetrievalSet) -> dict[str, Any]:
     bins = []
     for lo, hi in zip(SHIFT_BINS_PX[:-1], SHIFT_BINS_PX[1:], strict=True):
         m = (shift >= lo) & (shift < hi)
-        bins.append({"min_px": lo, "max_px": hi, "triplets": int(m.sum()), "accuracy": mean(m)})
+        top = hi if np.isfinite(hi) else None  # JSON has no infinity
+        bins.append({"min_px": lo, "max_px": top, "triplets": int(m.sum()), "accuracy": mean(m)})
     far = data.moved_distance >= SAME_RECEPTACLE_MIN_DISTANCE
     return {
         "accuracy": mean(np.ones(len(correct), bool)),
@@ -244,7 +246,7 @@ def _shift_table(retrieval: dict[str, dict[str, Any]]) -> str:
     """Retrieval by how far the moved box shifted, and over moves an episode could make."""
     first = next(iter(retrieval.values()))
     heads = [
-        f"{b['min_px']:.0f}-{b['max_px']:.0f} px" if np.isfinite(b["max_px"]) else f">= {b['min_px']:.0f} px"
+        f"{b['min_px']:.0f}-{b['max_px']:.0f} px" if b["max_px"] is not None else f">= {b['min_px']:.0f} px"
         for b in first["by_box_shift"]
     ]
     far = f">= {SAME_RECEPTACLE_MIN_DISTANCE} m"

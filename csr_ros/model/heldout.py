@@ -122,14 +122,21 @@ class _RoomViews:
 
 
 def _configurations(
-    seed: int, configurations: Sequence[int], poses: int, min_box_fraction: float, image_size: int
+    seed: int,
+    configurations: Sequence[int],
+    poses: int,
+    min_box_fraction: float,
+    image_size: int,
+    pose_seed: int | None = None,
 ) -> Iterator[tuple[RoomWorld, int, list[_Frame]]]:
-    """Per configuration: the settled world (closed after the caller's step) and its random-pose frames."""
+    """Per configuration: the settled world (closed after the caller's step) and its random-pose frames,
+    drawn from the room seed alone unless `pose_seed` is given (other views of the same room)."""
     room = _RoomViews(seed)
     for c in configurations:
         world = RoomWorld(configure_room(room.base, c), image_size=image_size)
+        rng = np.random.default_rng([seed, c, 7] if pose_seed is None else [seed, c, 7, pose_seed])
         try:
-            yield world, c, room.frames(world, np.random.default_rng([seed, c, 7]), poses, min_box_fraction)
+            yield world, c, room.frames(world, rng, poses, min_box_fraction)
         finally:
             world.close()
 
@@ -292,6 +299,7 @@ def build_retrieval_triplets(
     progress: Progress | None = print,
     splits: set[str] = HELDOUT_SPLITS,
     moved_query: bool = False,
+    pose_seed: int | None = None,
 ) -> dict:
     """Up to `per_room` triplets per held-out room (a fraction `node_fraction` of them nodes, i == j), written
     to `out_path`; returns the metadata. A room with too few co-visible pairs gives fewer triplets (reported).
@@ -302,6 +310,10 @@ def build_retrieval_triplets(
     With `moved_query`, pose A is also rendered after the move (`moved_query_frame`, -1 where the pair does
     not show there, and `moved_query_boxes`), so that training can turn a triplet round: query and positive
     after the move, negative before. The triplets themselves are the same as without it.
+
+    A room's poses come from its seed alone, so two sets of one room share their views (`seed` only picks
+    the pairs and moves); `pose_seed` draws other poses, e.g. to score an encoder on unseen views of the
+    rooms it trained on.
     """
     seeds = check_split(room_seeds, splits, "build_retrieval_triplets")
     if per_room < 1 or not 0.0 <= node_fraction <= 1.0:
@@ -329,7 +341,8 @@ def build_retrieval_triplets(
     for r, room in enumerate(seeds):
         rng = np.random.default_rng([seed, room, 31])
         made = 0
-        for world, conf, frames in _configurations(room, [0], poses, min_box_fraction, image_size):
+        views = _configurations(room, [0], poses, min_box_fraction, image_size, pose_seed)
+        for world, conf, frames in views:
             pick = set(world.object_ids)
             node_c: list[tuple[int, int, int, int]] = []
             edge_c: list[tuple[int, int, int, int]] = []
@@ -428,6 +441,7 @@ def build_retrieval_triplets(
         image_size=image_size,
         jpeg_quality=jpeg_quality,
         seed=seed,
+        **({"pose_seed": pose_seed} if pose_seed is not None else {}),
         num_triplets=n,
         num_node_triplets=nodes,
         num_frames=len(store.blobs),
@@ -466,7 +480,8 @@ _RETRIEVAL_MEMBERS = (
 
 class RetrievalSet:
     """Loaded retrieval triplets. `<role>_frame` (T,) index frames for `decode`; `<role>_boxes` (T, 2, 4) are
-    the boxes of i and j in that frame (float32 px, exclusive max); role in query, positive, negative."""
+    the boxes of i and j in that frame (float32 px, exclusive max); role in query, positive, negative, and
+    moved_query in a set built with --moved-query (else None; frame -1 where the pair does not show)."""
 
     def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = DEFAULT_CACHE_FRAMES):
         self.meta = meta
@@ -485,9 +500,16 @@ class RetrievalSet:
         self.moved_query_boxes: np.ndarray | None = arrays.get("moved_query_boxes")
         if (self.moved_query_frame is None) != (self.moved_query_boxes is None) or (
             self.moved_query_frame is not None
-            and (self.moved_query_frame.shape != (t,) or self.moved_query_boxes.shape != (t, 2, 4))
+            and (
+                self.moved_query_frame.shape != (t,)
+                or self.moved_query_boxes.shape != (t, 2, 4)
+                or self.moved_query_frame.dtype.kind not in "iu"
+                or (self.moved_query_frame < -1).any()
+            )
         ):
             raise DatasetError(f"retrieval set: moved-query arrays do not match {t} triplets")
+        if not ((self.moved_instance == self.instance_i) | (self.moved_instance == self.instance_j)).all():
+            raise DatasetError("retrieval set: a triplet's moved instance is not one of its pair")
         self.frames = JpegFrames(arrays["jpeg"], arrays["jpeg_offsets"].astype(np.int64), cache_frames)
         used = np.concatenate([self.query_frame, self.positive_frame, self.negative_frame])
         if self.moved_query_frame is not None:
@@ -978,6 +1000,13 @@ def _seeds_arg(
             action="store_true",
             help="also render the query's pose after the move, so that training can turn triplets round",
         )
+        p.add_argument(
+            "--pose-seed",
+            type=int,
+            default=None,
+            help="draw the room's poses from this seed too (default: the room seed alone, so every set of a "
+            "room shares its views)",
+        )
     elif prog == "build_object_set":
         p.add_argument(
             "--across",
@@ -1022,7 +1051,8 @@ def _run_builder(
 
 
 def retrieval_main(argv: Sequence[str] | None = None) -> int:
-    """build_retrieval_set --split val|test|train --rooms N --out PATH [--per-room 20 --poses 20 --seed 0].
+    """build_retrieval_set --split val|test|train --rooms N --out PATH [--per-room 20 --poses 20 --seed 0
+    --moved-query --pose-seed S].
 
     On the train split the triplets are hard negatives for the scene encoder's training (TrainConfig
     hard_negatives_per_batch): the same views, with one object of the pair moved.
@@ -1037,6 +1067,7 @@ def retrieval_main(argv: Sequence[str] | None = None) -> int:
         splits=splits,
         per_room=args.per_room,
         moved_query=args.moved_query,
+        pose_seed=args.pose_seed,
     )
 
 

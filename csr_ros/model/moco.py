@@ -76,10 +76,10 @@ class TrainConfig:
     # Weight of a second, two-way InfoNCE term (the positive against its own hard negative only). In the full
     # softmax a hard negative is one of ~1,000 logits and gets a small share of the gradient.
     hard_negative_weight: float = 0.0
-    # Share of hard-negative triplets turned round (query and positive after the move, negative before; needs
-    # a set built with --moved-query). Unturned, every negative moves an object away from where the room's
-    # queries show it, so an encoder that has seen the room can score how typical a layout is instead of
-    # comparing the views.
+    # Share of the hard-negative triplets that have a moved query (a set built with --moved-query) turned
+    # round: query and positive after the move, negative before. Unturned, every negative moves an object
+    # away from where the room's queries show it, so an encoder that has seen the room could score how
+    # typical a layout is instead of comparing the views.
     turn_round_fraction: float = 0.0
 
     def __post_init__(self) -> None:

@@ -58,16 +58,20 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     data: TrainingSet,
     triplets: RetrievalSet,
     per_batch: int,
-    turn_round: float = 0.0,
+    turn_round_fraction: float = 0.0,
 ):
     """`base` with its batch's first `per_batch` samples replaced by triplets (query, positive key, hard
     negative) drawn uniformly from `triplets`. A triplet's group is the training set's group of the same
     pair and configuration, so a base sample of that pair is never its in-batch negative.
 
-    A share `turn_round` of the triplets that have a moved query is turned round: the query's pose after the
-    move, keyed to the negative's view, against the positive's view (the pair before the move)."""
-    if turn_round and triplets.moved_query_frame is None:
+    A share `turn_round_fraction` of the triplets that have a moved query is turned round: the query's pose
+    after the move, keyed to the negative's view, against the positive's view (the pair before the move)."""
+    if not 0.0 <= turn_round_fraction <= 1.0:
+        raise ValueError(f"turn_round_fraction must be in [0, 1], got {turn_round_fraction}")
+    if turn_round_fraction and triplets.moved_query_frame is None:
         raise ValueError("turning triplets round needs a triplet set built with --moved-query")
+    if turn_round_fraction and not (triplets.moved_query_frame >= 0).any():
+        raise ValueError("no triplet of the set has a moved query (the pair never shows after the move)")
     groups = data.scene_group_ids(
         triplets.room, np.zeros(len(triplets), np.int64), triplets.instance_i, triplets.instance_j
     )
@@ -81,8 +85,8 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
         q_frame, q_boxes = triplets.query_frame[t], triplets.query_boxes[t]
         k_frame, k_boxes = triplets.positive_frame[t], triplets.positive_boxes[t]
         n_frame, n_boxes = triplets.negative_frame[t], triplets.negative_boxes[t]
-        if turn_round:
-            turn = (triplets.moved_query_frame[t] >= 0) & (rng.random(per_batch) < turn_round)
+        if turn_round_fraction:
+            turn = (triplets.moved_query_frame[t] >= 0) & (rng.random(per_batch) < turn_round_fraction)
             q_frame = np.where(turn, triplets.moved_query_frame[t], q_frame)
             q_boxes = np.where(turn[:, None, None], triplets.moved_query_boxes[t], q_boxes)
             k_frame, n_frame = np.where(turn, n_frame, k_frame), np.where(turn, k_frame, n_frame)
@@ -210,6 +214,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{config.hard_negatives} ({len(triplets)} triplets)",
             flush=True,
         )
+        if config.turn_round_fraction:
+            movable = int((triplets.moved_query_frame >= 0).sum())
+            print(
+                f"[train_encoder] turning {config.turn_round_fraction:.0%} of the {movable} triplets with a "
+                f"moved query round ({config.turn_round_fraction * movable / len(triplets):.0%} of all)",
+                flush=True,
+            )
     state = args.out / "state.pt"
     if state.is_file():
         trainer = MocoTrainer.resume(state, sampler, steps=config.steps)
