@@ -104,6 +104,18 @@ def test_moved_query_renders_the_query_pose_after_the_move_and_keeps_the_triplet
         assert not np.array_equal(moved.decode(f), moved.decode(q))
 
 
+def test_pose_seed_draws_other_views_of_the_room(turned, tmp_path: Path) -> None:
+    plain = RetrievalSet.load(turned[0])
+    other = tmp_path / "other.npz"
+    meta = build_retrieval_triplets(
+        [0], other, per_room=4, poses=12, splits={"train"}, progress=None, pose_seed=1
+    )
+    views = RetrievalSet.load(other)
+    assert meta["pose_seed"] == 1 and "pose_seed" not in plain.meta
+    seen = {tuple(p) for p in plain.frame_pose[~plain.frame_moved]}
+    assert not seen & {tuple(p) for p in views.frame_pose[~views.frame_moved]}
+
+
 def test_a_moved_query_set_with_missing_or_misshaped_arrays_is_refused(turned) -> None:
     from csr_ros.model.dataset import DatasetError
 
