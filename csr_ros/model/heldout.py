@@ -513,7 +513,7 @@ class RetrievalSet:
         self.frames = JpegFrames(arrays["jpeg"], arrays["jpeg_offsets"].astype(np.int64), cache_frames)
         used = np.concatenate([self.query_frame, self.positive_frame, self.negative_frame])
         if self.moved_query_frame is not None:
-            used = np.concatenate([used, self.moved_query_frame[self.moved_query_frame >= 0]])
+            used = np.concatenate([used, self.moved_query_frame[self.has_moved_query]])
         if used.size and (used.min() < 0 or used.max() >= len(self.frames)):
             raise DatasetError("retrieval set: a triplet references a frame that is not stored")
 
@@ -529,6 +529,13 @@ class RetrievalSet:
     @property
     def is_node(self) -> np.ndarray:
         return self.instance_i == self.instance_j
+
+    @property
+    def has_moved_query(self) -> np.ndarray:
+        """(T,) bool: the triplet has a view of its query pose after the move (none without --moved-query)."""
+        if self.moved_query_frame is None:
+            return np.zeros(len(self), bool)
+        return self.moved_query_frame >= 0
 
     @property
     def moved_box_shift(self) -> np.ndarray:

@@ -70,7 +70,7 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
         raise ValueError(f"turn_round_fraction must be in [0, 1], got {turn_round_fraction}")
     if turn_round_fraction and triplets.moved_query_frame is None:
         raise ValueError("turning triplets round needs a triplet set built with --moved-query")
-    if turn_round_fraction and not (triplets.moved_query_frame >= 0).any():
+    if turn_round_fraction and not triplets.has_moved_query.any():
         raise ValueError("no triplet of the set has a moved query (the pair never shows after the move)")
     groups = data.scene_group_ids(
         triplets.room, np.zeros(len(triplets), np.int64), triplets.instance_i, triplets.instance_j
@@ -86,14 +86,12 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
         k_frame, k_boxes = triplets.positive_frame[t], triplets.positive_boxes[t]
         n_frame, n_boxes = triplets.negative_frame[t], triplets.negative_boxes[t]
         if turn_round_fraction:
-            turn = (triplets.moved_query_frame[t] >= 0) & (rng.random(per_batch) < turn_round_fraction)
+            turn = triplets.has_moved_query[t] & (rng.random(per_batch) < turn_round_fraction)
+            per_box = turn[:, None, None]
             q_frame = np.where(turn, triplets.moved_query_frame[t], q_frame)
-            q_boxes = np.where(turn[:, None, None], triplets.moved_query_boxes[t], q_boxes)
+            q_boxes = np.where(per_box, triplets.moved_query_boxes[t], q_boxes)
             k_frame, n_frame = np.where(turn, n_frame, k_frame), np.where(turn, k_frame, n_frame)
-            k_boxes, n_boxes = (
-                np.where(turn[:, None, None], n_boxes, k_boxes),
-                np.where(turn[:, None, None], k_boxes, n_boxes),
-            )
+            k_boxes, n_boxes = np.where(per_box, n_boxes, k_boxes), np.where(per_box, k_boxes, n_boxes)
         head = PairBatch(
             triplets.decode(q_frame),
             q_boxes[:, 0],
@@ -215,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         if config.turn_round_fraction:
-            movable = int((triplets.moved_query_frame >= 0).sum())
+            movable = int(triplets.has_moved_query.sum())
             print(
                 f"[train_encoder] turning {config.turn_round_fraction:.0%} of the {movable} triplets with a "
                 f"moved query round ({config.turn_round_fraction * movable / len(triplets):.0%} of all)",
