@@ -1,15 +1,18 @@
-"""The paper's training augmentations on RGB only, in plain torch (no torchvision here).
+"""The paper's training augmentations on RGB, in plain torch (no torchvision here), and an optional crop.
 
 ColorJitter(brightness=0.4, contrast=0.4, saturation=0.4, hue=0.2) then RandomGrayscale(p=0.2), applied per
 image with factors drawn from a torch Generator. The four jitters run in a fixed order (torchvision draws a
 random order per call): that keeps the batch fully vectorised, 4x cheaper, and changes the distribution of
-colours only slightly. The box-mask channels are never augmented: they say where the boxes are.
+colours only slightly. The box-mask channels are never colour-augmented: they say where the boxes are.
+`crop_around_pair` (off by default) crops image and boxes together, so the masks move with the pixels.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
+import numpy as np
 import torch
 
 # ITU-R 601 luma weights, the usual grayscale conversion.
@@ -89,3 +92,51 @@ def _shift_hue(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     to_yiq, to_rgb = _RGB_TO_YIQ.to(x), _YIQ_TO_RGB.to(x)
     matrices = to_rgb @ rot @ to_yiq  # (B, 3, 3), applied to every pixel's RGB
     return torch.einsum("bij,bjhw->bihw", matrices, x).clamp(0.0, 1.0)
+
+
+def crop_around_pair(
+    images: np.ndarray,
+    boxes_i: np.ndarray,
+    boxes_j: np.ndarray,
+    image_size: int,
+    min_scale: float,
+    generator: torch.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Random crops that keep the pair in view, resized to image_size (a geometric augmentation).
+
+    Each image (B, H, W, 3) uint8 is cropped to a window of a random side fraction in [min_scale, 1] of each
+    axis (the same fraction for both, so the aspect is kept), placed at random among the windows that hold
+    the union of its two boxes; a union wider than the window widens the window to the union on that axis.
+    Boxes are [x_min, y_min, x_max, y_max) pixels of the input; returns the crops (B, S, S, 3) uint8 and the
+    boxes in crop pixels, clipped to the crop. The hard-negative stages learned the exact views they trained
+    on; a crop shows a view at another offset and scale each time it is drawn.
+    """
+    if images.ndim != 4 or images.shape[3] != 3:
+        raise ValueError(f"expected (B, H, W, 3) images, got {images.shape}")
+    if not 0.0 < min_scale <= 1.0:
+        raise ValueError(f"min_scale must be in (0, 1], got {min_scale}")
+    b, h, w = images.shape[:3]
+    bi = np.asarray(boxes_i, np.float64).reshape(b, 4)
+    bj = np.asarray(boxes_j, np.float64).reshape(b, 4)
+    u = torch.rand(b, 3, generator=generator, dtype=torch.float64).numpy()
+    scale = min_scale + (1.0 - min_scale) * u[:, 0]
+    union_lo = np.clip(np.minimum(bi[:, :2], bj[:, :2]), 0, [w, h])
+    union_hi = np.clip(np.maximum(bi[:, 2:], bj[:, 2:]), 0, [w, h])
+    size = np.array([w, h], np.float64)
+    out = np.empty((b, image_size, image_size, 3), np.uint8)
+    new_i, new_j = np.empty_like(bi), np.empty_like(bj)
+    for n in range(b):
+        side = np.maximum(np.round(scale[n] * size), np.ceil(union_hi[n] - union_lo[n])).clip(1, size)
+        # Window origins that hold the union: [union_hi - side, union_lo], within the image.
+        lo = np.clip(np.ceil(union_hi[n] - side), 0, size - side)
+        hi = np.clip(np.floor(union_lo[n]), lo, size - side)
+        origin = np.floor(lo + (hi - lo + 1) * u[n, 1:]).clip(lo, hi)
+        x0, y0 = int(origin[0]), int(origin[1])
+        cw, ch = int(side[0]), int(side[1])
+        crop = images[n, y0 : y0 + ch, x0 : x0 + cw]
+        out[n] = cv2.resize(crop, (image_size, image_size), interpolation=cv2.INTER_AREA)
+        factor = np.array([image_size / cw, image_size / ch] * 2)
+        shift = np.array([x0, y0, x0, y0], np.float64)
+        for src, dst in ((bi, new_i), (bj, new_j)):
+            dst[n] = np.clip((src[n] - shift) * factor, 0, image_size)
+    return out, new_i, new_j

@@ -4,7 +4,8 @@ A query encoder is trained by SGD; a key encoder follows it by momentum (0.999).
 pair (the same ordered pair of object instances seen from two poses for the scene encoder; the same instance
 in two room configurations for the object encoder); the negatives are earlier keys held in queues, one queue
 per sample kind (nodes and edges apart, as in the official code). The loss is InfoNCE at temperature 0.07.
-RGB is augmented (ColorJitter + RandomGrayscale, csr_ros.model.augment); the box masks are not.
+RGB is augmented (ColorJitter + RandomGrayscale, csr_ros.model.augment); the box masks are not. An optional
+random crop that keeps the pair in view (`crop_min_scale`) moves image and masks together.
 
 With one process there is no cross-GPU "shuffle BN"; keys are encoded in two shuffled halves instead, so a
 query's positive key never shares batch-norm statistics with the same batch composition (MoCo's guard
@@ -30,7 +31,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 
 from csr_ros.atomic_file import atomic_write
-from csr_ros.model.augment import ColorAugment
+from csr_ros.model.augment import ColorAugment, crop_around_pair
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, get_config, normalize_rgb, resize_rgb
 
 STATE_FORMAT = "csr_ros.moco_state"
@@ -59,6 +60,9 @@ class TrainConfig:
     log_every: int = 20
     checkpoint_every: int = 200
     augment: dict[str, float] = field(default_factory=dict)  # ColorAugment overrides
+    # Geometric augmentation (csr_ros.model.augment.crop_around_pair): every query, key and hard negative is
+    # a random crop of side fraction [crop_min_scale, 1] that keeps its pair in view (1.0: off, the paper).
+    crop_min_scale: float = 1.0
     rooms_per_batch: int = 0  # scene pairs of a batch from this many rooms (0: uniform over all groups)
     # Draw the batch as this many frame pairs (all shared objects of two views; 0: off), see
     # TrainingSet.sample_frame_pairs; and score each query against the batch's other keys as well.
@@ -105,6 +109,8 @@ class TrainConfig:
             raise ValueError(f"turn_round_fraction must be in [0, 1], got {self.turn_round_fraction}")
         if self.turn_round_fraction and not self.hard_negatives_per_batch:
             raise ValueError("turn_round_fraction needs hard negatives (hard_negatives_per_batch > 0)")
+        if not 0.0 < self.crop_min_scale <= 1.0:
+            raise ValueError(f"crop_min_scale must be in (0, 1], got {self.crop_min_scale}")
         if not 0.0 <= self.key_momentum < 1.0:
             raise ValueError(f"key_momentum must be in [0, 1), got {self.key_momentum}")
 
@@ -183,13 +189,19 @@ class MocoTrainer:
         self.step = 0
         self.losses: list[float] = []
         self.augment = ColorAugment(**config.augment)
+        self.crop_min_scale = config.crop_min_scale
 
     # ------------------------------------------------------------------------------------------ inputs
     def _inputs(self, images: np.ndarray, boxes_i: np.ndarray, boxes_j: np.ndarray) -> torch.Tensor:
         """Encoder inputs with the RGB augmented (after resizing: fewer pixels to augment)."""
         size = self.encoder_config.image_size
-        rgb = self.augment(resize_rgb(images, size), self.generator)
         hw = images.shape[1:3]
+        if self.crop_min_scale < 1.0:
+            images, boxes_i, boxes_j = crop_around_pair(
+                images, boxes_i, boxes_j, size, self.crop_min_scale, self.generator
+            )
+            hw = (size, size)
+        rgb = self.augment(resize_rgb(images, size), self.generator)
         masks = [box_masks(boxes_i, hw, size), box_masks(boxes_j, hw, size)]
         x = torch.cat([normalize_rgb(rgb), masks[0].unsqueeze(1), masks[1].unsqueeze(1)], dim=1).to(
             self.device
@@ -315,6 +327,7 @@ class MocoTrainer:
         self.query.eval()
         identity = ColorAugment(0.0, 0.0, 0.0, 0.0, 0.0)
         augment, self.augment = self.augment, identity
+        crop, self.crop_min_scale = self.crop_min_scale, 1.0
         try:
             q = F.normalize(
                 self.query(
@@ -328,6 +341,7 @@ class MocoTrainer:
             )
         finally:
             self.augment = augment
+            self.crop_min_scale = crop
         logits = q @ k.T / self.config.temperature
         labels = torch.arange(len(q), device=logits.device)
         loss = float(F.cross_entropy(logits, labels))
