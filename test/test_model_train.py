@@ -236,6 +236,12 @@ def test_train_encoder_with_hard_negatives(
     assert "4 hard-negative triplets per batch" in log and "step 3/3" in log
     model, _, extra = load_checkpoint(out / "encoder.pt")
     assert extra["train_config"]["hard_negatives_per_batch"] == 4 and extra["steps"] == 3
+    # Random crops reach queries, keys and hard negatives alike, and the log and checkpoint say so.
+    cropped = tmp_path / "cropped"
+    cfg = _config(tmp_path, triplets, crop_min_scale=0.6)
+    assert main(["--config", str(cfg), "--data", str(train), "--out", str(cropped)]) == 0
+    assert "random crops of side 60%-100 % of each frame" in capsys.readouterr().out
+    assert load_checkpoint(cropped / "encoder.pt")[2]["train_config"]["crop_min_scale"] == 0.6
 
 
 def test_train_encoder_refuses_bad_hard_negatives(

@@ -219,6 +219,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"moved query round ({config.turn_round_fraction * movable / len(triplets):.0%} of all)",
                 flush=True,
             )
+    if config.crop_min_scale < 1.0:
+        print(
+            f"[train_encoder] random crops of side {config.crop_min_scale:.0%}-100 % of each frame, "
+            "each holding its pair",
+            flush=True,
+        )
     state = args.out / "state.pt"
     if state.is_file():
         trainer = MocoTrainer.resume(state, sampler, steps=config.steps)
