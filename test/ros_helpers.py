@@ -137,8 +137,21 @@ def ros_peer(env: dict[str, str], name: str = "ros_peer") -> Iterator[Any]:
         spin_until(lambda: False, settle)
         return True
 
+    def publish_until(
+        publisher: Any, msg: Any, done: Callable[[], bool], tries: int = 5, timeout: float = 20.0
+    ) -> bool:
+        """Publish `msg` until `done()`, again after each `timeout` s without it, at most `tries` times. For
+        a node's best-effort subscription (camera images): it drops a sample when its process is too busy
+        to read the socket, which a loaded CI machine makes likely for a burst of 150 kB images."""
+        for _ in range(tries):
+            publisher.publish(msg)
+            if spin_until(done, timeout):
+                return True
+        return False
+
     node.spin_until = spin_until
     node.wait_connected = wait_connected
+    node.publish_until = publish_until
     try:
         yield node
     finally:

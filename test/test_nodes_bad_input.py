@@ -106,17 +106,22 @@ def test_encoder_survives_wrong_encoding_lone_detections_and_empty_frames(
             assert peer.wait_connected(image_pub, det_pub, sub)
             # A wrong encoding: skipped and logged once, with its cause.
             for k in range(3):
-                image_pub.publish(_image(1_000 + k, "yuv422"))
                 det_pub.publish(_detections(1_000 + k, [[10, 10, 60, 60]]))
+                yuv = _image(1_000 + k, "yuv422")
+                if k == 0:  # the first at least arrives (best effort), for the log line below
+                    seen = lambda: "unsupported image encoding" in encoder.log()  # noqa: E731
+                    assert peer.publish_until(image_pub, yuv, seen), encoder.log()
+                else:
+                    image_pub.publish(yuv)
             # Detections with no image: held in the bounded cache, then evicted (counted), never encoded.
             for k in range(8):
                 det_pub.publish(_detections(2_000 + k, [[10, 10, 60, 60]]))
-            # An empty frame: an empty local graph.  A good frame: a full one.
-            image_pub.publish(_image(3_000))
+            # An empty frame: an empty local graph.  A good frame: a full one. Images go best effort, so each
+            # is sent again until its graph comes (its detections pair once: a repeat makes no second graph).
             det_pub.publish(_detections(3_000, []))
-            image_pub.publish(_image(4_000))
+            assert peer.publish_until(image_pub, _image(3_000), lambda: len(got) >= 1), encoder.log()
             det_pub.publish(_detections(4_000, [[10, 10, 60, 60], [100, 100, 150, 180]]))
-            assert peer.spin_until(lambda: len(got) >= 2, timeout=60), encoder.log()
+            assert peer.publish_until(image_pub, _image(4_000), lambda: len(got) >= 2), encoder.log()
             peer.spin_until(lambda: False, timeout=1.0)
         stamps = [m.header.stamp.nanosec for m in got]
         assert stamps == [3_000, 4_000], stamps
@@ -239,10 +244,11 @@ def test_detector_image_backends_on_a_real_and_a_black_frame(
                          data=frame.rgb.tobytes())  # fmt: skip
             black = Image(header=_header(6_000), height=224, width=224, encoding="rgb8", step=224 * 3,
                           data=bytes(224 * 224 * 3))  # fmt: skip
-            pub.publish(real)
-            pub.publish(black)
-            pub.publish(_image(7_000, "yuv422"))
-            assert peer.spin_until(lambda: len(got) >= 2, timeout=60), detector.log()
+            # Best-effort images: each is sent again until its detections come.
+            assert peer.publish_until(pub, real, lambda: len(got) >= 1), detector.log()
+            assert peer.publish_until(pub, black, lambda: len(got) >= 2), detector.log()
+            yuv = _image(7_000, "yuv422")
+            assert peer.publish_until(pub, yuv, lambda: "skipping image" in detector.log()), detector.log()
             peer.spin_until(lambda: False, timeout=1.0)
     assert [m.header.stamp.nanosec for m in got] == [5_000, 6_000]  # the yuv422 image is skipped
     boxes = got[0].detections
