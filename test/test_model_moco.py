@@ -151,8 +151,29 @@ def test_init_from_starts_both_encoders_from_a_checkpoint(tmp_path: Path) -> Non
     trainer = MocoTrainer(config(init_from=str(path)), toy_sampler, log=lambda s: None)
     params = zip(source.query.parameters(), trainer.query.parameters(), trainer.key.parameters(), strict=True)
     assert all(torch.equal(a, b) and torch.equal(b, c) for a, b, c in params)
-    with pytest.raises(ValueError, match="init_from"):
+    with pytest.raises(ValueError, match="init_from .* has other weights than 'fast'"):
         MocoTrainer(config(encoder="fast", init_from=str(path)), toy_sampler, log=lambda s: None)
+
+
+def test_init_from_another_input_size_of_the_same_network(tmp_path: Path, monkeypatch) -> None:
+    import dataclasses
+
+    from csr_ros.model import encoder as enc
+    from csr_ros.model.checkpoint import save_checkpoint
+
+    monkeypatch.setattr(enc, "CONFIGS", dict(enc.CONFIGS))
+    bigger = enc.register_config(dataclasses.replace(enc.get_config("tiny"), name="tiny48", image_size=48))
+    assert bigger.same_weights_as(enc.get_config("tiny"))
+    assert not bigger.same_weights_as(enc.get_config("fast"))
+    assert enc.get_config("fast192").same_weights_as(enc.get_config("fast"))
+    source = MocoTrainer(config(seed=5), toy_sampler, log=lambda s: None)
+    path = save_checkpoint(tmp_path / "start.pt", source.query.eval(), source.encoder_config)
+    trainer = MocoTrainer(config(encoder="tiny48", init_from=str(path)), toy_sampler, log=lambda s: None)
+    assert trainer.encoder_config.image_size == 48
+    pairs = zip(source.query.parameters(), trainer.query.parameters(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
+    trainer.train_step()  # 48-px inputs
+    assert np.isfinite(trainer.losses[-1])
 
 
 def test_hard_negatives_score_only_their_own_rows() -> None:

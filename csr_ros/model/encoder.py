@@ -71,6 +71,11 @@ class EncoderConfig:
                 f"config {self.name!r}: image_size must be >= {MIN_IMAGE_SIZE}, got {self.image_size}"
             )
 
+    def same_weights_as(self, other: EncoderConfig) -> bool:
+        """Whether an encoder of `other` has weights of the same shapes: every field but the name and the
+        input size (the backbone is global-average-pooled, so its weights do not depend on the input size)."""
+        return dataclasses.replace(self, name=other.name, image_size=other.image_size) == other
+
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-able), the form stored in checkpoints."""
         return dataclasses.asdict(self)
@@ -115,6 +120,8 @@ def get_config(name: str) -> EncoderConfig:
 # channels' FLOPs); "tiny" exists for tests only.
 register_config(EncoderConfig("paper", image_size=224, width=64))
 register_config(EncoderConfig("fast", image_size=128, width=32))
+# "fast" at 192 px (2.25x the pixels): the weights are the same shapes, so it can start from a "fast" encoder.
+register_config(EncoderConfig("fast192", image_size=192, width=32))
 register_config(
     EncoderConfig("tiny", image_size=32, width=8, feature_dim=32, head_hidden=16, embedding_dim=24)
 )

@@ -68,8 +68,9 @@ class TrainConfig:
     # TrainingSet.sample_frame_pairs; and score each query against the batch's other keys as well.
     frame_pairs_per_batch: int = 0
     in_batch_negatives: bool = False
-    # Start from the weights of an encoder checkpoint of the same config ("" = random init), e.g. the object
-    # encoder from the scene encoder: it begins with features that already tell objects apart.
+    # Start from the weights of an encoder checkpoint of the same network ("" = random init; its input size
+    # may differ), e.g. the object encoder from the scene encoder: it begins with features that already tell
+    # objects apart.
     init_from: str = ""
     # Explicit hard negatives (scene encoder): this many samples of each batch are triplets of a training
     # triplet set (`build_retrieval_set --split train`, path in `hard_negatives`): the same view as the
@@ -170,9 +171,12 @@ class MocoTrainer:
             from csr_ros.model.checkpoint import load_checkpoint
 
             start, start_config, _ = load_checkpoint(config.init_from)
-            if start_config != self.encoder_config:
+            # Another input size of the same network is fine (e.g. "fast" -> "fast192"): the weights fit.
+            if not start_config.same_weights_as(self.encoder_config):
                 found, wanted = start_config.name, config.encoder
-                raise ValueError(f"init_from {config.init_from}: config {found!r}, not {wanted!r}")
+                raise ValueError(
+                    f"init_from {config.init_from}: config {found!r} has other weights than {wanted!r}"
+                )
             self.query.load_state_dict(start.state_dict())
         self.key = copy.deepcopy(self.query)
         for p in self.key.parameters():
