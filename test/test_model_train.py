@@ -293,6 +293,16 @@ def test_make_weights_builds_what_each_shipped_training_config_needs() -> None:
     assert shipped == trained, f"configs make weights does not train: {sorted(shipped - trained)}"
 
 
+def test_experiment_configs_parse_and_say_they_are_not_shipped() -> None:
+    """config/experiments/ holds the README's unshipped runs: each must still load with today's options."""
+    found = sorted((REPO / "config" / "experiments").glob("*.yaml"))
+    assert found
+    for path in found:
+        config = load_train_config(path, {})
+        assert config.kind == "scene" and config.hard_negatives_per_batch > 0, path.name
+        assert "not shipped" in path.read_text(encoding="utf-8"), path.name
+
+
 def test_a_config_base_is_read_first_and_overridden(tmp_path: Path) -> None:
     (tmp_path / "stage1.yaml").write_text("kind: scene\nsteps: 7\nlr: 0.5\nseed: 1\n")
     (tmp_path / "sub").mkdir()
