@@ -86,8 +86,7 @@ def test_the_trainer_crops_in_training_and_not_in_evaluation() -> None:
     config = TrainConfig(encoder="tiny", steps=1, batch_size=4, bf16=False, crop_min_scale=0.5)
     trainer = MocoTrainer(config, sampler=None, log=lambda s: None)  # type: ignore[arg-type]
     cropped = trainer._inputs(images, bi, bj)
-    trainer.crop_min_scale = 1.0
-    plain = trainer._inputs(images, bi, bj)
+    plain = trainer._inputs(images, bi, bj, augment=False)  # as `evaluate` makes them
     assert cropped.shape == plain.shape
     # The mask channels differ: the boxes sit elsewhere and at another scale in the crops.
     assert not torch.equal(cropped[:, 3:], plain[:, 3:])

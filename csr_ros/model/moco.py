@@ -193,19 +193,22 @@ class MocoTrainer:
         self.step = 0
         self.losses: list[float] = []
         self.augment = ColorAugment(**config.augment)
-        self.crop_min_scale = config.crop_min_scale
 
     # ------------------------------------------------------------------------------------------ inputs
-    def _inputs(self, images: np.ndarray, boxes_i: np.ndarray, boxes_j: np.ndarray) -> torch.Tensor:
-        """Encoder inputs with the RGB augmented (after resizing: fewer pixels to augment)."""
+    def _inputs(
+        self, images: np.ndarray, boxes_i: np.ndarray, boxes_j: np.ndarray, augment: bool = True
+    ) -> torch.Tensor:
+        """Encoder inputs, augmented unless augment=False: the crop (if configured), then the RGB jitter
+        after resizing (fewer pixels to augment)."""
         size = self.encoder_config.image_size
         hw = images.shape[1:3]
-        if self.crop_min_scale < 1.0:
-            images, boxes_i, boxes_j = crop_around_pair(
-                images, boxes_i, boxes_j, size, self.crop_min_scale, self.generator
-            )
+        crop = self.config.crop_min_scale
+        if augment and crop < 1.0:
+            images, boxes_i, boxes_j = crop_around_pair(images, boxes_i, boxes_j, size, crop, self.generator)
             hw = (size, size)
-        rgb = self.augment(resize_rgb(images, size), self.generator)
+        rgb = resize_rgb(images, size)
+        if augment:
+            rgb = self.augment(rgb, self.generator)
         masks = [box_masks(boxes_i, hw, size), box_masks(boxes_j, hw, size)]
         x = torch.cat([normalize_rgb(rgb), masks[0].unsqueeze(1), masks[1].unsqueeze(1)], dim=1).to(
             self.device
@@ -329,23 +332,10 @@ class MocoTrainer:
         """In-batch InfoNCE loss and top-1 accuracy of the query encoder (eval mode, no augmentation):
         each query against all keys of the batch, its own key being the positive."""
         self.query.eval()
-        identity = ColorAugment(0.0, 0.0, 0.0, 0.0, 0.0)
-        augment, self.augment = self.augment, identity
-        crop, self.crop_min_scale = self.crop_min_scale, 1.0
-        try:
-            q = F.normalize(
-                self.query(
-                    self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
-                ).float(),
-                dim=1,
-            )
-            k = F.normalize(
-                self.query(self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)).float(),
-                dim=1,
-            )
-        finally:
-            self.augment = augment
-            self.crop_min_scale = crop
+        x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j, augment=False)
+        x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j, augment=False)
+        q = F.normalize(self.query(x_q).float(), dim=1)
+        k = F.normalize(self.query(x_k).float(), dim=1)
         logits = q @ k.T / self.config.temperature
         labels = torch.arange(len(q), device=logits.device)
         loss = float(F.cross_entropy(logits, labels))
