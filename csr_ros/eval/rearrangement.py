@@ -431,16 +431,17 @@ class EpisodeRunner:
         grid: Sequence[float],
     ) -> dict[str, float]:
         """Within-trajectory clustering ARI (ground-truth boxes): CSR at the configured threshold, No-Update
-        (features frozen at first sight) and Opt (the best threshold of `grid` for this sequence)."""
+        (features frozen at first sight) and Opt (the best threshold of `grid` and the configured one for this
+        sequence: an oracle, never below CSR)."""
 
         def ari(mapping: MapConfig) -> float:
             return phase_ari(build_phase(phase, observations, frames, mapping, False))
 
-        by_threshold = {t: ari(replace(self.mapping, match_threshold=t)) for t in grid}
+        thresholds = sorted({*grid, self.mapping.match_threshold})
+        by_threshold = {t: ari(replace(self.mapping, match_threshold=t)) for t in thresholds}
         best = max(by_threshold, key=lambda t: by_threshold[t])
-        csr = by_threshold.get(self.mapping.match_threshold)
         return {
-            "csr": ari(self.mapping) if csr is None else csr,
+            "csr": by_threshold[self.mapping.match_threshold],
             "no_update": ari(replace(self.mapping, averaging="first")),
             "opt": by_threshold[best],
             "opt_threshold": best,

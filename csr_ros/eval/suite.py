@@ -37,7 +37,7 @@ from csr_ros.eval.report import format_table
 from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 from csr_ros.sim.rooms import SEED_SPLITS
 
-TRACKING_GRID = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97)
+TRACKING_GRID = (0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97)
 MOVED_GRID = (0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 0.995)
 
 
