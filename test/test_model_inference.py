@@ -245,3 +245,22 @@ def test_bench_encoder_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     ref = [r for r in data["rows"] if r["precision"] == "fp32"]
     assert all(r["ratio_to_reference"] == 1.0 for r in ref)
     assert {r["boxes"]: r["inputs"] for r in ref} == {2: 6, 3: 12}
+
+
+def test_bench_encoder_times_the_shipped_configs_and_more(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The default is the shipped checkpoints' own configs (scene and object may differ); --also adds more."""
+    out = tmp_path / "bench.json"
+    args = ["--reference", "tiny", "--also", "tiny", "--sizes", "1", "--repeats", "1", "--json", str(out)]
+    assert bench_encoder.main(args) == 0
+    scene, object_ = bench_encoder.shipped_configs()
+    data = json.loads(out.read_text())
+    labels = [r["config"] for r in data["rows"]]
+    assert labels[0] == "tiny" and sum(label.startswith("shipped (") for label in labels) == 2
+    assert labels.count("tiny") == 2  # the reference in fp32; --also adds only its bf16, not fp32 again
+    shipped = next(v for k, v in data["configs"].items() if k.startswith("shipped"))
+    assert shipped == {"scene": scene.to_dict(), "object": object_.to_dict()}
+    assert "shipped (" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        bench_encoder.main(["--also", "no_such_config", "--sizes", "1", "--repeats", "1"])

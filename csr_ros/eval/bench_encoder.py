@@ -1,14 +1,17 @@
 """Speed of `FrameEncoder.encode_frame` (scene encoder on n^2 pairs + object encoder on n boxes) on CPU.
 
 Variants: the reference (default the paper config, fp32, batch 100, as the official code runs it) and the
-shipped config (default "fast") in fp32 and in bf16 (autocast + channels_last). Weights are random-init (speed
-does not depend on them). One frame = one `encode_frame` call on a random uint8 image with n random boxes;
+benchmarked config in fp32 and in bf16 (autocast + channels_last): by default "shipped", the configs of the
+shipped scene.pt and object.pt (each encoder at its own input size), or one registered config for both;
+`--also` adds more configs, each in fp32 and bf16. Weights are random-init (speed does not depend on them).
+One frame = one `encode_frame` call on a random uint8 image with n random boxes;
 "inputs" = n^2 scene pairs + n object inputs, pairs/s = inputs / median frame time. The variants are measured
 side by side: every repetition times each (n, variant) once, in a rotating order, so a stall of the (noisy)
 machine hits all variants alike; a warm-up round (untimed) comes first. ratio = reference fp32 median ms /
 this median ms (higher = faster). Reports, never asserts:
 
-    python -m csr_ros.eval.bench_encoder [--config fast] [--sizes 5,10,15] [--repeats 5] [--json out.json]
+    python -m csr_ros.eval.bench_encoder [--config shipped] [--also fast] [--sizes 5,10,15] [--repeats 5]
+        [--json out.json]
 """
 
 from __future__ import annotations
@@ -25,10 +28,36 @@ import numpy as np
 import torch
 
 from csr_ros.eval.report import format_table, positive_int_list
+from csr_ros.model.checkpoint import load_checkpoint, shipped_checkpoint
 from csr_ros.model.encoder import CONFIGS, CSREncoder, EncoderConfig, get_config
 from csr_ros.model.inference import FrameEncoder
 
 __all__ = ["Row", "main"]
+
+
+@dataclass(frozen=True)
+class Variant:
+    """What one benchmark line times: a scene and an object encoder config, in fp32 or bf16."""
+
+    label: str
+    scene: EncoderConfig
+    object: EncoderConfig
+    bf16: bool
+
+
+def shipped_configs() -> tuple[EncoderConfig, EncoderConfig]:
+    """The configs of the shipped scene and object checkpoints (they may differ in input size)."""
+    return load_checkpoint(shipped_checkpoint("scene"))[1], load_checkpoint(shipped_checkpoint("object"))[1]
+
+
+def _pair(name: str) -> tuple[str, EncoderConfig, EncoderConfig]:
+    """(label, scene config, object config) of "shipped" or of a registered config (KeyError if unknown)."""
+    if name == "shipped":
+        scene, object_ = shipped_configs()
+        label = scene.name if scene == object_ else f"{scene.name}+{object_.name}"
+        return f"shipped ({label})", scene, object_
+    cfg = get_config(name)
+    return cfg.name, cfg, cfg
 
 
 @dataclass
@@ -77,7 +106,8 @@ def _boxes(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
 
 
 def _table(rows: list[Row]) -> str:
-    head = ("config", "px", "width", "precision", "n", "inputs", "median ms", "min ms", "pairs/s", "ratio")
+    head = ("config", "scene px", "width", "precision", "n", "inputs", "median ms", "min ms", "pairs/s")
+    head += ("ratio",)
     lines = [
         (
             r.config,
@@ -99,8 +129,15 @@ def _table(rows: list[Row]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; prints the machine, a table and returns 0."""
     parser = argparse.ArgumentParser(prog="bench_encoder", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default="fast", help=f"shipped config, one of {sorted(CONFIGS)}")
+    parser.add_argument(
+        "--config",
+        default="shipped",
+        help=f"config to benchmark: 'shipped' (the shipped checkpoints' configs) or one of {sorted(CONFIGS)}",
+    )
     parser.add_argument("--reference", default="paper", help="reference config, timed in fp32 only")
+    parser.add_argument(
+        "--also", action="append", default=[], metavar="CONFIG", help="more configs, each in fp32 and bf16"
+    )
     parser.add_argument(
         "--sizes", type=positive_int_list, default=None, help="boxes per frame (default 5,10,15)"
     )
@@ -121,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     if repeats < 1 or args.batch_size < 1 or args.frame_size < 16:
         parser.error("--repeats and --batch-size must be positive, --frame-size >= 16")
     try:
-        shipped, reference = get_config(args.config), get_config(args.reference)
+        reference = get_config(args.reference)
+        pairs = [_pair(name) for name in [args.config, *args.also]]
     except KeyError as exc:
         parser.error(str(exc.args[0]))
     if args.threads is not None:
@@ -129,13 +167,14 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    variants: list[tuple[EncoderConfig, bool]] = [(reference, False)]
-    for bf16 in (False, True):
-        if (shipped, bf16) not in variants:
-            variants.append((shipped, bf16))
+    variants = [Variant(reference.name, reference, reference, False)]
+    for label, scene, object_ in pairs:
+        for bf16 in (False, True):
+            if not any((v.scene, v.object, v.bf16) == (scene, object_, bf16) for v in variants):
+                variants.append(Variant(label, scene, object_, bf16))
     encoders = [
-        FrameEncoder(CSREncoder(cfg), CSREncoder(cfg), batch_size=args.batch_size, bf16=bf16)
-        for cfg, bf16 in variants
+        FrameEncoder(CSREncoder(v.scene), CSREncoder(v.object), batch_size=args.batch_size, bf16=v.bf16)
+        for v in variants
     ]
     image = rng.integers(0, 256, (args.frame_size, args.frame_size, 3), dtype=np.uint8)
     frames = {n: _boxes(rng, n, args.frame_size) for n in sizes}
@@ -165,16 +204,16 @@ def main(argv: list[str] | None = None) -> int:
 
     rows: list[Row] = []
     ref_ms = {n: float(np.median(times[(0, n)])) * 1e3 for n in sizes}
-    for v, (cfg, bf16) in enumerate(variants):
+    for v, variant in enumerate(variants):
         for n in sizes:
             ms = np.array(times[(v, n)]) * 1e3
             med = float(np.median(ms))
             rows.append(
                 Row(
-                    config=cfg.name,
-                    image_size=cfg.image_size,
-                    width=cfg.width,
-                    precision="bf16" if bf16 else "fp32",
+                    config=variant.label,
+                    image_size=variant.scene.image_size,
+                    width=variant.scene.width,
+                    precision="bf16" if variant.bf16 else "fp32",
                     boxes=n,
                     inputs=n * n + n,
                     median_ms=med,
@@ -199,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
                 "amx_bf16": "amx_bf16" in flags,
             },
             "args": {k: v for k, v in vars(args).items() if k != "json"},
-            "configs": {cfg.name: cfg.to_dict() for cfg, _ in variants},
+            "configs": {
+                v.label: {"scene": v.scene.to_dict(), "object": v.object.to_dict()} for v in variants
+            },
             "rows": [asdict(r) for r in rows],
         }
         with open(args.json, "w", encoding="utf-8") as fh:
