@@ -22,7 +22,7 @@ help:
 	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
 	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
-	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 6 h on 2 CPU cores)"
+	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 7.5 h on 2 CPU cores)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
@@ -79,7 +79,7 @@ eval: setup
 eval-full: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_eval --out results-full --full
 
-# The shipped checkpoints, from seeds: the training set, the training triplets (hard negatives), the six
+# The shipped checkpoints, from seeds: the training set, the training triplets (hard negatives), the eight
 # scene-encoder stages, the object encoder (from the fifth stage) and the detector, the float16 exports.
 WEIGHTS := csr_ros/model/weights
 weights: setup
@@ -98,9 +98,16 @@ weights: setup
 	$(BIN)/build_retrieval_set --split train --rooms 360 --first-seed 720 --per-room 40 --seed 6 \
 		--out data/train_triplets_720_1079.npz
 	$(BIN)/train_encoder --config config/train_scene_stage6.yaml --data data/train.npz --out runs/scene_stage6
+	$(BIN)/export_encoder runs/scene_stage6/encoder.pt --out runs/scene_stage6/encoder_half.pt --half
+	$(BIN)/build_retrieval_set --split train --rooms 180 --first-seed 1300 --per-room 40 --seed 8 --moved-query \
+		--out data/train_triplets_1300_1479_mq.npz
+	$(BIN)/train_encoder --config config/train_scene_stage7.yaml --data data/train.npz --out runs/scene_stage7
+	$(BIN)/build_retrieval_set --split train --rooms 180 --first-seed 1480 --per-room 40 --seed 9 --poses 60 \
+		--out data/train_triplets_1480_1659_p60.npz
+	$(BIN)/train_encoder --config config/train_scene_stage8.yaml --data data/train.npz --out runs/scene_stage8
 	$(BIN)/train_encoder --config config/train_object.yaml --data data/train.npz --out runs/object
 	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 2500 --batch-size 16 --seed 0
-	$(BIN)/export_encoder runs/scene_stage6/encoder.pt --out $(WEIGHTS)/scene.pt --half
+	$(BIN)/export_encoder runs/scene_stage8/encoder.pt --out $(WEIGHTS)/scene.pt --half
 	$(BIN)/export_encoder runs/object/encoder.pt --out $(WEIGHTS)/object.pt --half
 	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
 

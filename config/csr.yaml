@@ -16,11 +16,11 @@ detector:
 graph_builder:
   ros__parameters:
     # M_CSR: a local node matches a global node when their cosine is strictly above this. The paper uses 0.5;
-    # calibrate_thresholds chose 0.6 on 18 val episodes for the shipped encoder (tracking ARI 0.376, 0.381 at
-    # 0.5, 0.377 at 0.55; the best moved F1 of those), as for the five-stage encoder before it. Earlier
-    # encoders, whose features were more concentrated, needed 0.7-0.85: recalibrate with every new encoder, on
-    # enough episodes (6 chose 0.5, which did not hold up).
-    match_threshold: 0.6
+    # calibrate_thresholds chose 0.65 on 18 val episodes for the shipped eight-stage encoder (tracking ARI
+    # 0.441; 0.427 at 0.6, 0.429 at 0.7, 0.393 at 0.5) and 0.6 for the six-stage encoder before it (0.376).
+    # Earlier encoders, whose features were more concentrated, needed 0.7-0.85: recalibrate with every new
+    # encoder, on enough episodes (6 chose 0.5 once, which did not hold up).
+    match_threshold: 0.65
     # How matched features are merged: "ema" = normalise((old + new) / 2), the official CSR code;
     # "mean" = normalise(sum of all observations), the count-weighted mean; "first" = never updated (the
     # No-Update baseline of the tracking evaluation).

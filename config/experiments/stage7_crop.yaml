@@ -1,4 +1,4 @@
-# Experiment, not shipped: the plain seventh stage (2,000 steps from the shipped encoder on hard negatives
+# Experiment, not shipped: the plain seventh stage (2,000 steps from the six-stage encoder on hard negatives
 # from rooms 1300-1479) with random crops of 40-100 % of each frame that keep the pair in view. It cut the
 # gap between training views and new views from 16 points to 3-4; retrieval on new rooms stayed within noise
 # (README, Encoders). crop_min_scale 0.6 gave the same.
@@ -8,5 +8,5 @@ steps: 2000
 warmup_steps: 20
 checkpoint_every: 250
 hard_negatives: data/train_triplets_1300_1479_mq.npz
-init_from: csr_ros/model/weights/scene.pt
+init_from: runs/scene_stage6/encoder_half.pt
 crop_min_scale: 0.4

@@ -58,7 +58,7 @@ class GraphBuilder(Node):
     def __init__(self) -> None:
         super().__init__("graph_builder")
         self.config = MapConfig(
-            match_threshold=float(declare(self, "match_threshold", 0.6, "M_CSR: a local node matches a "
+            match_threshold=float(declare(self, "match_threshold", 0.65, "M_CSR: a local node matches a "
                                           "global node when their cosine is strictly above this")),
             averaging=declare(self, "averaging", "ema", "'ema', 'mean' or 'first' (No-Update)"),
             position_tolerance_m=float(declare(self, "position_tolerance_m", 0.1, "same state within (m)")),
