@@ -264,3 +264,14 @@ def test_bench_encoder_times_the_shipped_configs_and_more(
     assert "shipped (" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         bench_encoder.main(["--also", "no_such_config", "--sizes", "1", "--repeats", "1"])
+
+
+def test_bench_encoder_says_when_the_shipped_checkpoints_are_missing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(bench_encoder, "shipped_checkpoint", lambda kind: tmp_path / f"{kind}.pt")
+    with pytest.raises(SystemExit) as exc:
+        bench_encoder.main(["--sizes", "1", "--repeats", "1"])
+    assert exc.value.code == 2
+    assert "needs the shipped checkpoints" in capsys.readouterr().err
+    assert bench_encoder.main(["--quick"]) == 0  # a registered config needs no checkpoint

@@ -7,10 +7,15 @@ import ast
 from pathlib import Path
 
 import pytest
+import yaml
 
 from csr_ros.config import load_node_params
 
-NODES = Path(__file__).resolve().parents[1] / "csr_ros" / "nodes"
+REPO = Path(__file__).resolve().parents[1]
+NODES = REPO / "csr_ros" / "nodes"
+
+
+COMPUTED = object()
 
 
 def declared_defaults(source: str) -> tuple[str, dict[str, object]]:
@@ -22,13 +27,15 @@ def declared_defaults(source: str) -> tuple[str, dict[str, object]]:
             continue
         func = call.func
         if isinstance(func, ast.Attribute) and func.attr == "__init__" and call.args:
-            if isinstance(call.args[0], ast.Constant) and isinstance(call.args[0].value, str):
+            # the node's name is the first argument of super().__init__
+            is_super = isinstance(func.value, ast.Call) and getattr(func.value.func, "id", "") == "super"
+            if is_super and isinstance(call.args[0], ast.Constant) and isinstance(call.args[0].value, str):
                 name = call.args[0].value
         if isinstance(func, ast.Name) and func.id == "declare" and len(call.args) >= 3:
             try:
                 defaults[ast.literal_eval(call.args[1])] = ast.literal_eval(call.args[2])
-            except ValueError:  # a computed default: nothing to compare
-                pass
+            except ValueError:  # a computed default: recorded as such, so a test can say so
+                defaults[ast.literal_eval(call.args[1])] = COMPUTED
     return name, defaults
 
 
@@ -42,12 +49,18 @@ def test_declared_defaults_match_the_shipped_parameter_file(path: Path) -> None:
     configured = load_node_params(name)
     for key, value in configured.items():
         assert key in defaults, f"config/csr.yaml sets {name}.{key}, which the node does not declare"
-        assert defaults[key] == value, f"{name}.{key}: declared {defaults[key]!r}, config/csr.yaml {value!r}"
+        assert defaults[key] is not COMPUTED, f"{name}.{key}: a computed default, compare it by hand"
+        # rclpy refuses a float file value for an int parameter and the reverse, so the type must match too.
+        declared = defaults[key]
+        assert (declared, type(declared)) == (value, type(value)), (
+            f"{name}.{key}: declared {declared!r}, config/csr.yaml {value!r}"
+        )
 
 
 def test_every_section_of_the_parameter_file_is_a_node() -> None:
     names = {declared_defaults(p.read_text(encoding="utf-8"))[0] for p in NODE_FILES}
-    assert {"detector", "graph_builder", "change_detector"} <= names
+    sections = set(yaml.safe_load((REPO / "config" / "csr.yaml").read_text(encoding="utf-8")))
+    assert sections and sections <= names, f"sections that are no node: {sorted(sections - names)}"
 
 
 def test_a_drifted_default_is_found() -> None:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from csr_ros.eval.report import format_table, positive_int_list
-from csr_ros.model.checkpoint import load_checkpoint, shipped_checkpoint
+from csr_ros.model.checkpoint import CheckpointError, read_checkpoint, shipped_checkpoint
 from csr_ros.model.encoder import CONFIGS, CSREncoder, EncoderConfig, get_config
 from csr_ros.model.inference import FrameEncoder
 
@@ -47,7 +47,8 @@ class Variant:
 
 def shipped_configs() -> tuple[EncoderConfig, EncoderConfig]:
     """The configs of the shipped scene and object checkpoints (they may differ in input size)."""
-    return load_checkpoint(shipped_checkpoint("scene"))[1], load_checkpoint(shipped_checkpoint("object"))[1]
+    scene, object_ = (read_checkpoint(shipped_checkpoint(kind))["config"] for kind in ("scene", "object"))
+    return scene, object_
 
 
 def _pair(name: str) -> tuple[str, EncoderConfig, EncoderConfig]:
@@ -162,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         pairs = [_pair(name) for name in [args.config, *args.also]]
     except KeyError as exc:
         parser.error(str(exc.args[0]))
+    except (FileNotFoundError, CheckpointError) as exc:
+        parser.error(f"--config shipped needs the shipped checkpoints: {exc}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
 
