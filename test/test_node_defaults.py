@@ -9,10 +9,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from csr_ros.config import load_node_params
+from csr_ros.config import default_config_path, load_node_params
 
-REPO = Path(__file__).resolve().parents[1]
-NODES = REPO / "csr_ros" / "nodes"
+NODES = Path(__file__).resolve().parents[1] / "csr_ros" / "nodes"
 
 
 COMPUTED = object()
@@ -59,7 +58,7 @@ def test_declared_defaults_match_the_shipped_parameter_file(path: Path) -> None:
 
 def test_every_section_of_the_parameter_file_is_a_node() -> None:
     names = {declared_defaults(p.read_text(encoding="utf-8"))[0] for p in NODE_FILES}
-    sections = set(yaml.safe_load((REPO / "config" / "csr.yaml").read_text(encoding="utf-8")))
+    sections = set(yaml.safe_load(default_config_path().read_text(encoding="utf-8")))
     assert sections and sections <= names, f"sections that are no node: {sorted(sections - names)}"
 
 
