@@ -84,6 +84,7 @@ def embed(
             boxes_i[start : start + batch],
             boxes_j[start : start + batch],
             config.image_size,
+            config.pair_window,
         )
         out.append((model.features(x) if features else model(x)).float().numpy())
     width = config.feature_dim if features else config.embedding_dim

@@ -1,9 +1,11 @@
 """The CSR pair encoder f_CSR(I, r_i, r_j): a 5-channel ResNet-18 with a 512-256-512 MLP head, in plain torch.
 
 Input: RGB normalised with the ImageNet mean/std, then two full-frame binary masks (1 inside box i, 1 inside
-box j), all at `image_size` x `image_size`. The backbone (global-average-pooled) feeds a linear layer to
-`feature_dim` ("features before the head", read by linear probes); the head Linear-BN-ReLU-Linear maps them to
-the embedding, which is L2-normalised. i == j gives a node feature, i != j an edge feature.
+box j), all at `image_size` x `image_size`. A config with `pair_window` < 1 sees, instead of the whole frame,
+a window centred on the pair (`pair_windows`), zoomed to `image_size`: a small move then spans more pixels.
+The backbone (global-average-pooled) feeds a linear layer to `feature_dim` ("features before the head", read
+by linear probes); the head Linear-BN-ReLU-Linear maps them to the embedding, which is L2-normalised. i == j
+gives a node feature, i != j an edge feature.
 
 Configs and backbone architectures live in small registries (`CONFIGS`, `ARCHITECTURES`), so a faster variant
 is one `register_config` / `ARCHITECTURES[...] = builder` away and callers only pass an `EncoderConfig`.
@@ -33,6 +35,8 @@ __all__ = [
     "get_config",
     "make_input",
     "normalize_rgb",
+    "pair_crops",
+    "pair_windows",
     "register_config",
     "resize_rgb",
 ]
@@ -41,6 +45,8 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # Smallest input the stride-32 ResNet stem handles without degenerate feature maps.
 MIN_IMAGE_SIZE = 16
+# A pair window is at least this many times the pair's union box on each axis, so both boxes keep context.
+PAIR_WINDOW_MARGIN = 1.25
 
 
 @dataclass(frozen=True)
@@ -55,6 +61,9 @@ class EncoderConfig:
     embedding_dim: int = 512
     in_channels: int = 5
     architecture: str = "resnet18"
+    # Side of the window the encoder sees, as a fraction of the frame's (centred on the union of the pair's
+    # boxes, never smaller than PAIR_WINDOW_MARGIN times it); 1.0 is the whole frame, the paper's input.
+    pair_window: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -66,6 +75,10 @@ class EncoderConfig:
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"config {self.name!r}: {field} must be a positive integer, got {value!r}")
             object.__setattr__(self, field, int(value))
+        window = self.pair_window
+        if isinstance(window, bool) or not isinstance(window, int | float | np.number) or not 0 < window <= 1:
+            raise ValueError(f"config {self.name!r}: pair_window must be in (0, 1], got {window!r}")
+        object.__setattr__(self, "pair_window", float(window))
         if self.image_size < MIN_IMAGE_SIZE:
             raise ValueError(
                 f"config {self.name!r}: image_size must be >= {MIN_IMAGE_SIZE}, got {self.image_size}"
@@ -73,8 +86,9 @@ class EncoderConfig:
 
     def same_weights_as(self, other: EncoderConfig) -> bool:
         """Whether an encoder of `other` has weights of the same shapes: every field but the name and the
-        input size (the backbone is global-average-pooled, so its weights do not depend on the input size)."""
-        return dataclasses.replace(self, name=other.name, image_size=other.image_size) == other
+        input (size and window: the backbone is global-average-pooled, so its weights do not depend on it)."""
+        same_input = dict(name=other.name, image_size=other.image_size, pair_window=other.pair_window)
+        return dataclasses.replace(self, **same_input) == other
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-able), the form stored in checkpoints."""
@@ -122,6 +136,10 @@ register_config(EncoderConfig("paper", image_size=224, width=64))
 register_config(EncoderConfig("fast", image_size=128, width=32))
 # "fast" at 192 px (2.25x the pixels): the weights are the same shapes, so it can start from a "fast" encoder.
 register_config(EncoderConfig("fast192", image_size=192, width=32))
+# "fast192" seeing a window of half (a third) of the frame's side around the pair: 2x (3x) the pixels per
+# object at the same cost per input (README, Encoders).
+register_config(EncoderConfig("fast192_window50", image_size=192, width=32, pair_window=0.5))
+register_config(EncoderConfig("fast192_window33", image_size=192, width=32, pair_window=0.33))
 register_config(
     EncoderConfig("tiny", image_size=32, width=8, feature_dim=32, head_hidden=16, embedding_dim=24)
 )
@@ -337,17 +355,86 @@ def box_masks(boxes: np.ndarray | torch.Tensor, source_hw: tuple[int, int], imag
     return (my[:, :, None] & mx[:, None, :]).float()
 
 
+def pair_windows(
+    boxes_i: np.ndarray | torch.Tensor,
+    boxes_j: np.ndarray | torch.Tensor,
+    source_hw: tuple[int, int],
+    fraction: float,
+) -> np.ndarray:
+    """Integer windows (B, 4) [x0, y0, x1, y1) of the frame that a `pair_window` encoder sees.
+
+    Each is `fraction` of the frame's side on each axis, widened (keeping the frame's aspect) until it is at
+    least PAIR_WINDOW_MARGIN times the union of the two boxes (clipped to the image) on both axes, centred on
+    the union and shifted to lie inside the frame. fraction 1 gives the whole frame.
+    """
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+    bi = _boxes_tensor(boxes_i, "boxes_i").numpy()
+    bj = _boxes_tensor(boxes_j, "boxes_j").numpy()
+    if bi.shape[0] != bj.shape[0]:
+        raise ValueError(f"boxes_i has {bi.shape[0]} rows but boxes_j has {bj.shape[0]}")
+    size = np.array([source_hw[1], source_hw[0]], np.float64)  # (w, h)
+    lo = np.clip(np.minimum(bi[:, :2], bj[:, :2]), 0, size)
+    hi = np.clip(np.maximum(bi[:, 2:], bj[:, 2:]), 0, size)
+    # One scale for both axes keeps the frame's aspect, so objects are resized as in the whole frame.
+    scale = np.maximum(fraction, (PAIR_WINDOW_MARGIN * (hi - lo) / size).max(axis=1, keepdims=True))
+    side = np.clip(np.ceil(np.minimum(scale, 1.0) * size), 1, size)
+    origin = np.clip(np.round((lo + hi - side) / 2), 0, size - side)
+    return np.concatenate([origin, origin + side], axis=1).astype(np.int64)
+
+
+def pair_crops(
+    images: np.ndarray | torch.Tensor,
+    boxes_i: np.ndarray | torch.Tensor,
+    boxes_j: np.ndarray | torch.Tensor,
+    image_size: int,
+    fraction: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each pair's window (`pair_windows`) resized to image_size: crops (B, S, S, 3) uint8 and both boxes in
+    crop pixels (float64 (B, 4), clipped to the crop, at least one crop pixel wide so no box vanishes).
+
+    `images` is one (H, W, 3) image shared by all pairs or a batch (B, H, W, 3). The resampling is
+    cv2.INTER_AREA, as in `resize_rgb`.
+    """
+    t = _as_image_batch(images).numpy()
+    bi = _boxes_tensor(boxes_i, "boxes_i").numpy()
+    bj = _boxes_tensor(boxes_j, "boxes_j").numpy()
+    n = bi.shape[0]
+    if t.shape[0] not in (1, n):
+        raise ValueError(f"{t.shape[0]} images for {n} box pairs (need 1 or {n})")
+    windows = pair_windows(bi, bj, (t.shape[1], t.shape[2]), fraction)
+    s = int(image_size)
+    crops = np.empty((n, s, s, 3), np.uint8)
+    for k, (x0, y0, x1, y1) in enumerate(windows):
+        crop = t[k if t.shape[0] > 1 else 0, y0:y1, x0:x1]
+        same = crop.shape[:2] == (s, s)
+        crops[k] = crop if same else cv2.resize(crop, (s, s), interpolation=cv2.INTER_AREA)
+    origin = np.tile(windows[:, :2], 2).astype(np.float64)
+    scale = s / np.tile(windows[:, 2:] - windows[:, :2], 2).astype(np.float64)
+
+    def to_crop(b: np.ndarray) -> np.ndarray:
+        c = np.clip((b - origin) * scale, 0, s)
+        # A box clipped to the window's edge keeps one pixel, so the masks always show it.
+        c[:, 2:] = np.maximum(c[:, 2:], np.minimum(c[:, :2] + 1, s))
+        c[:, :2] = np.minimum(c[:, :2], c[:, 2:] - 1)
+        return c
+
+    return crops, to_crop(bi), to_crop(bj)
+
+
 def make_input(
     images: np.ndarray | torch.Tensor,
     boxes_i: np.ndarray | torch.Tensor,
     boxes_j: np.ndarray | torch.Tensor,
     image_size: int,
+    pair_window: float = 1.0,
 ) -> torch.Tensor:
     """Encoder input (B, 5, S, S) float32: normalised RGB, mask of box i, mask of box j.
 
     `images` is one uint8 (H, W, 3) image shared by all B pairs (resized once) or a batch (B, H, W, 3).
     Boxes are (B, 4) [x_min, y_min, x_max, y_max) in source pixels (see `box_masks`); they are not clipped
-    here (pixels outside the image simply do not exist), but must be finite and non-empty.
+    here (pixels outside the image simply do not exist), but must be finite and non-empty. pair_window < 1
+    gives each pair its window of the frame (`pair_crops`), the input of a config with that `pair_window`.
     """
     t = _as_image_batch(images)
     bi = _boxes_tensor(boxes_i, "boxes_i")
@@ -357,6 +444,9 @@ def make_input(
     n = bi.shape[0]
     if t.shape[0] not in (1, n):
         raise ValueError(f"{t.shape[0]} images for {n} box pairs (need 1 or {n})")
+    if pair_window < 1:
+        crops, ci, cj = pair_crops(t, bi, bj, image_size, pair_window)
+        t, bi, bj = torch.from_numpy(crops), torch.from_numpy(ci), torch.from_numpy(cj)
     rgb = normalize_rgb(resize_rgb(t, image_size))
     hw = (int(t.shape[1]), int(t.shape[2]))
     out = torch.empty((n, 5, image_size, image_size), dtype=torch.float32)

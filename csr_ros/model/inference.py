@@ -3,13 +3,15 @@
 The scene encoder sees every ordered pair (i, j) (row-major, k = i * n + j) in batches of at most
 `batch_size`; i == j gives node features, i != j edge features, returned in the `edge_pairs(n)` ordering of
 `csr_ros.core.local_graph`. The object encoder sees the n (i, i) inputs. The image is resized and normalised
-once per input size and the box masks rasterised once per box; pairs are assembled from them.
+once per input size and the box masks rasterised once per box; pairs are assembled from them. An encoder
+whose config has a `pair_window` < 1 gets each pair's own zoomed window of the frame instead (`make_input`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +19,7 @@ import torch
 
 from csr_ros.core.local_graph import LocalGraph, edge_pairs
 from csr_ros.model.checkpoint import load_checkpoint
-from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, normalize_rgb, resize_rgb
+from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, make_input, normalize_rgb, resize_rgb
 
 __all__ = ["EncoderSource", "FrameEncoder", "FrameFeatures", "clip_boxes", "to_local_graph"]
 
@@ -145,20 +147,19 @@ class FrameEncoder:
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
 
     def _run(
-        self, model: CSREncoder, rgb: torch.Tensor, masks: torch.Tensor, ii: np.ndarray, jj: np.ndarray
+        self,
+        model: CSREncoder,
+        inputs: Callable[[np.ndarray, np.ndarray], torch.Tensor],
+        ii: np.ndarray,
+        jj: np.ndarray,
     ) -> np.ndarray:
-        """Embeddings of pairs (ii[k], jj[k]), batch by batch; float32 (len(ii), D)."""
-        s = rgb.shape[-1]
+        """Embeddings of pairs (ii[k], jj[k]), batch by batch; float32 (len(ii), D). `inputs` builds the
+        encoder input of a batch of box index pairs."""
         out = np.empty((len(ii), model.embedding_dim), np.float32)
         fmt = torch.channels_last if self.channels_last else torch.contiguous_format
         for start in range(0, len(ii), self.batch_size):
-            bi = torch.from_numpy(ii[start : start + self.batch_size])
-            bj = torch.from_numpy(jj[start : start + self.batch_size])
-            x = torch.empty((len(bi), 5, s, s), dtype=torch.float32)
-            x[:, :3] = rgb
-            x[:, 3] = masks[bi]
-            x[:, 4] = masks[bj]
-            x = x.to(self.device, memory_format=fmt)
+            bi, bj = ii[start : start + self.batch_size], jj[start : start + self.batch_size]
+            x = inputs(bi, bj).to(self.device, memory_format=fmt)
             with self._autocast():
                 z = model(x)
             out[start : start + len(bi)] = z.float().cpu().numpy()
@@ -175,21 +176,33 @@ class FrameEncoder:
             empty = np.zeros((0, d), np.float32)
             return FrameFeatures(empty, empty.copy(), np.zeros((0, do), np.float32), clipped)
 
-        inputs: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        prepared: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
-        def prepared(size: int) -> tuple[torch.Tensor, torch.Tensor]:
-            # The scene and object encoders may use different input sizes; each size is prepared once.
-            if size not in inputs:
-                inputs[size] = (normalize_rgb(resize_rgb(image, size))[0], box_masks(clipped, hw, size))
-            return inputs[size]
+        def builder(config: EncoderConfig) -> Callable[[np.ndarray, np.ndarray], torch.Tensor]:
+            s = config.image_size
+            if config.pair_window < 1:
+                # Each pair sees its own window of the frame.
+                return lambda bi, bj: make_input(image, clipped[bi], clipped[bj], s, config.pair_window)
+            # The whole frame: the scene and object encoders may use different input sizes; each size is
+            # resized and its masks rasterised once, and pairs are assembled from them.
+            if s not in prepared:
+                prepared[s] = (normalize_rgb(resize_rgb(image, s))[0], box_masks(clipped, hw, s))
+            rgb, masks = prepared[s]
+
+            def whole_frame(bi: np.ndarray, bj: np.ndarray) -> torch.Tensor:
+                x = torch.empty((len(bi), 5, s, s), dtype=torch.float32)
+                x[:, :3] = rgb
+                x[:, 3] = masks[torch.from_numpy(bi)]
+                x[:, 4] = masks[torch.from_numpy(bj)]
+                return x
+
+            return whole_frame
 
         with torch.inference_mode():
-            rgb, masks = prepared(self.scene_config.image_size)
             k = np.arange(n * n, dtype=np.int64)
-            scene = self._run(self.scene_model, rgb, masks, k // n, k % n)
+            scene = self._run(self.scene_model, builder(self.scene_config), k // n, k % n)
             diag = np.arange(n, dtype=np.int64)
-            rgb, masks = prepared(self.object_config.image_size)
-            objects = self._run(self.object_model, rgb, masks, diag, diag)
+            objects = self._run(self.object_model, builder(self.object_config), diag, diag)
         pairs = edge_pairs(n)
         nodes = scene[diag * n + diag]
         edges = scene[pairs[:, 0] * n + pairs[:, 1]]

@@ -32,7 +32,15 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 
 from csr_ros.atomic_file import atomic_write
 from csr_ros.model.augment import ColorAugment, crop_around_pair
-from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, get_config, normalize_rgb, resize_rgb
+from csr_ros.model.encoder import (
+    CSREncoder,
+    EncoderConfig,
+    box_masks,
+    get_config,
+    normalize_rgb,
+    pair_crops,
+    resize_rgb,
+)
 
 STATE_FORMAT = "csr_ros.moco_state"
 STATE_VERSION = 1
@@ -198,10 +206,14 @@ class MocoTrainer:
     def _inputs(
         self, images: np.ndarray, boxes_i: np.ndarray, boxes_j: np.ndarray, augment: bool = True
     ) -> torch.Tensor:
-        """Encoder inputs, augmented unless augment=False: the crop (if configured), then the RGB jitter
-        after resizing (fewer pixels to augment)."""
+        """Encoder inputs, augmented unless augment=False: the encoder's pair window (if its config has one),
+        the random crop (if configured), then the RGB jitter after resizing (fewer pixels to augment)."""
         size = self.encoder_config.image_size
         hw = images.shape[1:3]
+        window = self.encoder_config.pair_window
+        if window < 1:
+            images, boxes_i, boxes_j = pair_crops(images, boxes_i, boxes_j, size, window)
+            hw = (size, size)
         crop = self.config.crop_min_scale
         if augment and crop < 1.0:
             images, boxes_i, boxes_j = crop_around_pair(images, boxes_i, boxes_j, size, crop, self.generator)
