@@ -261,7 +261,11 @@ def test_bench_encoder_times_the_shipped_configs_and_more(
     assert labels.count("tiny") == 2  # the reference in fp32; --also adds only its bf16, not fp32 again
     shipped = next(v for k, v in data["configs"].items() if k.startswith("shipped"))
     assert shipped == {"scene": scene.to_dict(), "object": object_.to_dict()}
-    assert "shipped (" in capsys.readouterr().out
+    row = next(r for r in data["rows"] if r["config"].startswith("shipped"))
+    assert (row["image_size"], row["object_image_size"]) == (scene.image_size, object_.image_size)
+    assert row["pair_window"] == scene.pair_window
+    text = capsys.readouterr().out
+    assert "shipped (" in text and "object px" in text and "window" in text
     with pytest.raises(SystemExit):
         bench_encoder.main(["--also", "no_such_config", "--sizes", "1", "--repeats", "1"])
 

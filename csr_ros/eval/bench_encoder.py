@@ -66,7 +66,9 @@ class Row:
     """One benchmark line."""
 
     config: str
-    image_size: int
+    image_size: int  # the scene encoder's input side
+    object_image_size: int
+    pair_window: float  # the scene encoder's (1.0: the whole frame)
     width: int
     precision: str
     boxes: int
@@ -107,12 +109,14 @@ def _boxes(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
 
 
 def _table(rows: list[Row]) -> str:
-    head = ("config", "scene px", "width", "precision", "n", "inputs", "median ms", "min ms", "pairs/s")
-    head += ("ratio",)
+    head = ("config", "scene px", "window", "object px", "width", "precision", "n", "inputs", "median ms")
+    head += ("min ms", "pairs/s", "ratio")
     lines = [
         (
             r.config,
             str(r.image_size),
+            f"{r.pair_window:.2f}",
+            str(r.object_image_size),
             str(r.width),
             r.precision,
             str(r.boxes),
@@ -215,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
                 Row(
                     config=variant.label,
                     image_size=variant.scene.image_size,
+                    object_image_size=variant.object.image_size,
+                    pair_window=variant.scene.pair_window,
                     width=variant.scene.width,
                     precision="bf16" if variant.bf16 else "fp32",
                     boxes=n,
