@@ -17,7 +17,7 @@ key_momentum: 0.99
 queue_size: 4096       # the official code uses 65536 on a far larger data set
 warmup_steps: 50
 seed: 1
-bf16: true
+bf16: auto  # bf16 autocast where the hardware has it (AMX or AVX512-BF16 CPUs, CUDA); fp32 elsewhere
 device: auto
 log_every: 50
 checkpoint_every: 250

@@ -14,7 +14,7 @@ key_momentum: 0.999
 queue_size: 1024       # per queue (nodes, edges), as in the paper
 warmup_steps: 50
 seed: 2                # another seed than stage 1, so the batches differ
-bf16: true
+bf16: auto  # bf16 autocast where the hardware has it (AMX or AVX512-BF16 CPUs, CUDA); fp32 elsewhere
 device: auto
 log_every: 50
 checkpoint_every: 250

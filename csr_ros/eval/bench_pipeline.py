@@ -43,7 +43,7 @@ def in_process(bag: Path, threads: int) -> dict[str, float]:
     torch.set_num_threads(threads)
     detection, mapping, _ = load_pipeline_configs()
     detector = FrameDetector(detection)
-    encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=True)
+    encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16="auto")
     phase = read_episode(bag)
     phase_map = PhaseMap.create(phase.phase, mapping)
     detect_ms, encode_ms, update_ms = [], [], []

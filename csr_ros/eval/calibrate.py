@@ -158,7 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     episodes = sorted(p for p in args.episodes.iterdir() if (p / "walkthrough").is_dir())
     lo, hi = SEED_SPLITS["val"]
     encoder = FrameEncoder(args.scene_checkpoint or shipped_checkpoint("scene"),
-                           args.object_checkpoint or shipped_checkpoint("object"), bf16=True)  # fmt: skip
+                           args.object_checkpoint or shipped_checkpoint("object"), bf16="auto")  # fmt: skip
     data = []
     for path in episodes:
         w, u = read_episode(path / "walkthrough"), read_episode(path / "unshuffle")

@@ -328,7 +328,7 @@ class EpisodeRunner:
     steps: int = DEFAULT_STEP_BUDGET
     max_actions: int = 500
     random_seed: int = 0
-    bf16: bool = True
+    bf16: bool | str = "auto"  # bf16 where the hardware has it (csr_ros.model.precision)
 
     def __post_init__(self) -> None:
         from csr_ros.model.checkpoint import load_checkpoint, shipped_checkpoint

@@ -20,6 +20,7 @@ import torch
 from csr_ros.core.local_graph import LocalGraph, edge_pairs
 from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, make_input, normalize_rgb, resize_rgb
+from csr_ros.model.precision import resolve_bf16
 
 __all__ = ["EncoderSource", "FrameEncoder", "FrameFeatures", "clip_boxes", "to_local_graph"]
 
@@ -107,8 +108,9 @@ class FrameEncoder:
     """Scene + object encoders behind `encode_frame(image, boxes)`.
 
     The models are put in eval mode and moved to `device` in place (with channels_last when bf16 is on, or
-    when `channels_last=True`). bf16=True runs under bf16 autocast (CPU with AMX, or CUDA); outputs stay
-    float32 and unit-norm either way. fp32 results are deterministic: the same input gives bitwise the same
+    when `channels_last=True`). bf16=True runs under bf16 autocast; "auto" does where it is fast (CUDA, or a
+    CPU with AMX or AVX512-BF16: `csr_ros.model.precision`), fp32 elsewhere; outputs stay float32 and
+    unit-norm either way. fp32 results are deterministic: the same input gives bitwise the same
     output.
     """
 
@@ -118,14 +120,14 @@ class FrameEncoder:
         objects: EncoderSource,
         device: str | torch.device = "cpu",
         batch_size: int = 100,
-        bf16: bool = False,
+        bf16: bool | str = False,
         channels_last: bool | None = None,
     ) -> None:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
         self.device = torch.device(device)
         self.batch_size = batch_size
-        self.bf16 = bool(bf16)
+        self.bf16 = resolve_bf16(bf16, self.device)
         self.channels_last = self.bf16 if channels_last is None else bool(channels_last)
         self.scene_model, self.scene_config = _resolve(scene, self.device, "scene encoder")
         self.object_model, self.object_config = _resolve(objects, self.device, "object encoder")

@@ -41,6 +41,7 @@ from csr_ros.model.encoder import (
     pair_crops,
     resize_rgb,
 )
+from csr_ros.model.precision import AUTO, resolve_bf16
 
 STATE_FORMAT = "csr_ros.moco_state"
 STATE_VERSION = 1
@@ -63,7 +64,8 @@ class TrainConfig:
     queue_size: int = 1024  # per queue
     warmup_steps: int = 50
     seed: int = 0
-    bf16: bool = True
+    # bf16 autocast: true, false, or "auto" (where the hardware has it: csr_ros.model.precision).
+    bf16: bool | str = AUTO
     device: str = "auto"  # "auto": CUDA when present, else CPU
     log_every: int = 20
     checkpoint_every: int = 200
@@ -120,6 +122,7 @@ class TrainConfig:
             raise ValueError("turn_round_fraction needs hard negatives (hard_negatives_per_batch > 0)")
         if not 0.0 < self.crop_min_scale <= 1.0:
             raise ValueError(f"crop_min_scale must be in (0, 1], got {self.crop_min_scale}")
+        resolve_bf16(self.bf16)  # ValueError for anything but true, false, "auto"
         if not 0.0 <= self.key_momentum < 1.0:
             raise ValueError(f"key_momentum must be in [0, 1), got {self.key_momentum}")
 
@@ -171,6 +174,7 @@ class MocoTrainer:
         self.log = log
         self.encoder_config: EncoderConfig = get_config(config.encoder)
         self.device = choose_device(config.device)
+        self.bf16 = resolve_bf16(config.bf16, self.device)
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
@@ -228,7 +232,7 @@ class MocoTrainer:
         return x.contiguous(memory_format=torch.channels_last) if self.device.type == "cpu" else x
 
     def _autocast(self) -> Any:
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16)
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
     def learning_rate(self, step: int) -> float:
         """Linear warm-up, then the cosine schedule to 0 at the last step."""

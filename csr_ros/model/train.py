@@ -166,6 +166,11 @@ def load_train_config(path: Path, overrides: dict[str, Any]) -> TrainConfig:
     return TrainConfig.from_dict(values)
 
 
+def _log_line(line: str) -> None:
+    # Flushed, so that progress shows in a log file while the run goes on.
+    print(line, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="train_encoder", description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, required=True, help="training options (YAML), see config/")
@@ -227,13 +232,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     state = args.out / "state.pt"
     if state.is_file():
-        trainer = MocoTrainer.resume(state, sampler, steps=config.steps)
+        trainer = MocoTrainer.resume(state, sampler, log=_log_line, steps=config.steps)
         print(f"[train_encoder] resuming {state} at step {trainer.step}/{trainer.config.steps}", flush=True)
     else:
-        trainer = MocoTrainer(config, sampler)
+        trainer = MocoTrainer(config, sampler, log=_log_line)
     print(
         f"[train_encoder] {config.kind} encoder '{config.encoder}' on {args.data} "
-        f"({data.num_frames} frames), device {trainer.device}, bf16 {config.bf16}, "
+        f"({data.num_frames} frames), device {trainer.device}, bf16 {trainer.bf16} ({config.bf16}), "
         f"{torch.get_num_threads()} threads",
         flush=True,
     )

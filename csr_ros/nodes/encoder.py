@@ -23,6 +23,7 @@ from csr_ros.bag.reader import decode_image
 from csr_ros.conversions import boxes_from_msg, local_graph_to_msg, stamp_to_ns
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
+from csr_ros.model.precision import AUTO
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
 from csr_ros.stamp_cache import StampPairer
 
@@ -37,7 +38,8 @@ class Encoder(Node):
         scene = declare(self, "scene_checkpoint", "", "scene encoder checkpoint ('' = the shipped one)")
         objects = declare(self, "object_checkpoint", "", "object encoder checkpoint ('' = the shipped one)")
         device = declare(self, "device", "cpu", "torch device: cpu, cuda, cuda:1, ...")
-        bf16 = declare(self, "bf16", True, "bf16 autocast (fast on CPUs with AMX and on GPUs)")
+        bf16 = declare(self, "bf16", True, "bf16 autocast where the hardware has it (CUDA, CPUs with AMX or "
+                       "AVX512-BF16), fp32 elsewhere; false: always fp32")  # fmt: skip
         batch = int(declare(self, "batch_size", 100, "box pairs per encoder forward pass"))
         threads = int(declare(self, "threads", 0, "torch CPU threads (0: torch's default)"))
         self.queue_size = int(declare(self, "queue_size", 8, "frames waiting for the encoder; beyond, "
@@ -49,7 +51,9 @@ class Encoder(Node):
             torch.set_num_threads(threads)
         scene_path = scene or str(shipped_checkpoint("scene"))
         object_path = objects or str(shipped_checkpoint("object"))
-        self.encoder = FrameEncoder(scene_path, object_path, device=device, batch_size=batch, bf16=bool(bf16))
+        # Emulated bf16 (AVX2-only CPUs) is several times slower than fp32: true means "where it is fast".
+        precision = AUTO if bf16 else False
+        self.encoder = FrameEncoder(scene_path, object_path, device=device, batch_size=batch, bf16=precision)
         self.pairer = StampPairer(cache, ("image", "detections"))
         self.queue: deque[tuple[Any, DetectionArray]] = deque()
         self.ready = threading.Condition()
@@ -65,9 +69,11 @@ class Encoder(Node):
         self.worker = threading.Thread(target=self.work, name="encoder-worker", daemon=True)
         self.worker.start()
         self.create_timer(10.0, self.report)
+        fallback = " (bf16 on, but this hardware has no fast bf16)" if bf16 and not self.encoder.bf16 else ""
         self.get_logger().info(
             f"{image_topic} + {det_topic} -> {out_topic}; scene {scene_path}, object {object_path}, "
-            f"device {device}, bf16 {bool(bf16)}, batch {batch}, queue {self.queue_size}"
+            f"device {device}, {'bf16' if self.encoder.bf16 else 'fp32'}{fallback}, batch {batch}, "
+            f"queue {self.queue_size}"
         )
 
     def on_image(self, msg: Any) -> None:
