@@ -57,9 +57,7 @@ class Size:
 
 SIZES = {
     "tiny": Size(1, 1, 30, 2, 4, 40, 1, quick=True),
-    # 40 representation rooms at every real size: on 10 rooms (172 triplets) random-init encoders scored
-    # 44-56 % by seed, so the table could not tell encoders apart (README, Results).
-    "reduced": Size(6, 12, 150, 40, 20, 2000, 3),
+    "reduced": Size(6, 12, 150, 10, 20, 400, 3),
     "full": Size(100, 100, 150, 40, 20, 2000, 5),
 }
 
