@@ -22,7 +22,7 @@ def test_explicit_settings_are_kept_and_auto_asks_the_hardware() -> None:
 
 
 def test_the_cpu_answer_agrees_with_the_cpu_flags() -> None:
-    flags = precision._cpu_flags()
+    flags = precision.cpu_flags()
     if not flags:
         pytest.skip("no /proc/cpuinfo flags here")
     assert fast_bf16("cpu") == bool(flags & {"amx_bf16", "avx512_bf16"})
@@ -30,9 +30,9 @@ def test_the_cpu_answer_agrees_with_the_cpu_flags() -> None:
 
 def test_without_torch_probes_the_flags_decide(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delattr(torch.cpu, "_is_amx_tile_supported", raising=False)
-    monkeypatch.setattr(precision, "_cpu_flags", lambda: {"avx2", "amx_bf16"})
+    monkeypatch.setattr(precision, "cpu_flags", lambda: {"avx2", "amx_bf16"})
     assert fast_bf16("cpu") is True
-    monkeypatch.setattr(precision, "_cpu_flags", lambda: {"avx2", "fma"})
+    monkeypatch.setattr(precision, "cpu_flags", lambda: {"avx2", "fma"})
     assert fast_bf16("cpu") is False
     assert fast_bf16("meta") is False
 

@@ -31,6 +31,7 @@ from csr_ros.eval.report import format_table, positive_int_list
 from csr_ros.model.checkpoint import CheckpointError, read_checkpoint, shipped_checkpoint
 from csr_ros.model.encoder import CONFIGS, CSREncoder, EncoderConfig, get_config
 from csr_ros.model.inference import FrameEncoder
+from csr_ros.model.precision import cpu_flags
 
 __all__ = ["Row", "main"]
 
@@ -88,17 +89,6 @@ def _cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def _cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
 
 
 def _boxes(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
@@ -186,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     image = rng.integers(0, 256, (args.frame_size, args.frame_size, 3), dtype=np.uint8)
     frames = {n: _boxes(rng, n, args.frame_size) for n in sizes}
 
-    flags = _cpu_flags()
+    flags = cpu_flags()
     print(
         f"machine: {_cpu_name()}, cpu_count={os.cpu_count()}, torch {torch.__version__} "
         f"threads={torch.get_num_threads()}, cpu capability {torch.backends.cpu.get_cpu_capability()}, "

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["AUTO", "fast_bf16", "resolve_bf16"]
+__all__ = ["AUTO", "cpu_flags", "fast_bf16", "resolve_bf16"]
 
 AUTO = "auto"
 _CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
-def _cpu_flags() -> set[str]:
+def cpu_flags() -> set[str]:
+    """The CPU feature flags of /proc/cpuinfo (empty where there is none)."""
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as fh:
             for line in fh:
@@ -39,7 +40,7 @@ def fast_bf16(device: str | torch.device = "cpu") -> bool:
     ]
     if all(callable(p) for p in probes):
         return any(bool(p()) for p in probes)
-    return bool(_cpu_flags() & set(_CPU_BF16_FLAGS))
+    return bool(cpu_flags() & set(_CPU_BF16_FLAGS))
 
 
 def resolve_bf16(value: bool | str, device: str | torch.device = "cpu") -> bool:
