@@ -36,13 +36,31 @@ def test_at_least_two_complete_episodes_under_10_mb() -> None:
         assert meta["split"] == "test" and meta["moved"]
 
 
+def assert_close(a: object, b: object, where: str, tol: float = 1e-3) -> None:
+    """Equal JSON-like structures, numbers within `tol`."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a) == sorted(b), where
+        for k in a:
+            assert_close(a[k], b[k], f"{where}.{k}", tol)
+    elif isinstance(a, list | tuple):
+        assert isinstance(b, list | tuple) and len(a) == len(b), where
+        for k, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_close(x, y, f"{where}[{k}]", tol)
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert isinstance(b, int | float) and abs(a - b) <= tol, (where, a, b)
+    else:
+        assert a == b, (where, a, b)
+
+
 def test_shipped_bags_regenerate_from_their_seed(tmp_path: Path) -> None:
     shipped = episode_dirs()[0]
     seed = int(shipped.name.removeprefix("room"))
     assert record.main(["--seed", str(seed), "--out", str(tmp_path)]) == 0
     for phase in ("walkthrough", "unshuffle"):
         old, new = read_episode(shipped / phase), read_episode(tmp_path / shipped.name / phase)
-        assert old.metadata["episode"] == new.metadata["episode"]
+        # MuJoCo's floating point differs between CPUs (an AMD EPYC settles objects ~1e-4 away from the Intel
+        # Xeon that recorded bags/): the episode must agree in its structure and to 1e-3 in its numbers.
+        assert_close(old.metadata["episode"], new.metadata["episode"], "episode")
         assert len(old.steps) == len(new.steps)
         for a, b in zip(old.steps, new.steps, strict=True):
             assert (a.pose, a.action, a.action_success, a.end_of_phase) == (
