@@ -367,12 +367,17 @@ def pair_windows(
     least PAIR_WINDOW_MARGIN times the union of the two boxes (clipped to the image) on both axes, centred on
     the union and shifted to lie inside the frame. fraction 1 gives the whole frame.
     """
-    if not 0 < fraction <= 1:
-        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
     bi = _boxes_tensor(boxes_i, "boxes_i").numpy()
     bj = _boxes_tensor(boxes_j, "boxes_j").numpy()
     if bi.shape[0] != bj.shape[0]:
         raise ValueError(f"boxes_i has {bi.shape[0]} rows but boxes_j has {bj.shape[0]}")
+    return _windows(bi, bj, source_hw, fraction)
+
+
+def _windows(bi: np.ndarray, bj: np.ndarray, source_hw: tuple[int, int], fraction: float) -> np.ndarray:
+    """`pair_windows` of checked float64 (B, 4) box arrays."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
     size = np.array([source_hw[1], source_hw[0]], np.float64)  # (w, h)
     lo = np.clip(np.minimum(bi[:, :2], bj[:, :2]), 0, size)
     hi = np.clip(np.maximum(bi[:, 2:], bj[:, 2:]), 0, size)
@@ -400,9 +405,11 @@ def pair_crops(
     bi = _boxes_tensor(boxes_i, "boxes_i").numpy()
     bj = _boxes_tensor(boxes_j, "boxes_j").numpy()
     n = bi.shape[0]
+    if bj.shape[0] != n:
+        raise ValueError(f"boxes_i has {n} rows but boxes_j has {bj.shape[0]}")
     if t.shape[0] not in (1, n):
         raise ValueError(f"{t.shape[0]} images for {n} box pairs (need 1 or {n})")
-    windows = pair_windows(bi, bj, (t.shape[1], t.shape[2]), fraction)
+    windows = _windows(bi, bj, (t.shape[1], t.shape[2]), fraction)
     s = int(image_size)
     crops = np.empty((n, s, s, 3), np.uint8)
     for k, (x0, y0, x1, y1) in enumerate(windows):
