@@ -1,4 +1,4 @@
-"""Shared fixtures: an isolated ROS environment for tests that start ROS processes."""
+"""Shared fixtures: an isolated ROS environment for tests that start ROS processes, and one torch thread."""
 
 from __future__ import annotations
 
@@ -34,3 +34,15 @@ def worker_domain_id() -> Iterator[int]:
 
     with domain_id() as value:
         yield int(value)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """torch on one thread for a module (`pytestmark = pytest.mark.usefixtures("one_torch_thread")`): tiny
+    convolutions on 2 threads stall badly when another process holds a core; 1 thread is steady."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
