@@ -179,15 +179,19 @@ def test_graph_builder_killed_mid_bag_keeps_every_accepted_update(
             updates: list[GraphUpdate] = []
             peer.create_subscription(GraphUpdate, "csr/graph_updates", updates.append, RELIABLE)
             wait = "wait_for:=[/camera/image_raw/compressed=2, /agent/step=1]"
-            player = start("bag_player", node_command("bag_player", f"bags:=[{BAG}]", "rate:=2.0", wait))
-            assert peer.spin_until(lambda: len(updates) >= 30, timeout=90), builder.log()
+            # Paced by the encoder's output (the graph builder's would stall while it is dead), so a slow CPU
+            # drops no frame at the encoder either.
+            pace = ("pace_topic:=csr/local_graph", "max_in_flight:=2")
+            player_cmd = node_command("bag_player", f"bags:=[{BAG}]", "rate:=2.0", wait, *pace)
+            player = start("bag_player", player_cmd)
+            assert peer.spin_until(lambda: len(updates) >= 30, timeout=180), builder.log()
             builder.proc.send_signal(signal.SIGKILL)
             builder.proc.wait()
             peer.spin_until(lambda: False, timeout=0.5)
             before_kill = list(updates)
             restarted = start("graph_builder_2", builder_cmd)
             restarted.wait_for_log(r"resumed \('room200000', 0\)")
-            assert player.wait(timeout=120) == 0
+            assert player.wait(timeout=300) == 0
             peer.spin_until(lambda: False, timeout=3.0)
         assert restarted.stop() == 0
     phase_map, _ = load_phase_map(autosave / "room200000.walkthrough.npz")

@@ -24,14 +24,15 @@ def test_episode_closed_loop_through_the_node_graph(tmp_path: Path, ros_env: dic
     args = ["--sim-room", str(SEED), "--set", "detector.backend=gt", "--set", "encoder.threads=1",
             "--set", "change_detector.moved_threshold=1.0", "--set", "sim_robot.trajectory=heuristic",
             "--set", "sim_robot.steps=60", "--set", f"sim_robot.result_path={result_path}",
-            "--set", "sim_robot.max_actions=300", "--set", "sim_robot.rate_hz=2.5"]  # fmt: skip
+            "--set", "sim_robot.max_actions=300", "--pace", "2"]  # fmt: skip
     out = launch(args, ros_env)
     logs = out.stdout[-6000:] + out.stderr[-3000:]
     assert out.returncode == 0, logs
     assert "[sim_robot" in out.stdout and "sim_robot finished: stopping everything" in out.stdout, logs
     result = json.loads(result_path.read_text())
     assert result["room_seed"] == SEED and result["start_misplaced"] == len(result["moved"]) > 0
-    # Every frame the robot sent came back as a graph update (2.5 Hz leaves the encoder time on a loaded CPU).
+    # Every frame the robot sent came back as a graph update: with --pace the simulator waits for the
+    # pipeline, so a slow CPU drops nothing.
     assert result["graph_updates"] == result["frames_sent"] > 0, result
     assert result["plan_objects"] > 0, result
     # The action budget may run out with one object in hand.

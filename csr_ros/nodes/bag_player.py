@@ -3,6 +3,10 @@
 The recorded CDR bytes are published unchanged, at the recorded rate times `rate`, bag after bag. Topics
 whose type this process cannot import are skipped with one warning each. The process exits 0 at the end of
 the last bag (never, with `loop`), and 2 with a clear message for a missing or corrupt bag.
+
+With `pace_topic` set (e.g. csr/graph_updates), the replay also waits for the pipeline: at most
+`max_in_flight` image frames are out before the pipeline's output for them (same header stamp) comes back, so
+a slow CPU processes every frame instead of dropping some. The bag's clock pauses while it waits.
 """
 
 from __future__ import annotations
@@ -16,10 +20,13 @@ from typing import Any
 
 import rclpy
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 from csr_ros.bag.reader import Bag, open_bag
+from csr_ros.conversions import stamp_to_ns
 from csr_ros.nodes.common import RELIABLE_QOS, declare, run_node, spin_for, wait_for_subscriptions
+from csr_ros.pacing import InFlightWindow
 
 
 def message_class(msgtype: str) -> type | None:
@@ -31,6 +38,11 @@ def message_class(msgtype: str) -> type | None:
         return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
     except (ImportError, AttributeError):
         return None
+
+
+def image_topics(topics: dict[str, str]) -> list[str]:
+    """The camera image topics (Image or CompressedImage) among topic -> type."""
+    return [t for t, m in topics.items() if m.startswith("sensor_msgs/msg/") and "Image" in m]
 
 
 class BagPlayer(Node):
@@ -65,6 +77,14 @@ class BagPlayer(Node):
         self.wait_timeout_s = float(declare(self, "wait_timeout_s", 60.0, "give up waiting after this long"))
         self.publish_clock = bool(declare(self, "publish_clock", False, "publish bag time on /clock"))
         self.progress_period_s = float(declare(self, "progress_period_s", 5.0, "log progress this often"))
+        pace = "wait for this topic's messages (matched to frames by header stamp) before sending more frames"
+        self.pace_topic = declare(self, "pace_topic", "", pace + "; '' = do not wait")
+        source = "the frame topic that is paced ('' = the bag's image topic)"
+        self.pace_source = declare(self, "pace_source", "", source)
+        in_flight = "with pace_topic: frames sent and not yet answered on it"
+        max_in_flight = int(declare(self, "max_in_flight", 2, in_flight))
+        give_up = "with pace_topic: go on without an answer after this long"
+        pace_timeout_s = float(declare(self, "pace_timeout_s", 30.0, give_up))
         if not self.bags:
             raise ValueError(
                 "bag_player: set the 'bags' parameter (e.g. -p bags:=[bags/room200000/walkthrough])"
@@ -84,6 +104,9 @@ class BagPlayer(Node):
         self._skipped: set[str] = set()
         self._clock = self.create_publisher(Clock, "/clock", 10) if self.publish_clock else None
         self.published = 0
+        self.window = InFlightWindow(max_in_flight, pace_timeout_s) if self.pace_topic else None
+        self._pace_subscription: Any = None
+        self.paused_s = 0.0  # time spent waiting for pace_topic
 
     def _publisher_for(self, topic: str, msgtype: str) -> Any:
         if topic in self._topic_publishers:
@@ -101,7 +124,7 @@ class BagPlayer(Node):
     def _wait_for_subscribers(self, bag: Bag) -> None:
         targets = {t: n for t, n in self.wait_for.items() if t in bag.topics and n > 0}
         if self.wait_for_subscribers > 0:
-            images = [t for t, m in bag.topics.items() if m.startswith("sensor_msgs/msg/") and "Image" in m]
+            images = image_topics(bag.topics)
             busiest = images[0] if images else max(bag.topic_counts, key=lambda t: (bag.topic_counts[t], t))
             targets[busiest] = max(targets.get(busiest, 0), self.wait_for_subscribers)
         pubs = {t: self._publisher_for(t, bag.topics[t]) for t in targets}
@@ -115,22 +138,79 @@ class BagPlayer(Node):
             self, [(t, pubs[t], n) for t, n in targets.items()], self.wait_timeout_s, self.settle_s
         )
 
+    def _subscribe_pace_topic(self) -> None:
+        """Subscribe to pace_topic with the type its publishers advertise (it is known once one is up)."""
+        name = self.resolve_topic_name(self.pace_topic)
+        deadline = time.monotonic() + self.wait_timeout_s
+        self.get_logger().info(f"pacing: waiting for a publisher on {name}")
+        while not (types := dict(self.get_topic_names_and_types()).get(name)):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"pace_topic {name}: no publisher after {self.wait_timeout_s:.0f} s")
+            rclpy.spin_once(self, timeout_sec=0.05)
+        cls = message_class(types[0])
+        if cls is None or not hasattr(cls(), "header"):
+            raise ValueError(f"pace_topic {name} has type {types[0]}: not importable here, or no header")
+        self._pace_subscription = self.create_subscription(cls, name, self._on_pace, RELIABLE_QOS)
+        assert self.window is not None
+        self.get_logger().info(
+            f"pacing: at most {self.window.max_in_flight} frames in flight until {name} answers "
+            f"(give up after {self.window.timeout_s:g} s)"
+        )
+
+    def _on_pace(self, msg: Any) -> None:
+        assert self.window is not None
+        self.window.acknowledge(stamp_to_ns(msg.header.stamp), time.monotonic())
+
+    def _wait_for_window(self, room: bool) -> float:
+        """Spin until the window has room for one more frame (room) or is empty; returns the time waited."""
+        window = self.window
+        assert window is not None
+        start = time.monotonic()
+        while window.full() if room else len(window) > 0:
+            rclpy.spin_once(self, timeout_sec=0.05)
+            if given_up := window.give_up_if_stalled(time.monotonic()):
+                self.get_logger().warning(
+                    f"pacing: no answer on {self.pace_topic} for {window.timeout_s:g} s; going on without "
+                    f"{given_up} frames ({window.given_up} so far)"
+                )
+        waited = time.monotonic() - start
+        self.paused_s += waited
+        return waited
+
+    def _pace_source_of(self, bag: Bag, wanted: list[str]) -> str | None:
+        if self.pace_source:
+            source = "/" + self.pace_source.lstrip("/")
+        else:
+            images = image_topics({t: bag.topics[t] for t in wanted})
+            source = images[0] if images else ""
+        if source not in wanted or self._topic_publishers.get(source) is None:
+            self.get_logger().warning(f"pacing: {source or 'no image topic'} is not played from this bag")
+            return None
+        return source
+
     def play_bag(self, path: Path) -> None:
         with open_bag(path) as bag:
             wanted = [t for t in bag.topics if not self.topics or t in self.topics]
             for topic in wanted:
                 self._publisher_for(topic, bag.topics[topic])
+            if self.window is not None and self._pace_subscription is None:
+                self._subscribe_pace_topic()  # before the settle time, so the subscription matches too
             if self.wait_for_subscribers > 0 or self.wait_for:
                 self._wait_for_subscribers(bag)
+            paced = self._pace_source_of(bag, wanted) if self.window is not None else None
+            paced_cls = message_class(bag.topics[paced]) if paced else None
             first = bag.start_time_ns + int(self.start_offset_s * 1e9)
             total = sum(bag.topic_counts[t] for t in wanted)
-            wall0 = time.monotonic()
+            wall0 = started = time.monotonic()
             last_log = wall0
             done = 0
             self.get_logger().info(f"playing {path} at {self.rate:g}x ({total} messages)")
+            paused0 = self.paused_s
             for message in bag.messages(wanted):
                 if message.timestamp_ns < first:
                     continue
+                if paced_cls is not None and message.topic == paced:
+                    wall0 += self._wait_for_window(room=True)  # the bag's clock stops meanwhile
                 due = wall0 + (message.timestamp_ns - first) / 1e9 / self.rate
                 while (delay := due - time.monotonic()) > 0:
                     rclpy.spin_once(self, timeout_sec=min(delay, 0.05))
@@ -138,6 +218,9 @@ class BagPlayer(Node):
                 if pub is not None:
                     pub.publish(message.rawdata)
                     self.published += 1
+                    if paced_cls is not None and message.topic == paced:
+                        frame = deserialize_message(bytes(message.rawdata), paced_cls)
+                        self.window.sent(stamp_to_ns(frame.header.stamp), time.monotonic())
                 if self._clock is not None:
                     t = message.timestamp_ns
                     self._clock.publish(
@@ -148,11 +231,21 @@ class BagPlayer(Node):
                 if now - last_log >= self.progress_period_s:
                     last_log = now
                     bag_t = (message.timestamp_ns - bag.start_time_ns) / 1e9
+                    in_flight = f", {len(self.window)} frames in flight" if paced_cls is not None else ""
                     self.get_logger().info(
                         f"{path.name}: {done}/{total} messages, "
-                        f"{bag_t:.1f}/{bag.duration_ns / 1e9:.1f} s of bag"
+                        f"{bag_t:.1f}/{bag.duration_ns / 1e9:.1f} s of bag{in_flight}"
                     )
-            self.get_logger().info(f"finished {path}: {done} messages in {time.monotonic() - wall0:.1f} s")
+            pacing = ""
+            if paced_cls is not None:
+                self._wait_for_window(room=False)  # the pipeline has answered for the whole bag
+                window = self.window
+                pacing = (
+                    f"; waited {self.paused_s - paused0:.1f} s for {self.pace_topic} "
+                    f"({window.acknowledged} frames answered, {window.given_up} given up so far)"
+                )
+            elapsed = time.monotonic() - started
+            self.get_logger().info(f"finished {path}: {done} messages in {elapsed:.1f} s{pacing}")
 
     def play(self) -> None:
         while True:

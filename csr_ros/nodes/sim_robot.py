@@ -2,9 +2,10 @@
 
 It runs one rearrangement episode: each exploration phase's (open-loop) trajectory is rendered, then
 published at `rate_hz` like a camera would (camera frames, agent steps and ground-truth boxes, on the topics
-and with the types of a recorded bag); then it waits for the planner's plan, executes it in the simulator
-closed loop (replanning when an action fails: the evaluation suite's `execute_plan`) and reports the RoomR
-metrics.
+and with the types of a recorded bag; with `max_in_flight` > 0 it also waits for the pipeline's graph
+updates, which a simulator can and a camera cannot); then it waits for the planner's plan, executes it in
+the simulator closed loop (replanning when an action fails: the evaluation suite's `execute_plan`) and
+reports the RoomR metrics.
 
 To find what Pickup and Place refer to, it listens to the pipeline like any robot would: the detections and
 the graph updates of every frame it sent (which box became which global node) and the fused state graph.
@@ -46,6 +47,7 @@ from csr_ros.nodes.common import (
     spin_for,
     wait_for_subscriptions,
 )
+from csr_ros.pacing import InFlightWindow
 from csr_ros.sim.types import Observation
 
 PHASE_NAMES = {Phase.WALKTHROUGH: "walkthrough", Phase.UNSHUFFLE: "unshuffle"}
@@ -82,11 +84,17 @@ class SimRobot(Node):
             declare(self, "plan_timeout_s", 120.0, "give up waiting for the plan after the unshuffle phase")
         )
         self.max_actions = int(declare(self, "max_actions", 500, "action budget of the plan execution"))
+        in_flight = "0: publish at rate_hz whatever the pipeline does (a camera); N: also wait until "
+        in_flight += "at most N frames have no graph update yet"
+        max_in_flight = int(declare(self, "max_in_flight", 0, in_flight))
+        give_up = "with max_in_flight: go on without a graph update after this long"
+        pace_timeout_s = float(declare(self, "pace_timeout_s", 30.0, give_up))
         self.result_path = declare(self, "result_path", "", "write the episode's result here as JSON")
         if self.trajectory not in ("coverage", "heuristic"):
             raise ValueError(f"trajectory must be 'coverage' or 'heuristic', got {self.trajectory!r}")
-        if self.steps < 1 or not self.rate_hz > 0 or self.max_actions < 0:
-            raise ValueError("steps must be >= 1, rate_hz > 0 and max_actions >= 0")
+        if self.steps < 1 or not self.rate_hz > 0 or self.max_actions < 0 or max_in_flight < 0:
+            raise ValueError("steps must be >= 1, rate_hz > 0, max_actions >= 0 and max_in_flight >= 0")
+        self.window = InFlightWindow(max_in_flight, pace_timeout_s) if max_in_flight > 0 else None
         from csr_ros.sim.env import RearrangementEnv
         from csr_ros.sim.episode import make_episode
         from csr_ros.sim.record import episode_id_of
@@ -121,7 +129,10 @@ class SimRobot(Node):
 
     def on_update(self, msg: GraphUpdate) -> None:
         if msg.episode_id == self.episode_id:
-            self.updates[stamp_to_ns(msg.header.stamp)] = np.asarray(msg.assignment, np.int64)
+            stamp = stamp_to_ns(msg.header.stamp)
+            self.updates[stamp] = np.asarray(msg.assignment, np.int64)
+            if self.window is not None:
+                self.window.acknowledge(stamp, time.monotonic())
 
     def on_state_graph(self, msg: StateGraphMsg) -> None:
         # Snapshots are latched: one from an earlier run of this episode predates this unshuffle.
@@ -170,13 +181,40 @@ class SimRobot(Node):
         observations, _ = simulate_phase(self.env, self.episode, phase, self.trajectory, self.steps, False)
         period = 1.0 / self.rate_hz
         start = time.monotonic()
+        waited = 0.0
         for k, obs in enumerate(observations):
+            if self.window is not None:
+                paused = self.wait_for_pipeline(room=True)
+                start += paused  # the camera's clock stops meanwhile
+                waited += paused
             while (delay := start + k * period - time.monotonic()) > 0:
                 rclpy.spin_once(self, timeout_sec=min(delay, 0.05))
-            self.publish(phase, obs, t0_ns + k * int(period * 1e9), k == len(observations) - 1)
-        self.get_logger().info(f"{PHASE_NAMES[phase]}: {len(observations)} frames published")
+            stamp = t0_ns + k * int(period * 1e9)
+            self.publish(phase, obs, stamp, k == len(observations) - 1)
+            if self.window is not None:
+                self.window.sent(stamp, time.monotonic())
+        paced = ""
+        if self.window is not None:
+            waited += self.wait_for_pipeline(room=False)
+            given_up = self.window.given_up
+            paced = f"; waited {waited:.1f} s for the pipeline ({given_up} frames given up so far)"
+        self.get_logger().info(f"{PHASE_NAMES[phase]}: {len(observations)} frames published{paced}")
         self.last_pose = observations[-1].pose
         return t0_ns + len(observations) * int(period * 1e9)
+
+    def wait_for_pipeline(self, room: bool) -> float:
+        """Spin until at most max_in_flight - 1 frames (room) or none await their graph update; returns the
+        time waited."""
+        window = self.window
+        assert window is not None
+        start = time.monotonic()
+        while window.full() if room else len(window) > 0:
+            rclpy.spin_once(self, timeout_sec=0.05)
+            if given_up := window.give_up_if_stalled(time.monotonic()):
+                self.get_logger().warning(
+                    f"no graph update for {window.timeout_s:g} s; going on without {given_up} frames"
+                )
+        return time.monotonic() - start
 
     def run(self) -> None:
         from csr_ros.eval.rearrangement import ViewIndex, add_views, execute_plan

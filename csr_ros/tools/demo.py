@@ -8,7 +8,10 @@ each node its own process, with the shipped checkpoints, and writes a result fol
     graphs/        the saved scene + state graphs of both phases (graph_builder's autosave, npz + JSON)
     recording/     everything the pipeline published on its output topics (mcap, readable by rosbags)
 
-    csr_demo [--episode bags/room200000] [--out runs/demo] [--rate 1.0] [--params config/csr.yaml]
+    csr_demo [--episode bags/room200000] [--out runs/demo] [--rate 1.0] [--pace 2] [--params config/csr.yaml]
+
+The replay waits for the pipeline (--pace 2: at most two frames without their graph update), so every frame
+is merged whatever the CPU; --pace 0 plays at --rate only, like a live camera, and a slow CPU drops frames.
 """
 
 from __future__ import annotations
@@ -173,6 +176,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="result folder (replaced)")
     parser.add_argument("--rate", type=float, default=1.0, help="bag playback rate (1.0 = as recorded, 5 Hz)")
+    parser.add_argument("--pace", type=int, default=2, metavar="N",
+                        help="frames in flight before the replay waits for their graph updates (0: do "
+                        "not wait)")  # fmt: skip
     parser.add_argument(
         "--params", type=Path, default=None, help="ROS parameter file (default: config/csr.yaml)"
     )
@@ -207,14 +213,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                 str(out / "recording"), "--count", "1", "--until-topic", "/csr/plan", "--quiet"]  # fmt: skip
     launch_args = [
         "--bags", str(episode / "walkthrough"), str(episode / "unshuffle"), "--rate", str(args.rate),
-        "--params", str(args.params or default_config_path()),
+        "--pace", str(args.pace), "--params", str(args.params or default_config_path()),
         "--set", f"graph_builder.autosave_dir={out / 'graphs'}",
         *[a for o in args.overrides for a in ("--set", o)],
         "--until", "recorder", "--extra", f"recorder={shlex.join(recorder)}",
         "--drain-timeout", str(args.timeout),
     ]  # fmt: skip
     print(
-        f"[csr_demo] replaying {episode} through the node graph at {args.rate:g}x; results in {out}",
+        f"[csr_demo] replaying {episode} through the node graph at {args.rate:g}x"
+        + (f", at most {args.pace} frames in flight" if args.pace else "")
+        + f"; results in {out}",
         flush=True,
     )
     t0 = time.monotonic()

@@ -1,14 +1,16 @@
 """csr_launch: start the CSR node graph as separate processes (what `ros2 launch` would do; it is not
 available here).
 
-    csr_launch --bags bags/room200000/walkthrough bags/room200000/unshuffle [--rate 1] [--params FILE]
-               [--nodes detector encoder graph_builder change_detector planner annotator]
+    csr_launch --bags bags/room200000/walkthrough bags/room200000/unshuffle [--rate 1] [--pace N]
+               [--params FILE] [--nodes detector encoder graph_builder change_detector planner annotator]
                [--set NODE.PARAM=VALUE ...] [--until NAME] [--drain-timeout S]
 
 Every process gets the parameter file (default: the shipped config/csr.yaml) and its log lines are printed
 with its name in front. The bag_player starts last and waits until the pipeline subscribes. The run stops
 every process cleanly (SIGINT, then SIGKILL after --stop-timeout) on Ctrl-C, when a process dies (exit code:
 that process's), or after the bag ended: once the --until process exits, or --drain-timeout later.
+With --pace N the frame source (bag_player or sim_robot) also waits for the graph builder: at most N frames
+are out without their graph update, so a slow CPU merges every frame instead of dropping some.
 Exit codes: 0 done, 130 interrupted, else the code of the process that failed.
 """
 
@@ -31,6 +33,7 @@ from csr_ros.config import default_config_path
 PIPELINE = ("detector", "encoder", "graph_builder", "change_detector", "planner")
 OPTIONAL = ("annotator",)
 PLAYER = "bag_player"
+PACE_TOPIC = "csr/graph_updates"  # the last per-frame output: a frame is done once its graph update is out
 
 
 @dataclass
@@ -206,6 +209,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--bags", nargs="*", default=[], help="bags to replay, in order (none: no bag_player)"
     )
     parser.add_argument("--rate", type=float, default=1.0, help="bag playback rate multiplier")
+    parser.add_argument("--pace", type=int, default=0, metavar="N",
+                        help="the bag_player (or sim_robot) waits for csr/graph_updates: at most N "
+                        "frames without their graph update (0: play at --rate whatever the pipeline "
+                        "does)")  # fmt: skip
     parser.add_argument("--sim-room", type=int, default=None, metavar="SEED",
                         help="instead of bags: the simulator as the robot (sim_robot) runs this room's "
                         "episode closed loop, and the launch ends when it does")  # fmt: skip
@@ -237,6 +244,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("--extra expects NAME=COMMAND")
         if args.bags and args.sim_room is not None:
             raise ValueError("give --bags or --sim-room, not both")
+        if args.pace < 0:
+            raise ValueError(f"--pace must be >= 0, got {args.pace}")
+        if args.pace and "graph_builder" not in args.nodes:
+            raise ValueError("--pace waits for the graph_builder's updates: start graph_builder too")
         for bag in args.bags:
             if not Path(bag).exists():
                 raise FileNotFoundError(f"bag not found: {bag}")
@@ -253,9 +264,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         image_subs = sum(n in ("detector", "encoder", "annotator") for n in args.nodes)
         step_subs = sum(n in ("graph_builder", "change_detector", "planner") for n in args.nodes)
         wait = [f"/camera/image_raw/compressed={image_subs}", f"/agent/step={step_subs}"]
+        pace = [f"pace_topic:={PACE_TOPIC}", f"max_in_flight:={args.pace}"] if args.pace else []
         player_overrides = [
             f"bags:=[{', '.join(str(b) for b in args.bags)}]", f"rate:={args.rate}",
-            f"wait_for:=[{', '.join(wait)}]", *overrides.get(PLAYER, []),
+            f"wait_for:=[{', '.join(wait)}]", *pace, *overrides.get(PLAYER, []),
         ]  # fmt: skip
         player = ProcessSpec(PLAYER, node_command(PLAYER, params, player_overrides))
     until = args.until
@@ -263,7 +275,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         image_subs = sum(n in ("detector", "encoder", "annotator") for n in args.nodes)
         step_subs = sum(n in ("graph_builder", "change_detector", "planner") for n in args.nodes)
         robot = [f"room_seed:={args.sim_room}", f"image_subscribers:={image_subs}",
-                 f"step_subscribers:={step_subs}", *overrides.get("sim_robot", [])]  # fmt: skip
+                 f"step_subscribers:={step_subs}", f"max_in_flight:={args.pace}",
+                 *overrides.get("sim_robot", [])]  # fmt: skip
         player = ProcessSpec("sim_robot", node_command("sim_robot", params, robot))
         until = until or "sim_robot"
     launcher = Launcher(args.stop_timeout)
