@@ -20,6 +20,7 @@ from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import NAVIGATION_ACTIONS, PICKUP, PLACE, Phase
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder
+from csr_ros.model.precision import AUTO
 from csr_ros.pipeline import load_pipeline_configs, run_episode
 from csr_ros.tools.demo import read_recording
 from test.ros_helpers import REPO_ROOT
@@ -124,7 +125,8 @@ def test_ros_pipeline_matches_the_in_process_run(demo_run: tuple[Path, str]) -> 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the encoder node ran
     try:
-        encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=True)
+        # The node's bf16 default: bf16 where the hardware has it, else fp32 (the same choice here).
+        encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=AUTO)
         detection, mapping, change = load_pipeline_configs()
         detection = dataclasses.replace(detection, backend="gt")
         w, u = read_episode(EPISODE / "walkthrough"), read_episode(EPISODE / "unshuffle")
