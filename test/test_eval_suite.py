@@ -161,7 +161,7 @@ def test_a_failing_episode_is_recorded_and_does_not_stop_the_others(tmp_path: Pa
     record = tmp_path / "episodes.jsonl"
     lines: list[str] = []
     # Room seed -1 is invalid (make_episode raises); the other episode must still run.
-    out = suite.run_episodes([-1, SEED], False, None, 1, 20, None, lines.append, "test", record)
+    out = suite.run_episodes([-1, SEED], False, None, 1, 6, None, lines.append, "test", record)
     assert out[0]["room_seed"] == -1 and "room_seed must be" in out[0]["error"]
     assert "error" not in out[1] and out[1]["room_seed"] == SEED
     assert len(record.read_text().splitlines()) == 2

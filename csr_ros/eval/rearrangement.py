@@ -331,6 +331,9 @@ class EpisodeRunner:
     bf16: bool | str = "auto"  # bf16 where the hardware has it (csr_ros.model.precision)
 
     def __post_init__(self) -> None:
+        # The last episode's rendered and encoded frames: running it again (other thresholds, the figure)
+        # redoes only the graphs, the change detection and the plan. The simulator is deterministic.
+        self._last_episode: tuple[tuple[int, int], dict, dict] | None = None
         from csr_ros.model.checkpoint import load_checkpoint, shipped_checkpoint
         from csr_ros.model.encoder import CSREncoder
 
@@ -378,8 +381,11 @@ class EpisodeRunner:
             NO_OP: _metrics_dict(noop),
             "settings": {},
         }
-        rendered: dict[str, dict[Phase, list[Observation]]] = {}
-        encoded: dict[tuple[str, str, str], dict[Phase, list[Frame]]] = {}
+        key = (room_seed, self.steps)
+        if self._last_episode is None or self._last_episode[0] != key:
+            self._last_episode = (key, {}, {})
+        rendered: dict[str, dict[Phase, list[Observation]]] = self._last_episode[1]
+        encoded: dict[tuple[str, str, str], dict[Phase, list[Frame]]] = self._last_episode[2]
 
         def frames_of(trajectory: str, boxes: str, encoder: str) -> dict[Phase, list[Frame]]:
             """Both phases' frames, rendered once per trajectory and encoded once per (boxes, encoder)."""

@@ -56,7 +56,7 @@ class Size:
 
 
 SIZES = {
-    "tiny": Size(1, 1, 30, 2, 4, 40, 1, quick=True),
+    "tiny": Size(1, 1, 15, 2, 4, 40, 1, quick=True),
     "reduced": Size(6, 12, 150, 10, 20, 400, 3),
     "full": Size(100, 100, 150, 40, 20, 2000, 5),
 }
@@ -79,8 +79,9 @@ def _init_worker(steps: int, config_path: str | None) -> None:
 
 
 def _run_episode(
-    seed: int, execute: bool, thresholds: dict[str, float] | None
+    seed: int, execute: bool, thresholds: dict[str, float] | None, figure_path: str | None = None
 ) -> tuple[dict[str, Any], list[str]]:
+    from csr_ros.eval.episode_figure import save_png
     from csr_ros.eval.rearrangement import SETTINGS
 
     lines: list[str] = []
@@ -94,7 +95,10 @@ def _run_episode(
             sweep=MOVED_GRID if not execute else (),
             tracking_grid=TRACKING_GRID if execute else (),
             log=lines.append,
+            figure_setting=SETTINGS[0].name if figure_path else None,
         )
+        if figure_path:
+            save_png(figure_path, _RUNNER.figure)
     except Exception:  # one broken episode must not lose the others: recorded, reported, left out of means
         out = {"room_seed": seed, "error": traceback.format_exc(limit=8)}
     out["seconds"] = time.perf_counter() - t0
@@ -111,16 +115,21 @@ def run_episodes(
     log: Callable[[str], None],
     what: str,
     record: Path | None = None,
+    figure_path: Path | None = None,
 ) -> list[dict[str, Any]]:
     """Episodes in `workers` spawned processes (each builds its own simulator and encoders), in seed order.
 
     Each result is appended to `record` (JSON lines) as it arrives; a failed episode is a dict with "error".
+    With `figure_path`, the first seed's episode is also drawn there (PNG, its first setting).
     """
     results: dict[int, dict[str, Any]] = {}
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, ctx, _init_worker, (steps, config_path)) as pool:
-        futures = {pool.submit(_run_episode, s, execute, thresholds): s for s in seeds}
+        drawn = str(figure_path) if figure_path else None
+        futures = {}
+        for k, s in enumerate(seeds):
+            futures[pool.submit(_run_episode, s, execute, thresholds, drawn if k == 0 else None)] = s
         for future in as_completed(futures):
             out, lines = future.result()
             results[futures[future]] = out
@@ -419,8 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         log_file.write(line + "\n")
         log_file.flush()
 
-    from csr_ros.eval.episode_figure import save_png
-    from csr_ros.eval.rearrangement import NO_OP, SETTINGS, EpisodeRunner, summarize
+    from csr_ros.eval.rearrangement import NO_OP, SETTINGS, summarize
     from csr_ros.pipeline import load_pipeline_configs
 
     detection, mapping, change = load_pipeline_configs(args.params)
@@ -474,9 +482,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     # 2 + 3. rearrangement and tracking on test
     record = out / "rearrangement_episodes.jsonl"
     record.unlink(missing_ok=True)
+    figure = out / "episode.png"
+    figure.unlink(missing_ok=True)
     test = run_episodes(
-        test_seeds, True, thresholds, args.workers, chosen.steps, args.params, log, "rearrangement", record
-    )
+        test_seeds, True, thresholds, args.workers, chosen.steps, args.params, log, "rearrangement", record,
+        figure_path=figure,
+    )  # fmt: skip
     failed = [e["room_seed"] for e in test if "error" in e]
     report["failed_test_episodes"] = failed
     test = [e for e in test if "error" not in e]
@@ -515,20 +526,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
     ]
 
-    # The picture: the first test episode under GT-MBT, re-run in this process.
-    import torch
-
-    torch.set_num_threads(1)
-    runner = EpisodeRunner(mapping, change, detection, steps=chosen.steps)
-    try:
-        figure_row = SETTINGS[0].name
-        runner.run(
-            test[0]["room_seed"], [SETTINGS[0]], moved_thresholds=thresholds, figure_setting=figure_row
-        )
-        save_png(str(out / "episode.png"), runner.figure)
-    finally:
-        runner.close()
-    sections += ["![episode](episode.png)", ""]
+    # The picture: the first test episode under its first row, drawn by the worker that ran it.
+    if figure.is_file():
+        sections += ["![episode](episode.png)", ""]
 
     # 4. representation
     if "representation" not in skip:
