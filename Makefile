@@ -121,7 +121,7 @@ bench-sim: setup
 	$(BIN)/bench_sim
 
 bench-pipeline: setup
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/bench_pipeline
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/bench_pipeline --pace 2
 
 bags: setup
 	$(BIN)/record --seed $(BAG_SEED) --episodes $(BAG_EPISODES) --out bags --overwrite

@@ -1,12 +1,14 @@
 """bench_pipeline: frames/s and per-stage latency of the CSR pipeline through ROS (separate processes) against
 the same work in-process, measured side by side in one run, plus CPU time and peak memory of every node.
 
-    bench_pipeline [--episode bags/room200000] [--phase walkthrough] [--rate 4.0] [--json out.json]
+    bench_pipeline [--episode bags/room200000] [--phase walkthrough] [--rate 4.0] [--pace N] [--json out.json]
 
 In-process: detection filter, encode_frame and the M_CSR + state-graph update, frame by frame. Through ROS:
 the bag is replayed at `rate` x its 5 Hz into detector -> encoder -> graph_builder; a recorder stamps the
 arrival of every image, detection array, local graph and graph update, which gives each stage's latency per
 frame. A rate above what the encoder sustains shows the saturated throughput and the drops it causes.
+With --pace N the same replay runs once more with the bag_player waiting for the graph updates (at most N
+frames in flight): the throughput the node graph sustains without dropping a frame.
 """
 
 from __future__ import annotations
@@ -68,7 +70,9 @@ def in_process(bag: Path, threads: int) -> dict[str, float]:
     }  # fmt: skip
 
 
-def through_ros(bag: Path, rate: float, threads: int, work: Path) -> tuple[dict[str, float], dict]:
+def through_ros(
+    bag: Path, rate: float, threads: int, work: Path, pace: int = 0
+) -> tuple[dict[str, float], dict]:
     recording = work / "recording"
     recorder = [sys.executable, "-m", "csr_ros.tools.echo", *TOPICS, "--record", str(recording), "--quiet"]
     launcher = launch.Launcher()
@@ -80,8 +84,10 @@ def through_ros(bag: Path, rate: float, threads: int, work: Path) -> tuple[dict[
         launch.ProcessSpec("recorder", recorder),
     ]
     wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1]"
+    paced = [f"pace_topic:={launch.PACE_TOPIC}", f"max_in_flight:={pace}"] if pace else []
     player = launch.ProcessSpec(
-        "bag_player", launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait])
+        "bag_player",
+        launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait, *paced]),
     )
     code = launch.run(launcher, specs, player, until=None, drain_timeout_s=5.0)
     if code != 0:
@@ -110,6 +116,12 @@ def through_ros(bag: Path, rate: float, threads: int, work: Path) -> tuple[dict[
     return result, launcher.final_usage
 
 
+def ros_row(label: str, r: dict[str, float]) -> list[str]:
+    """One table row of a run through ROS."""
+    stages = ("fps", "detector_ms", "encoder_ms", "graph_builder_ms", "total_ms")
+    return [label, f"{r['frames']}/{r['frames_in']}", *(f"{r[k]:.1f}" for k in stages)]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench_pipeline", description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -120,8 +132,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads, in-process and in the encoder node"
     )
+    paced_help = "also replay paced: at most N frames without their graph update (0: no)"
+    parser.add_argument("--pace", type=int, default=0, metavar="N", help=paced_help)
     parser.add_argument("--json", type=Path, default=None, help="also save the numbers here")
     args = parser.parse_args(argv)
+    if args.pace < 0:
+        parser.error("--pace must be >= 0")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     bag = (args.episode or default_episode()) / args.phase
@@ -130,14 +146,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     local = in_process(bag, args.threads)
     with tempfile.TemporaryDirectory() as work:
         ros, usage = through_ros(bag, args.rate, args.threads, Path(work))
+    paced = None
+    if args.pace:
+        with tempfile.TemporaryDirectory() as work:
+            paced, _ = through_ros(bag, args.rate, args.threads, Path(work), args.pace)
     rows = [
         ["in-process", f"{local['frames']}/{local['frames']}", f"{local['fps']:.1f}",
          f"{local['detect_ms']:.1f}", f"{local['encode_ms']:.1f}", f"{local['update_ms']:.1f}",
          f"{local['total_ms']:.1f}"],
-        [f"ROS at {args.rate:g}x", f"{ros['frames']}/{ros['frames_in']}", f"{ros['fps']:.1f}",
-         f"{ros['detector_ms']:.1f}", f"{ros['encoder_ms']:.1f}", f"{ros['graph_builder_ms']:.1f}",
-         f"{ros['total_ms']:.1f}"],
+        ros_row(f"ROS at {args.rate:g}x", ros),
     ]  # fmt: skip
+    if paced is not None:
+        rows.append(ros_row(f"ROS at {args.rate:g}x, paced ({args.pace} in flight)", paced))
     headers = ["run", "frames merged", "frames/s", "detector ms", "encoder ms", "graph ms", "total ms"]
     print(format_table(headers, rows))
     print(f"ROS / in-process frames/s: {ros['fps'] / local['fps']:.2f} (median per-frame latency, same run)")
@@ -145,7 +165,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_table(["process", "CPU s", "peak MB"], usage_rows))
     if args.json:
         args.json.write_text(
-            json.dumps({"machine": machine, "in_process": local, "ros": ros, "usage": usage}, indent=1)
+            json.dumps(
+                {"machine": machine, "in_process": local, "ros": ros, "ros_paced": paced, "usage": usage},
+                indent=1,
+            )
         )
     return 0
 
