@@ -13,13 +13,14 @@ from test.ros_helpers import RELIABLE, REPO_ROOT, node_command, processes, ros_p
 
 BAG = REPO_ROOT / "bags" / "room200000" / "walkthrough"
 IMAGES = "/camera/image_raw/compressed"
-OFFSET_S = 26.0  # the last ~4 s of the bag: about 20 frames
+OFFSET_S, DURATION_S = 25.0, 3.0  # 3 s of the bag: 15 frames
 
 
-def _images_after_offset() -> int:
+def _images_played() -> int:
     with open_bag(BAG) as bag:
         first = bag.start_time_ns + int(OFFSET_S * 1e9)
-        return sum(1 for m in bag.messages([IMAGES]) if m.timestamp_ns >= first)
+        end = first + int(DURATION_S * 1e9)
+        return sum(1 for m in bag.messages([IMAGES]) if first <= m.timestamp_ns < end)
 
 
 def test_player_waits_for_answers_then_gives_up_on_a_silent_consumer(
@@ -29,7 +30,7 @@ def test_player_waits_for_answers_then_gives_up_on_a_silent_consumer(
     from sensor_msgs.msg import CompressedImage
 
     answered, timeout_s = 4, 1.5
-    expected = _images_after_offset()
+    expected = _images_played()
     arrivals: list[tuple[float, int]] = []  # (monotonic time, stamp) of every image received
     with processes(ros_env, tmp_path) as start, ros_peer(ros_env) as peer:
         answers = peer.create_publisher(LocalGraph, "csr/local_graph", RELIABLE)
@@ -40,7 +41,8 @@ def test_player_waits_for_answers_then_gives_up_on_a_silent_consumer(
                 answers.publish(LocalGraph(header=msg.header))
 
         peer.create_subscription(CompressedImage, "camera/image_raw/compressed", on_image, RELIABLE)
-        params = [f"bags:=[{BAG}]", "rate:=20.0", f"start_offset_s:={OFFSET_S}", "topics:=[" + IMAGES + "]",
+        params = [f"bags:=[{BAG}]", "rate:=20.0", f"start_offset_s:={OFFSET_S}", f"duration_s:={DURATION_S}",
+                  "topics:=[" + IMAGES + "]",
                   f"wait_for:=[{IMAGES}=1]", "pace_topic:=csr/local_graph", "max_in_flight:=2",
                   f"pace_timeout_s:={timeout_s}"]  # fmt: skip
         player = start("bag_player", node_command("bag_player", *params))
@@ -50,8 +52,8 @@ def test_player_waits_for_answers_then_gives_up_on_a_silent_consumer(
     assert player.proc.returncode == 0, log
     assert "pacing: at most 2 frames in flight until /csr/local_graph answers" in log
     assert f"no answer on csr/local_graph for {timeout_s:g} s" in log
-    # Nothing is lost: every frame of the played stretch arrived, in order.
-    assert len(arrivals) == expected > answered + 4
+    # Nothing is lost: every frame of the played stretch (and none after it) arrived, in order.
+    assert len(arrivals) == expected == 15
     assert [s for _, s in arrivals] == sorted(s for _, s in arrivals)
     # The first unanswered frames go out at once (window of 2); the next one only after the timeout.
     stalled = arrivals[answered + 2][0] - arrivals[answered][0]

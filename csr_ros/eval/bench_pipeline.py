@@ -1,7 +1,8 @@
 """bench_pipeline: frames/s and per-stage latency of the CSR pipeline through ROS (separate processes) against
 the same work in-process, measured side by side in one run, plus CPU time and peak memory of every node.
 
-    bench_pipeline [--episode bags/room200000] [--phase walkthrough] [--rate 4.0] [--pace N] [--json out.json]
+    bench_pipeline [--episode bags/room200000] [--phase walkthrough] [--rate 4.0] [--pace N] [--seconds S]
+                   [--json out.json]
 
 In-process: detection filter, encode_frame and the M_CSR + state-graph update, frame by frame. Through ROS:
 the bag is replayed at `rate` x its 5 Hz into detector -> encoder -> graph_builder; a recorder stamps the
@@ -40,17 +41,21 @@ from csr_ros.tools.demo import default_episode
 TOPICS = ("/camera/image_raw/compressed", "/csr/detections", "/csr/local_graph", "/csr/graph_updates")
 
 
-def in_process(bag: Path, threads: int) -> dict[str, float]:
-    """The same work as the node graph (the detector backend of config/csr.yaml), frame by frame."""
+def in_process(bag: Path, threads: int, seconds: float = 0.0) -> dict[str, float]:
+    """The same work as the node graph (the detector backend of config/csr.yaml), frame by frame; with
+    `seconds`, the frames of the bag's first `seconds` only."""
     torch.set_num_threads(threads)
     detection, mapping, _ = load_pipeline_configs()
     detector = FrameDetector(detection)
     encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16="auto")
     phase = read_episode(bag)
+    steps = phase.steps
+    if seconds:
+        steps = [s for s in steps if s.stamp_ns < steps[0].stamp_ns + int(seconds * 1e9)]
     phase_map = PhaseMap.create(phase.phase, mapping)
     detect_ms, encode_ms, update_ms = [], [], []
     t_start = time.perf_counter()
-    for step in phase.steps:
+    for step in steps:
         t0 = time.perf_counter()
         boxes, _ = detector(step)
         t1 = time.perf_counter()
@@ -64,14 +69,14 @@ def in_process(bag: Path, threads: int) -> dict[str, float]:
     wall = time.perf_counter() - t_start
     total = np.add(np.add(detect_ms, encode_ms), update_ms)
     return {
-        "frames": len(phase.steps), "fps": len(phase.steps) / wall, "detect_ms": float(np.median(detect_ms)),
+        "frames": len(steps), "fps": len(steps) / wall, "detect_ms": float(np.median(detect_ms)),
         "encode_ms": float(np.median(encode_ms)), "update_ms": float(np.median(update_ms)),
         "total_ms": float(np.median(total)), "backend": detection.backend,
     }  # fmt: skip
 
 
 def through_ros(
-    bag: Path, rate: float, threads: int, work: Path, pace: int = 0
+    bag: Path, rate: float, threads: int, work: Path, pace: int = 0, seconds: float = 0.0
 ) -> tuple[dict[str, float], dict]:
     recording = work / "recording"
     recorder = [sys.executable, "-m", "csr_ros.tools.echo", *TOPICS, "--record", str(recording), "--quiet"]
@@ -84,10 +89,11 @@ def through_ros(
         launch.ProcessSpec("recorder", recorder),
     ]
     wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1]"
-    paced = [f"pace_topic:={launch.PACE_TOPIC}", f"max_in_flight:={pace}"] if pace else []
+    extra = [f"pace_topic:={launch.PACE_TOPIC}", f"max_in_flight:={pace}"] if pace else []
+    extra += [f"duration_s:={seconds}"] if seconds else []
     player = launch.ProcessSpec(
         "bag_player",
-        launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait, *paced]),
+        launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait, *extra]),
     )
     code = launch.run(launcher, specs, player, until=None, drain_timeout_s=5.0)
     if code != 0:
@@ -132,24 +138,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads, in-process and in the encoder node"
     )
+    parser.add_argument(
+        "--seconds", type=float, default=0.0, help="only the bag's first S seconds, both ways (0: all)"
+    )
     paced_help = "also replay paced: at most N frames without their graph update (0: no)"
     parser.add_argument("--pace", type=int, default=0, metavar="N", help=paced_help)
     parser.add_argument("--json", type=Path, default=None, help="also save the numbers here")
     args = parser.parse_args(argv)
-    if args.pace < 0:
-        parser.error("--pace must be >= 0")
+    if args.pace < 0 or args.seconds < 0:
+        parser.error("--pace and --seconds must be >= 0")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     bag = (args.episode or default_episode()) / args.phase
     machine = f"{platform.machine()}, {os.cpu_count()} cores, CPU only"
     print(f"[bench_pipeline] {bag}, {machine}, detector backend from config/csr.yaml", flush=True)
-    local = in_process(bag, args.threads)
+    local = in_process(bag, args.threads, args.seconds)
     with tempfile.TemporaryDirectory() as work:
-        ros, usage = through_ros(bag, args.rate, args.threads, Path(work))
+        ros, usage = through_ros(bag, args.rate, args.threads, Path(work), seconds=args.seconds)
     paced = None
     if args.pace:
         with tempfile.TemporaryDirectory() as work:
-            paced, _ = through_ros(bag, args.rate, args.threads, Path(work), args.pace)
+            paced, _ = through_ros(bag, args.rate, args.threads, Path(work), args.pace, args.seconds)
     rows = [
         ["in-process", f"{local['frames']}/{local['frames']}", f"{local['fps']:.1f}",
          f"{local['detect_ms']:.1f}", f"{local['encode_ms']:.1f}", f"{local['update_ms']:.1f}",
@@ -161,6 +170,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     headers = ["run", "frames merged", "frames/s", "detector ms", "encoder ms", "graph ms", "total ms"]
     print(format_table(headers, rows))
     print(f"ROS / in-process frames/s: {ros['fps'] / local['fps']:.2f} (median per-frame latency, same run)")
+    if paced is not None:
+        print(f"paced ROS / in-process frames/s: {paced['fps'] / local['fps']:.2f} (every frame merged)")
     usage_rows = [[n, f"{u['cpu_s']:.1f}", f"{u['peak_rss_mb']:.0f}"] for n, u in usage.items()]
     print(format_table(["process", "CPU s", "peak MB"], usage_rows))
     if args.json:

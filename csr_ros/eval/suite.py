@@ -284,7 +284,8 @@ def speed(out: Path, size: Size, log: Callable[[str], None]) -> dict[str, Any]:
         raise RuntimeError("bench_graph_update failed")
     results["graph_update"] = json.loads((out / "speed_graph.json").read_text())
     log("[speed] the pipeline through ROS against in-process")
-    if bench_pipeline.main(["--json", str(out / "speed_pipeline.json")]) != 0:
+    args = ["--json", str(out / "speed_pipeline.json")] + (["--seconds", "8"] if size.quick else [])
+    if bench_pipeline.main(args) != 0:
         raise RuntimeError("bench_pipeline failed")
     results["pipeline"] = json.loads((out / "speed_pipeline.json").read_text())
     return results

@@ -59,6 +59,8 @@ class BagPlayer(Node):
         self.start_offset_s = float(
             declare(self, "start_offset_s", 0.0, "skip this many seconds of each bag")
         )
+        play_for = "play at most this many seconds of each bag, from start_offset_s (0: to the end)"
+        self.duration_s = float(declare(self, "duration_s", 0.0, play_for))
         self.topics = declare(self, "topics", [], "only these topics (empty: all recorded topics)", str)
         self.wait_for_subscribers = int(
             declare(self, "wait_for_subscribers", 0, "before playing, wait until this many subscribers "
@@ -91,8 +93,10 @@ class BagPlayer(Node):
             )
         if not self.rate > 0:
             raise ValueError(f"rate must be > 0, got {self.rate}")
-        if self.start_offset_s < 0:
-            raise ValueError(f"start_offset_s must be >= 0, got {self.start_offset_s}")
+        if self.start_offset_s < 0 or self.duration_s < 0:
+            raise ValueError(
+                f"start_offset_s and duration_s must be >= 0, got {self.start_offset_s}, {self.duration_s}"
+            )
         # Open every bag now, so a missing or corrupt one fails before anything is published.
         for path in self.bags:
             with open_bag(path) as bag:
@@ -200,6 +204,7 @@ class BagPlayer(Node):
             paced = self._pace_source_of(bag, wanted) if self.window is not None else None
             paced_cls = message_class(bag.topics[paced]) if paced else None
             first = bag.start_time_ns + int(self.start_offset_s * 1e9)
+            end = first + int(self.duration_s * 1e9) if self.duration_s else None
             total = sum(bag.topic_counts[t] for t in wanted)
             wall0 = started = time.monotonic()
             last_log = wall0
@@ -209,6 +214,8 @@ class BagPlayer(Node):
             for message in bag.messages(wanted):
                 if message.timestamp_ns < first:
                     continue
+                if end is not None and message.timestamp_ns >= end:
+                    break
                 if paced_cls is not None and message.topic == paced:
                     wall0 += self._wait_for_window(room=True)  # the bag's clock stops meanwhile
                 due = wall0 + (message.timestamp_ns - first) / 1e9 / self.rate
