@@ -23,7 +23,7 @@ def test_episode_closed_loop_through_the_node_graph(tmp_path: Path, ros_env: dic
     # object, so the plan has objects to fetch and the robot really executes Pickup and Place.
     args = ["--sim-room", str(SEED), "--set", "detector.backend=gt", "--set", "encoder.threads=1",
             "--set", "change_detector.moved_threshold=1.0", "--set", "sim_robot.trajectory=heuristic",
-            "--set", "sim_robot.steps=60", "--set", f"sim_robot.result_path={result_path}",
+            "--set", "sim_robot.steps=30", "--set", f"sim_robot.result_path={result_path}",
             "--set", "sim_robot.max_actions=300", "--pace", "2"]  # fmt: skip
     out = launch(args, ros_env)
     logs = out.stdout[-6000:] + out.stderr[-3000:]
