@@ -56,7 +56,7 @@ class Size:
 
 
 SIZES = {
-    "tiny": Size(1, 1, 15, 2, 4, 40, 1, quick=True),
+    "tiny": Size(1, 1, 10, 2, 4, 40, 1, quick=True),
     "reduced": Size(6, 12, 150, 10, 20, 400, 3),
     "full": Size(100, 100, 150, 40, 20, 2000, 5),
 }
