@@ -11,6 +11,7 @@ from typing import Any
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -33,6 +34,8 @@ SNAPSHOT_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=4, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )  # fmt: skip
+
+RCLError = _rclpy.RCLError  # rclpy exposes it only through its C extension (as rclpy.action.server does)
 
 _ARRAY_TYPES = {
     str: Parameter.Type.STRING_ARRAY,
@@ -119,6 +122,11 @@ def run_node(
         run(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # Ctrl-C (rclpy's signal handler shuts the context down) landed while the executor was building its
+        # wait set: that is a clean stop too. With the context still valid it is a real error.
+        if rclpy.ok():
+            raise
     except (ValueError, OSError) as exc:
         if node is not None:
             node.get_logger().fatal(str(exc))

@@ -1,0 +1,38 @@
+"""nodes.common.run_node: how a node's main() ends (in this process, on the test's isolated domain)."""
+
+from __future__ import annotations
+
+import pytest
+import rclpy
+from rclpy.node import Node
+
+from csr_ros.nodes.common import RCLError, run_node
+
+
+@pytest.fixture(autouse=True)
+def isolated_domain(monkeypatch: pytest.MonkeyPatch, worker_domain_id: int) -> None:
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(worker_domain_id))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def _node() -> Node:
+    return Node("run_node_test")
+
+
+def test_ctrl_c_while_the_executor_builds_its_wait_set_is_a_clean_stop() -> None:
+    # rclpy's SIGINT handler shuts the context down; an executor between two waits then fails with
+    # RCLError ("the given context is not valid") instead of ExternalShutdownException.
+    def interrupted(node: Node) -> None:
+        rclpy.shutdown()
+        raise RCLError("failed to initialize wait set: the given context is not valid")
+
+    assert run_node(_node, ["test"], run=interrupted) == 0
+
+
+def test_an_rcl_error_with_a_valid_context_is_not_swallowed() -> None:
+    def broken(node: Node) -> None:
+        raise RCLError("something else went wrong")
+
+    with pytest.raises(RCLError, match="something else"):
+        run_node(_node, ["test"], run=broken)
+    assert not rclpy.ok()  # run_node still shut rclpy down
