@@ -89,8 +89,7 @@ def through_ros(
         launch.ProcessSpec("recorder", recorder),
     ]
     wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1]"
-    extra = [f"pace_topic:={launch.PACE_TOPIC}", f"max_in_flight:={pace}"] if pace else []
-    extra += [f"duration_s:={seconds}"] if seconds else []
+    extra = launch.pace_params(pace) + ([f"duration_s:={seconds}"] if seconds else [])
     player = launch.ProcessSpec(
         "bag_player",
         launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait, *extra]),

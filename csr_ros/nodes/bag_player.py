@@ -25,7 +25,14 @@ from rosgraph_msgs.msg import Clock
 
 from csr_ros.bag.reader import Bag, open_bag
 from csr_ros.conversions import stamp_to_ns
-from csr_ros.nodes.common import RELIABLE_QOS, declare, run_node, spin_for, wait_for_subscriptions
+from csr_ros.nodes.common import (
+    RELIABLE_QOS,
+    declare,
+    run_node,
+    spin_for,
+    spin_until_window,
+    wait_for_subscriptions,
+)
 from csr_ros.pacing import InFlightWindow
 
 
@@ -167,17 +174,8 @@ class BagPlayer(Node):
 
     def _wait_for_window(self, room: bool) -> float:
         """Spin until the window has room for one more frame (room) or is empty; returns the time waited."""
-        window = self.window
-        assert window is not None
-        start = time.monotonic()
-        while window.full() if room else len(window) > 0:
-            rclpy.spin_once(self, timeout_sec=0.05)
-            if given_up := window.give_up_if_stalled(time.monotonic()):
-                self.get_logger().warning(
-                    f"pacing: no answer on {self.pace_topic} for {window.timeout_s:g} s; going on without "
-                    f"{given_up} frames ({window.given_up} so far)"
-                )
-        waited = time.monotonic() - start
+        assert self.window is not None
+        waited = spin_until_window(self, self.window, room, self.pace_topic)
         self.paused_s += waited
         return waited
 

@@ -16,6 +16,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from csr_ros.pacing import InFlightWindow
+
 # Camera-like streams. Best effort subscribers match both best-effort (real cameras) and reliable
 # (bag_player) publishers; depth 10 rides out a slow callback without loss on loopback.
 SENSOR_QOS = QoSProfile(
@@ -81,6 +83,20 @@ def wait_for_subscriptions(
             raise TimeoutError(f"subscribers still missing after {timeout_s:.0f} s: {counts}")
         rclpy.spin_once(node, timeout_sec=0.05)
     spin_for(node, settle_s)
+
+
+def spin_until_window(node: Node, window: InFlightWindow, room: bool, answers: str) -> float:
+    """Spin until the paced source's `window` has room for one more frame (room) or is empty, giving up on
+    stalled frames with a warning naming `answers` (the topic that answers); returns the time waited."""
+    start = time.monotonic()
+    while window.full() if room else len(window) > 0:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        if given_up := window.give_up_if_stalled(time.monotonic()):
+            node.get_logger().warning(
+                f"pacing: no answer on {answers} for {window.timeout_s:g} s; going on without {given_up} "
+                f"frames ({window.given_up} so far)"
+            )
+    return time.monotonic() - start
 
 
 def final_log(node: Node) -> Callable[[str], None]:

@@ -45,6 +45,7 @@ from csr_ros.nodes.common import (
     declare,
     run_node,
     spin_for,
+    spin_until_window,
     wait_for_subscriptions,
 )
 from csr_ros.pacing import InFlightWindow
@@ -205,16 +206,8 @@ class SimRobot(Node):
     def wait_for_pipeline(self, room: bool) -> float:
         """Spin until at most max_in_flight - 1 frames (room) or none await their graph update; returns the
         time waited."""
-        window = self.window
-        assert window is not None
-        start = time.monotonic()
-        while window.full() if room else len(window) > 0:
-            rclpy.spin_once(self, timeout_sec=0.05)
-            if given_up := window.give_up_if_stalled(time.monotonic()):
-                self.get_logger().warning(
-                    f"no graph update for {window.timeout_s:g} s; going on without {given_up} frames"
-                )
-        return time.monotonic() - start
+        assert self.window is not None
+        return spin_until_window(self, self.window, room, "csr/graph_updates")
 
     def run(self) -> None:
         from csr_ros.eval.rearrangement import ViewIndex, add_views, execute_plan

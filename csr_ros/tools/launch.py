@@ -55,6 +55,11 @@ def node_command(node: str, params_file: Path | None, overrides: Sequence[str] =
     return command
 
 
+def pace_params(max_in_flight: int) -> list[str]:
+    """The bag_player parameters that pace it by the graph updates (none for 0)."""
+    return [f"pace_topic:={PACE_TOPIC}", f"max_in_flight:={max_in_flight}"] if max_in_flight else []
+
+
 def parse_overrides(items: Sequence[str]) -> dict[str, list[str]]:
     """NODE.PARAM=VALUE items grouped by node, as PARAM:=VALUE strings."""
     grouped: dict[str, list[str]] = {}
@@ -264,10 +269,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         image_subs = sum(n in ("detector", "encoder", "annotator") for n in args.nodes)
         step_subs = sum(n in ("graph_builder", "change_detector", "planner") for n in args.nodes)
         wait = [f"/camera/image_raw/compressed={image_subs}", f"/agent/step={step_subs}"]
-        pace = [f"pace_topic:={PACE_TOPIC}", f"max_in_flight:={args.pace}"] if args.pace else []
         player_overrides = [
             f"bags:=[{', '.join(str(b) for b in args.bags)}]", f"rate:={args.rate}",
-            f"wait_for:=[{', '.join(wait)}]", *pace, *overrides.get(PLAYER, []),
+            f"wait_for:=[{', '.join(wait)}]", *pace_params(args.pace), *overrides.get(PLAYER, []),
         ]  # fmt: skip
         player = ProcessSpec(PLAYER, node_command(PLAYER, params, player_overrides))
     until = args.until
