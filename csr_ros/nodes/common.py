@@ -10,7 +10,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -119,7 +119,7 @@ def print_help(name: str, doc: str | None) -> None:
 
 
 def run_node(
-    factory: Callable[[], Node], args: Sequence[str] | None = None, run: Callable[[Node], None] = rclpy.spin
+    factory: Callable[[], Node], args: Sequence[str] | None = None, run: Callable[[Node], None] | None = None
 ) -> int:
     """rclpy.init, build, `run` (default: spin); Ctrl-C and SIGTERM end it cleanly. Returns the exit code:
     0, or 2 with a clear message when start-up or `run` fails with ValueError or OSError (FileNotFoundError,
@@ -134,8 +134,14 @@ def run_node(
     node: Node | None = None
     code = 0
     try:
+        # The executor exists before the node logs that it is up: a Ctrl-C that lands inside an executor's
+        # __init__ leaves it half-built, and its __del__ then prints a traceback.
+        executor = SingleThreadedExecutor() if run is None else None
         node = factory()
-        run(node)
+        if executor is not None:
+            rclpy.spin(node, executor)
+        else:
+            run(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:
