@@ -54,7 +54,7 @@ setup(
     ],
     package_data={"csr_ros.model": ["weights/*.pt", "weights/*.md"]},
     install_requires=["setuptools"],
-    extras_require={"test": ["pytest", "hypothesis"]},
+    extras_require={"test": ["pytest", "pytest-xdist", "hypothesis"]},
     zip_safe=False,
     maintainer="csr_ros developers",
     maintainer_email="csr-ros@example.org",
