@@ -12,8 +12,9 @@ PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
 .PHONY: setup test demo eval eval-full weights lint bench bench-sim bench-pipeline bags clean help
-# The suite runs on every core (pytest-xdist), a test file per worker so that a file's module fixtures run once;
-# at most 4 workers, since the end-to-end tests start whole node graphs. TEST_WORKERS=0 runs it in one process.
+# The suite runs on every core (pytest-xdist), a test file per worker so that a file's module fixtures run once,
+# the longest files first (test/conftest.py); at most 4 workers, since the end-to-end tests start whole node
+# graphs. TEST_WORKERS=0 runs it in one process.
 TEST_WORKERS ?= auto
 BAG_SEED := 200000
 BAG_EPISODES := 2
@@ -70,7 +71,7 @@ $(VENV)/.stamp-csr_ros: $(PKG_SOURCES) $(VENV)/.stamp-csr_msgs
 	@echo "[setup] done: executables are in .venv/bin (on a native ROS install: ros2 run csr_ros <exe>)"
 
 test: setup
-	$(BIN)/python -m pytest test -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
+	$(BIN)/python -m pytest test -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
 demo: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_demo --episode bags/room200000 --out runs/demo

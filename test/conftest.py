@@ -1,4 +1,5 @@
-"""Shared fixtures: an isolated ROS environment for tests that start ROS processes, and one torch thread."""
+"""Shared fixtures (an isolated ROS environment for tests that start ROS processes, one torch thread) and the
+order of the test files."""
 
 from __future__ import annotations
 
@@ -11,6 +12,27 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 VENV_BIN = Path(sys.executable).parent
+
+# The longest test files, longest first (seconds on 2 AMD EPYC cores, one process). `make test` hands whole
+# files to its workers in collection order (pytest-xdist --dist loadfile --no-loadscope-reorder), so these
+# start first and the short files fill in around them: a long file that started last would run alone at the
+# end while the other workers idle (on 2 cores the CPU is busy either way; this is for larger machines).
+LONGEST_FILES_FIRST = (
+    "test_eval_suite.py",  # ~200 s: the tiny evaluation suite, the episode runner
+    "test_pipeline_e2e.py",  # ~185 s: the demo through the node graph, the in-process reference
+    "test_package_layout.py",  # ~160 s: colcon build, every executable's --help
+    "test_nodes_bad_input.py",  # ~120 s: every node's bad-input cases, the kill test
+    "test_sim_robot_closed_loop.py",  # ~60 s
+    "test_sim_trajectories.py",
+    "test_detector.py",
+    "test_bag_player_pacing.py",
+    "test_node_annotator.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file keeps its own order
 
 
 @pytest.fixture
