@@ -178,6 +178,51 @@ def test_turned_triplets_swap_positive_and_negative_for_the_moved_query(files, t
         with_hard_negatives(make_sampler(data, "scene"), data, trip, 2, turn_round_fraction=2.0)
 
 
+def _drawn_triplets(batch, trip: RetrievalSet, count: int) -> list[int]:
+    """The triplet index of each of a batch's first `count` (hard-negative) rows, found by its boxes."""
+    known = np.concatenate([trip.query_boxes, trip.positive_boxes, trip.negative_boxes], axis=1)
+    found = []
+    for r in range(count):
+        rows = np.stack([getattr(batch, f"{role}_boxes_{k}")[r] for role in ("query", "key", "negative")
+                         for k in "ij"])  # fmt: skip
+        found.append(int(np.nonzero((known == rows).all(axis=(1, 2)))[0][0]))
+    return found
+
+
+def test_small_shift_weight_draws_the_small_shift_triplets_that_much_more_often(files) -> None:
+    from csr_ros.model.moco import TrainConfig
+
+    data, trip = TrainingSet.load(files[0]), RetrievalSet.load(files[1])
+    shift = trip.moved_box_shift
+    px = float(np.median(shift))
+    small = shift < px
+    assert 0 < small.sum() < len(trip)
+    share = {}
+    for weight in (1, 4):
+        sampler = with_hard_negatives(
+            make_sampler(data, "scene"), data, trip, 8, small_shift_weight=weight, small_shift_px=px
+        )
+        rng = np.random.default_rng(5)
+        drawn = [t for _ in range(40) for t in _drawn_triplets(sampler(rng, 8), trip, 8)]
+        share[weight] = float(small[drawn].mean())
+    expected = {w: w * small.sum() / (w * small.sum() + (~small).sum()) for w in (1, 4)}
+    for w in (1, 4):  # 320 draws: a standard error under 0.03
+        assert abs(share[w] - expected[w]) < 0.1, (share, expected)
+    # Weight 1 is the uniform draw of before: the same triplets for the same generator.
+    uniform = with_hard_negatives(make_sampler(data, "scene"), data, trip, 8)
+    plain = with_hard_negatives(make_sampler(data, "scene"), data, trip, 8, small_shift_weight=1)
+    a, b = uniform(np.random.default_rng(9), 8), plain(np.random.default_rng(9), 8)
+    assert _drawn_triplets(a, trip, 8) == _drawn_triplets(b, trip, 8)
+    with pytest.raises(ValueError, match="small_shift_weight must be"):
+        TrainConfig(small_shift_weight=0)
+    with pytest.raises(ValueError, match="small_shift_weight must be"):
+        TrainConfig(small_shift_weight=2.5)
+    with pytest.raises(ValueError, match="needs hard negatives"):
+        TrainConfig(small_shift_weight=3)
+    with pytest.raises(ValueError, match="small_shift_px must be"):
+        TrainConfig(small_shift_px=0.0)
+
+
 def test_turn_round_fraction_is_checked(
     tmp_path: Path, files, turned, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -96,6 +96,11 @@ class TrainConfig:
     # away from where the room's queries show it, so an encoder that has seen the room could score how
     # typical a layout is instead of comparing the views.
     turn_round_fraction: float = 0.0
+    # Hard negatives whose moved box shifts less than small_shift_px (of the triplet set's frame) between the
+    # positive and the negative view, where encoders are near chance, are drawn small_shift_weight times as
+    # often as the others (1: uniform).
+    small_shift_weight: int = 1
+    small_shift_px: float = 40.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("scene", "object"):
@@ -120,6 +125,12 @@ class TrainConfig:
             raise ValueError(f"turn_round_fraction must be in [0, 1], got {self.turn_round_fraction}")
         if self.turn_round_fraction and not self.hard_negatives_per_batch:
             raise ValueError("turn_round_fraction needs hard negatives (hard_negatives_per_batch > 0)")
+        if not (isinstance(self.small_shift_weight, int) and self.small_shift_weight >= 1):
+            raise ValueError(f"small_shift_weight must be an integer >= 1, got {self.small_shift_weight!r}")
+        if not self.small_shift_px > 0.0:
+            raise ValueError(f"small_shift_px must be > 0, got {self.small_shift_px}")
+        if self.small_shift_weight > 1 and not self.hard_negatives_per_batch:
+            raise ValueError("small_shift_weight needs hard negatives (hard_negatives_per_batch > 0)")
         if not 0.0 < self.crop_min_scale <= 1.0:
             raise ValueError(f"crop_min_scale must be in (0, 1], got {self.crop_min_scale}")
         resolve_bf16(self.bf16)  # ValueError for anything but true, false, "auto"

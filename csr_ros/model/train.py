@@ -59,15 +59,25 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     triplets: RetrievalSet,
     per_batch: int,
     turn_round_fraction: float = 0.0,
+    small_shift_weight: int = 1,
+    small_shift_px: float = 40.0,
 ):
     """`base` with its batch's first `per_batch` samples replaced by triplets (query, positive key, hard
-    negative) drawn uniformly from `triplets`. A triplet's group is the training set's group of the same
-    pair and configuration, so a base sample of that pair is never its in-batch negative.
+    negative) drawn from `triplets`: uniformly, or with the triplets whose moved box shifts less than
+    `small_shift_px` drawn `small_shift_weight` times as often. A triplet's group is the training set's group
+    of the same pair and configuration, so a base sample of that pair is never its in-batch negative.
 
     A share `turn_round_fraction` of the triplets that have a moved query is turned round: the query's pose
     after the move, keyed to the negative's view, against the positive's view (the pair before the move)."""
     if not 0.0 <= turn_round_fraction <= 1.0:
         raise ValueError(f"turn_round_fraction must be in [0, 1], got {turn_round_fraction}")
+    if small_shift_weight < 1:
+        raise ValueError(f"small_shift_weight must be >= 1, got {small_shift_weight}")
+    # What is drawn: each triplet once, the small-shift ones (small_shift_weight - 1) more times.
+    draw = np.arange(len(triplets))
+    if small_shift_weight > 1:
+        small = draw[triplets.moved_box_shift < small_shift_px]
+        draw = np.concatenate([draw, np.repeat(small, small_shift_weight - 1)])
     if turn_round_fraction and triplets.moved_query_frame is None:
         raise ValueError("turning triplets round needs a triplet set built with --moved-query")
     if turn_round_fraction and not triplets.has_moved_query.any():
@@ -81,7 +91,7 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
 
     def sample(rng: np.random.Generator, batch: int) -> PairBatch:
         rest = base(rng, batch - per_batch) if batch > per_batch else None
-        t = rng.integers(len(triplets), size=per_batch)
+        t = draw[rng.integers(len(draw), size=per_batch)]
         q_frame, q_boxes = triplets.query_frame[t], triplets.query_boxes[t]
         k_frame, k_boxes = triplets.positive_frame[t], triplets.positive_boxes[t]
         n_frame, n_boxes = triplets.negative_frame[t], triplets.negative_boxes[t]
@@ -207,7 +217,13 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         try:
             sampler = with_hard_negatives(
-                sampler, data, triplets, config.hard_negatives_per_batch, config.turn_round_fraction
+                sampler,
+                data,
+                triplets,
+                config.hard_negatives_per_batch,
+                config.turn_round_fraction,
+                config.small_shift_weight,
+                config.small_shift_px,
             )
         except ValueError as exc:
             print(f"[train_encoder] error: hard negatives {config.hard_negatives}: {exc}", file=sys.stderr)
