@@ -208,11 +208,11 @@ def test_small_shift_weight_draws_the_small_shift_triplets_that_much_more_often(
     expected = {w: w * small.sum() / (w * small.sum() + (~small).sum()) for w in (1, 4)}
     for w in (1, 4):  # 320 draws: a standard error under 0.03
         assert abs(share[w] - expected[w]) < 0.1, (share, expected)
-    # Weight 1 is the uniform draw of before: the same triplets for the same generator.
-    uniform = with_hard_negatives(make_sampler(data, "scene"), data, trip, 8)
+    # Weight 1 is the uniform draw of before: one generator call over the triplets, nothing remapped (a
+    # batch of only hard negatives draws no base samples first).
     plain = with_hard_negatives(make_sampler(data, "scene"), data, trip, 8, small_shift_weight=1)
-    a, b = uniform(np.random.default_rng(9), 8), plain(np.random.default_rng(9), 8)
-    assert _drawn_triplets(a, trip, 8) == _drawn_triplets(b, trip, 8)
+    uniform = np.random.default_rng(9).integers(len(trip), size=8).tolist()
+    assert _drawn_triplets(plain(np.random.default_rng(9), 8), trip, 8) == uniform
     with pytest.raises(ValueError, match="small_shift_weight must be"):
         TrainConfig(small_shift_weight=0)
     with pytest.raises(ValueError, match="small_shift_weight must be"):
