@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import time
+
 import pytest
 import rclpy
 from rclpy.node import Node
@@ -36,3 +40,19 @@ def test_an_rcl_error_with_a_valid_context_is_not_swallowed() -> None:
     with pytest.raises(RCLError, match="something else"):
         run_node(_node, ["test"], run=broken)
     assert not rclpy.ok()  # run_node still shut rclpy down
+
+
+class _InterruptedWhileClosing(Node):
+    def __init__(self) -> None:
+        super().__init__("run_node_test")
+
+    def close(self) -> None:
+        os.kill(os.getpid(), signal.SIGINT)  # lands while the node cleans up, as a launcher's stop can
+        time.sleep(0.2)  # Python runs the handler here
+
+
+def test_ctrl_c_during_the_clean_up_does_not_cut_it_short() -> None:
+    before = signal.getsignal(signal.SIGINT)
+    assert run_node(_InterruptedWhileClosing, ["test"], run=lambda node: None) == 0
+    assert not rclpy.ok()  # the clean-up went on to shut rclpy down
+    assert signal.getsignal(signal.SIGINT) is before  # and Ctrl-C works again afterwards
