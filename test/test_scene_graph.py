@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csr_ros.core.local_graph import LocalGraph, edge_pairs
-from csr_ros.core.scene_graph import SceneGraph, graphs_equal, hungarian_match
+from csr_ros.core.scene_graph import POSITION_WINDOW, SceneGraph, graphs_equal, hungarian_match
 from csr_ros.eval import bench_graph_update
 
 L = 4  # scene/edge feature dim of the crafted cases
@@ -335,7 +335,8 @@ def test_storage_is_sparse_and_grows_by_doubling() -> None:
                             rng.standard_normal((2, 16)), rng.standard_normal((2, 8)), step))  # fmt: skip
         sizes.append(g.nbytes)
     assert g.num_edges <= 2 * 100
-    per_node = 16 * 4 + 8 * 4 + 3 * 8
+    # features, counts and steps, then the 3D grounding: position, extent, flag, the median window, its count
+    per_node = 16 * 4 + 8 * 4 + 3 * 8 + (3 * 8 + 4 + 1 + POSITION_WINDOW * (3 * 8 + 4) + 8)
     per_edge = 16 * 4 + 5 * 8
     # capacity at most doubles past what is used (plus the initial capacities)
     assert g.nbytes <= 2 * (g.num_nodes * per_node + g.num_edges * per_edge) + 16 * per_node + 64 * per_edge

@@ -1,47 +1,145 @@
-"""Change detection between the walkthrough and the unshuffle scene graphs (CSR, Sec. 4).
+"""Change detection between the walkthrough and the unshuffle scene graphs (CSR, Sec. 4, and 3D grounding).
 
-Objects are matched across the two trajectories by Hungarian matching (maximise) of the cosine between their
-OBJECT features (the between-trajectory encoder), a match iff sim > object_match_threshold strictly. A matched
-object is flagged as moved iff the cosine between its SCENE node features (the within-trajectory encoder,
-which encodes the object in its context) is < moved_threshold strictly.
+Two rules decide what moved:
+
+- "scene-feature" (the paper's, and the fallback when either graph has no positions): objects are matched
+  across the trajectories by Hungarian matching (maximise) of the cosine between their OBJECT features (the
+  between-trajectory encoder), a match iff sim > object_match_threshold strictly; a matched object moved iff
+  the cosine between its SCENE node features is < moved_threshold strictly.
+- "geometric" (`ChangeGeometry`, when both graphs have node positions):
+  1. objects are matched by object features plus position: cos - distance_weight * distance, a pair refused
+     when farther apart than the gate max(gate_m, gate_extent_factor * extent) (an object that went far is
+     not the same object "in place"); a match when the score is above object_match_threshold;
+  2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
+  3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
+     unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
+     `geometry.views_seeing`) and no unshuffle object like it stands within the gate; an occluded or unvisited
+     place is no evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough
+     views;
+  4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves.
+  Objects larger than max_movable_extent_m (furniture) and nodes seen fewer than min_observations times are
+  never called gone or appeared. A matched pair where either position is missing falls back to the scene-
+  feature rule for its moved flag.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
+from csr_ros.core.geometry import views_seeing
 from csr_ros.core.scene_graph import SceneGraph, hungarian_match, validate_threshold
 
-__all__ = ["ChangeReport", "MatchedPair", "detect_changes"]
+__all__ = [
+    "EVIDENCE_DISPLACED",
+    "EVIDENCE_GONE_APPEARED",
+    "EVIDENCE_SCENE_FEATURE",
+    "ChangeGeometry",
+    "ChangeReport",
+    "MatchedPair",
+    "detect_changes",
+]
+
+EVIDENCE_SCENE_FEATURE = "scene-feature"  # matched; moved by the scene-feature cosine (the paper's rule)
+EVIDENCE_DISPLACED = "displaced"  # matched in place; moved by its 3D displacement
+EVIDENCE_GONE_APPEARED = "gone-appeared"  # gone from a place seen empty, paired with one that appeared
+_REFUSED = -1e3
+
+
+@dataclass(frozen=True)
+class ChangeGeometry:
+    """Parameters of the geometric rule (the change_detector's geometry parameters)."""
+
+    distance_weight: float = 0.5
+    gate_m: float = 0.5
+    gate_extent_factor: float = 0.5
+    moved_distance_m: float = 0.15
+    moved_extent_factor: float = 0.25
+    min_place_views: int = 2
+    visibility_tolerance_m: float = 0.1
+    visibility_extent_factor: float = 0.5
+    max_movable_extent_m: float = 1.2
+    min_observations: int = 1
+    pair_threshold: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in (
+            "distance_weight", "gate_m", "gate_extent_factor", "moved_distance_m", "moved_extent_factor",
+            "visibility_tolerance_m", "visibility_extent_factor", "max_movable_extent_m",
+        ):  # fmt: skip
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"change geometry {name} must be a finite number >= 0, got {v!r}")
+        for name in ("min_place_views", "min_observations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"change geometry {name} must be an integer >= 0, got {v!r}")
+        validate_threshold(self.pair_threshold, "pair_threshold")
 
 
 @dataclass(frozen=True)
 class MatchedPair:
-    """One object matched across the trajectories."""
+    """One object matched across the trajectories.
+
+    Positions are room-frame (3,) arrays, None without depth; displacement is NaN then. place views:
+    walkthrough_place_views = unshuffle views that saw the walkthrough place, unshuffle_place_views =
+    walkthrough views that saw the unshuffle place (counted for gone/appeared pairs; -1 = not counted).
+    """
 
     walkthrough_node: int
     unshuffle_node: int
     object_similarity: float
     scene_similarity: float
     moved: bool
+    evidence: str = EVIDENCE_SCENE_FEATURE
+    walkthrough_position: np.ndarray | None = None
+    unshuffle_position: np.ndarray | None = None
+    displacement: float = math.nan
+    walkthrough_place_views: int = -1
+    unshuffle_place_views: int = -1
 
 
 @dataclass
 class ChangeReport:
-    """Result of `detect_changes`. Lists of node ids are sorted ascending."""
+    """Result of `detect_changes`. Lists of node ids are sorted ascending.
+
+    gone: walkthrough nodes whose place was seen empty but which were paired with nothing; appeared: the same
+    for unshuffle nodes (both empty under the scene-feature rule).
+    """
 
     matches: list[MatchedPair] = field(default_factory=list)
     unmatched_walkthrough: list[int] = field(default_factory=list)
     unmatched_unshuffle: list[int] = field(default_factory=list)
     object_match_threshold: float = 0.4
     moved_threshold: float = 0.8
+    method: str = EVIDENCE_SCENE_FEATURE
+    gone: list[int] = field(default_factory=list)
+    appeared: list[int] = field(default_factory=list)
 
     @property
     def moved(self) -> list[MatchedPair]:
         """The matched pairs flagged as moved."""
         return [m for m in self.matches if m.moved]
+
+
+def _check_oracle(matching: np.ndarray, n_w: int, n_u: int) -> np.ndarray:
+    assignment = np.asarray(matching)
+    pairs = assignment[assignment >= 0]
+    if (
+        assignment.shape != (n_w,)
+        or assignment.dtype.kind not in "iu"
+        or (assignment < -1).any()
+        or (pairs >= n_u).any()
+        or np.unique(pairs).size != pairs.size
+    ):
+        raise ValueError(
+            f"object_matching must give each of the {n_w} walkthrough nodes a distinct unshuffle node below "
+            f"{n_u} or -1"
+        )
+    return assignment.astype(np.int64)
 
 
 def detect_changes(
@@ -50,11 +148,14 @@ def detect_changes(
     object_match_threshold: float = 0.4,
     moved_threshold: float = 0.8,
     object_matching: np.ndarray | None = None,
+    geometry: ChangeGeometry | None = None,
 ) -> ChangeReport:
-    """Match the objects of two graphs and flag the matched ones whose scene feature changed.
+    """Match the objects of two graphs and say which moved (module docstring).
 
-    object_matching: an oracle's matching instead of the Hungarian one (the evaluation's ground-truth
-    matching): per walkthrough node an unshuffle node id or -1, no unshuffle id twice.
+    object_matching: an oracle's matching instead of the inferred one (the evaluation's ground-truth
+    matching): per walkthrough node an unshuffle node id or -1, no unshuffle id twice; with geometry, the
+    moved flag then comes from the displacement. geometry: the geometric rule's parameters (None: the paper's
+    scene-feature rule); used only when both graphs have node positions.
     """
     object_match_threshold = validate_threshold(object_match_threshold, "object_match_threshold")
     moved_threshold = validate_threshold(moved_threshold, "moved_threshold")
@@ -67,52 +168,153 @@ def detect_changes(
             f"Lo={walkthrough.object_feature_dim}) vs unshuffle (L={unshuffle.feature_dim}, "
             f"Lo={unshuffle.object_feature_dim})"
         )
-    w_obj = walkthrough.object_features
-    u_obj = unshuffle.object_features
-    similarity = w_obj @ u_obj.T  # (Nw, Nu); an empty operand gives an empty matrix
+    similarity = walkthrough.object_features @ unshuffle.object_features.T  # (Nw, Nu)
+    wv, uv = walkthrough.position_valid, unshuffle.position_valid
+    if geometry is not None and wv.any() and uv.any():
+        return _geometric(walkthrough, unshuffle, similarity, object_match_threshold, moved_threshold,
+                          object_matching, geometry)  # fmt: skip
     if object_matching is None:
-        assignment, obj_sims = hungarian_match(similarity, object_match_threshold)
+        assignment, _ = hungarian_match(similarity, object_match_threshold)
     else:
-        assignment = np.asarray(object_matching)
-        pairs = assignment[assignment >= 0]
-        if (
-            assignment.shape != (walkthrough.num_nodes,)
-            or assignment.dtype.kind not in "iu"
-            or (assignment < -1).any()
-            or (pairs >= unshuffle.num_nodes).any()
-            or np.unique(pairs).size != pairs.size
-        ):
-            raise ValueError(
-                f"object_matching must give each of the {walkthrough.num_nodes} walkthrough nodes a distinct "
-                f"unshuffle node below {unshuffle.num_nodes} or -1"
-            )
-        assignment = assignment.astype(np.int64)
-        obj_sims = np.full(assignment.shape, np.nan, np.float32)
-        rows = np.flatnonzero(assignment >= 0)
-        obj_sims[rows] = similarity[rows, assignment[rows]]
-
+        assignment = _check_oracle(object_matching, walkthrough.num_nodes, unshuffle.num_nodes)
     w_rows = np.flatnonzero(assignment >= 0)  # ascending: matches come out sorted by walkthrough node
-    u_rows = assignment[w_rows]
-    w_scene = walkthrough.node_features[w_rows]
-    u_scene = unshuffle.node_features[u_rows]
-    scene_sims = np.einsum("ij,ij->i", w_scene, u_scene).astype(np.float32)
+    scene = _scene_similarities(walkthrough, unshuffle, w_rows, assignment[w_rows])
     matches = [
         MatchedPair(
             walkthrough_node=int(w),
             unshuffle_node=int(u),
-            object_similarity=float(obj_sims[w]),
+            object_similarity=float(similarity[w, u]),
             scene_similarity=float(s),
             # float64 comparison against the exact threshold, as for matching
             moved=bool(float(s) < moved_threshold),
         )
-        for w, u, s in zip(w_rows.tolist(), u_rows.tolist(), scene_sims, strict=True)
+        for w, u, s in zip(w_rows.tolist(), assignment[w_rows].tolist(), scene, strict=True)
     ]
-    matched_u = np.zeros(unshuffle.num_nodes, dtype=bool)
-    matched_u[u_rows] = True
+    return _report(matches, walkthrough.num_nodes, unshuffle.num_nodes, object_match_threshold,
+                   moved_threshold, EVIDENCE_SCENE_FEATURE)  # fmt: skip
+
+
+def _scene_similarities(w: SceneGraph, u: SceneGraph, w_rows: np.ndarray, u_rows: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", w.node_features[w_rows], u.node_features[u_rows]).astype(np.float32)
+
+
+def _report(
+    matches: list[MatchedPair],
+    n_w: int,
+    n_u: int,
+    object_match_threshold: float,
+    moved_threshold: float,
+    method: str,
+    gone: list[int] | None = None,
+    appeared: list[int] | None = None,
+) -> ChangeReport:
+    matches = sorted(matches, key=lambda m: m.walkthrough_node)
+    matched_w = {m.walkthrough_node for m in matches}
+    matched_u = {m.unshuffle_node for m in matches}
     return ChangeReport(
         matches=matches,
-        unmatched_walkthrough=np.flatnonzero(assignment < 0).tolist(),
-        unmatched_unshuffle=np.flatnonzero(~matched_u).tolist(),
+        unmatched_walkthrough=[i for i in range(n_w) if i not in matched_w],
+        unmatched_unshuffle=[i for i in range(n_u) if i not in matched_u],
         object_match_threshold=object_match_threshold,
         moved_threshold=moved_threshold,
+        method=method,
+        gone=sorted(gone or []),
+        appeared=sorted(appeared or []),
     )
+
+
+def _geometric(
+    walkthrough: SceneGraph,
+    unshuffle: SceneGraph,
+    similarity: np.ndarray,
+    object_match_threshold: float,
+    moved_threshold: float,
+    object_matching: np.ndarray | None,
+    g: ChangeGeometry,
+) -> ChangeReport:
+    wp, up = walkthrough.positions, unshuffle.positions
+    wv, uv = walkthrough.position_valid, unshuffle.position_valid
+    we, ue = walkthrough.extents.astype(np.float64), unshuffle.extents.astype(np.float64)
+    n_w, n_u = walkthrough.num_nodes, unshuffle.num_nodes
+    both = wv[:, None] & uv[None, :]
+    distance = np.linalg.norm(wp[:, None, :] - up[None, :, :], axis=2)
+    gate = np.maximum(g.gate_m, g.gate_extent_factor * np.maximum(we[:, None], ue[None, :]))
+    in_place = both & (distance <= gate)
+
+    # 1. in-place matching by object features plus position
+    if object_matching is None:
+        score = np.where(both, similarity - g.distance_weight * distance, similarity)
+        score = np.where(both & ~in_place, _REFUSED, score)
+        assignment = np.full(n_w, -1, np.int64)
+        if n_w and n_u:
+            rows, cols = linear_sum_assignment(score, maximize=True)
+            ok = score[rows, cols].astype(np.float64) > object_match_threshold
+            assignment[rows[ok]] = cols[ok]
+    else:
+        assignment = _check_oracle(object_matching, n_w, n_u)
+    w_rows = np.flatnonzero(assignment >= 0)
+    u_rows = assignment[w_rows]
+    scene = _scene_similarities(walkthrough, unshuffle, w_rows, u_rows)
+    matches: list[MatchedPair] = []
+    for w, u, s in zip(w_rows.tolist(), u_rows.tolist(), scene, strict=True):
+        if wv[w] and uv[u]:
+            d = float(distance[w, u])
+            extent = max(we[w], ue[u])
+            movable = extent <= g.max_movable_extent_m
+            moved = movable and d > g.moved_distance_m + g.moved_extent_factor * extent
+            evidence = EVIDENCE_DISPLACED
+        else:
+            d, moved, evidence = math.nan, bool(float(s) < moved_threshold), EVIDENCE_SCENE_FEATURE
+        matches.append(MatchedPair(
+            int(w), int(u), float(similarity[w, u]), float(s), bool(moved), evidence,
+            wp[w].copy() if wv[w] else None, up[u].copy() if uv[u] else None, d,
+        ))  # fmt: skip
+    if object_matching is not None:
+        return _report(matches, n_w, n_u, object_match_threshold, moved_threshold, "geometric")
+
+    # 2. gone and appeared: unmatched, movable, seen enough, and their place seen without them
+    matched_u = np.zeros(n_u, bool)
+    matched_u[u_rows] = True
+    alike = similarity > object_match_threshold
+
+    def candidates(valid: np.ndarray, extents: np.ndarray, counts: np.ndarray, unmatched: np.ndarray,
+                   occupied: np.ndarray) -> np.ndarray:  # fmt: skip
+        return np.flatnonzero(
+            unmatched
+            & valid
+            & (extents <= g.max_movable_extent_m)
+            & (counts >= g.min_observations)
+            & ~occupied
+        )
+
+    w_unmatched = assignment < 0
+    w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched, (in_place & alike).any(axis=1))
+    u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, (in_place & alike).any(axis=0))
+    w_views = views_seeing(wp[w_cand], unshuffle.views,
+                           g.visibility_tolerance_m + g.visibility_extent_factor * we[w_cand])  # fmt: skip
+    u_views = views_seeing(up[u_cand], walkthrough.views,
+                           g.visibility_tolerance_m + g.visibility_extent_factor * ue[u_cand])  # fmt: skip
+    gone, gone_views = w_cand[w_views >= g.min_place_views], w_views[w_views >= g.min_place_views]
+    appeared, app_views = u_cand[u_views >= g.min_place_views], u_views[u_views >= g.min_place_views]
+
+    # 3. pair the gone with the appeared by object features
+    paired_w, paired_u = set(), set()
+    if gone.size and appeared.size:
+        sub = similarity[np.ix_(gone, appeared)]
+        rows, cols = linear_sum_assignment(sub, maximize=True)
+        for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+            if float(sub[r, c]) <= g.pair_threshold:
+                continue
+            w, u = int(gone[r]), int(appeared[c])
+            s = float(np.dot(walkthrough.node(w).feature, unshuffle.node(u).feature))
+            matches.append(MatchedPair(
+                w, u, float(sub[r, c]), s, True, EVIDENCE_GONE_APPEARED, wp[w].copy(), up[u].copy(),
+                float(distance[w, u]), int(gone_views[r]), int(app_views[c]),
+            ))  # fmt: skip
+            paired_w.add(w)
+            paired_u.add(u)
+    return _report(
+        matches, n_w, n_u, object_match_threshold, moved_threshold, "geometric",
+        [int(w) for w in gone if int(w) not in paired_w],
+        [int(u) for u in appeared if int(u) not in paired_u],
+    )  # fmt: skip

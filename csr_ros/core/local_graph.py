@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from csr_ros.core.geometry import CameraView
+
 __all__ = ["LocalGraph", "edge_index", "edge_pairs", "normalize_rows"]
 
 
@@ -110,6 +112,33 @@ def _readonly(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
+def _check_grounding(
+    n: int, positions: object, extents: object, valid: object
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated (positions, extents, valid); all None means no grounding (every node invalid)."""
+    given = [x is not None for x in (positions, extents, valid)]
+    if not any(given):
+        return _readonly(np.zeros((n, 3))), _readonly(np.zeros(n, np.float32)), _readonly(np.zeros(n, bool))
+    if not all(given):
+        raise ValueError("positions, extents and position_valid come together")
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3) if np.size(positions) else np.zeros((0, 3))
+    e = np.asarray(extents, dtype=np.float64).reshape(-1)
+    v = np.asarray(valid).reshape(-1)
+    if p.shape != (n, 3) or e.shape != (n,) or v.shape != (n,):
+        raise ValueError(
+            f"grounding must have {n} rows: positions {p.shape}, extents {e.shape}, position_valid {v.shape}"
+        )
+    if v.dtype != bool:
+        raise ValueError(f"position_valid must be bool, got {v.dtype}")
+    if not (np.all(np.isfinite(p[v])) and np.all(np.isfinite(e[v]))):
+        raise ValueError("positions or extents hold NaN or Inf where position_valid is set")
+    if (e[v] < 0).any() or (np.abs(p[v]) > 1e6).any():
+        raise ValueError("extents must be >= 0 and positions within 1e6 m")
+    p = np.where(v[:, None], p, 0.0)
+    e = np.where(v, e, 0.0).astype(np.float32)
+    return _readonly(p), _readonly(e), _readonly(v.copy())
+
+
 class LocalGraph:
     """One frame's local graph (immutable; arrays are read-only).
 
@@ -118,9 +147,16 @@ class LocalGraph:
     `edge_pairs(n)` ordering. object_features: (n, Lo). step: frame index in its trajectory (>= 0).
     instance_ids: optional (n,) ground-truth instance ids, -1 = unknown.
     Features are stored L2-normalised per row as float32.
+    3D grounding (optional, see csr_ros.core.geometry): positions (n, 3) room-frame metres, extents (n,)
+    metres, position_valid (n,) bool (False: no usable depth; that node's position and extent are 0); view:
+    the frame's CameraView (pose and coarse depth), used for visibility. Without them every node is
+    appearance-only.
     """
 
-    __slots__ = ("_boxes", "_node_features", "_edge_features", "_object_features", "_step", "_instance_ids")
+    __slots__ = (
+        "_boxes", "_node_features", "_edge_features", "_object_features", "_step", "_instance_ids",
+        "_positions", "_extents", "_position_valid", "_view",
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -130,6 +166,10 @@ class LocalGraph:
         object_features: np.ndarray,
         step: int,
         instance_ids: np.ndarray | Sequence[int] | None = None,
+        positions: np.ndarray | None = None,
+        extents: np.ndarray | None = None,
+        position_valid: np.ndarray | None = None,
+        view: CameraView | None = None,
     ) -> None:
         if isinstance(step, bool) or not isinstance(step, int | np.integer):
             raise ValueError(f"step must be an integer, got {type(step).__name__}")
@@ -176,6 +216,12 @@ class LocalGraph:
                 raise ValueError("instance_ids must be >= -1 (-1 = unknown)")
             ids = _readonly(ids_arr)
 
+        self._positions, self._extents, self._position_valid = _check_grounding(
+            n, positions, extents, position_valid
+        )
+        if view is not None and not isinstance(view, CameraView):
+            raise ValueError(f"view must be a CameraView, got {type(view).__name__}")
+        self._view = view
         self._step = int(step)
         self._boxes = _readonly(b.astype(np.float32))
         self._node_features = _readonly(normalize_rows(nf, "node_features"))
@@ -223,6 +269,26 @@ class LocalGraph:
     def instance_ids(self) -> np.ndarray | None:
         """(n,) int64 ground-truth instance ids (-1 = unknown), or None."""
         return self._instance_ids
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(n, 3) float64 room-frame positions; rows where `position_valid` is False are 0."""
+        return self._positions
+
+    @property
+    def extents(self) -> np.ndarray:
+        """(n,) float32 extents in metres (0 where the position is invalid)."""
+        return self._extents
+
+    @property
+    def position_valid(self) -> np.ndarray:
+        """(n,) bool: the node has a 3D position."""
+        return self._position_valid
+
+    @property
+    def view(self) -> CameraView | None:
+        """The frame's camera view (pose and coarse depth), or None without depth."""
+        return self._view
 
     @property
     def num_nodes(self) -> int:

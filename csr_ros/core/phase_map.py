@@ -15,7 +15,7 @@ import numpy as np
 
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.persistence import GraphFileError, load_graphs, save_graphs
-from csr_ros.core.scene_graph import SceneGraph, UpdateResult
+from csr_ros.core.scene_graph import GeometricMatching, SceneGraph, UpdateResult
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import AgentPose, Phase
 
@@ -24,12 +24,30 @@ __all__ = ["MapConfig", "PhaseMap", "load_phase_map", "save_phase_map", "select_
 
 @dataclass(frozen=True)
 class MapConfig:
-    """Graph-building options (the graph_builder section of config/csr.yaml)."""
+    """Graph-building options (the graph_builder section of config/csr.yaml).
+
+    use_geometry: M_CSR's 3D gate and weight for nodes with positions (`GeometricMatching`, built from the
+    geometric_* / distance_weight / gate_* fields); frames without depth are matched by appearance alone
+    either way.
+    """
 
     match_threshold: float = 0.5
     averaging: str = "ema"
     position_tolerance_m: float = 0.1
     rotation_tolerance_deg: float = 10.0
+    use_geometry: bool = True
+    geometric_match_threshold: float = 0.3
+    distance_weight: float = 0.5
+    gate_m: float = 0.25
+    gate_extent_factor: float = 0.5
+
+    def geometry(self) -> GeometricMatching | None:
+        """The scene graph's geometric matching, or None when use_geometry is off."""
+        if not self.use_geometry:
+            return None
+        return GeometricMatching(
+            self.geometric_match_threshold, self.distance_weight, self.gate_m, self.gate_extent_factor
+        )
 
 
 @dataclass
@@ -70,15 +88,19 @@ class PhaseMap:
         oracle's matching (see `SceneGraph.update`); the first frame's must be all -1."""
         result = None
         if local is not None:
+            if local.view is not None and self.scene_graph is not None:
+                self.scene_graph.check_view(local.view)  # before the update, so a bad view changes nothing
             if self.scene_graph is None:
                 c = self.config
                 graph = SceneGraph(
-                    local.feature_dim, local.object_feature_dim, c.match_threshold, c.averaging
+                    local.feature_dim, local.object_feature_dim, c.match_threshold, c.averaging, c.geometry()
                 )
                 result = graph.update(local, assignment)
                 self.scene_graph = graph
             else:
                 result = self.scene_graph.update(local, assignment)
+            if local.view is not None:
+                self.scene_graph.add_view(local.view)
         previous = self.last_state
         self.last_state = self.state_graph.add_observation(
             pose,
@@ -138,6 +160,7 @@ def load_phase_map(path: str | Path) -> tuple[PhaseMap, dict[str, Any]]:
         raise GraphFileError(f"{path} holds no state graph: not a saved trajectory")
     try:
         config = MapConfig(**info.get("map_config", {}))
+        config.geometry()  # validates the geometric fields
         phase = Phase(int(info.get("phase", Phase.WALKTHROUGH)))
     except (TypeError, ValueError) as exc:
         raise GraphFileError(f"{path}: invalid trajectory info: {exc}") from exc

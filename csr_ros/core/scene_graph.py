@@ -13,6 +13,16 @@ Averaging (same rule for node scene features, node object features and edge feat
 If the combined vector has (near) zero norm (x exactly opposite to the feature), the feature falls back to
 the latest observation x, because a zero vector has no direction.
 
+3D grounding (issue: geometric matching). A node also has a room-frame position and an extent when some of
+its observations had depth: the coordinate-wise median of its last POSITION_WINDOW valid observations (robust
+to a stray depth reading). With a `GeometricMatching`, M_CSR scores a local node i against a global node j,
+both with positions, as cos(i, j) - distance_weight * |p_i - p_j|, and refuses the pair outright when the
+distance exceeds the gate max(gate_m, gate_extent_factor * max(extent_i, extent_j)) (large objects are seen
+from their near surface, so their lifted positions spread more); such a pair matches when the score is above
+geometry.match_threshold. A pair where either position is missing is scored by appearance alone against
+match_threshold, exactly as without geometry. The graph also keeps the camera views of its frames
+(`CameraView`: pose and coarse depth), which change detection uses to decide what was seen.
+
 Storage: node arrays and edge arrays are growable buffers with capacity doubling; edges are sparse (a dict
 (u, v) -> row), so memory grows with the observed edges, not N^2.
 """
@@ -22,18 +32,20 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from csr_ros.core.geometry import CameraView, Intrinsics
 from csr_ros.core.local_graph import LocalGraph, edge_pairs, normalize_rows
 
 __all__ = [
     "AVERAGING_MODES",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "GeometricMatching",
     "GraphDelta",
     "SceneEdge",
     "SceneGraph",
@@ -47,7 +59,13 @@ __all__ = [
 # "first" freezes every feature at first sight: the No-Update baseline of the tracking evaluation.
 AVERAGING_MODES: tuple[str, ...] = ("ema", "mean", "first")
 FORMAT_NAME = "csr_scene_graph"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Version 1 files (before 3D grounding) still load: their nodes have no positions and there are no views.
+_READABLE_VERSIONS = (1, 2)
+# Valid position observations per node whose median is the node's position.
+POSITION_WINDOW = 15
+# A pair refused by the gate scores this, far below any threshold, so Hungarian never needs it.
+_REFUSED = -1e3
 
 # Below this norm the averaged vector is treated as zero (see the module docstring).
 _ZERO_NORM = 1e-6
@@ -57,9 +75,34 @@ _INITIAL_NODE_CAPACITY = 16
 _INITIAL_EDGE_CAPACITY = 64
 
 
+@dataclass(frozen=True)
+class GeometricMatching:
+    """M_CSR's 3D gate and weight (see the module docstring); the graph_builder's geometry parameters."""
+
+    match_threshold: float = 0.3
+    distance_weight: float = 0.5  # score lost per metre of distance
+    gate_m: float = 0.25
+    gate_extent_factor: float = 0.5
+
+    def __post_init__(self) -> None:
+        validate_threshold(self.match_threshold, "geometry match_threshold")
+        for name in ("distance_weight", "gate_m", "gate_extent_factor"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"geometry {name} must be a finite number >= 0, got {v!r}")
+
+    def gates(self, extents_a: np.ndarray, extents_b: np.ndarray) -> np.ndarray:
+        """(n, m) gate distances of every pair."""
+        larger = np.maximum(
+            np.asarray(extents_a, np.float64)[:, None], np.asarray(extents_b, np.float64)[None]
+        )
+        return np.maximum(self.gate_m, self.gate_extent_factor * larger)
+
+
 @dataclass(frozen=True, eq=False)
 class SceneNode:
-    """A global node (object). Features are copies, L2-normalised."""
+    """A global node (object). Features are copies, L2-normalised. position (3,) room-frame metres and extent
+    are 0 when position_valid is False (never seen with depth)."""
 
     id: int
     feature: np.ndarray
@@ -67,6 +110,9 @@ class SceneNode:
     observation_count: int
     first_step: int
     last_step: int
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    extent: float = 0.0
+    position_valid: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,7 +246,12 @@ class SceneGraph:
         object_feature_dim: int,
         match_threshold: float = 0.5,
         averaging: str = "ema",
+        geometry: GeometricMatching | None = None,
     ) -> None:
+        if geometry is not None and not isinstance(geometry, GeometricMatching):
+            raise ValueError(f"geometry must be a GeometricMatching or None, got {type(geometry).__name__}")
+        self._geometry = geometry
+        self._views: list[CameraView] = []
         self._feature_dim = _check_dim(feature_dim, "feature_dim")
         self._object_feature_dim = _check_dim(object_feature_dim, "object_feature_dim")
         self._match_threshold = validate_threshold(match_threshold, "match_threshold")
@@ -218,6 +269,12 @@ class SceneGraph:
             "count": ((), i64),
             "first": ((), i64),
             "last": ((), i64),
+            "position": ((3,), f64),
+            "extent": ((), f32),
+            "position_valid": ((), np.dtype(bool)),
+            "position_observations": ((POSITION_WINDOW, 3), f64),
+            "extent_observations": ((POSITION_WINDOW,), f32),
+            "position_count": ((), i64),
         }
         edge_specs: dict[str, tuple[tuple[int, ...], np.dtype[Any]]] = {
             "source": ((), i64),
@@ -251,6 +308,49 @@ class SceneGraph:
     @property
     def averaging(self) -> str:
         return self._averaging
+
+    @property
+    def geometry(self) -> GeometricMatching | None:
+        """The 3D gate of M_CSR, or None for appearance-only matching (the paper's)."""
+        return self._geometry
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N, 3) float64 robust node positions, room frame (0 where `position_valid` is False; a copy)."""
+        return self._node_col("position").copy()
+
+    @property
+    def extents(self) -> np.ndarray:
+        """(N,) float32 node extents in metres (a copy)."""
+        return self._node_col("extent").copy()
+
+    @property
+    def position_valid(self) -> np.ndarray:
+        """(N,) bool: the node has a position (a copy)."""
+        return self._node_col("position_valid").copy()
+
+    @property
+    def views(self) -> list[CameraView]:
+        """The camera views of the frames merged so far (with depth), oldest first."""
+        return list(self._views)
+
+    def add_view(self, view: CameraView) -> None:
+        """Record one frame's camera view (every frame with depth, with or without detections)."""
+        self.check_view(view)
+        self._views.append(view)
+
+    def check_view(self, view: CameraView) -> None:
+        """ValueError unless `add_view(view)` would be accepted."""
+        if not isinstance(view, CameraView):
+            raise ValueError(f"view must be a CameraView, got {type(view).__name__}")
+        if self._views and view.depth.shape != self._views[0].depth.shape:
+            raise ValueError(
+                f"view depth grid {view.depth.shape} differs from this graph's {self._views[0].depth.shape}"
+            )
+        if max(view.depth.shape) > MAX_VIEW_GRID:
+            raise ValueError(f"view depth grid {view.depth.shape} exceeds {MAX_VIEW_GRID} cells a side")
+        if len(self._views) >= MAX_VIEWS:
+            raise ValueError(f"this graph already holds the most views a graph may hold ({MAX_VIEWS})")
 
     @property
     def revision(self) -> int:
@@ -316,6 +416,9 @@ class SceneGraph:
             observation_count=int(a["count"][i]),
             first_step=int(a["first"][i]),
             last_step=int(a["last"][i]),
+            position=a["position"][i].copy(),
+            extent=float(a["extent"][i]),
+            position_valid=bool(a["position_valid"][i]),
         )
 
     def _edge_at(self, row: int) -> SceneEdge:
@@ -352,7 +455,7 @@ class SceneGraph:
         return self._edge_col("feature").copy()
 
     def match(self, node_features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Match local node features (n, L) against the graph without changing it.
+        """Match local node features (n, L) against the graph without changing it (appearance only).
 
         Rows are L2-normalised first. Returns (assignment (n,) int64 with -1 = would become a new node,
         similarity (n,) float32 with NaN where -1).
@@ -362,12 +465,29 @@ class SceneGraph:
             raise ValueError(f"node_features must have shape (n, {self._feature_dim}), got {x.shape}")
         return self._match(normalize_rows(x, "node_features"))
 
-    def _match(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _match(self, x: np.ndarray, local: LocalGraph | None = None) -> tuple[np.ndarray, np.ndarray]:
         n_global = self._nodes.size
         if x.shape[0] == 0 or n_global == 0:
             return hungarian_match(np.zeros((x.shape[0], n_global), np.float32), self._match_threshold)
         similarity = x @ self._node_col("feature").T
-        return hungarian_match(similarity, self._match_threshold)
+        g = self._geometry
+        if g is None or local is None:
+            return hungarian_match(similarity, self._match_threshold)
+        both = local.position_valid[:, None] & self._node_col("position_valid")[None, :]
+        if not both.any():
+            return hungarian_match(similarity, self._match_threshold)
+        distance = np.linalg.norm(local.positions[:, None, :] - self._node_col("position")[None], axis=2)
+        gated = both & (distance > g.gates(local.extents, self._node_col("extent")))
+        score = np.where(both, similarity - g.distance_weight * distance, similarity)
+        score = np.where(gated, _REFUSED, score)
+        threshold = np.where(both, g.match_threshold, self._match_threshold)
+        rows, cols = linear_sum_assignment(score, maximize=True)
+        ok = score[rows, cols] > threshold[rows, cols]
+        assignment = np.full(x.shape[0], -1, dtype=np.int64)
+        sims = np.full(x.shape[0], np.nan, dtype=np.float32)
+        assignment[rows[ok]] = cols[ok]
+        sims[rows[ok]] = similarity[rows[ok], cols[ok]]
+        return assignment, sims
 
     # ------------------------------------------------------------------ update (M_CSR)
     def update(self, local: LocalGraph, assignment: np.ndarray | None = None) -> UpdateResult:
@@ -391,7 +511,7 @@ class SceneGraph:
         x = local.node_features
         xo = local.object_features
         if assignment is None:
-            assignment, sims = self._match(x)
+            assignment, sims = self._match(x, local)
         else:
             assignment, sims = self._check_assignment(assignment, x)
 
@@ -419,6 +539,7 @@ class SceneGraph:
             nodes["first"][sl] = step
             nodes["last"][sl] = step
             self._nodes.size = first_new + new.size
+        self._observe_positions(assignment, local)
 
         # Edges: every ordered local pair; the assignment is injective, so the keys are distinct.
         delta = GraphDelta(added_nodes=new_ids.tolist(), updated_nodes=assignment[matched].tolist())
@@ -478,6 +599,23 @@ class SceneGraph:
             sims[a >= 0] = np.einsum("ij,ij->i", x[a >= 0], self._node_col("feature")[known])
         return a.copy(), sims
 
+    def _observe_positions(self, assignment: np.ndarray, local: LocalGraph) -> None:
+        """Add the valid local positions to their nodes' windows; a node's position is the window's median."""
+        valid = np.flatnonzero(local.position_valid)
+        if valid.size == 0:
+            return
+        a = self._nodes.arrays
+        rows = assignment[valid]
+        slots = a["position_count"][rows] % POSITION_WINDOW
+        a["position_observations"][rows, slots] = local.positions[valid]
+        a["extent_observations"][rows, slots] = local.extents[valid]
+        a["position_count"][rows] += 1
+        for row in rows.tolist():
+            k = min(int(a["position_count"][row]), POSITION_WINDOW)
+            a["position"][row] = np.median(a["position_observations"][row, :k], axis=0)
+            a["extent"][row] = np.median(a["extent_observations"][row, :k])
+            a["position_valid"][row] = True
+
     def _average(self, store: dict[str, np.ndarray], name: str, rows: np.ndarray, obs: np.ndarray) -> None:
         """Average normalised observations `obs` into feature `name` at `rows` (rows are distinct)."""
         if self._averaging == "first":
@@ -510,6 +648,8 @@ class SceneGraph:
         other._object_feature_dim = self._object_feature_dim
         other._match_threshold = self._match_threshold
         other._averaging = self._averaging
+        other._geometry = self._geometry
+        other._views = list(self._views)  # views are immutable
         other._revision = self._revision
         for attr in ("_nodes", "_edges"):
             src: _Store = getattr(self, attr)
@@ -534,6 +674,12 @@ class SceneGraph:
             "edge_observation_counts": ("edges", "count", np.dtype(np.int64)),
             "edge_first_steps": ("edges", "first", np.dtype(np.int64)),
             "edge_last_steps": ("edges", "last", np.dtype(np.int64)),
+            "node_positions": ("nodes", "position", np.dtype(np.float64)),
+            "node_extents": ("nodes", "extent", np.dtype(np.float32)),
+            "node_position_valid": ("nodes", "position_valid", np.dtype(bool)),
+            "node_position_observations": ("nodes", "position_observations", np.dtype(np.float64)),
+            "node_extent_observations": ("nodes", "extent_observations", np.dtype(np.float32)),
+            "node_position_counts": ("nodes", "position_count", np.dtype(np.int64)),
         }
         if self._averaging == "mean":
             names["node_feature_sums"] = ("nodes", "feature_sum", np.dtype(np.float64))
@@ -557,11 +703,19 @@ class SceneGraph:
             "revision": self._revision,
             "num_nodes": self._nodes.size,
             "num_edges": self._edges.size,
+            "geometry": None if self._geometry is None else asdict(self._geometry),
+            "num_views": len(self._views),
         }
         arrays: dict[str, np.ndarray] = {}
         for key, (store, col, _) in self._array_names().items():
             s: _Store = self._nodes if store == "nodes" else self._edges
             arrays[key] = s.arrays[col][: s.size].copy()
+        grid = self._views[0].depth.shape if self._views else (1, 1)
+        arrays["view_poses"] = np.array([v.pose for v in self._views], np.float64).reshape(-1, 4, 4)
+        arrays["view_intrinsics"] = np.array(
+            [v.intrinsics.as_array() for v in self._views], np.float64
+        ).reshape(-1, 6)
+        arrays["view_depths"] = np.array([v.depth for v in self._views], np.float32).reshape(-1, *grid)
         return meta, arrays
 
     @classmethod
@@ -578,15 +732,25 @@ class SceneGraph:
             raise ValueError(f"scene graph metadata is missing {missing}")
         if meta["format"] != FORMAT_NAME:
             raise ValueError(f"metadata format is {meta['format']!r}, expected {FORMAT_NAME!r}")
-        if meta["format_version"] != FORMAT_VERSION:
+        version = meta["format_version"]
+        if isinstance(version, bool) or version not in _READABLE_VERSIONS:
             raise ValueError(
-                f"unsupported scene graph format_version {meta['format_version']!r} (this code reads "
-                f"{FORMAT_VERSION})"
+                f"unsupported scene graph format_version {version!r} (this code reads {_READABLE_VERSIONS})"
             )
         averaging = meta["averaging"]
         if averaging not in AVERAGING_MODES:
             raise ValueError(f"metadata averaging must be one of {AVERAGING_MODES}, got {averaging!r}")
-        graph = cls(meta["feature_dim"], meta["object_feature_dim"], meta["match_threshold"], averaging)
+        geometry = meta.get("geometry")
+        if geometry is not None:
+            if not isinstance(geometry, Mapping):
+                raise ValueError(f"metadata geometry must be a mapping or null, got {geometry!r}")
+            try:
+                geometry = GeometricMatching(**geometry)
+            except TypeError as exc:
+                raise ValueError(f"metadata geometry is invalid: {exc}") from None
+        graph = cls(
+            meta["feature_dim"], meta["object_feature_dim"], meta["match_threshold"], averaging, geometry
+        )
         revision = meta["revision"]
         n_nodes = meta["num_nodes"]
         n_edges = meta["num_edges"]
@@ -598,6 +762,10 @@ class SceneGraph:
         names = graph._array_names()
         if not isinstance(arrays, Mapping):
             raise ValueError(f"arrays must be a mapping, got {type(arrays).__name__}")
+        arrays = dict(arrays)
+        views = _views_from_arrays(meta, arrays, version)
+        if version == 1:  # no grounding yet: every node without a position
+            arrays.update(_ungrounded_arrays(n_nodes))
         missing = sorted(set(names) - set(arrays))
         if missing:
             raise ValueError(f"scene graph arrays are missing {missing}")
@@ -606,12 +774,16 @@ class SceneGraph:
             raise ValueError(f"unexpected scene graph arrays {extra} for averaging {averaging!r}")
 
         L, Lo = graph._feature_dim, graph._object_feature_dim  # noqa: N806 (paper notation)
-        widths = {"feature": L, "object_feature": Lo, "feature_sum": L, "object_feature_sum": Lo}
+        widths: dict[str, tuple[int, ...]] = {
+            "feature": (L,), "object_feature": (Lo,), "feature_sum": (L,), "object_feature_sum": (Lo,),
+            "position": (3,), "position_observations": (POSITION_WINDOW, 3),
+            "extent_observations": (POSITION_WINDOW,),
+        }  # fmt: skip
         loaded: dict[str, np.ndarray] = {}
         for key, (store, col, dtype) in names.items():
             arr = np.asarray(arrays[key])
             rows = n_nodes if store == "nodes" else n_edges
-            shape = (rows, widths[col]) if col in widths else (rows,)
+            shape = (rows, *widths.get(col, ()))
             if arr.dtype != dtype:
                 raise ValueError(f"array {key} must have dtype {dtype}, got {arr.dtype}")
             if arr.shape != shape:
@@ -652,6 +824,7 @@ class SceneGraph:
             loops = np.flatnonzero(src == dst)
             if loops.size:
                 raise ValueError(f"edge row {int(loops[0])} is a self loop ({int(src[loops[0]])})")
+        _check_grounding_arrays(loaded)
         keys = list(zip(src.tolist(), dst.tolist(), strict=True))
         edge_rows = {k: r for r, k in enumerate(keys)}
         if len(edge_rows) != n_edges:
@@ -667,14 +840,82 @@ class SceneGraph:
         graph._edges.size = n_edges
         graph._edge_rows = edge_rows
         graph._revision = int(revision)
+        graph._views = views
         return graph
 
     def __repr__(self) -> str:
         return (
             f"SceneGraph(nodes={self.num_nodes}, edges={self.num_edges}, revision={self._revision}, "
             f"L={self._feature_dim}, Lo={self._object_feature_dim}, threshold={self._match_threshold}, "
-            f"averaging={self._averaging!r})"
+            f"averaging={self._averaging!r}, geometry={self._geometry is not None}, views={len(self._views)})"
         )
+
+
+def _ungrounded_arrays(n: int) -> dict[str, np.ndarray]:
+    return {
+        "node_positions": np.zeros((n, 3)),
+        "node_extents": np.zeros(n, np.float32),
+        "node_position_valid": np.zeros(n, bool),
+        "node_position_observations": np.zeros((n, POSITION_WINDOW, 3)),
+        "node_extent_observations": np.zeros((n, POSITION_WINDOW), np.float32),
+        "node_position_counts": np.zeros(n, np.int64),
+    }
+
+
+def _check_grounding_arrays(loaded: dict[str, np.ndarray]) -> None:
+    """Positions only where valid, bounded, and the window consistent with its count."""
+    valid = loaded["node_position_valid"]
+    counts = loaded["node_position_counts"]
+    if (counts < 0).any():
+        raise ValueError("node position counts must be >= 0")
+    if not np.array_equal(valid, counts > 0):
+        raise ValueError("node_position_valid must be set exactly where a node has position observations")
+    for key in ("node_positions", "node_position_observations"):
+        if (np.abs(loaded[key]) > 1e6).any():
+            raise ValueError(f"array {key} holds positions beyond 1e6 m")
+    for key in ("node_extents", "node_extent_observations"):
+        if (loaded[key] < 0).any():
+            raise ValueError(f"array {key} holds negative extents")
+
+
+# At most this many views per graph, of at most MAX_VIEW_GRID^2 cells: 20,000 views of 32 x 32 are 80 MB.
+MAX_VIEWS = 20_000
+MAX_VIEW_GRID = 64
+
+
+def _views_from_arrays(
+    meta: Mapping[str, Any], arrays: dict[str, np.ndarray], version: int
+) -> list[CameraView]:
+    """The views of a persisted graph (none in version 1 files); ValueError with the reason."""
+    names = ("view_poses", "view_intrinsics", "view_depths")
+    if version == 1:
+        return []
+    if missing := [k for k in names if k not in arrays]:
+        raise ValueError(f"scene graph arrays are missing {missing}")
+    poses, intr, depths = (np.asarray(arrays.pop(k)) for k in names)
+    count = meta.get("num_views")
+    if isinstance(count, bool) or not isinstance(count, int | np.integer) or not 0 <= count <= MAX_VIEWS:
+        raise ValueError(f"metadata num_views must be an integer in [0, {MAX_VIEWS}], got {count!r}")
+    if depths.ndim != 3 or not (
+        1 <= depths.shape[1] <= MAX_VIEW_GRID and 1 <= depths.shape[2] <= MAX_VIEW_GRID
+    ):
+        raise ValueError(
+            f"view_depths must be (V, gh, gw) with a grid of at most {MAX_VIEW_GRID}, got {depths.shape}"
+        )
+    if poses.shape != (count, 4, 4) or intr.shape != (count, 6) or depths.shape[0] != count:
+        raise ValueError(
+            f"view arrays must have {count} rows: poses {poses.shape}, intrinsics {intr.shape}, "
+            f"depths {depths.shape}"
+        )
+    if poses.dtype != np.float64 or intr.dtype != np.float64 or depths.dtype != np.float32:
+        raise ValueError("view arrays must be float64 poses and intrinsics and float32 depths")
+    views = []
+    for k in range(count):
+        try:
+            views.append(CameraView(poses[k], Intrinsics.from_array(intr[k]), depths[k]))
+        except ValueError as exc:
+            raise ValueError(f"view {k}: {exc}") from None
+    return views
 
 
 def graphs_equal(a: SceneGraph, b: SceneGraph) -> bool:
