@@ -8,6 +8,7 @@ slower (see ../shared/PLATFORM.md).
 from __future__ import annotations
 
 import array
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -19,6 +20,7 @@ from csr_msgs.msg import (
 from csr_msgs.msg import (
     AgentState as AgentStateMsg,
 )
+from csr_msgs.msg import CameraView as CameraViewMsg
 from csr_msgs.msg import (
     ChangeReport as ChangeReportMsg,
 )
@@ -48,14 +50,30 @@ from csr_msgs.msg import (
 from csr_msgs.msg import (
     StateGraph as StateGraphMsg,
 )
+from geometry_msgs.msg import Point, Pose, Quaternion
 from std_msgs.msg import Header
 
 from csr_ros.core.change_detection import ChangeReport
+from csr_ros.core.geometry import (
+    CameraView,
+    Intrinsics,
+    Lifted,
+    pose_from_quaternion,
+    quaternion_from_pose,
+)
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.planner import RearrangementPlan
 from csr_ros.core.scene_graph import FORMAT_NAME as SCENE_GRAPH_FORMAT
 from csr_ros.core.scene_graph import FORMAT_VERSION as SCENE_GRAPH_FORMAT_VERSION
-from csr_ros.core.scene_graph import SceneEdge, SceneGraph, SceneNode, UpdateResult
+from csr_ros.core.scene_graph import (
+    MAX_VIEW_GRID,
+    POSITION_WINDOW,
+    GeometricMatching,
+    SceneEdge,
+    SceneGraph,
+    SceneNode,
+    UpdateResult,
+)
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import ACTIONS, AgentPose, Phase
 
@@ -94,6 +112,80 @@ def stamp_to_ns(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+ROOM_FRAME_ID = "room"
+
+
+def point_to_msg(p: np.ndarray | None) -> Point:
+    if p is None:
+        return Point()
+    return Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+
+
+def point_from_msg(msg: Point) -> np.ndarray:
+    return np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+
+
+def camera_pose_to_msg(pose: np.ndarray) -> Pose:
+    position, q = quaternion_from_pose(pose)
+    return Pose(position=point_to_msg(position), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+
+
+def camera_pose_from_msg(msg: Pose) -> np.ndarray:
+    """4x4 transform of a geometry_msgs/Pose; ValueError for NaN/Inf or a non-unit quaternion."""
+    o = msg.orientation
+    return pose_from_quaternion(point_from_msg(msg.position), (o.x, o.y, o.z, o.w))
+
+
+def camera_view_to_msg(view: CameraView | None, frame_id: str = ROOM_FRAME_ID) -> CameraViewMsg:
+    """A CameraView message (valid false for None); the coarse depth in millimetres."""
+    if view is None:
+        return CameraViewMsg(valid=False)
+    k = view.intrinsics
+    gh, gw = view.depth.shape
+    mm = np.clip(np.round(view.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+    return CameraViewMsg(
+        valid=True, frame_id=frame_id, pose=camera_pose_to_msg(view.pose), fx=k.fx, fy=k.fy, cx=k.cx,
+        cy=k.cy, width=k.width, height=k.height, depth_grid_width=gw, depth_grid_height=gh,
+        depth_mm=array.array("H", mm.tobytes()),
+    )  # fmt: skip
+
+
+def camera_view_from_msg(msg: CameraViewMsg) -> CameraView | None:
+    """The core CameraView of a message (None when not valid); ValueError with the reason if inconsistent."""
+    if not msg.valid:
+        return None
+    gh, gw = int(msg.depth_grid_height), int(msg.depth_grid_width)
+    if not (1 <= gh <= MAX_VIEW_GRID and 1 <= gw <= MAX_VIEW_GRID):
+        raise ValueError(f"view depth grid must be 1..{MAX_VIEW_GRID} cells a side, got {gw}x{gh}")
+    values = msg.depth_mm
+    depth = (
+        np.frombuffer(values, np.uint16) if isinstance(values, array.array) and values.typecode == "H"
+        else np.asarray(values, np.uint16)
+    ).reshape(-1)  # fmt: skip
+    if depth.size != gh * gw:
+        raise ValueError(f"view depth_mm has {depth.size} values, expected {gw}x{gh}")
+    intrinsics = Intrinsics(float(msg.fx), float(msg.fy), float(msg.cx), float(msg.cy),
+                            int(msg.width), int(msg.height))  # fmt: skip
+    grid = depth.reshape(gh, gw).astype(np.float32) / 1000.0
+    return CameraView(camera_pose_from_msg(msg.pose), intrinsics, grid)
+
+
+def lifted_from_msg(msg: DetectionArray) -> Lifted:
+    """The 3D grounding of a DetectionArray's detections (invalid rows where position_valid is false)."""
+    dets = msg.detections
+    n = len(dets)
+    if n == 0:
+        return Lifted.invalid(0)
+    valid = np.array([bool(d.position_valid) for d in dets], bool)
+    positions = np.array([(d.position.x, d.position.y, d.position.z) for d in dets], np.float64)
+    extents = np.array([d.extent for d in dets], np.float64)
+    bad = valid & ~(np.isfinite(positions).all(axis=1) & np.isfinite(extents) & (extents >= 0))
+    if bad.any():
+        raise ValueError(f"detection {int(np.flatnonzero(bad)[0])} has a NaN, infinite or negative 3D field")
+    return Lifted(np.where(valid[:, None], positions, 0.0), np.where(valid, extents, 0.0).astype(np.float32),
+                  valid)  # fmt: skip
+
+
 def detections_to_msg(
     boxes: np.ndarray,
     header: Header,
@@ -102,8 +194,11 @@ def detections_to_msg(
     scores: np.ndarray | None = None,
     instance_ids: np.ndarray | None = None,
     pickupable: np.ndarray | None = None,
+    lifted: Lifted | None = None,
+    view: CameraView | None = None,
 ) -> DetectionArray:
-    """A DetectionArray from (n, 4) [x_min, y_min, x_max, y_max] pixel boxes and optional per-box fields."""
+    """A DetectionArray from (n, 4) [x_min, y_min, x_max, y_max] pixel boxes and optional per-box fields,
+    the boxes' 3D grounding and the frame's camera view."""
     boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 4)
     n = len(boxes)
     scores = np.ones(n, np.float32) if scores is None else np.asarray(scores, np.float32)
@@ -111,10 +206,11 @@ def detections_to_msg(
         np.full(n, Detection.INSTANCE_UNKNOWN, np.int64) if instance_ids is None else np.asarray(instance_ids)
     )
     picks = np.zeros(n, bool) if pickupable is None else np.asarray(pickupable, bool)
-    if not (len(scores) == len(ids) == len(picks) == n):
+    lifted = Lifted.invalid(n) if lifted is None else lifted
+    if not (len(scores) == len(ids) == len(picks) == len(lifted.valid) == n):
         raise ValueError(
             f"per-box fields must have {n} entries (scores {len(scores)}, ids {len(ids)}, "
-            f"pickupable {len(picks)})"
+            f"pickupable {len(picks)}, 3D {len(lifted.valid)})"
         )
     detections = [
         Detection(
@@ -125,11 +221,20 @@ def detections_to_msg(
             score=float(s),
             instance_id=int(i),
             pickupable=bool(p),
+            position=point_to_msg(pos if ok else None),
+            extent=float(e) if ok else 0.0,
+            position_valid=bool(ok),
         )
-        for b, s, i, p in zip(boxes, scores, ids, picks, strict=True)
+        for b, s, i, p, pos, e, ok in zip(
+            boxes, scores, ids, picks, lifted.positions, lifted.extents, lifted.valid, strict=True
+        )
     ]
     return DetectionArray(
-        header=header, image_width=int(image_width), image_height=int(image_height), detections=detections
+        header=header,
+        image_width=int(image_width),
+        image_height=int(image_height),
+        detections=detections,
+        view=camera_view_to_msg(view),
     )
 
 
@@ -183,6 +288,7 @@ def local_graph_from_msg(msg: LocalGraphMsg) -> LocalGraph:
             raise ValueError(f"{name} has {values.size} values, expected {size} for {n} detections")
         arrays[name] = values
     ids = np.array([d.instance_id for d in msg.detections.detections], dtype=np.int64)
+    lifted = lifted_from_msg(msg.detections)
     return LocalGraph(
         boxes=boxes_from_msg(msg.detections),
         node_features=arrays["node_features"].reshape(n, dim),
@@ -190,6 +296,10 @@ def local_graph_from_msg(msg: LocalGraphMsg) -> LocalGraph:
         object_features=arrays["object_features"].reshape(n, obj_dim),
         step=int(msg.step_index),
         instance_ids=ids,
+        positions=lifted.positions,
+        extents=lifted.extents,
+        position_valid=lifted.valid,
+        view=camera_view_from_msg(msg.detections.view),
     )
 
 
@@ -201,6 +311,9 @@ def scene_node_to_msg(node: SceneNode) -> SceneNodeMsg:
         observation_count=int(node.observation_count),
         first_step=int(node.first_step),
         last_step=int(node.last_step),
+        position=point_to_msg(node.position if node.position_valid else None),
+        extent=float(node.extent),
+        position_valid=bool(node.position_valid),
     )
 
 
@@ -216,7 +329,8 @@ def scene_edge_to_msg(edge: SceneEdge) -> SceneEdgeMsg:
 
 
 def scene_graph_to_msg(graph: SceneGraph, header: Header, episode_id: str, phase: int) -> SceneGraphMsg:
-    """A full snapshot of a scene graph."""
+    """A full snapshot of a scene graph, with its camera views."""
+    g = graph.geometry
     return SceneGraphMsg(
         header=header,
         episode_id=episode_id,
@@ -228,6 +342,12 @@ def scene_graph_to_msg(graph: SceneGraph, header: Header, episode_id: str, phase
         averaging=AVERAGING_TO_MSG[graph.averaging],
         nodes=[scene_node_to_msg(graph.node(i)) for i in range(graph.num_nodes)],
         edges=[scene_edge_to_msg(e) for e in graph.edges()],
+        geometric_matching=g is not None,
+        geometric_match_threshold=float(g.match_threshold) if g else 0.0,
+        distance_weight=float(g.distance_weight) if g else 0.0,
+        gate_m=float(g.gate_m) if g else 0.0,
+        gate_extent_factor=float(g.gate_extent_factor) if g else 0.0,
+        views=[camera_view_to_msg(v) for v in graph.views],
     )
 
 
@@ -301,6 +421,7 @@ def change_report_to_msg(
         unshuffle_revision=int(unshuffle_revision),
         object_match_threshold=float(report.object_match_threshold),
         moved_threshold=float(report.moved_threshold),
+        method=report.method,
         matches=[
             MatchedObject(
                 walkthrough_node_id=m.walkthrough_node,
@@ -308,11 +429,20 @@ def change_report_to_msg(
                 object_similarity=float(m.object_similarity),
                 scene_similarity=float(m.scene_similarity),
                 moved=bool(m.moved),
+                evidence=m.evidence,
+                positions_valid=m.walkthrough_position is not None and m.unshuffle_position is not None,
+                walkthrough_position=point_to_msg(m.walkthrough_position),
+                unshuffle_position=point_to_msg(m.unshuffle_position),
+                displacement_m=float(m.displacement),
+                walkthrough_place_views=int(m.walkthrough_place_views),
+                unshuffle_place_views=int(m.unshuffle_place_views),
             )
             for m in report.matches
         ],
         unmatched_walkthrough_node_ids=sorted(report.unmatched_walkthrough),
         unmatched_unshuffle_node_ids=sorted(report.unmatched_unshuffle),
+        gone_walkthrough_node_ids=sorted(report.gone),
+        appeared_unshuffle_node_ids=sorted(report.appeared),
     )
 
 
@@ -329,6 +459,10 @@ def rearrangement_plan_to_msg(
             place_state=o.place_state if o.place_state is not None else 0,
             actions_to_object=list(o.actions_to_object),
             actions_to_goal=list(o.actions_to_goal),
+            pickup_position_valid=o.pickup_position is not None,
+            pickup_position=point_to_msg(o.pickup_position),
+            place_position_valid=o.place_position is not None,
+            place_position=point_to_msg(o.place_position),
         )
         for o in plan.objects
     ]
@@ -348,7 +482,9 @@ def scene_graph_from_msg(msg: SceneGraphMsg) -> SceneGraph:
     """A scene graph rebuilt from a snapshot, validated (ValueError with the reason).
 
     A snapshot carries features, not the float64 sums of "mean" averaging; those are rebuilt as
-    feature * count, so a rebuilt "mean" graph reads exactly but continues its averages approximately.
+    feature * count, so a rebuilt "mean" graph reads exactly but continues its averages approximately. The
+    same holds for positions: a snapshot carries each node's median, not its window of observations, so the
+    window is rebuilt as that one position.
     """
     averaging = AVERAGING_FROM_MSG.get(int(msg.averaging))
     if averaging is None:
@@ -380,6 +516,35 @@ def scene_graph_from_msg(msg: SceneGraphMsg) -> SceneGraph:
         "edge_first_steps": np.array([m.first_step for m in msg.edges], np.int64),
         "edge_last_steps": np.array([m.last_step for m in msg.edges], np.int64),
     }
+    valid = np.array([bool(m.position_valid) for m in msg.nodes], bool)
+    positions = np.array([(m.position.x, m.position.y, m.position.z) for m in msg.nodes], np.float64)
+    extents = np.array([m.extent for m in msg.nodes], np.float32)
+    positions = np.where(valid[:, None], positions.reshape(n, 3), 0.0)
+    extents = np.where(valid, extents, 0.0).astype(np.float32)
+    window = np.zeros((n, POSITION_WINDOW, 3))
+    window[:, 0] = positions
+    extent_window = np.zeros((n, POSITION_WINDOW), np.float32)
+    extent_window[:, 0] = extents
+    arrays.update(
+        node_positions=positions, node_extents=extents, node_position_valid=valid,
+        node_position_observations=window, node_extent_observations=extent_window,
+        node_position_counts=valid.astype(np.int64),
+    )  # fmt: skip
+    views = [camera_view_from_msg(v) for v in msg.views]
+    views = [v for v in views if v is not None]
+    grid = views[0].depth.shape if views else (1, 1)
+    arrays["view_poses"] = np.array([v.pose for v in views], np.float64).reshape(-1, 4, 4)
+    arrays["view_intrinsics"] = np.array([v.intrinsics.as_array() for v in views], np.float64).reshape(-1, 6)
+    try:
+        arrays["view_depths"] = np.array([v.depth for v in views], np.float32).reshape(-1, *grid)
+    except ValueError:
+        raise ValueError("snapshot views have different depth grids") from None
+    geometry = None
+    if msg.geometric_matching:
+        geometry = GeometricMatching(
+            float(msg.geometric_match_threshold), float(msg.distance_weight), float(msg.gate_m),
+            float(msg.gate_extent_factor),
+        )  # fmt: skip
     if averaging == "mean":
         for name, counts, out in (
             ("node_features", "node_observation_counts", "node_feature_sums"),
@@ -397,6 +562,8 @@ def scene_graph_from_msg(msg: SceneGraphMsg) -> SceneGraph:
         "revision": int(msg.revision),
         "num_nodes": n,
         "num_edges": e,
+        "geometry": None if geometry is None else dataclasses.asdict(geometry),
+        "num_views": len(views),
     }
     return SceneGraph.from_arrays(meta, arrays)
 

@@ -5,8 +5,10 @@ find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(builtin_interfaces REQUIRED)
+find_package(geometry_msgs REQUIRED)
 
 set(msg_files
+  "msg/CameraView.msg"
   "msg/Detection.msg"
   "msg/DetectionArray.msg"
   "msg/AgentPose.msg"
@@ -34,7 +36,7 @@ set(srv_files
 rosidl_generate_interfaces(${PROJECT_NAME}
   ${msg_files}
   ${srv_files}
-  DEPENDENCIES std_msgs builtin_interfaces
+  DEPENDENCIES std_msgs builtin_interfaces geometry_msgs
 )
 
 # The PyPI ROS wheels export their *__rosidl_generator_py targets with the include directories of the

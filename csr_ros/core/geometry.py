@@ -30,6 +30,7 @@ import numpy as np
 
 __all__ = [
     "CameraView",
+    "ground_frame",
     "Intrinsics",
     "LiftConfig",
     "Lifted",
@@ -159,8 +160,11 @@ class LiftConfig:
     band_rel: float = 0.05
     min_depth_m: float = 0.1
     max_depth_m: float = 10.0
+    view_grid: int = 32  # cells a side of the coarse depth kept per frame for visibility checks
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.view_grid, int) and 1 <= self.view_grid <= 64):
+            raise ValueError(f"view_grid must be an integer in [1, 64], got {self.view_grid!r}")
         if not 0.0 < self.central_fraction <= 1.0:
             raise ValueError(f"central_fraction must be in (0, 1], got {self.central_fraction}")
         if not 0.0 <= self.min_valid_fraction <= 1.0:
@@ -357,3 +361,18 @@ def views_seeing(
         seen = (reading > 0) & (reading >= z[inside] - tol[inside])
         counts[np.flatnonzero(inside)[seen]] += 1
     return counts
+
+
+def ground_frame(
+    boxes: np.ndarray,
+    depth: np.ndarray,
+    intrinsics: Intrinsics,
+    camera_pose: np.ndarray,
+    config: LiftConfig = LiftConfig(),
+) -> tuple[Lifted, CameraView]:
+    """One frame's 3D grounding: its boxes lifted (`lift_boxes`) and its view (pose and coarse depth)."""
+    lifted = lift_boxes(boxes, depth, intrinsics, camera_pose, config)
+    grid = coarse_depth(
+        depth, (config.view_grid, config.view_grid), 0.25, config.min_depth_m, config.max_depth_m
+    )
+    return lifted, CameraView(camera_pose, intrinsics, grid)

@@ -3,12 +3,20 @@
 For each object that moved between the walkthrough and the unshuffle trajectory: BFS to a state where the
 unshuffle trajectory saw it, Pickup, BFS to a state where the walkthrough saw it, Place. Objects are served
 greedily, nearest pickup state first. Pure Python: no ROS and no torch import here.
+
+With 3D positions (the object where it is now, and its place in the walkthrough), the goal states are the
+states that saw it from within reach_m (horizontally) of that position: a Pickup or a Place from farther away
+fails on a real robot and in the simulator. When no state that saw it is within reach, every state that saw
+it stays a goal.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import PICKUP, PLACE, Phase
@@ -32,6 +40,8 @@ class ObjectPlan:
     pickup_state: int | None = None
     place_state: int | None = None
     reason: str = ""
+    pickup_position: np.ndarray | None = None  # (3,) room frame, where the object is now; None: unknown
+    place_position: np.ndarray | None = None  # (3,) room frame, where it belongs; None: unknown
 
     @property
     def actions(self) -> list[str]:
@@ -118,10 +128,26 @@ def _unseen_reason(w: int, u: int, pickup: list[int], place: list[int]) -> str:
     return "; ".join(missing)
 
 
+def states_within_reach(
+    state_graph: StateGraph, states: list[int], position: np.ndarray | None, reach_m: float
+) -> list[int]:
+    """The states whose pose is within reach_m (horizontally) of position; all of them when none is, or when
+    the position is unknown. Order is kept."""
+    if position is None or not states:
+        return states
+    x, y = float(position[0]), float(position[1])
+    near = [s for s in states if math.hypot(state_graph.state(s).pose.x - x, state_graph.state(s).pose.y - y)
+            <= reach_m]  # fmt: skip
+    return near or states
+
+
 def plan_rearrangement(
     state_graph: StateGraph,
     moved: Iterable[tuple[int, int]],
     start_state: int | None = None,
+    pickup_positions: Mapping[int, np.ndarray] | None = None,
+    place_positions: Mapping[int, np.ndarray] | None = None,
+    reach_m: float = 1.5,
 ) -> RearrangementPlan:
     """Greedy pick-and-place plan for the moved (walkthrough_node, unshuffle_node) pairs.
 
@@ -130,7 +156,13 @@ def plan_rearrangement(
     the unshuffle trajectory saw it from which a walkthrough-seen state is reachable, and afterwards the agent
     stands at its place state. Objects never seen in a phase or with no path are returned as unreachable,
     with a reason, after the reachable ones. ValueError for an empty graph or an invalid start state.
+    pickup_positions / place_positions: unshuffle node -> where it is, walkthrough node -> where it belongs
+    (room frame); the goals are then the states within reach_m of them (module docstring).
     """
+    if not (isinstance(reach_m, int | float) and math.isfinite(reach_m) and reach_m > 0):
+        raise ValueError(f"reach_m must be a finite number > 0, got {reach_m!r}")
+    pickup_positions = pickup_positions or {}
+    place_positions = place_positions or {}
     start = state_graph.start_state if start_state is None else start_state
     if start is None:
         raise ValueError("state graph is empty: no start state to plan from")
@@ -140,8 +172,12 @@ def plan_rearrangement(
     unreachable: list[ObjectPlan] = []
     pending: list[_Pending] = []
     for w, u in _parse_moved(moved):
-        pickup = state_graph.states_seeing(u, Phase.UNSHUFFLE)
-        place = state_graph.states_seeing(w, Phase.WALKTHROUGH)
+        pickup = states_within_reach(
+            state_graph, state_graph.states_seeing(u, Phase.UNSHUFFLE), pickup_positions.get(u), reach_m
+        )
+        place = states_within_reach(
+            state_graph, state_graph.states_seeing(w, Phase.WALKTHROUGH), place_positions.get(w), reach_m
+        )
         if pickup and place:
             pending.append(_Pending(w, u, pickup, place))
         else:
@@ -185,6 +221,8 @@ def plan_rearrangement(
                 actions_to_goal=list(to_goal[0]),
                 pickup_state=pickup_state,
                 place_state=place_state,
+                pickup_position=_copy(pickup_positions.get(obj.unshuffle_node)),
+                place_position=_copy(place_positions.get(obj.walkthrough_node)),
             )
         )
         pending.remove(obj)
@@ -205,6 +243,13 @@ def plan_rearrangement(
             )
         unreachable.append(ObjectPlan(obj.walkthrough_node, obj.unshuffle_node, False, reason=reason))
 
+    for obj in unreachable:
+        obj.pickup_position = _copy(pickup_positions.get(obj.unshuffle_node))
+        obj.place_position = _copy(place_positions.get(obj.walkthrough_node))
     unreachable.sort(key=lambda o: (o.walkthrough_node, o.unshuffle_node))
     plan.objects.extend(unreachable)
     return plan
+
+
+def _copy(position: np.ndarray | None) -> np.ndarray | None:
+    return None if position is None else np.array(position, dtype=np.float64).reshape(3)

@@ -18,13 +18,31 @@ from rclpy.node import Node
 from std_srvs.srv import Trigger
 
 from csr_ros.conversions import change_report_to_msg, make_header, scene_graph_from_msg, stamp_to_ns
-from csr_ros.core.change_detection import detect_changes
+from csr_ros.core.change_detection import ChangeGeometry, detect_changes
 from csr_ros.core.phase_map import load_phase_map
 from csr_ros.core.scene_graph import SceneGraph, validate_threshold
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
 
 WALKTHROUGH, UNSHUFFLE = int(Phase.WALKTHROUGH), int(Phase.UNSHUFFLE)
+
+# The geometric rule's parameters (csr_ros.core.change_detection.ChangeGeometry), declared one by one.
+GEOMETRY_PARAMETERS = {
+    "distance_weight": "in-place matching: score lost per metre between the two positions",
+    "gate_m": "in-place matching: objects farther apart than max(gate_m, gate_extent_factor * extent) are "
+    "not the same object in place (m)",
+    "gate_extent_factor": "the in-place gate grows with the object's extent",
+    "moved_distance_m": "a matched object moved when its displacement exceeds this plus "
+    "moved_extent_factor * extent (m)",
+    "moved_extent_factor": "large objects' positions spread more: the moved distance grows with extent",
+    "min_place_views": "views of the other phase that must have seen a place empty for gone/appeared",
+    "visibility_tolerance_m": "a place is seen when the depth there is no nearer than it minus this plus "
+    "visibility_extent_factor * extent (m)",
+    "visibility_extent_factor": "the visibility tolerance grows with the object's extent",
+    "max_movable_extent_m": "objects larger than this (furniture) are never called moved (m)",
+    "min_observations": "nodes seen fewer times are never called gone or appeared",
+    "pair_threshold": "gone and appeared objects pair into a move above this object-feature cosine",
+}
 
 
 class ChangeDetector(Node):
@@ -38,6 +56,19 @@ class ChangeDetector(Node):
         self.moved_threshold = validate_threshold(
             declare(self, "moved_threshold", 0.8, "a matched object moved when its scene-node cosine is "
                     "strictly below this"), "moved_threshold")  # fmt: skip
+        self.geometry = None
+        if declare(
+            self,
+            "use_geometry",
+            True,
+            "with node positions in both graphs, decide by 3D displacement "
+            "and visibility (false: the paper's scene-feature rule only)",
+        ):
+            d = ChangeGeometry()
+            self.geometry = ChangeGeometry(**{
+                name: type(getattr(d, name))(declare(self, name, getattr(d, name), description))
+                for name, description in GEOMETRY_PARAMETERS.items()
+            })  # fmt: skip
         path = declare(self, "walkthrough_graph_path", "", "saved walkthrough graph used for every episode "
                        "instead of the live one ('' = live)")  # fmt: skip
         self.graphs: dict[tuple[str, int], tuple[int, SceneGraph]] = {}  # -> (stamp, graph)
@@ -93,7 +124,10 @@ class ChangeDetector(Node):
         if unshuffle is None or w_graph is None:
             return f"episode {episode_id!r}: need both a walkthrough and an unshuffle graph"
         try:
-            report = detect_changes(w_graph, unshuffle[1], self.object_match_threshold, self.moved_threshold)
+            report = detect_changes(
+                w_graph, unshuffle[1], self.object_match_threshold, self.moved_threshold,
+                geometry=self.geometry,
+            )  # fmt: skip
         except ValueError as exc:
             return f"episode {episode_id!r}: {exc}"
         header = make_header(unshuffle[0])
@@ -102,7 +136,8 @@ class ChangeDetector(Node):
         )
         self.waiting.pop(episode_id, None)
         self.get_logger().info(
-            f"episode {episode_id}: {len(report.matches)} objects matched, {len(report.moved)} moved "
+            f"episode {episode_id} ({report.method}): {len(report.matches)} objects matched, "
+            f"{len(report.moved)} moved "
             f"({[m.walkthrough_node for m in report.moved]}), {len(report.unmatched_walkthrough)} + "
             f"{len(report.unmatched_unshuffle)} unmatched"
         )

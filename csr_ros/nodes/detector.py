@@ -1,4 +1,4 @@
-"""detector: camera image in, csr_msgs/DetectionArray out, stamped with the image's stamp.
+"""detector: camera image (+ depth and camera pose) in, csr_msgs/DetectionArray out, stamped with the image's.
 
 Backends:
 - `learned` (default): the class-agnostic CenterNet of csr_ros.model.detect (shipped checkpoint), boxes with
@@ -7,25 +7,36 @@ Backends:
 - `proposals`: classical OpenCV proposals (colour segments and edge contours), the baseline.
 The boxes are then filtered (min_area, max_detections, best score first) by the same function the in-process
 pipeline uses. Zero boxes give an empty DetectionArray, which downstream turns into an empty local graph.
+
+3D grounding happens here, because this is where boxes and pixels meet: with a depth image and a camera pose
+of the same stamp (and the latest CameraInfo), each box gets a 3D position and extent
+(`csr_ros.core.geometry.ground_frame`) and the array gets the frame's CameraView (pose and coarse depth), so
+the encoder only passes them on and the graph builder gets them inside its LocalGraph. A frame waits at most
+depth_wait_s for its depth and pose. A camera without depth (an old bag) is found out at the first frame: one
+log line, and from then on boxes go out at once without 3D, which makes the graph appearance-only.
 """
 
 from __future__ import annotations
 
 import sys
+import time
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from csr_msgs.msg import DetectionArray
+from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
-from csr_ros.bag.reader import decode_image
-from csr_ros.conversions import detections_to_msg, stamp_to_ns
+from csr_ros.bag.reader import decode_depth, decode_image
+from csr_ros.conversions import camera_pose_from_msg, detections_to_msg, stamp_to_ns
+from csr_ros.core.geometry import Intrinsics, LiftConfig, ground_frame
 from csr_ros.core.phase_map import select_detections
 from csr_ros.model.proposals import propose
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, run_node
-from csr_ros.stamp_cache import StampPairer
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
+from csr_ros.stamp_cache import FrameAssembler
 
 BACKENDS = ("learned", "gt", "proposals")
 
@@ -42,10 +53,28 @@ class Detector(Node):
         self.min_area = float(declare(self, "min_area", 200.0, "drop boxes smaller than this (pixels)"))
         self.max_detections = int(declare(self, "max_detections", 20, "keep at most this many boxes, best "
                                           "score first (0: all); the encoder sees n^2 pairs"))  # fmt: skip
-        cache = int(declare(self, "cache_size", 50, "unpaired messages held per stream (backend gt)"))
+        cache = int(declare(self, "cache_size", 50, "unassembled messages held per stream"))
         checkpoint = declare(self, "checkpoint", "", "learned backend: detector checkpoint ('' = shipped)")
         score = float(declare(self, "score_threshold", 0.3, "learned backend: minimum objectness score"))
         threads = int(declare(self, "threads", 1, "learned backend: torch CPU threads (0: torch's default)"))
+        self.use_depth = bool(declare(self, "use_depth", True, "lift boxes to 3D with depth and the camera "
+                                      "pose (false: 2D only, the paper's appearance-only CSR)"))  # fmt: skip
+        compressed_depth = declare(self, "compressed_depth", True, "depth as a compressedDepth "
+                                   "CompressedImage (true) or a raw 16UC1/32FC1 Image (false)")  # fmt: skip
+        depth_topic = declare(self, "depth_topic", "camera/depth/image_raw/compressedDepth", "depth image "
+                              "topic, registered to the colour image (REP 118)")  # fmt: skip
+        pose_topic = declare(self, "camera_pose_topic", "camera/pose", "PoseStamped of the camera optical "
+                             "frame in the room frame, one per image")  # fmt: skip
+        info_topic = declare(self, "camera_info_topic", "camera/camera_info", "CameraInfo (intrinsics)")
+        wait = float(declare(self, "depth_wait_s", 0.5, "how long an image waits for its depth and pose"))
+        self.lift = LiftConfig(
+            central_fraction=float(declare(self, "depth_central_fraction", 0.5, "the middle part of a box "
+                                           "(per side) whose depth gives its position")),
+            min_depth_m=float(declare(self, "min_depth_m", 0.1, "nearer readings are no reading")),
+            max_depth_m=float(declare(self, "max_depth_m", 10.0, "farther readings are no reading")),
+            view_grid=int(declare(self, "view_grid", 32, "cells a side of the coarse depth kept per frame "
+                                  "for visibility checks (at most 64)")),
+        )  # fmt: skip
         if self.backend not in BACKENDS:
             raise ValueError(f"detector backend {self.backend!r} is not available; choose one of {BACKENDS}")
         if self.min_area < 0:
@@ -60,66 +89,138 @@ class Detector(Node):
                 torch.set_num_threads(threads)
             path = checkpoint or shipped_detector()
             self.model = LearnedDetector(path, score_threshold=score, max_detections=0)
-        self.failures: dict[str, int] = {}
-        self.pairer = StampPairer(cache, ("image", "gt"))
+        self.failures: Counter[str] = Counter()
+        self.intrinsics: Intrinsics | None = None
+        required = ("image", "gt") if self.backend == "gt" else ("image",)
+        optional = ("depth", "pose") if self.use_depth else ()
+        self.frames = FrameAssembler(cache, required, optional, wait)
+        self.published = 0
+        self.grounded = 0
+        self.announced_no_depth = False
         self.pub = self.create_publisher(DetectionArray, out_topic, RELIABLE_QOS)
         image_type = CompressedImage if compressed else Image
-        self.create_subscription(image_type, image_topic, self.on_image, SENSOR_QOS)
+        self.create_subscription(image_type, image_topic, lambda m: self.on("image", m), SENSOR_QOS)
         if self.backend == "gt":
-            self.create_subscription(DetectionArray, gt_topic, self.on_gt, RELIABLE_QOS)
-        self.published = 0
+            self.create_subscription(DetectionArray, gt_topic, lambda m: self.on("gt", m), RELIABLE_QOS)
+        if self.use_depth:
+            depth_type = CompressedImage if compressed_depth else Image
+            self.create_subscription(depth_type, depth_topic, lambda m: self.on("depth", m), SENSOR_QOS)
+            self.create_subscription(PoseStamped, pose_topic, lambda m: self.on("pose", m), RELIABLE_QOS)
+            self.create_subscription(CameraInfo, info_topic, self.on_camera_info, RELIABLE_QOS)
+            self.create_timer(0.05, lambda: self.emit(self.frames.flush(time.monotonic())))
+        self.create_timer(10.0, self.report)
         source = f"{image_topic} + {gt_topic}" if self.backend == "gt" else image_topic
+        depth = f"; 3D from {depth_topic} + {pose_topic} + {info_topic}" if self.use_depth else "; 2D only"
         self.get_logger().info(
             f"backend {self.backend}: {source} -> {out_topic} "
-            f"(min_area {self.min_area:g} px, max_detections {self.max_detections})"
+            f"(min_area {self.min_area:g} px, max_detections {self.max_detections}){depth}"
         )
 
-    def on_image(self, msg: Any) -> None:
-        if self.backend != "gt":
-            self.detect(msg)
-            return
-        pair = self.pairer.add("image", stamp_to_ns(msg.header.stamp), msg)
-        if pair is not None:
-            self.publish(*pair)
+    # ------------------------------------------------------------------------------------------- inputs
+    def on(self, stream: str, msg: Any) -> None:
+        self.emit(self.frames.add(stream, stamp_to_ns(msg.header.stamp), msg, time.monotonic()))
 
-    def detect(self, msg: Any) -> None:
-        """Backends learned and proposals: boxes from the image itself."""
+    def on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            rgb = decode_image(msg)
-        except ValueError as exc:
-            cause = getattr(msg, "encoding", None) or getattr(msg, "format", "?")
-            if cause not in self.failures:
-                self.get_logger().warning(f"skipping image: {exc} (further ones are only counted)")
-            self.failures[cause] = self.failures.get(cause, 0) + 1
-            return
-        boxes, scores = self.model.detect(rgb) if self.model is not None else propose(rgb)
-        keep = select_detections(boxes, scores, self.min_area, self.max_detections)
-        h, w = rgb.shape[:2]
-        self.pub.publish(detections_to_msg(boxes[keep], msg.header, w, h, scores=scores[keep]))
-        self.published += 1
-
-    def on_gt(self, msg: DetectionArray) -> None:
-        pair = self.pairer.add("gt", stamp_to_ns(msg.header.stamp), msg)
-        if pair is not None:
-            self.publish(*pair)
-
-    def publish(self, image: Any, gt: DetectionArray) -> None:
-        dets = gt.detections
-        boxes = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in dets], np.float64).reshape(-1, 4)
-        if not np.all(np.isfinite(boxes)):
-            self.get_logger().warning(
-                f"ground-truth boxes at {stamp_to_ns(gt.header.stamp)} ns hold NaN/inf; skipped"
+            intrinsics = Intrinsics.from_matrix(
+                np.asarray(msg.k, np.float64), int(msg.width), int(msg.height)
             )
+        except ValueError as exc:
+            self.fail("camera_info", f"CameraInfo rejected: {exc}")
             return
-        keep = select_detections(boxes, [d.score for d in dets], self.min_area, self.max_detections)
-        out = DetectionArray(
-            header=image.header,
-            image_width=gt.image_width,
-            image_height=gt.image_height,
-            detections=[dets[int(k)] for k in keep],
-        )
-        self.pub.publish(out)
+        if intrinsics != self.intrinsics:
+            self.get_logger().info(
+                f"intrinsics {intrinsics.width}x{intrinsics.height}, fx {intrinsics.fx:.1f}, "
+                f"fy {intrinsics.fy:.1f}, c ({intrinsics.cx:.1f}, {intrinsics.cy:.1f})"
+            )
+        self.intrinsics = intrinsics
+
+    def fail(self, cause: str, detail: str) -> None:
+        """Count a problem; log it the first time only."""
+        if self.failures[cause] == 0:
+            self.get_logger().warning(f"{detail} (further '{cause}' problems are only counted)")
+        self.failures[cause] += 1
+
+    def emit(self, frames: list[dict[str, Any]]) -> None:
+        for frame in frames:
+            try:
+                self.process(frame)
+            except Exception as exc:  # one hostile frame must not stop the node
+                self.fail(type(exc).__name__, f"frame skipped: {type(exc).__name__}: {exc}")
+
+    # ------------------------------------------------------------------------------------------- boxes
+    def process(self, frame: dict[str, Any]) -> None:
+        image = frame["image"]
+        try:
+            rgb = decode_image(image)
+        except ValueError as exc:
+            cause = getattr(image, "encoding", None) or getattr(image, "format", "?")
+            self.fail(f"image:{cause}", f"skipping image: {exc}")
+            return
+        h, w = rgb.shape[:2]
+        if self.backend == "gt":
+            gt: DetectionArray = frame["gt"]
+            dets = gt.detections
+            boxes = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in dets], np.float64).reshape(-1, 4)
+            if not np.all(np.isfinite(boxes)):
+                self.fail("gt-nan", f"ground-truth boxes at {stamp_to_ns(gt.header.stamp)} ns hold NaN/inf; "
+                          "skipped")  # fmt: skip
+                return
+            scores = np.array([d.score for d in dets], np.float64)
+            ids = np.array([d.instance_id for d in dets], np.int64)
+            pickupable = np.array([d.pickupable for d in dets], bool)
+        else:
+            boxes, scores = self.model.detect(rgb) if self.model is not None else propose(rgb)
+            ids, pickupable = None, None
+        keep = select_detections(boxes, scores, self.min_area, self.max_detections)
+        lifted, view = self.ground(frame, boxes[keep], (h, w))
+        msg = detections_to_msg(
+            boxes[keep], image.header, w, h, scores=np.asarray(scores)[keep],
+            instance_ids=None if ids is None else ids[keep],
+            pickupable=None if pickupable is None else pickupable[keep], lifted=lifted, view=view,
+        )  # fmt: skip
+        self.pub.publish(msg)
         self.published += 1
+        self.grounded += view is not None
+
+    def ground(self, frame: dict[str, Any], boxes: np.ndarray, image_hw: tuple[int, int]) -> tuple[Any, Any]:
+        """(lifted, view) of the kept boxes, or (None, None) when the frame cannot be grounded (logged)."""
+        if not self.use_depth:
+            return None, None
+        if "depth" not in frame or "pose" not in frame:
+            if not self.frames.seen["depth"] and not self.announced_no_depth:
+                self.announced_no_depth = True
+                self.get_logger().warning(
+                    "no depth image arrived with the first frame: boxes go out without 3D positions and the "
+                    "graph is appearance-only (the paper's CSR) until depth arrives"
+                )
+            elif self.frames.seen["depth"]:
+                self.fail("no-depth", "a frame came without its depth or pose in time; published in 2D")
+            return None, None
+        if self.intrinsics is None:
+            self.fail("no-camera-info", "no CameraInfo yet: frames are published in 2D until one arrives")
+            return None, None
+        try:
+            depth = decode_depth(frame["depth"])
+            pose = camera_pose_from_msg(frame["pose"].pose)
+            if depth.shape != image_hw or (self.intrinsics.height, self.intrinsics.width) != image_hw:
+                raise ValueError(
+                    f"depth {depth.shape[1]}x{depth.shape[0]}, image {image_hw[1]}x{image_hw[0]} and "
+                    f"CameraInfo {self.intrinsics.width}x{self.intrinsics.height} must agree"
+                )
+            lifted, view = ground_frame(boxes, depth, self.intrinsics, pose, self.lift)
+        except ValueError as exc:
+            self.fail("bad-depth", f"frame published in 2D: {exc}")
+            return None, None
+        return lifted, view
+
+    def report(self, final: bool = False) -> None:
+        log = final_log(self) if final else self.get_logger().info
+        problems = ", ".join(f"{k} {v}" for k, v in sorted(self.failures.items())) or "none"
+        log(f"{self.published} detection arrays ({self.grounded} with 3D); problems: {problems}")
+
+    def close(self) -> None:
+        self.report(final=True)
 
 
 def main(args: Sequence[str] | None = None) -> int:

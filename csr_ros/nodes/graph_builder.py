@@ -63,9 +63,19 @@ class GraphBuilder(Node):
             averaging=declare(self, "averaging", "ema", "'ema', 'mean' or 'first' (No-Update)"),
             position_tolerance_m=float(declare(self, "position_tolerance_m", 0.1, "same state within (m)")),
             rotation_tolerance_deg=float(declare(self, "rotation_tolerance_deg", 10.0, "same state (deg)")),
+            use_geometry=bool(declare(self, "use_geometry", True, "M_CSR gates and weights by 3D distance "
+                                      "where both nodes have positions (false: appearance only)")),
+            geometric_match_threshold=float(declare(self, "geometric_match_threshold", 0.3, "with positions,"
+                                                    " a pair matches when cosine - distance_weight * "
+                                                    "distance is strictly above this")),
+            distance_weight=float(declare(self, "distance_weight", 0.5, "score lost per metre of distance")),
+            gate_m=float(declare(self, "gate_m", 0.25, "pairs farther apart than max(gate_m, "
+                                 "gate_extent_factor * extent) never match (m)")),
+            gate_extent_factor=float(declare(self, "gate_extent_factor", 0.5, "the gate grows with the "
+                                             "larger object's extent")),
         )  # fmt: skip
         # Validate the graph options now rather than at the first frame.
-        SceneGraph(1, 1, self.config.match_threshold, self.config.averaging)
+        SceneGraph(1, 1, self.config.match_threshold, self.config.averaging, self.config.geometry())
         local_topic = declare(self, "local_graph_topic", "csr/local_graph", "input LocalGraph topic")
         step_topic = declare(self, "agent_step_topic", "agent/step", "input AgentStep topic")
         self.snapshot_period_s = float(
@@ -100,7 +110,8 @@ class GraphBuilder(Node):
             self.resume()
         self.get_logger().info(
             f"{local_topic} + {step_topic} -> csr/graph_updates, csr/scene_graph, csr/state_graph "
-            f"(threshold {self.config.match_threshold}, {self.config.averaging}, autosave "
+            f"(threshold {self.config.match_threshold}, {self.config.averaging}, "
+            f"{'3D-gated' if self.config.use_geometry else 'appearance-only'} matching, autosave "
             f"{self.autosave_dir or 'off'})"
         )
 
@@ -180,9 +191,13 @@ class GraphBuilder(Node):
         end = bool(step.end_of_phase)
         self.publish_snapshots(key, step.header, force=end)
         if end:
-            nodes = slot.scene_graph.num_nodes if slot.scene_graph is not None else 0
+            graph = slot.scene_graph
+            nodes = graph.num_nodes if graph is not None else 0
+            placed = int(graph.position_valid.sum()) if graph is not None else 0
+            views = len(graph.views) if graph is not None else 0
             self.get_logger().info(
-                f"{step.episode_id} {phase.name.lower()} ended at step {step.step_index}: {nodes} nodes, "
+                f"{step.episode_id} {phase.name.lower()} ended at step {step.step_index}: {nodes} nodes "
+                f"({placed} with a 3D position, {views} depth views), "
                 f"{slot.state_graph.num_states} states, "
                 f"{slot.frames_without_features} frames without features"
             )

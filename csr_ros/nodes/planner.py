@@ -1,7 +1,8 @@
 """planner: fused state graph + change report -> csr_msgs/RearrangementPlan on /csr/plan.
 
 For each moved object: the actions to reach a state where the unshuffle trajectory saw it, Pickup, the
-actions to a state where the walkthrough saw it, Place (core.planner). The csr/plan_to_node service plans
+actions to a state where the walkthrough saw it, Place (core.planner). Where the change report gives the
+object's positions, those states are the ones within reach_m of them. The csr/plan_to_node service plans
 from the start (or the agent's latest state) to any node of either phase.
 """
 
@@ -19,6 +20,7 @@ from rclpy.node import Node
 
 from csr_ros.conversions import (
     make_header,
+    point_from_msg,
     pose_from_msg,
     rearrangement_plan_to_msg,
     stamp_to_ns,
@@ -27,12 +29,14 @@ from csr_ros.conversions import (
 from csr_ros.core.planner import plan_rearrangement
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, run_node
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
 
 
 class Planner(Node):
     def __init__(self) -> None:
         super().__init__("planner")
+        self.reach_m = float(declare(self, "reach_m", 1.5, "pick up and place from states within this "
+                                     "horizontal distance of the 3D position, when known"))  # fmt: skip
         self.fused: dict[str, tuple[int, StateGraph]] = {}
         self.changes: dict[str, ChangeReportMsg] = {}
         self.planned: dict[str, tuple[int, int]] = {}  # episode -> (fused stamp, changes stamp) planned
@@ -74,9 +78,15 @@ class Planner(Node):
         key = (fused[0], stamp_to_ns(changes.header.stamp))
         if self.planned.get(episode_id) == key:
             return
-        moved = [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved]
+        moved_msgs = [m for m in changes.matches if m.moved]
+        moved = [(m.walkthrough_node_id, m.unshuffle_node_id) for m in moved_msgs]
+        pickup, place = {}, {}
+        for m in moved_msgs:
+            if m.positions_valid:
+                pickup[m.unshuffle_node_id] = point_from_msg(m.unshuffle_position)
+                place[m.walkthrough_node_id] = point_from_msg(m.walkthrough_position)
         try:
-            plan = plan_rearrangement(fused[1], moved)
+            plan = plan_rearrangement(fused[1], moved, None, pickup, place, self.reach_m)
         except ValueError as exc:
             self.get_logger().error(f"episode {episode_id!r}: cannot plan: {exc}")
             return

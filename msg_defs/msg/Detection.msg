@@ -12,3 +12,8 @@ float32 score        # detector confidence in [0, 1]; 1.0 for ground-truth boxes
 int32 INSTANCE_UNKNOWN = -1     # instance_id value when no ground truth exists
 int32 instance_id    # ground-truth object instance id from the simulator, or INSTANCE_UNKNOWN (-1)
 bool pickupable      # ground truth: the object can be picked up (false when unknown)
+
+# 3D grounding, from the depth inside the box and the camera pose (see DetectionArray.view):
+geometry_msgs/Point position   # metres, in view.frame_id: the robust 3D centroid of the box's central region
+float32 extent                 # metres: the diagonal of the box at its depth (0 when not valid)
+bool position_valid            # false: no usable depth in the box (no depth image, holes, out of range)

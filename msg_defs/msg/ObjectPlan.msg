@@ -8,4 +8,8 @@ uint32 pickup_state             # state where the unshuffle graph saw the object
 uint32 place_state              # state where the walkthrough graph saw the object (valid if reachable)
 string[] actions_to_object      # navigation actions from the previous object's place state (or start)
 string[] actions_to_goal        # navigation actions from pickup_state to place_state
+bool pickup_position_valid      # the object's current 3D position is known
+geometry_msgs/Point pickup_position  # room frame: where it is (pickup_state is within reach of it if any is)
+bool place_position_valid       # the object's goal 3D place is known
+geometry_msgs/Point place_position   # room frame: where it belongs (place_state is within reach if any is)
 # Execution: actions_to_object, then "Pickup", then actions_to_goal, then "Place".

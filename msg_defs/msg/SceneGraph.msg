@@ -14,3 +14,11 @@ float32 match_threshold         # cosine a local node must strictly exceed to ma
 uint8 averaging                 # AVERAGING_EMA, AVERAGING_MEAN or AVERAGING_FIRST
 SceneNode[] nodes               # ordered by id
 SceneEdge[] edges               # in insertion order
+# M_CSR's 3D gate (nodes with positions): score = cosine - distance_weight * distance, refused beyond
+# max(gate_m, gate_extent_factor * extent), a match above geometric_match_threshold.
+bool geometric_matching         # false: appearance only (the paper's matching)
+float32 geometric_match_threshold
+float32 distance_weight         # per metre
+float32 gate_m
+float32 gate_extent_factor
+CameraView[] views              # the camera views of the frames merged (with depth), oldest first

@@ -6,3 +6,6 @@ float32[] object_feature        # Lo-dim L2-normalised object feature (between-t
 uint32 observation_count        # number of frames whose local node was matched to (or created) this node
 uint32 first_step               # step index of the first observation
 uint32 last_step                # step index of the latest observation
+geometry_msgs/Point position    # metres, room frame: the median of the node's latest 15 valid 3D observations
+float32 extent                  # metres: the median extent of the same observations
+bool position_valid             # false: never observed with usable depth (position and extent are 0)
