@@ -18,7 +18,8 @@ import numpy as np
 
 from csr_ros.bag.reader import RecordedPhase, RecordedStep
 from csr_ros.config import load_node_params
-from csr_ros.core.change_detection import ChangeReport, detect_changes
+from csr_ros.core.change_detection import ChangeGeometry, ChangeReport, detect_changes
+from csr_ros.core.geometry import CameraView, Intrinsics, LiftConfig, Lifted, ground_frame
 from csr_ros.core.phase_map import MapConfig, PhaseMap, select_detections
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
@@ -42,14 +43,23 @@ __all__ = [
 
 @dataclass(frozen=True)
 class DetectionConfig:
-    """The detector node's options: the backend and the box filter (min_area in pixels; max_detections <= 0
-    keeps all)."""
+    """The detector node's options: the backend, the box filter (min_area in pixels; max_detections <= 0
+    keeps all) and the 3D grounding (use_depth and the lifting parameters of `LiftConfig`)."""
 
     backend: str = "learned"
     min_area: float = 200.0
     max_detections: int = 20
     score_threshold: float = 0.3
     checkpoint: str = ""
+    use_depth: bool = True
+    depth_central_fraction: float = 0.5
+    min_depth_m: float = 0.1
+    max_depth_m: float = 10.0
+    view_grid: int = 32
+
+    def lift_config(self) -> LiftConfig:
+        return LiftConfig(central_fraction=self.depth_central_fraction, min_depth_m=self.min_depth_m,
+                          max_depth_m=self.max_depth_m, view_grid=self.view_grid)  # fmt: skip
 
 
 class FrameDetector:
@@ -59,6 +69,7 @@ class FrameDetector:
 
     def __init__(self, config: DetectionConfig) -> None:
         self.config = config
+        self.lift = config.lift_config()
         self.model = None
         if config.backend == "learned":
             from csr_ros.model.detect import LearnedDetector, shipped_detector
@@ -89,13 +100,67 @@ class FrameDetector:
         boxes = boxes[select_detections(boxes, scores, c.min_area, c.max_detections)]
         return boxes, greedy_assignment(boxes, gt_boxes, gt_ids)
 
+    def ground(
+        self,
+        boxes: np.ndarray,
+        depth: np.ndarray | None,
+        camera_pose: np.ndarray | None,
+        intrinsics: Intrinsics | None,
+    ) -> tuple[Lifted | None, CameraView | None]:
+        """The kept boxes' 3D grounding and the frame's view, as the detector node computes them; (None, None)
+        without depth, pose or intrinsics, or with use_depth off."""
+        if not self.config.use_depth or depth is None or camera_pose is None or intrinsics is None:
+            return None, None
+        return ground_frame(boxes, depth, intrinsics, camera_pose, self.lift)
+
+
+_CHANGE = ChangeGeometry()  # the flat ChangeConfig fields default to the core's
+
 
 @dataclass(frozen=True)
 class ChangeConfig:
-    """The change detector's thresholds (CSR Sec. 4)."""
+    """The change detector's thresholds (CSR Sec. 4) and, with use_geometry, the geometric rule's parameters
+    (the fields of `ChangeGeometry`, flat as the node declares them)."""
 
     object_match_threshold: float = 0.4
     moved_threshold: float = 0.8
+    use_geometry: bool = True
+    distance_weight: float = _CHANGE.distance_weight
+    gate_m: float = _CHANGE.gate_m
+    gate_extent_factor: float = _CHANGE.gate_extent_factor
+    moved_distance_m: float = _CHANGE.moved_distance_m
+    moved_extent_factor: float = _CHANGE.moved_extent_factor
+    min_place_views: int = _CHANGE.min_place_views
+    visibility_tolerance_m: float = _CHANGE.visibility_tolerance_m
+    visibility_extent_factor: float = _CHANGE.visibility_extent_factor
+    max_movable_extent_m: float = _CHANGE.max_movable_extent_m
+    min_observations: int = _CHANGE.min_observations
+    pair_threshold: float = _CHANGE.pair_threshold
+
+    def geometry(self) -> ChangeGeometry | None:
+        if not self.use_geometry:
+            return None
+        names = ChangeGeometry.__dataclass_fields__
+        return ChangeGeometry(**{k: getattr(self, k) for k in names})
+
+
+def phase_intrinsics(recorded: RecordedPhase) -> Intrinsics | None:
+    """The intrinsics of a recorded phase (its first CameraInfo and image size), or None without them."""
+    if recorded.camera_matrix is None or not recorded.steps:
+        return None
+    h, w = recorded.steps[0].rgb.shape[:2]
+    return Intrinsics.from_matrix(recorded.camera_matrix, w, h)
+
+
+def moved_positions(report: ChangeReport) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """(unshuffle node -> where it is, walkthrough node -> where it belongs) of the moved objects with
+    positions: the planner's 3D goals."""
+    pickup = {
+        m.unshuffle_node: m.unshuffle_position for m in report.moved if m.unshuffle_position is not None
+    }
+    place = {m.walkthrough_node: m.walkthrough_position for m in report.moved
+             if m.walkthrough_position is not None}  # fmt: skip
+    return pickup, place
 
 
 def load_pipeline_configs(path: str | None = None) -> tuple[DetectionConfig, MapConfig, ChangeConfig]:
@@ -146,10 +211,12 @@ def run_phase(
     detector = detector or FrameDetector(detection)
     phase_map = PhaseMap.create(recorded.phase, mapping)
     result = PhaseResult(phase_map)
+    intrinsics = phase_intrinsics(recorded)
     for k, step in enumerate(recorded.steps):
         boxes, instance_ids = detector(step)
+        lifted, view = detector.ground(boxes, step.depth, step.camera_pose, intrinsics)
         features = encoder.encode_frame(step.rgb, boxes)
-        local = to_local_graph(features, step.step_index, instance_ids=instance_ids)
+        local = to_local_graph(features, step.step_index, instance_ids, lifted, view)
         update = phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
         result.instance_ids.append(instance_ids)
         result.instances_seen.update(int(i) for i in step.instance_ids)
@@ -187,9 +254,12 @@ def run_episode(
         u.phase_map.scene_graph,
         change.object_match_threshold,
         change.moved_threshold,
+        geometry=change.geometry(),
     )
     fused = fuse_state_graphs(w.phase_map.state_graph, u.phase_map.state_graph)
-    plan = plan_rearrangement(fused, [(m.walkthrough_node, m.unshuffle_node) for m in report.moved])
+    pickup, place = moved_positions(report)
+    moved = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
+    plan = plan_rearrangement(fused, moved, None, pickup, place)
     return EpisodeResult(w, u, fused, report, plan)
 
 

@@ -22,6 +22,9 @@ from csr_ros.core.types import AgentPose, Phase
 __all__ = ["MapConfig", "PhaseMap", "load_phase_map", "save_phase_map", "select_detections"]
 
 
+_GEOMETRY = GeometricMatching()  # MapConfig's flat geometry fields default to the core's
+
+
 @dataclass(frozen=True)
 class MapConfig:
     """Graph-building options (the graph_builder section of config/csr.yaml).
@@ -36,10 +39,10 @@ class MapConfig:
     position_tolerance_m: float = 0.1
     rotation_tolerance_deg: float = 10.0
     use_geometry: bool = True
-    geometric_match_threshold: float = 0.3
-    distance_weight: float = 0.5
-    gate_m: float = 0.25
-    gate_extent_factor: float = 0.5
+    geometric_match_threshold: float = _GEOMETRY.match_threshold
+    distance_weight: float = _GEOMETRY.distance_weight
+    gate_m: float = _GEOMETRY.gate_m
+    gate_extent_factor: float = _GEOMETRY.gate_extent_factor
 
     def geometry(self) -> GeometricMatching | None:
         """The scene graph's geometric matching, or None when use_geometry is off."""

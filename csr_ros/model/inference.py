@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from csr_ros.core.geometry import CameraView, Lifted
 from csr_ros.core.local_graph import LocalGraph, edge_pairs
 from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, make_input, normalize_rgb, resize_rgb
@@ -212,9 +213,13 @@ class FrameEncoder:
 
 
 def to_local_graph(
-    features: FrameFeatures, step: int, instance_ids: np.ndarray | list[int] | None = None
+    features: FrameFeatures,
+    step: int,
+    instance_ids: np.ndarray | list[int] | None = None,
+    lifted: Lifted | None = None,
+    view: CameraView | None = None,
 ) -> LocalGraph:
-    """The `LocalGraph` of one encoded frame (boxes are the clipped ones)."""
+    """The `LocalGraph` of one encoded frame (boxes are the clipped ones), with its 3D grounding if any."""
     return LocalGraph(
         features.boxes,
         features.node_features,
@@ -222,4 +227,8 @@ def to_local_graph(
         features.object_features,
         step,
         instance_ids=instance_ids,
+        positions=None if lifted is None else lifted.positions,
+        extents=None if lifted is None else lifted.extents,
+        position_valid=None if lifted is None else lifted.valid,
+        view=view,
     )

@@ -26,24 +26,6 @@ from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
 
 WALKTHROUGH, UNSHUFFLE = int(Phase.WALKTHROUGH), int(Phase.UNSHUFFLE)
 
-# The geometric rule's parameters (csr_ros.core.change_detection.ChangeGeometry), declared one by one.
-GEOMETRY_PARAMETERS = {
-    "distance_weight": "in-place matching: score lost per metre between the two positions",
-    "gate_m": "in-place matching: objects farther apart than max(gate_m, gate_extent_factor * extent) are "
-    "not the same object in place (m)",
-    "gate_extent_factor": "the in-place gate grows with the object's extent",
-    "moved_distance_m": "a matched object moved when its displacement exceeds this plus "
-    "moved_extent_factor * extent (m)",
-    "moved_extent_factor": "large objects' positions spread more: the moved distance grows with extent",
-    "min_place_views": "views of the other phase that must have seen a place empty for gone/appeared",
-    "visibility_tolerance_m": "a place is seen when the depth there is no nearer than it minus this plus "
-    "visibility_extent_factor * extent (m)",
-    "visibility_extent_factor": "the visibility tolerance grows with the object's extent",
-    "max_movable_extent_m": "objects larger than this (furniture) are never called moved (m)",
-    "min_observations": "nodes seen fewer times are never called gone or appeared",
-    "pair_threshold": "gone and appeared objects pair into a move above this object-feature cosine",
-}
-
 
 class ChangeDetector(Node):
     def __init__(self) -> None:
@@ -56,19 +38,40 @@ class ChangeDetector(Node):
         self.moved_threshold = validate_threshold(
             declare(self, "moved_threshold", 0.8, "a matched object moved when its scene-node cosine is "
                     "strictly below this"), "moved_threshold")  # fmt: skip
-        self.geometry = None
-        if declare(
+        use_geometry = declare(
             self,
             "use_geometry",
             True,
-            "with node positions in both graphs, decide by 3D displacement "
-            "and visibility (false: the paper's scene-feature rule only)",
-        ):
-            d = ChangeGeometry()
-            self.geometry = ChangeGeometry(**{
-                name: type(getattr(d, name))(declare(self, name, getattr(d, name), description))
-                for name, description in GEOMETRY_PARAMETERS.items()
-            })  # fmt: skip
+            "with node positions in both graphs, decide by 3D "
+            "displacement and visibility (false: the paper's scene-feature rule only)",
+        )
+        # The geometric rule (csr_ros.core.change_detection.ChangeGeometry), one parameter per field.
+        geometry = ChangeGeometry(
+            distance_weight=float(declare(self, "distance_weight", 0.5, "in-place matching: score lost per "
+                                          "metre between the two positions")),
+            gate_m=float(declare(self, "gate_m", 0.5, "in-place matching: objects farther apart than "
+                                 "max(gate_m, gate_extent_factor * extent) are not one object in place")),
+            gate_extent_factor=float(declare(self, "gate_extent_factor", 0.5, "the in-place gate grows with "
+                                             "the object's extent")),
+            moved_distance_m=float(declare(self, "moved_distance_m", 0.15, "a matched object moved when its "
+                                           "displacement exceeds this + moved_extent_factor * extent (m)")),
+            moved_extent_factor=float(declare(self, "moved_extent_factor", 0.25, "large objects' positions "
+                                              "spread more: the moved distance grows with the extent")),
+            min_place_views=int(declare(self, "min_place_views", 2, "views of the other phase that must have "
+                                        "seen a place empty for gone/appeared")),
+            visibility_tolerance_m=float(declare(self, "visibility_tolerance_m", 0.1, "a place is seen when "
+                                                 "the depth there is no nearer than it minus this plus "
+                                                 "visibility_extent_factor * extent (m)")),
+            visibility_extent_factor=float(declare(self, "visibility_extent_factor", 0.5, "the visibility "
+                                                   "tolerance grows with the object's extent")),
+            max_movable_extent_m=float(declare(self, "max_movable_extent_m", 1.2, "objects larger than this "
+                                               "(furniture) are never called moved (m)")),
+            min_observations=int(declare(self, "min_observations", 1, "nodes seen fewer times are never "
+                                         "called gone or appeared")),
+            pair_threshold=float(declare(self, "pair_threshold", 0.3, "gone and appeared objects pair into a"
+                                         " move above this object-feature cosine")),
+        )  # fmt: skip
+        self.geometry = geometry if use_geometry else None
         path = declare(self, "walkthrough_graph_path", "", "saved walkthrough graph used for every episode "
                        "instead of the live one ('' = live)")  # fmt: skip
         self.graphs: dict[tuple[str, int], tuple[int, SceneGraph]] = {}  # -> (stamp, graph)
