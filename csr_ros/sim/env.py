@@ -16,6 +16,11 @@ within 1.5 m horizontally gives the spot, and the object is put there upright wi
 DROP_GAP above the hit point. If no ray qualifies, Place fails and the object stays in hand. After a
 successful Place the room is settled.
 
+Each observation carries planar depth (REP 118, metres) aligned with the RGB: `depth_true` exact, `depth` as
+the `depth_noise` sensor model reports it (csr_ros.sim.depth_noise; None = perfect depth, then depth is
+depth_true), with an rng seeded by (room seed, episode seed, phase, step) so that the same episode always
+gives the same depth; and `camera_pose`, T_room_camera of the optical frame (csr_ros.sim.world.optical_pose).
+
 A failed action (blocked move, look beyond the limits, a Pickup/Place that does not apply, an unknown
 action) leaves the state unchanged and reports action_success=False. The step counter counts every action.
 """
@@ -29,6 +34,7 @@ import numpy as np
 from csr_ros.core.types import ACTIONS, PICKUP, PLACE, AgentPose, Phase
 from csr_ros.sim.agent import GridNavigator
 from csr_ros.sim.boxes import DEFAULT_MIN_FRACTION, boxes_from_mask
+from csr_ros.sim.depth_noise import DepthNoise
 from csr_ros.sim.episode import Episode
 from csr_ros.sim.gl import mujoco
 from csr_ros.sim.rooms import DROP_GAP, generate_room
@@ -48,6 +54,7 @@ class RearrangementEnv:
         min_box_fraction: float = DEFAULT_MIN_FRACTION,
         fov_deg: float = 90.0,
         eye_height: float = 1.5,
+        depth_noise: DepthNoise | None = DepthNoise(),  # noqa: B008 - frozen, so one shared default is safe
     ) -> None:
         if not isinstance(image_size, int) or not 16 <= image_size <= 2048:
             raise ValueError(f"image_size must be an int in [16, 2048], got {image_size!r}")
@@ -57,6 +64,7 @@ class RearrangementEnv:
         self.min_box_fraction = float(min_box_fraction)
         self.fov_deg = fov_deg
         self.eye_height = eye_height
+        self.depth_noise = depth_noise
         self.world: RoomWorld | None = None
         self.navigator: GridNavigator | None = None
         self.episode: Episode | None = None
@@ -212,9 +220,13 @@ class RearrangementEnv:
     # ------------------------------------------------------------------------------------ observation
 
     def _observe(self, action: str, ok: bool) -> Observation:
-        rgb, mask = self.world.render(self.pose)
+        rgb, mask, depth_true = self.world.render_rgbd(self.pose)
         self._mask = mask
         boxes, ids = boxes_from_mask(mask, self.min_box_fraction)
+        depth = depth_true
+        if self.depth_noise is not None:
+            seed = [self.episode.room_seed, self.episode.episode_seed, int(self.phase), self.step_count]
+            depth = self.depth_noise.apply(depth_true, np.random.default_rng(seed))
         return Observation(
             rgb=rgb,
             boxes=boxes,
@@ -225,6 +237,9 @@ class RearrangementEnv:
             action=action,
             action_success=bool(ok),
             held_object=self.held,
+            depth=depth,
+            depth_true=depth_true,
+            camera_pose=self.world.camera_pose(self.pose),
         )
 
     @property

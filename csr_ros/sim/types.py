@@ -35,6 +35,13 @@ class Observation:
     pickupable objects) at least min_box_fraction of the image; instance_ids: (n,) int64 simulator ids;
     pickupable: (n,) bool. action: the action that led here ("" at step 0); action_success: false when it was
     blocked or invalid (the state is then unchanged). held_object: instance id in hand, or -1.
+
+    Depth and camera pose (None where the producer has none, e.g. an observation rebuilt from an old bag):
+    depth: (H, W) float32 metres, PLANAR depth (z along the optical axis, REP 118), aligned with rgb, as the
+    depth sensor returns it (csr_ros.sim.depth_noise; 0.0 = no reading, never NaN); depth_true: the same
+    without sensor noise (0.0 where nothing is hit); camera_pose: (4, 4) float64 T_room_camera of the optical
+    frame (REP 103: x right, y down, z forward; csr_ros.sim.world.optical_pose), so a point p_cam maps to
+    pixel u = cx + fx * x / z, v = cy + fy * y / z with K = csr_ros.bag.episode_bag.camera_matrix.
     """
 
     rgb: np.ndarray
@@ -46,3 +53,6 @@ class Observation:
     action: str
     action_success: bool
     held_object: int = -1
+    depth: np.ndarray | None = None
+    depth_true: np.ndarray | None = None
+    camera_pose: np.ndarray | None = None

@@ -1,8 +1,13 @@
-"""A compiled, settled MuJoCo room with an egocentric RGB + instance-mask camera.
+"""A compiled, settled MuJoCo room with an egocentric RGB + instance-mask + depth camera.
 
 Instance ids: receptacle k of spec.receptacles is id k (0 .. R-1); object k of spec.objects is id R + k.
 Floor, walls and ceiling are -1 in masks. An object that could not be settled on a receptacle even after
 re-placement is removed from the room: it is parked out of sight and its id is absent from `object_ids`.
+
+Depth (`render_rgbd`) is MuJoCo's depth buffer linearised to metres. MuJoCo's is already PLANAR depth (the
+distance along the optical axis, what REP 118 and a depth camera report), not the distance along the pixel's
+ray: test_sim_depth checks both against mj_ray. Pixels at the far clip plane (nothing hit) are 0.0.
+`optical_pose` is the camera's pose in the REP 103 optical convention (x right, y down, z forward).
 
 Objects are free bodies whose frame has its origin at the centre of the object's base (the lowest point of
 its geoms in the upright orientation), so `ObjectPose.position` is that point. A held or removed object is
@@ -57,6 +62,20 @@ def camera_axes(pose: AgentPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
     up = np.cross(right, fwd)
     return fwd, right, up
+
+
+def optical_pose(pose: AgentPose, eye_height: float) -> np.ndarray:
+    """(4, 4) float64 T_room_camera of the camera's optical frame (REP 103: x right, y down, z forward).
+
+    Rotation columns: right, down (= -up), forward from `camera_axes`; translation: the eye (x, y,
+    eye_height). p_room = T[:3, :3] @ p_cam + T[:3, 3]; a p_cam = (x, y, z) projects to u = cx + fx * x / z,
+    v = cy + fy * y / z, exactly as `RoomWorld.project`.
+    """
+    fwd, right, up = camera_axes(pose)
+    t = np.eye(4)
+    t[:3, 0], t[:3, 1], t[:3, 2] = right, -up, fwd
+    t[:3, 3] = (pose.x, pose.y, float(eye_height))
+    return t
 
 
 class _Assets:
@@ -565,6 +584,22 @@ class RoomWorld:
 
     def render(self, pose: AgentPose) -> tuple[np.ndarray, np.ndarray]:
         """RGB (H, W, 3) uint8 and instance mask (H, W) int32 (-1 for floor, walls, ceiling) from `pose`."""
+        rgb, mask, _ = self._render(pose, depth=False)
+        return rgb, mask
+
+    def render_rgbd(self, pose: AgentPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`render` plus planar depth (H, W) float32 metres aligned with the RGB (0.0 where nothing is hit).
+
+        One extra depth pass of the same scene (~3-8 ms at 224 x 224 on llvmpipe)."""
+        rgb, mask, depth = self._render(pose, depth=True)
+        assert depth is not None
+        return rgb, mask, depth
+
+    def camera_pose(self, pose: AgentPose) -> np.ndarray:
+        """(4, 4) T_room_camera of the optical frame for an agent pose (see `optical_pose`)."""
+        return optical_pose(pose, self.eye_height)
+
+    def _render(self, pose: AgentPose, depth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         r = self.renderer
         self._place_camera(pose)
         r.update_scene(self.data, camera=self._camera)
@@ -575,7 +610,17 @@ class RoomWorld:
         finally:
             r.disable_segmentation_rendering()
         ids = np.where(seg[..., 1] == _GEOM_TYPE, seg[..., 0], -1)
-        return rgb, self.geom_to_instance[ids]
+        z = None
+        if depth:
+            r.enable_depth_rendering()
+            try:
+                z = np.asarray(r.render(), dtype=np.float32)
+            finally:
+                r.disable_depth_rendering()
+            # The far clip plane (zfar x extent) means "nothing there"; keep 0.0 for it, as a sensor would.
+            far = float(self.model.vis.map.zfar * self.model.stat.extent)
+            z = np.where(np.isfinite(z) & (z < 0.999 * far), z, np.float32(0.0)).astype(np.float32)
+        return rgb, self.geom_to_instance[ids], z
 
     def close(self) -> None:
         """Free the GL context."""
@@ -584,4 +629,4 @@ class RoomWorld:
             self._renderer = None
 
 
-__all__ = ["ObjectSpec", "RoomWorld", "build_mjcf", "camera_axes", "yaw_quat"]
+__all__ = ["ObjectSpec", "RoomWorld", "build_mjcf", "camera_axes", "optical_pose", "yaw_quat"]
