@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 from csr_msgs.msg import AgentStep, DetectionArray
+from geometry_msgs.msg import PoseStamped
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
@@ -19,10 +20,13 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from csr_ros.bag.episode_bag import (
     AGENT_STEP_TOPIC,
     CAMERA_INFO_TOPIC,
+    CAMERA_POSE_TOPIC,
+    COMPRESSED_DEPTH_TOPIC,
     COMPRESSED_IMAGE_TOPIC,
     CUSTOM_DATA_KEY,
     DEFAULT_PERIOD_S,
     DEFAULT_START_TIME_NS,
+    DEPTH_TOPIC,
     EPISODE_FILE,
     GT_DETECTIONS_TOPIC,
     IMAGE_TOPIC,
@@ -41,8 +45,17 @@ RCLPY_TYPES = {
     CAMERA_INFO_TOPIC: CameraInfo,
     AGENT_STEP_TOPIC: AgentStep,
     GT_DETECTIONS_TOPIC: DetectionArray,
+    DEPTH_TOPIC: Image,
+    COMPRESSED_DEPTH_TOPIC: CompressedImage,
+    CAMERA_POSE_TOPIC: PoseStamped,
 }
-STEP_TOPIC_ORDER = ["camera_info", "image", GT_DETECTIONS_TOPIC, AGENT_STEP_TOPIC]
+# The depth form each (storage, image format) case is written with; "none" also leaves out the camera pose.
+DEPTH_OF = {
+    ("mcap", "raw"): "raw",
+    ("mcap", "jpeg"): "png",
+    ("sqlite3", "raw"): "none",
+    ("sqlite3", "jpeg"): "png",
+}
 METADATA = {
     "seed": 17,
     "room": {"num_objects": 3, "name": "room-17"},
@@ -63,6 +76,38 @@ def smooth_image(rng: np.random.Generator) -> np.ndarray:
     """Smooth random RGB (JPEG keeps it within a few grey levels; channels differ, so a swap shows)."""
     coarse = rng.integers(0, 256, size=(5, 7, 3), dtype=np.uint8)
     return cv2.resize(coarse, (WIDTH, HEIGHT), interpolation=cv2.INTER_LINEAR)
+
+
+def random_depth(rng: np.random.Generator) -> np.ndarray:
+    """Metres on the millimetre grid (what 16UC1 holds exactly), 0.4-6 m, a few pixels without a reading."""
+    coarse = rng.uniform(0.4, 6.0, size=(4, 6)).astype(np.float32)
+    depth = np.rint(cv2.resize(coarse, (WIDTH, HEIGHT), interpolation=cv2.INTER_LINEAR) * 1000) / 1000
+    depth[rng.random((HEIGHT, WIDTH)) < 0.05] = 0.0
+    return depth.astype(np.float32)
+
+
+def random_pose(rng: np.random.Generator) -> np.ndarray:
+    """A random rigid transform (rotation from a QR decomposition, det +1)."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = q, rng.uniform(-3, 3, 3)
+    return t
+
+
+def step_topics(image_format: str, depth_format: str) -> list[str]:
+    """The topics of one step in receive-time order."""
+    image_topic = IMAGE_TOPIC if image_format == "raw" else COMPRESSED_IMAGE_TOPIC
+    depth = {"png": [COMPRESSED_DEPTH_TOPIC, CAMERA_POSE_TOPIC], "raw": [DEPTH_TOPIC, CAMERA_POSE_TOPIC]}
+    return [
+        CAMERA_INFO_TOPIC,
+        *depth.get(depth_format, []),
+        image_topic,
+        GT_DETECTIONS_TOPIC,
+        AGENT_STEP_TOPIC,
+    ]
 
 
 def make_observations(seed: int, count: int, smooth: bool) -> list[Observation]:
@@ -91,6 +136,8 @@ def make_observations(seed: int, count: int, smooth: bool) -> list[Observation]:
                 step=step,
                 action="" if step == 0 else str(rng.choice(ACTIONS)),
                 action_success=bool(step == 0 or rng.random() < 0.8),
+                depth=random_depth(rng),
+                camera_pose=random_pose(rng),
             )
         )
     return observations
@@ -122,8 +169,17 @@ def episodes(tmp_path_factory) -> dict:
             walk, unshuffle = (
                 (walk_raw, unshuffle_raw) if image_format == "raw" else (walk_smooth, unshuffle_smooth)
             )
+            depth_format = DEPTH_OF[storage, image_format]
             paths = write_episode_bags(
-                root / f"{storage}-{image_format}", "ep-7", walk, unshuffle, METADATA, storage, image_format
+                root / f"{storage}-{image_format}",
+                "ep-7",
+                walk,
+                unshuffle,
+                METADATA,
+                storage,
+                image_format,
+                depth_format=depth_format,
+                camera_pose=depth_format != "none",
             )
             written[storage, image_format] = (paths, walk, unshuffle)
     return written
@@ -159,15 +215,18 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
     (walk_path, unshuffle_path), walk, unshuffle = episodes[storage, image_format]
     path, observations = (walk_path, walk) if phase == Phase.WALKTHROUGH else (unshuffle_path, unshuffle)
     image_topic = IMAGE_TOPIC if image_format == "raw" else COMPRESSED_IMAGE_TOPIC
+    depth_format = DEPTH_OF[storage, image_format]
+    expected_topics = step_topics(image_format, depth_format)
+    per_step = len(expected_topics)
     messages = list(iter_messages(path))
-    assert len(messages) == 4 * len(observations)
+    assert len(messages) == per_step * len(observations)
     timestamps = [m.timestamp_ns for m in messages]
     assert timestamps == sorted(timestamps)
     first_stamp = None
     for index, obs in enumerate(observations):
-        group = messages[4 * index : 4 * index + 4]
+        group = messages[per_step * index : per_step * index + per_step]
         topics = [m.topic for m in group]
-        assert topics == [CAMERA_INFO_TOPIC, image_topic, GT_DETECTIONS_TOPIC, AGENT_STEP_TOPIC]
+        assert topics == expected_topics
         decoded = {m.topic: deserialize_message(m.rawdata, RCLPY_TYPES[m.topic]) for m in group}
         stamps = {stamp_ns(msg.header) for msg in decoded.values()}
         assert len(stamps) == 1, "all messages of a step share one header stamp"
@@ -176,8 +235,43 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
         assert stamp == first_stamp + obs.step * PERIOD_NS
         if phase == Phase.WALKTHROUGH:
             assert first_stamp == DEFAULT_START_TIME_NS
-        for topic in (CAMERA_INFO_TOPIC, image_topic, GT_DETECTIONS_TOPIC):
-            assert decoded[topic].header.frame_id == "camera"
+        for topic in (
+            CAMERA_INFO_TOPIC,
+            image_topic,
+            GT_DETECTIONS_TOPIC,
+            DEPTH_TOPIC,
+            COMPRESSED_DEPTH_TOPIC,
+        ):
+            if topic in decoded:
+                assert decoded[topic].header.frame_id == "camera"
+        if depth_format == "raw":
+            depth_msg = decoded[DEPTH_TOPIC]
+            assert (depth_msg.encoding, depth_msg.step, depth_msg.is_bigendian) == ("16UC1", 2 * WIDTH, 0)
+            mm = np.frombuffer(bytes(depth_msg.data), "<u2").reshape(HEIGHT, WIDTH)
+            np.testing.assert_array_equal(mm, np.rint(obs.depth * 1000).astype(np.uint16))
+        elif depth_format == "png":
+            depth_msg = decoded[COMPRESSED_DEPTH_TOPIC]
+            assert depth_msg.format == "16UC1; compressedDepth png"
+            data = bytes(depth_msg.data)
+            # compressed_depth_image_transport's ConfigHeader (int32 + 2 float32), then the PNG itself.
+            assert data[:12] == b"\x00" * 12 and data[12:20] == b"\x89PNG\r\n\x1a\n"
+            mm = cv2.imdecode(np.frombuffer(data[12:], np.uint8), cv2.IMREAD_UNCHANGED)
+            assert mm.dtype == np.uint16
+            np.testing.assert_array_equal(mm, np.rint(obs.depth * 1000).astype(np.uint16))
+        if CAMERA_POSE_TOPIC in decoded:
+            pose = decoded[CAMERA_POSE_TOPIC]
+            assert pose.header.frame_id == "room"
+            p, q = pose.pose.position, pose.pose.orientation
+            np.testing.assert_allclose([p.x, p.y, p.z], obs.camera_pose[:3, 3])
+            x, y, z, w = q.x, q.y, q.z, q.w
+            rot = np.array(
+                [
+                    [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+                ]
+            )
+            np.testing.assert_allclose(rot, obs.camera_pose[:3, :3], atol=1e-12)
         assert all(0 <= m.timestamp_ns - stamp < PERIOD_NS for m in group)
 
         check_image(decoded[image_topic], obs.rgb, image_format)
@@ -251,6 +345,12 @@ def test_read_episode_round_trip(episodes, storage, image_format) -> None:
                 np.testing.assert_array_equal(step.rgb, obs.rgb)
             else:
                 assert np.abs(step.rgb.astype(int) - obs.rgb.astype(int)).mean() < 4.0
+            if DEPTH_OF[storage, image_format] == "none":
+                assert step.depth is None and step.camera_pose is None and not recorded.has_depth
+            else:
+                assert recorded.has_depth and step.depth.dtype == np.float32
+                np.testing.assert_array_equal(step.depth, obs.depth)  # exact: mm in, mm out
+                np.testing.assert_allclose(step.camera_pose, obs.camera_pose, atol=1e-12)
             back = step.to_observation()
             assert back.step == obs.step and back.pose == obs.pose
 
@@ -265,7 +365,8 @@ def test_metadata_yaml_has_the_rosbag2_structure(episodes, storage, image_format
     files = info["relative_file_paths"]
     assert len(files) == 1 and (walk_path / files[0]).is_file()
     assert files[0].endswith(".mcap" if storage == "mcap" else ".db3")
-    assert info["message_count"] == 4 * n
+    expected_topics = step_topics(image_format, DEPTH_OF[storage, image_format])
+    assert info["message_count"] == len(expected_topics) * n
     times = [m.timestamp_ns for m in iter_messages(walk_path)]
     assert info["starting_time"]["nanoseconds_since_epoch"] == min(times) == DEFAULT_START_TIME_NS
     assert info["duration"]["nanoseconds"] == max(times) - min(times)
@@ -275,7 +376,7 @@ def test_metadata_yaml_has_the_rosbag2_structure(episodes, storage, image_format
             "path": files[0],
             "starting_time": {"nanoseconds_since_epoch": min(times)},
             "duration": {"nanoseconds": max(times) - min(times)},
-            "message_count": 4 * n,
+            "message_count": len(expected_topics) * n,
         }
     ]
     image_topic = IMAGE_TOPIC if image_format == "raw" else COMPRESSED_IMAGE_TOPIC
@@ -284,7 +385,11 @@ def test_metadata_yaml_has_the_rosbag2_structure(episodes, storage, image_format
         image_topic: "sensor_msgs/msg/Image" if image_format == "raw" else "sensor_msgs/msg/CompressedImage",
         GT_DETECTIONS_TOPIC: "csr_msgs/msg/DetectionArray",
         AGENT_STEP_TOPIC: "csr_msgs/msg/AgentStep",
+        DEPTH_TOPIC: "sensor_msgs/msg/Image",
+        COMPRESSED_DEPTH_TOPIC: "sensor_msgs/msg/CompressedImage",
+        CAMERA_POSE_TOPIC: "geometry_msgs/msg/PoseStamped",
     }
+    expected_types = {t: expected_types[t] for t in expected_topics}
     topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
     assert set(topics) == set(expected_types)
     for name, entry in topics.items():
@@ -303,12 +408,15 @@ def test_metadata_yaml_has_the_rosbag2_structure(episodes, storage, image_format
     assert json.loads(info["custom_data"][CUSTOM_DATA_KEY]) == episode
     assert episode["episode_id"] == "ep-7" and episode["complete"] is True
     assert episode["image_width"] == WIDTH and episode["image_height"] == HEIGHT
+    depth_format = DEPTH_OF[storage, image_format]
+    assert episode["depth_format"] == depth_format
+    assert episode["depth_topic"] == {"png": COMPRESSED_DEPTH_TOPIC, "raw": DEPTH_TOPIC}.get(depth_format)
 
 
 def test_open_bag_reports_topics_counts_and_custom_data(episodes) -> None:
     (walk_path, _), walk, _ = episodes["sqlite3", "jpeg"]
     with open_bag(walk_path) as bag:
-        assert bag.message_count == 4 * len(walk)
+        assert bag.message_count == 6 * len(walk)
         assert bag.topic_counts[COMPRESSED_IMAGE_TOPIC] == len(walk)
         assert bag.topics[AGENT_STEP_TOPIC] == "csr_msgs/msg/AgentStep"
         assert bag.unknown_types == ()

@@ -1,6 +1,6 @@
 """Record one phase (walkthrough or unshuffle) of a simulator episode as a rosbag2 bag, through rosbags.
 
-A bag holds four topics, one message of each per step, all sharing one header stamp:
+A bag holds up to six topics, one message of each per step, all sharing one header stamp:
 
 - the image, in one of two forms (``image_format``), named the way image_transport names its transports:
   - ``"raw"``: ``/camera/image_raw`` as sensor_msgs/msg/Image, encoding ``rgb8``, exact pixels;
@@ -8,6 +8,19 @@ A bag holds four topics, one message of each per step, all sharing one header st
     JPEG at ``jpeg_quality`` (default 90), format ``"rgb8; jpeg compressed bgr8"``: the string
     compressed_image_transport writes, so its subscribers (and rqt) decode it back to rgb8. The JPEG holds BGR
     pixels, as every JPEG written by OpenCV-based ROS code does;
+- the depth (REP 118: planar depth, z along the optical axis, aligned pixel for pixel with the image), in one
+  of three forms (``depth_format``):
+  - ``"png"`` (default): ``/camera/depth/image_raw/compressedDepth`` as sensor_msgs/msg/CompressedImage in
+    compressed_depth_image_transport's layout: format ``"16UC1; compressedDepth png"``, data = its 12-byte
+    ConfigHeader (int32 compression format 0 = INV_DEPTH, then two float32 depth quantisation parameters,
+    unused for 16UC1 and written as 0) followed by the PNG of the 16-bit image;
+  - ``"raw"``: ``/camera/depth/image_raw`` as sensor_msgs/msg/Image, encoding ``16UC1``;
+  - ``"none"``: no depth topic.
+  Both forms hold millimetres (uint16), 0 = no reading; csr_ros.bag.reader.decode_depth reads them (and
+  32FC1 metres) back;
+- ``/camera/pose`` (``camera_pose=True``, default): geometry_msgs/msg/PoseStamped, frame_id ``"room"``, the
+  pose of the camera optical frame (frame_id ``"camera"``: x right, y down, z forward, REP 103) in the room
+  frame (csr_ros.sim.world.optical_pose), quaternion x, y, z, w;
 - ``/camera/camera_info``: sensor_msgs/msg/CameraInfo, pinhole from the field of view, plumb_bob with zero
   distortion, R identity, P = [K | 0];
 - ``/agent/step``: csr_msgs/msg/AgentStep (episode, phase, step index, action, success, pose, end_of_phase on
@@ -15,11 +28,12 @@ A bag holds four topics, one message of each per step, all sharing one header st
 - ``/csr/gt/detections``: csr_msgs/msg/DetectionArray of the ground-truth boxes (instance id, pickupable,
   score 1.0, image size).
 
-Camera topics (image, camera_info, detections) use frame_id ``"camera"``. Header stamps are
+Camera topics (image, depth, camera_info, detections) use frame_id ``"camera"``. Header stamps are
 ``start_time_ns + step_index * period`` (defaults: a fixed epoch and 0.2 s, so bags are byte-for-byte
-reproducible). The bag's own receive time of each message is its header stamp plus 0-3 us in the fixed topic
-order camera_info, image, detections, agent step: tools that order by receive time (ros2 bag play, our
-reader) then replay one step in a defined order, with the AgentStep that may carry end_of_phase last.
+reproducible). The bag's own receive time of each message is its header stamp plus 0-5 us in the fixed topic
+order camera_info, depth, camera pose, image, detections, agent step (absent topics leave no gap): tools
+that order by receive time (ros2 bag play, our reader) then replay one step in a defined order, with the
+AgentStep that may carry end_of_phase last.
 
 Every topic is recorded with one offered QoS profile, reliable / volatile / keep-last 10 with infinite
 deadline, lifespan and lease: a reliable publisher on replay serves both reliable and best-effort
@@ -39,6 +53,7 @@ import json
 import math
 import os
 import shutil
+import struct
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -67,19 +82,30 @@ COMPRESSED_IMAGE_TOPIC = "/camera/image_raw/compressed"
 CAMERA_INFO_TOPIC = "/camera/camera_info"
 AGENT_STEP_TOPIC = "/agent/step"
 GT_DETECTIONS_TOPIC = "/csr/gt/detections"
+DEPTH_TOPIC = "/camera/depth/image_raw"
+COMPRESSED_DEPTH_TOPIC = "/camera/depth/image_raw/compressedDepth"
+CAMERA_POSE_TOPIC = "/camera/pose"
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 AGENT_STEP_TYPE = "csr_msgs/msg/AgentStep"
 DETECTION_ARRAY_TYPE = "csr_msgs/msg/DetectionArray"
+POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
 
 CAMERA_FRAME_ID = "camera"
+ROOM_FRAME_ID = "room"
 JPEG_FORMAT = "rgb8; jpeg compressed bgr8"
+COMPRESSED_DEPTH_FORMAT = "16UC1; compressedDepth png"
+DEPTH_ENCODING = "16UC1"  # millimetres, 0 = no reading
+# compressed_depth_image_transport's ConfigHeader: enum compressionFormat (int32; INV_DEPTH = 0) and float
+# depthParam[2] (the inverse-depth quantisation, used only for 32FC1), little-endian, no padding: 12 bytes.
+DEPTH_CONFIG_HEADER = struct.Struct("<iff")
+DEPTH_PNG_COMPRESSION = 9  # zlib level; 16-bit depth PNG encodes in ~1-2 ms at 224 x 224 even so
 EPISODE_FILE = "csr_episode.json"
 CUSTOM_DATA_KEY = "csr_episode"
 EPISODE_FORMAT = "csr_episode"
-EPISODE_FORMAT_VERSION = 1
+EPISODE_FORMAT_VERSION = 2  # 2: depth, camera pose and depth_noise fields
 
 # 2024-01-01T00:00:00Z: a fixed default start so that the same episode always gives the same bag.
 DEFAULT_START_TIME_NS = 1_704_067_200 * 1_000_000_000
@@ -88,11 +114,14 @@ DEFAULT_FOV_DEG = 90.0
 DEFAULT_JPEG_QUALITY = 90
 # Receive-time offset between the topics of one step (see the module docstring).
 TOPIC_ORDER_OFFSET_NS = 1_000
+MAX_TOPICS_PER_STEP = 6
 
 StorageName = Literal["mcap", "sqlite3"]
 ImageFormat = Literal["jpeg", "raw"]
+DepthFormat = Literal["png", "raw", "none"]
 STORAGES: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 IMAGE_FORMATS = ("jpeg", "raw")
+DEPTH_FORMATS = ("png", "raw", "none")
 
 # rmw's "infinite" duration as Fast DDS reports it, which is what rosbag2 (Jazzy) records.
 _INFINITE = QosTime(9_223_372_036, 854_775_807)
@@ -172,6 +201,56 @@ def encode_jpeg(rgb: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY) -> np.ndar
     return buf.reshape(-1)
 
 
+def depth_to_mm(depth: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 millimetres of float metres (0 for no reading, NaN, negative; clipped at 65.535 m)."""
+    d = np.asarray(depth, np.float64)
+    mm = np.where(np.isfinite(d) & (d > 0.0), np.rint(d * 1000.0), 0.0)
+    return np.clip(mm, 0, 65535).astype(np.uint16)
+
+
+def encode_compressed_depth(depth: np.ndarray) -> np.ndarray:
+    """compressedDepth payload (uint8) of float metres: the 12-byte ConfigHeader, then a 16-bit PNG of mm."""
+    ok, png = cv2.imencode(".png", depth_to_mm(depth), [cv2.IMWRITE_PNG_COMPRESSION, DEPTH_PNG_COMPRESSION])
+    if not ok:
+        raise RuntimeError("OpenCV failed to PNG-encode the depth image")
+    header = np.frombuffer(DEPTH_CONFIG_HEADER.pack(0, 0.0, 0.0), np.uint8)
+    return np.concatenate([header, png.reshape(-1)])
+
+
+def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix."""
+    m = np.asarray(rotation, np.float64)
+    # Shepperd's method: build from the largest of the four squared components, for accuracy.
+    sq = np.array(
+        [1 + m[0, 0] - m[1, 1] - m[2, 2], 1 - m[0, 0] + m[1, 1] - m[2, 2], 1 - m[0, 0] - m[1, 1] + m[2, 2],
+         1 + m[0, 0] + m[1, 1] + m[2, 2]]
+    )  # fmt: skip
+    k = int(np.argmax(sq))
+    r = math.sqrt(max(sq[k], 1e-300)) / 2.0
+    x_y_z_w = {
+        0: (r, (m[0, 1] + m[1, 0]) / (4 * r), (m[0, 2] + m[2, 0]) / (4 * r), (m[2, 1] - m[1, 2]) / (4 * r)),
+        1: ((m[0, 1] + m[1, 0]) / (4 * r), r, (m[1, 2] + m[2, 1]) / (4 * r), (m[0, 2] - m[2, 0]) / (4 * r)),
+        2: ((m[0, 2] + m[2, 0]) / (4 * r), (m[1, 2] + m[2, 1]) / (4 * r), r, (m[1, 0] - m[0, 1]) / (4 * r)),
+        3: ((m[2, 1] - m[1, 2]) / (4 * r), (m[0, 2] - m[2, 0]) / (4 * r), (m[1, 0] - m[0, 1]) / (4 * r), r),
+    }[k]
+    q = np.array(x_y_z_w)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def pose_matrix(position: np.ndarray, quaternion_xyzw_: np.ndarray) -> np.ndarray:
+    """(4, 4) homogeneous transform from a position and a quaternion (x, y, z, w; normalised here)."""
+    x, y, z, w = np.asarray(quaternion_xyzw_, np.float64) / np.linalg.norm(quaternion_xyzw_)
+    t = np.eye(4)
+    t[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    t[:3, 3] = position
+    return t
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON so that readers see either the old file or the complete new one."""
     text = json.dumps(data, indent=1, sort_keys=True, allow_nan=False)
@@ -210,6 +289,9 @@ class EpisodeBagWriter:
         storage: StorageName = "mcap",
         image_format: ImageFormat = "jpeg",
         *,
+        depth_format: DepthFormat = "png",
+        camera_pose: bool = True,
+        depth_noise: Mapping[str, Any] | None = None,
         metadata: Mapping[str, Any] | None = None,
         jpeg_quality: int = DEFAULT_JPEG_QUALITY,
         start_time_ns: int = DEFAULT_START_TIME_NS,
@@ -221,13 +303,16 @@ class EpisodeBagWriter:
             raise ValueError(f"unknown storage {storage!r}; expected one of {sorted(STORAGES)}")
         if image_format not in IMAGE_FORMATS:
             raise ValueError(f"unknown image_format {image_format!r}; expected one of {list(IMAGE_FORMATS)}")
+        if depth_format not in DEPTH_FORMATS:
+            raise ValueError(f"unknown depth_format {depth_format!r}; expected one of {list(DEPTH_FORMATS)}")
         if not 1 <= int(jpeg_quality) <= 100:
             raise ValueError(f"jpeg_quality must be in [1, 100], got {jpeg_quality}")
         if int(start_time_ns) < 0:
             raise ValueError(f"start_time_ns must be >= 0, got {start_time_ns}")
         # The per-topic receive-time offsets must stay inside one period.
-        if not (math.isfinite(period_s) and period_s * 1e9 > 4 * TOPIC_ORDER_OFFSET_NS):
-            raise ValueError(f"period_s must be > {4 * TOPIC_ORDER_OFFSET_NS * 1e-9} s, got {period_s}")
+        least = MAX_TOPICS_PER_STEP * TOPIC_ORDER_OFFSET_NS
+        if not (math.isfinite(period_s) and period_s * 1e9 > least):
+            raise ValueError(f"period_s must be > {least * 1e-9} s, got {period_s}")
         if not 0.0 < fov_deg < 180.0:
             raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
         if not isinstance(episode_id, str) or not episode_id:
@@ -237,6 +322,10 @@ class EpisodeBagWriter:
         self.phase = parse_phase(phase)
         self.storage = storage
         self.image_format = image_format
+        self.depth_format = depth_format
+        self.camera_pose = bool(camera_pose)
+        # The sensor model's parameters (csr_episode.json); None: perfect depth, or not known to the writer.
+        self.depth_noise = to_jsonable(dict(depth_noise)) if depth_noise is not None else None
         self.jpeg_quality = int(jpeg_quality)
         self.start_time_ns = int(start_time_ns)
         self.period_ns = round(period_s * 1e9)
@@ -257,6 +346,25 @@ class EpisodeBagWriter:
     def image_topic(self) -> str:
         return COMPRESSED_IMAGE_TOPIC if self.image_format == "jpeg" else IMAGE_TOPIC
 
+    @property
+    def depth_topic(self) -> str | None:
+        return {"png": COMPRESSED_DEPTH_TOPIC, "raw": DEPTH_TOPIC}.get(self.depth_format)
+
+    def _topics(self) -> list[tuple[str, str]]:
+        """(topic, type) in the per-step receive-time order."""
+        topics = [(CAMERA_INFO_TOPIC, CAMERA_INFO_TYPE)]
+        if self.depth_topic is not None:
+            depth_type = COMPRESSED_IMAGE_TYPE if self.depth_format == "png" else IMAGE_TYPE
+            topics.append((self.depth_topic, depth_type))
+        if self.camera_pose:
+            topics.append((CAMERA_POSE_TOPIC, POSE_STAMPED_TYPE))
+        topics += [
+            (self.image_topic, COMPRESSED_IMAGE_TYPE if self.image_format == "jpeg" else IMAGE_TYPE),
+            (GT_DETECTIONS_TOPIC, DETECTION_ARRAY_TYPE),
+            (AGENT_STEP_TOPIC, AGENT_STEP_TYPE),
+        ]
+        return topics
+
     def open(self) -> EpisodeBagWriter:
         """Create the bag directory and its topics."""
         if self._writer is not None or self._closed:
@@ -271,13 +379,7 @@ class EpisodeBagWriter:
         self._writer = writer
         store = csr_typestore()
         try:
-            topics = (
-                (CAMERA_INFO_TOPIC, CAMERA_INFO_TYPE),
-                (self.image_topic, COMPRESSED_IMAGE_TYPE if self.image_format == "jpeg" else IMAGE_TYPE),
-                (GT_DETECTIONS_TOPIC, DETECTION_ARRAY_TYPE),
-                (AGENT_STEP_TOPIC, AGENT_STEP_TYPE),
-            )
-            for topic, msgtype in topics:
+            for topic, msgtype in self._topics():
                 self._connections[topic] = writer.add_connection(
                     topic, msgtype, typestore=store, offered_qos_profiles=[OFFERED_QOS]
                 )
@@ -343,6 +445,36 @@ class EpisodeBagWriter:
         data = encode_jpeg(rgb, self.jpeg_quality)
         return self._types[COMPRESSED_IMAGE_TYPE](header=header, format=JPEG_FORMAT, data=data)
 
+    def _depth(self, stamp_ns: int, depth: np.ndarray) -> Any:
+        header = self._header(stamp_ns, CAMERA_FRAME_ID)
+        if self.depth_format == "raw":
+            mm = depth_to_mm(depth)
+            height, width = mm.shape
+            return self._types[IMAGE_TYPE](
+                header=header,
+                height=height,
+                width=width,
+                encoding=DEPTH_ENCODING,
+                is_bigendian=0,
+                step=width * 2,
+                data=np.frombuffer(mm.astype("<u2").tobytes(), np.uint8),
+            )
+        return self._types[COMPRESSED_IMAGE_TYPE](
+            header=header, format=COMPRESSED_DEPTH_FORMAT, data=encode_compressed_depth(depth)
+        )
+
+    def _camera_pose(self, stamp_ns: int, t_room_camera: np.ndarray) -> Any:
+        t = self._types
+        q = quaternion_xyzw(t_room_camera[:3, :3])
+        p = t_room_camera[:3, 3]
+        pose = t["geometry_msgs/msg/Pose"](
+            position=t["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+            orientation=t["geometry_msgs/msg/Quaternion"](
+                x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
+            ),
+        )
+        return t[POSE_STAMPED_TYPE](header=self._header(stamp_ns, ROOM_FRAME_ID), pose=pose)
+
     def _detections(self, stamp_ns: int, obs: Observation, boxes: np.ndarray, width: int, height: int) -> Any:
         t = self._types
         detection = t["csr_msgs/msg/Detection"]
@@ -355,6 +487,10 @@ class EpisodeBagWriter:
                 score=1.0,
                 instance_id=int(i),
                 pickupable=bool(p),
+                # Ground-truth boxes are 2D; the detector node lifts them with the bag's depth and pose.
+                position=t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
+                extent=0.0,
+                position_valid=False,
             )
             for b, i, p in zip(boxes, obs.instance_ids, obs.pickupable, strict=True)
         ]
@@ -363,6 +499,7 @@ class EpisodeBagWriter:
             image_width=width,
             image_height=height,
             detections=detections,
+            view=_no_view(t),
         )
 
     def _agent_step(self, stamp_ns: int, obs: Observation, end_of_phase: bool) -> Any:
@@ -415,6 +552,27 @@ class EpisodeBagWriter:
             raise ValueError(f"step index must be in [0, 2^32), got {obs.step}")
         if self._last_step is not None and step <= self._last_step:
             raise ValueError(f"step indices must increase: {step} after {self._last_step}")
+        if self.depth_topic is not None:
+            depth = obs.depth
+            if depth is None:
+                raise ValueError(
+                    f"step {obs.step}: the observation has no depth; write it with depth_format='none'"
+                )
+            if np.shape(depth) != (height, width):
+                raise ValueError(f"step {obs.step}: depth is {np.shape(depth)}, the image {(height, width)}")
+        if self.camera_pose:
+            pose = obs.camera_pose
+            if pose is None:
+                raise ValueError(f"step {obs.step}: the observation has no camera_pose (camera_pose=False?)")
+            pose = np.asarray(pose, np.float64)
+            rot = pose[:3, :3] if pose.shape == (4, 4) else None
+            if (
+                rot is None
+                or not np.isfinite(pose).all()
+                or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6)
+                or np.linalg.det(rot) < 0
+            ):
+                raise ValueError(f"step {obs.step}: camera_pose must be a finite 4x4 rigid transform")
         return boxes
 
     def write(self, obs: Observation, end_of_phase: bool = False) -> None:
@@ -428,12 +586,16 @@ class EpisodeBagWriter:
         stamp = self.start_time_ns + int(obs.step) * self.period_ns
         store = csr_typestore()
         # Built and serialised before writing anything, so that a bad observation leaves the bag unchanged.
-        messages = (
-            (CAMERA_INFO_TOPIC, self._camera_info(stamp, width, height)),
+        messages = [(CAMERA_INFO_TOPIC, self._camera_info(stamp, width, height))]
+        if self.depth_topic is not None:
+            messages.append((self.depth_topic, self._depth(stamp, obs.depth)))
+        if self.camera_pose:
+            messages.append((CAMERA_POSE_TOPIC, self._camera_pose(stamp, np.asarray(obs.camera_pose, float))))
+        messages += [
             (self.image_topic, self._image(stamp, obs.rgb)),
             (GT_DETECTIONS_TOPIC, self._detections(stamp, obs, boxes, width, height)),
             (AGENT_STEP_TOPIC, self._agent_step(stamp, obs, end_of_phase)),
-        )
+        ]
         payloads = [
             (self._connections[topic], store.serialize_cdr(msg, self._connections[topic].msgtype))
             for topic, msg in messages
@@ -461,6 +623,14 @@ class EpisodeBagWriter:
             "image_format": self.image_format,
             "image_topic": self.image_topic,
             "jpeg_quality": self.jpeg_quality if self.image_format == "jpeg" else None,
+            "depth_format": self.depth_format,
+            "depth_topic": self.depth_topic,
+            "depth_encoding": DEPTH_ENCODING if self.depth_topic is not None else None,
+            "depth_unit": "mm" if self.depth_topic is not None else None,
+            "depth_convention": "planar (REP 118), 0 = no reading" if self.depth_topic is not None else None,
+            "depth_noise": self.depth_noise,
+            "camera_pose_topic": CAMERA_POSE_TOPIC if self.camera_pose else None,
+            "camera_pose_frame": ROOM_FRAME_ID if self.camera_pose else None,
             "image_width": width,
             "image_height": height,
             "fov_deg": self.fov_deg,
@@ -499,6 +669,17 @@ class EpisodeBagWriter:
                 shutil.rmtree(self.path, ignore_errors=True)
 
 
+def _no_view(t: Any) -> Any:
+    """An empty csr_msgs/CameraView (valid false): the recorded boxes carry no view of their own."""
+    point = t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0)
+    quat = t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+    return t["csr_msgs/msg/CameraView"](
+        valid=False, frame_id="", pose=t["geometry_msgs/msg/Pose"](position=point, orientation=quat),
+        fx=0.0, fy=0.0, cx=0.0, cy=0.0, width=0, height=0, depth_grid_width=0, depth_grid_height=0,
+        depth_mm=np.zeros(0, np.uint16),
+    )  # fmt: skip
+
+
 def write_episode_bags(
     out_dir: str | os.PathLike[str],
     episode_id: str,
@@ -513,8 +694,8 @@ def write_episode_bags(
 
     The last observation of each phase carries end_of_phase. Both bags get the same episode metadata. The
     unshuffle clock continues the walkthrough's (after one second) so that the two phases replayed in sequence
-    have increasing stamps. ``writer_options`` go to EpisodeBagWriter (jpeg_quality, start_time_ns, period_s,
-    fov_deg, overwrite).
+    have increasing stamps. ``writer_options`` go to EpisodeBagWriter (depth_format, camera_pose, depth_noise,
+    jpeg_quality, start_time_ns, period_s, fov_deg, overwrite).
     """
     if not walkthrough_obs or not unshuffle_obs:
         raise ValueError(

@@ -4,7 +4,10 @@
 - ``iter_messages(path, topics)``: ``BagMessage``s in receive-time order, ``rawdata`` being the CDR bytes as
   recorded, so a player can publish them unchanged;
 - ``decode(message)``: the message as a rosbags object (csr typestore: Jazzy + csr_msgs);
-- ``read_episode(path)``: one recorded phase decoded into per-step records (see episode_bag for the layout).
+- ``read_episode(path)``: one recorded phase decoded into per-step records (see episode_bag for the layout);
+- ``decode_depth(msg)``: (H, W) float32 metres (0.0 = no reading) from a 16UC1 or 32FC1 sensor_msgs Image or a
+  compressed_depth_image_transport CompressedImage ("16UC1; compressedDepth png", or 32FC1's inverse-depth
+  PNG).
 
 Errors: a missing path raises FileNotFoundError naming it; anything that is not a readable bag (no
 metadata.yaml, bad YAML, truncated or corrupt storage, fewer messages than metadata.yaml promises, a step with
@@ -32,11 +35,16 @@ from rosbags.serde import SerdeError
 from csr_ros.bag.episode_bag import (
     AGENT_STEP_TOPIC,
     CAMERA_INFO_TOPIC,
+    CAMERA_POSE_TOPIC,
+    COMPRESSED_DEPTH_TOPIC,
     COMPRESSED_IMAGE_TOPIC,
     CUSTOM_DATA_KEY,
+    DEPTH_CONFIG_HEADER,
+    DEPTH_TOPIC,
     EPISODE_FILE,
     GT_DETECTIONS_TOPIC,
     IMAGE_TOPIC,
+    pose_matrix,
 )
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.core.types import AgentPose, Phase
@@ -199,6 +207,78 @@ def decode_image(msg: Any) -> np.ndarray:
     return image.copy()
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _compressed_depth(msg: Any) -> np.ndarray:
+    fmt = str(msg.format)
+    encoding, _, rest = fmt.partition(";")
+    encoding, rest = encoding.strip(), rest.strip()
+    if not rest.startswith("compressedDepth"):
+        raise BagError(f"compressed depth format {fmt!r} is not compressed_depth_image_transport's")
+    codec = rest.removeprefix("compressedDepth").strip() or "png"  # older publishers wrote no codec name
+    if codec != "png":
+        raise BagError(f"compressed depth codec {codec!r} is not supported (only png)")
+    if encoding not in ("16UC1", "32FC1"):
+        raise BagError(f"compressed depth encoding {encoding!r} is not supported (16UC1 or 32FC1)")
+    data = _bytes_of(msg.data)
+    size = DEPTH_CONFIG_HEADER.size
+    if len(data) < size + len(_PNG_SIGNATURE):
+        raise BagError(f"compressed depth payload truncated: {len(data)} bytes, header alone is {size}")
+    _, quant_a, quant_b = DEPTH_CONFIG_HEADER.unpack(data[:size].tobytes())
+    png = data[size:]
+    if png[: len(_PNG_SIGNATURE)].tobytes() != _PNG_SIGNATURE:
+        raise BagError("compressed depth payload holds no PNG after its 12-byte header")
+    image = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
+    if image is None or image.ndim != 2 or image.dtype != np.uint16:
+        raise BagError("compressed depth PNG does not decode to a single-channel 16-bit image (truncated?)")
+    if encoding == "16UC1":
+        return image.astype(np.float32) / np.float32(1000.0)
+    # 32FC1: the PNG holds inverse depth, q = quant_a / z + quant_b, 0 = no reading.
+    q = image.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = quant_a / (q - quant_b)
+    return np.where((image > 0) & np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)
+
+
+def decode_depth(msg: Any) -> np.ndarray:
+    """(H, W) float32 metres, 0.0 = no reading (never NaN), from a depth Image or compressedDepth message.
+
+    Image encodings: ``16UC1`` (also ``mono16``) millimetres with 0 = no reading, and ``32FC1`` metres with
+    NaN / inf / <= 0 = no reading (REP 118). CompressedImage: compressed_depth_image_transport's
+    ``"16UC1; compressedDepth png"`` (12-byte ConfigHeader + 16-bit PNG of millimetres) and its 32FC1
+    inverse-depth variant. A wrong encoding, truncated data or an inconsistent size raise BagError.
+    Works on rosbags and rclpy message objects alike.
+    """
+    if hasattr(msg, "format"):
+        return _compressed_depth(msg)
+    sizes = {"16UC1": 2, "mono16": 2, "32FC1": 4}
+    if msg.encoding not in sizes:
+        raise BagError(f"unsupported depth encoding {msg.encoding!r} (expected 16UC1 or 32FC1)")
+    height, width, step, b = int(msg.height), int(msg.width), int(msg.step), sizes[msg.encoding]
+    data = _bytes_of(msg.data)
+    if height <= 0 or width <= 0 or step < width * b or len(data) < step * height:
+        raise BagError(
+            f"depth data does not fit: {len(data)} bytes for {width}x{height} {msg.encoding}, step {step}"
+        )
+    rows = data[: step * height].reshape(height, step)[:, : width * b]
+    order = ">" if int(msg.is_bigendian) else "<"
+    if b == 2:
+        return np.ascontiguousarray(rows).view(f"{order}u2").astype(np.float32) / np.float32(1000.0)
+    z = np.ascontiguousarray(rows).view(f"{order}f4").astype(np.float32)
+    return np.where(np.isfinite(z) & (z > 0), z, np.float32(0.0)).astype(np.float32)
+
+
+def decode_camera_pose(msg: Any) -> np.ndarray:
+    """(4, 4) float64 transform of a geometry_msgs PoseStamped (or Pose)."""
+    pose = msg.pose if hasattr(msg, "pose") else msg
+    p, q = pose.position, pose.orientation
+    quat = np.array([q.x, q.y, q.z, q.w], np.float64)
+    if not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
+        raise BagError(f"camera pose has an invalid quaternion {quat.tolist()}")
+    return pose_matrix(np.array([p.x, p.y, p.z], np.float64), quat)
+
+
 def read_episode_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The csr_episode.json dict of a bag directory, else the copy in metadata.yaml's custom_data, else {}."""
     path = Path(path)
@@ -230,6 +310,10 @@ class RecordedStep:
     instance_ids: np.ndarray  # (n,) int64
     pickupable: np.ndarray  # (n,) bool
     scores: np.ndarray  # (n,) float32
+    # (H, W) float32 planar depth in metres, 0.0 = no reading; None when the bag has no depth topic.
+    depth: np.ndarray | None = None
+    # (4, 4) float64 T_room_camera of the optical frame (x right, y down, z forward); None: no /camera/pose.
+    camera_pose: np.ndarray | None = None
 
     def to_observation(self) -> Observation:
         """The simulator Observation this step was recorded from (held_object is not recorded: -1)."""
@@ -242,6 +326,8 @@ class RecordedStep:
             step=self.step_index,
             action=self.action,
             action_success=self.action_success,
+            depth=self.depth,
+            camera_pose=self.camera_pose,
         )
 
 
@@ -257,6 +343,16 @@ class RecordedPhase:
     image_format: str  # "raw" or "jpeg"
     camera_matrix: np.ndarray | None = None  # 3x3 K from the first CameraInfo
     topics: dict[str, str] = field(default_factory=dict)
+    depth_topic: str | None = None  # the depth topic read, None when the bag has none
+
+    @property
+    def has_depth(self) -> bool:
+        """True when every step carries depth."""
+        return self.depth_topic is not None
+
+    @property
+    def has_camera_pose(self) -> bool:
+        return CAMERA_POSE_TOPIC in self.topics
 
     def __len__(self) -> int:
         return len(self.steps)
@@ -278,8 +374,11 @@ def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
             raise BagError(f"bag {path} has no {IMAGE_TOPIC} or {COMPRESSED_IMAGE_TOPIC} topic")
         if AGENT_STEP_TOPIC not in bag.topics:
             raise BagError(f"bag {path} has no {AGENT_STEP_TOPIC} topic")
+        # The compressed form first, as for the image: a bag holding both is read from the smaller one.
+        depth_topic = next((t for t in (COMPRESSED_DEPTH_TOPIC, DEPTH_TOPIC) if t in bag.topics), None)
         wanted = [AGENT_STEP_TOPIC, image_topic]
-        wanted += [t for t in (GT_DETECTIONS_TOPIC, CAMERA_INFO_TOPIC) if t in bag.topics]
+        optional = (GT_DETECTIONS_TOPIC, CAMERA_INFO_TOPIC, depth_topic, CAMERA_POSE_TOPIC)
+        wanted += [t for t in optional if t is not None and t in bag.topics]
         by_stamp: dict[int, dict[str, Any]] = {}
         camera_k: np.ndarray | None = None
         for message in bag.messages(wanted):
@@ -296,14 +395,28 @@ def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
             group[message.topic] = msg
         topics = dict(bag.topics)
     has_detections = GT_DETECTIONS_TOPIC in topics
+    has_pose = CAMERA_POSE_TOPIC in topics
     steps: list[RecordedStep] = []
     episode_ids: set[str] = set()
     phases: set[int] = set()
     for stamp in sorted(by_stamp):
         group = by_stamp[stamp]
         needed = [AGENT_STEP_TOPIC, image_topic] + ([GT_DETECTIONS_TOPIC] if has_detections else [])
+        needed += ([depth_topic] if depth_topic else []) + ([CAMERA_POSE_TOPIC] if has_pose else [])
         if missing := [t for t in needed if t not in group]:
             raise BagError(f"bag {path}: the step at stamp {stamp} ns lacks {missing}")
+        rgb = decode_image(group[image_topic])
+        depth = None
+        if depth_topic is not None:
+            try:
+                depth = decode_depth(group[depth_topic])
+            except BagError as exc:
+                raise BagError(f"bag {path}: {depth_topic} at stamp {stamp} ns: {exc}") from exc
+            if depth.shape != rgb.shape[:2]:
+                raise BagError(
+                    f"bag {path}: {depth_topic} at stamp {stamp} ns is {depth.shape[1]}x{depth.shape[0]}, "
+                    f"the image {rgb.shape[1]}x{rgb.shape[0]}"
+                )
         step_msg = group[AGENT_STEP_TOPIC]
         episode_ids.add(step_msg.episode_id)
         phases.add(int(step_msg.phase))
@@ -321,13 +434,15 @@ def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
                     float(step_msg.pose.horizon_deg),
                 ),
                 end_of_phase=bool(step_msg.end_of_phase),
-                rgb=decode_image(group[image_topic]),
+                rgb=rgb,
                 boxes=np.array(
                     [[d.x_min, d.y_min, d.x_max, d.y_max] for d in detections], np.float32
                 ).reshape(-1, 4),
                 instance_ids=np.array([d.instance_id for d in detections], np.int64),
                 pickupable=np.array([d.pickupable for d in detections], bool),
                 scores=np.array([d.score for d in detections], np.float32),
+                depth=depth,
+                camera_pose=decode_camera_pose(group[CAMERA_POSE_TOPIC]) if has_pose else None,
             )
         )
     if not steps:
@@ -347,4 +462,5 @@ def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
         image_format=image_format,
         camera_matrix=camera_k,
         topics=topics,
+        depth_topic=depth_topic,
     )

@@ -4,9 +4,10 @@ For episode k the room seed is S + k (the episode seed is the room seed), so the
 the same bags. Each phase is the start observation plus one observation per action of the trajectory, so a
 150-step phase has 151 frames. Output: ``<out>/<episode_id>/{walkthrough,unshuffle}/`` (see
 csr_ros.bag.episode_bag for topics and metadata), with the episode's ground truth and the trajectory's actions
-in each bag's ``csr_episode.json``.
+in each bag's ``csr_episode.json``, with the depth sensor model's parameters (csr_ros.sim.depth_noise).
 
     record --seed 200000 --episodes 2 --out bags/ [--trajectory coverage|heuristic] [--steps 150]
+           [--depth-format png|raw|none]
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from csr_ros.bag.episode_bag import IMAGE_FORMATS, STORAGES, write_episode_bags
+from csr_ros.bag.episode_bag import DEPTH_FORMATS, IMAGE_FORMATS, STORAGES, write_episode_bags
 from csr_ros.core.types import Phase
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode
@@ -71,8 +72,9 @@ def record_episode(
     image_format: str = "jpeg",
     overwrite: bool = False,
     log=print,  # noqa: ANN001 - any print-like callable
+    depth_format: str = "png",
 ) -> tuple[Path, Path]:
-    """Simulate one episode in both phases and write its two bags."""
+    """Simulate one episode in both phases and write its two bags (depth as the env's sensor reports it)."""
     t0 = time.perf_counter()
     episode = make_episode(room_seed)
     phases: dict[Phase, tuple[list[Observation], list[str]]] = {}
@@ -101,6 +103,8 @@ def record_episode(
         metadata=metadata,
         storage=storage,
         image_format=image_format,
+        depth_format=depth_format,
+        depth_noise=env.depth_noise.to_dict() if env.depth_noise is not None else {"model": "none"},
         overwrite=overwrite,
     )
     size_mb = sum(f.stat().st_size for p in (walk, unshuffle) for f in p.iterdir()) / 1e6
@@ -133,6 +137,13 @@ def main(argv: list[str] | None = None) -> int:
         help="jpeg: sensor_msgs/CompressedImage on /camera/image_raw/compressed; "
         "raw: sensor_msgs/Image on /camera/image_raw",
     )
+    parser.add_argument(
+        "--depth-format",
+        choices=DEPTH_FORMATS,
+        default="png",
+        help="png: compressedDepth (16UC1 PNG) on /camera/depth/image_raw/compressedDepth; "
+        "raw: 16UC1 sensor_msgs/Image on /camera/depth/image_raw; none: no depth topic",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace existing episode bags")
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -164,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.image_format,
                 args.overwrite,
                 log=lambda s: print(s, flush=True),
+                depth_format=args.depth_format,
             )
     except (FileExistsError, ValueError) as exc:
         print(f"[record] error: {exc}", file=sys.stderr)
