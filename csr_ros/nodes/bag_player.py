@@ -1,6 +1,7 @@
 """bag_player: replay rosbag2 bags (mcap or sqlite3, read with rosbags) on their recorded topics.
 
-The recorded CDR bytes are published unchanged, at the recorded rate times `rate`, bag after bag. Topics
+The recorded CDR bytes are published unchanged, at the recorded rate times `rate`, bag after bag: every
+recorded topic (a csr bag's image, depth, camera pose, camera info, agent steps, ground-truth boxes). Topics
 whose type this process cannot import are skipped with one warning each. The process exits 0 at the end of
 the last bag (never, with `loop`), and 2 with a clear message for a missing or corrupt bag.
 
@@ -47,9 +48,29 @@ def message_class(msgtype: str) -> type | None:
         return None
 
 
+def _is_depth_topic(topic: str) -> bool:
+    """True for REP 118 depth topics (.../depth/..., image_transport's .../compressedDepth)."""
+    parts = topic.strip("/").split("/")
+    return "depth" in parts or parts[-1] == "compressedDepth"
+
+
 def image_topics(topics: dict[str, str]) -> list[str]:
-    """The camera image topics (Image or CompressedImage) among topic -> type."""
-    return [t for t, m in topics.items() if m.startswith("sensor_msgs/msg/") and "Image" in m]
+    """The colour camera image topics (Image or CompressedImage) among topic -> type, depth images excluded:
+    pacing and the subscriber wait count colour frames, and a csr bag records its depth before its image."""
+    return [
+        t
+        for t, m in topics.items()
+        if m.startswith("sensor_msgs/msg/") and "Image" in m and not _is_depth_topic(t)
+    ]
+
+
+def depth_topics(topics: dict[str, str]) -> list[str]:
+    """The depth image topics (Image or CompressedImage) among topic -> type."""
+    return [
+        t
+        for t, m in topics.items()
+        if m.startswith("sensor_msgs/msg/") and "Image" in m and _is_depth_topic(t)
+    ]
 
 
 class BagPlayer(Node):

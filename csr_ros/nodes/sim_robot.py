@@ -1,11 +1,12 @@
 """sim_robot: the simulator as the robot, closed loop through the node graph.
 
 It runs one rearrangement episode: each exploration phase's (open-loop) trajectory is rendered, then
-published at `rate_hz` like a camera would (camera frames, agent steps and ground-truth boxes, on the topics
-and with the types of a recorded bag; with `max_in_flight` > 0 it also waits for the pipeline's graph
-updates, which a simulator can and a camera cannot); then it waits for the planner's plan, executes it in
-the simulator closed loop (replanning when an action fails: the evaluation suite's `execute_plan`) and
-reports the RoomR metrics.
+published at `rate_hz` like a camera would (camera frames, depth, the camera pose, agent steps and
+ground-truth boxes, on the topics and with the types of a recorded bag, all of one frame with one stamp;
+depth as compressedDepth PNG, or 16UC1 with `depth_format` raw; with `max_in_flight` > 0 it also waits for
+the pipeline's graph updates, which a simulator can and a camera cannot); then it waits for the planner's
+plan, executes it in the simulator closed loop (replanning when an action fails: the evaluation suite's
+`execute_plan`) and reports the RoomR metrics.
 
 To find what Pickup and Place refer to, it listens to the pipeline like any robot would: the detections and
 the graph updates of every frame it sent (which box became which global node) and the fused state graph.
@@ -26,10 +27,20 @@ import rclpy
 from csr_msgs.msg import AgentStep, DetectionArray, GraphUpdate
 from csr_msgs.msg import RearrangementPlan as RearrangementPlanMsg
 from csr_msgs.msg import StateGraph as StateGraphMsg
+from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
-from sensor_msgs.msg import CompressedImage
+from sensor_msgs.msg import CompressedImage, Image
 
-from csr_ros.bag.episode_bag import JPEG_FORMAT, encode_jpeg
+from csr_ros.bag.episode_bag import (
+    COMPRESSED_DEPTH_FORMAT,
+    DEPTH_ENCODING,
+    JPEG_FORMAT,
+    ROOM_FRAME_ID,
+    depth_to_mm,
+    encode_compressed_depth,
+    encode_jpeg,
+    quaternion_xyzw,
+)
 from csr_ros.conversions import (
     boxes_from_msg,
     detections_to_msg,
@@ -91,6 +102,11 @@ class SimRobot(Node):
         give_up = "with max_in_flight: go on without a graph update after this long"
         pace_timeout_s = float(declare(self, "pace_timeout_s", 30.0, give_up))
         self.result_path = declare(self, "result_path", "", "write the episode's result here as JSON")
+        depth_form = "depth as 'png' (camera/depth/image_raw/compressedDepth, 16UC1 compressedDepth png) or "
+        depth_form += "'raw' (camera/depth/image_raw, 16UC1 mm)"
+        self.depth_format = declare(self, "depth_format", "png", depth_form)
+        if self.depth_format not in ("png", "raw"):
+            raise ValueError(f"depth_format must be 'png' or 'raw', got {self.depth_format!r}")
         if self.trajectory not in ("coverage", "heuristic"):
             raise ValueError(f"trajectory must be 'coverage' or 'heuristic', got {self.trajectory!r}")
         if self.steps < 1 or not self.rate_hz > 0 or self.max_actions < 0 or max_in_flight < 0:
@@ -104,6 +120,13 @@ class SimRobot(Node):
         self.episode_id = episode_id_of(self.room_seed)
         self.env = RearrangementEnv()
         self.image_pub = self.create_publisher(CompressedImage, "camera/image_raw/compressed", RELIABLE_QOS)
+        if self.depth_format == "png":
+            self.depth_pub = self.create_publisher(
+                CompressedImage, "camera/depth/image_raw/compressedDepth", RELIABLE_QOS
+            )
+        else:
+            self.depth_pub = self.create_publisher(Image, "camera/depth/image_raw", RELIABLE_QOS)
+        self.camera_pose_pub = self.create_publisher(PoseStamped, "camera/pose", RELIABLE_QOS)
         self.step_pub = self.create_publisher(AgentStep, "agent/step", RELIABLE_QOS)
         self.gt_pub = self.create_publisher(DetectionArray, "csr/gt/detections", RELIABLE_QOS)
         self.create_subscription(DetectionArray, "csr/detections", self.on_detections, RELIABLE_QOS)
@@ -154,6 +177,30 @@ class SimRobot(Node):
         header = make_header(stamp_ns, "camera")
         jpeg = encode_jpeg(obs.rgb)
         h, w = obs.rgb.shape[:2]
+        # Depth and pose before the image, as in a recorded bag: a node that waits for all three of a stamp
+        # has them by the time the image arrives.
+        if obs.depth is not None:
+            if self.depth_format == "png":
+                depth_msg = CompressedImage(
+                    header=header,
+                    format=COMPRESSED_DEPTH_FORMAT,
+                    data=encode_compressed_depth(obs.depth).tobytes(),
+                )
+            else:
+                mm = depth_to_mm(obs.depth)
+                depth_msg = Image(
+                    header=header, height=h, width=w, encoding=DEPTH_ENCODING, is_bigendian=0, step=2 * w,
+                    data=mm.astype("<u2").tobytes(),
+                )  # fmt: skip
+            self.depth_pub.publish(depth_msg)
+        if obs.camera_pose is not None:
+            q = quaternion_xyzw(obs.camera_pose[:3, :3])
+            p = obs.camera_pose[:3, 3]
+            pose_msg = PoseStamped(header=make_header(stamp_ns, ROOM_FRAME_ID))
+            pose_msg.pose.position.x, pose_msg.pose.position.y, pose_msg.pose.position.z = map(float, p)
+            o = pose_msg.pose.orientation
+            o.x, o.y, o.z, o.w = map(float, q)
+            self.camera_pose_pub.publish(pose_msg)
         self.image_pub.publish(CompressedImage(header=header, format=JPEG_FORMAT, data=jpeg.tobytes()))
         self.gt_pub.publish(
             detections_to_msg(
