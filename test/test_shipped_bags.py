@@ -17,11 +17,11 @@ def episode_dirs() -> list[Path]:
     return sorted(p for p in BAGS.glob("room*") if p.is_dir())
 
 
-def test_at_least_two_complete_episodes_under_10_mb() -> None:
+def test_at_least_two_complete_episodes_under_15_mb() -> None:
     episodes = episode_dirs()
     assert len(episodes) >= 2
     total = sum(f.stat().st_size for f in BAGS.rglob("*") if f.is_file())
-    assert total <= 10 * 1024 * 1024, f"bags/ holds {total / 1e6:.1f} MB"
+    assert total <= 15_000_000, f"bags/ holds {total / 1e6:.1f} MB"
     for episode in episodes:
         for phase in ("walkthrough", "unshuffle"):
             bag = open_bag(episode / phase)
@@ -30,10 +30,18 @@ def test_at_least_two_complete_episodes_under_10_mb() -> None:
                 "/camera/camera_info",
                 "/agent/step",
                 "/csr/gt/detections",
+                "/camera/depth/image_raw/compressedDepth",
+                "/camera/pose",
             }
             assert len(set(bag.topic_counts.values())) == 1 and not bag.unknown_types
-        meta = read_episode(episode / "walkthrough").metadata["episode"]
+        phase = read_episode(episode / "walkthrough")
+        meta = phase.metadata["episode"]
         assert meta["split"] == "test" and meta["moved"]
+        assert phase.has_depth and phase.metadata["depth_noise"]["model"] == "kinect_v1"
+        step = phase.steps[len(phase.steps) // 2]
+        assert step.depth.shape == step.rgb.shape[:2] and step.camera_pose.shape == (4, 4)
+        reading = step.depth[step.depth > 0]
+        assert 0.5 < (step.depth > 0).mean() and 0.4 <= reading.min() and reading.max() <= 4.5
 
 
 def assert_close(a: object, b: object, where: str, tol: float = 1e-3) -> None:
@@ -72,3 +80,7 @@ def test_shipped_bags_regenerate_from_their_seed(tmp_path: Path) -> None:
             assert np.array_equal(a.boxes, b.boxes) and np.array_equal(a.instance_ids, b.instance_ids)
             # Rendering is deterministic here; a different Mesa build could shift a few pixels.
             assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 2.0
+            np.testing.assert_allclose(a.camera_pose, b.camera_pose, atol=1e-9)
+            # The sensor noise is seeded by the episode; a ~1e-4 m settling difference may move a reading
+            # across a quantisation step here and there, nothing more.
+            assert np.median(np.abs(a.depth - b.depth)) == 0.0 and np.abs(a.depth - b.depth).mean() < 0.01
