@@ -101,7 +101,9 @@ DEPTH_ENCODING = "16UC1"  # millimetres, 0 = no reading
 # compressed_depth_image_transport's ConfigHeader: enum compressionFormat (int32; INV_DEPTH = 0) and float
 # depthParam[2] (the inverse-depth quantisation, used only for 32FC1), little-endian, no padding: 12 bytes.
 DEPTH_CONFIG_HEADER = struct.Struct("<iff")
-DEPTH_PNG_COMPRESSION = 9  # zlib level; 16-bit depth PNG encodes in ~1-2 ms at 224 x 224 even so
+# zlib level of recorded depth PNGs. 9 is the smallest (bags/ has a size limit) but slow: a 224 x 224 noisy
+# frame takes ~40 ms at 9, ~3 ms at 6 (+5% bytes), ~1.5 ms at 3 (+24%); live publishers pass a lower level.
+DEPTH_PNG_COMPRESSION = 9
 EPISODE_FILE = "csr_episode.json"
 CUSTOM_DATA_KEY = "csr_episode"
 EPISODE_FORMAT = "csr_episode"
@@ -208,9 +210,10 @@ def depth_to_mm(depth: np.ndarray) -> np.ndarray:
     return np.clip(mm, 0, 65535).astype(np.uint16)
 
 
-def encode_compressed_depth(depth: np.ndarray) -> np.ndarray:
-    """compressedDepth payload (uint8) of float metres: the 12-byte ConfigHeader, then a 16-bit PNG of mm."""
-    ok, png = cv2.imencode(".png", depth_to_mm(depth), [cv2.IMWRITE_PNG_COMPRESSION, DEPTH_PNG_COMPRESSION])
+def encode_compressed_depth(depth: np.ndarray, level: int = DEPTH_PNG_COMPRESSION) -> np.ndarray:
+    """compressedDepth payload (uint8) of float metres: the 12-byte ConfigHeader, then a 16-bit PNG of mm
+    (zlib `level` 0-9)."""
+    ok, png = cv2.imencode(".png", depth_to_mm(depth), [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
     if not ok:
         raise RuntimeError("OpenCV failed to PNG-encode the depth image")
     header = np.frombuffer(DEPTH_CONFIG_HEADER.pack(0, 0.0, 0.0), np.uint8)

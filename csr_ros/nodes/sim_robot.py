@@ -63,6 +63,8 @@ from csr_ros.pacing import InFlightWindow
 from csr_ros.sim.types import Observation
 
 PHASE_NAMES = {Phase.WALKTHROUGH: "walkthrough", Phase.UNSHUFFLE: "unshuffle"}
+# zlib level of the live depth PNG: ~1.5 ms a frame instead of ~40 ms at the recorder's 9, ~25% more bytes.
+LIVE_DEPTH_PNG_COMPRESSION = 3
 
 
 class SimRobot(Node):
@@ -184,7 +186,7 @@ class SimRobot(Node):
                 depth_msg = CompressedImage(
                     header=header,
                     format=COMPRESSED_DEPTH_FORMAT,
-                    data=encode_compressed_depth(obs.depth).tobytes(),
+                    data=encode_compressed_depth(obs.depth, LIVE_DEPTH_PNG_COMPRESSION).tobytes(),
                 )
             else:
                 mm = depth_to_mm(obs.depth)
