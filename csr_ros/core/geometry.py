@@ -229,6 +229,10 @@ def lift_boxes(
     if not np.all(np.isfinite(b)):
         raise ValueError("boxes hold NaN or Inf")
     h, w = d.shape
+    # The visible part of a box that runs off the image is what its pixels show.
+    b = np.stack(
+        [np.clip(b[:, 0], 0, w), np.clip(b[:, 1], 0, h), np.clip(b[:, 2], 0, w), np.clip(b[:, 3], 0, h)], 1
+    )
     half = config.central_fraction / 2.0
     cx_box, cy_box = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
     bw, bh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
@@ -244,7 +248,7 @@ def lift_boxes(
         if count < max(config.min_valid_pixels, config.min_valid_fraction * patch.size):
             continue
         z_all = patch[ok].astype(np.float64)
-        z_med = float(np.median(z_all))
+        z_med = float(np.quantile(z_all, 0.5, method="lower"))  # a reading, so the band is never empty
         near = ok.copy()
         near[ok] = np.abs(z_all - z_med) <= config.band_m + config.band_rel * z_med
         rows, cols = np.nonzero(near)
@@ -375,4 +379,6 @@ def ground_frame(
     grid = coarse_depth(
         depth, (config.view_grid, config.view_grid), 0.25, config.min_depth_m, config.max_depth_m
     )
+    # Whole millimetres, as csr_msgs/CameraView carries them: a view decides the same in-process and via ROS.
+    grid = (np.round(grid.astype(np.float64) * 1000.0) / 1000.0).astype(np.float32)
     return lifted, CameraView(camera_pose, intrinsics, grid)

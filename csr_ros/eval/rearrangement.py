@@ -9,7 +9,10 @@ ground truth and what is inferred:
 - matching: "gt" (the global node of a box is its instance's, and objects are paired across the phases by
   instance) or "learned" (M_CSR within a phase, object-feature Hungarian across them). With either, which
   matched object moved is decided by the scene features (similarity < moved_threshold);
-- encoder: "shipped" or "random" (a random-init encoder of the same architecture); averaging: ema or mean.
+- encoder: "shipped" or "random" (a random-init encoder of the same architecture); averaging: ema or mean;
+- depth: "none" (the paper's appearance-only CSR: no positions), "noisy" (the simulator's Kinect-like depth
+  sensor) or "perfect" (noise-free depth): with depth, boxes are lifted to 3D, M_CSR is gated by distance,
+  and change detection and the plan use positions and visibility (csr_ros.core.change_detection).
 
 Every frame of an episode is rendered once per trajectory and encoded once per (trajectory, boxes, encoder),
 so the settings that share them cost only their graph building and execution.
@@ -24,14 +27,17 @@ from typing import Any
 
 import numpy as np
 
-from csr_ros.core.change_detection import ChangeReport, detect_changes
+from csr_ros.bag.episode_bag import camera_matrix
+from csr_ros.core.change_detection import ChangeGeometry, ChangeReport, detect_changes
+from csr_ros.core.geometry import CameraView, Intrinsics, Lifted
 from csr_ros.core.phase_map import MapConfig, PhaseMap
-from csr_ros.core.planner import plan_rearrangement
+from csr_ros.core.planner import plan_rearrangement, states_within_reach
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
 from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1, moved_found
 from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
-from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector, node_instances
+from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector, moved_positions, node_instances
+from csr_ros.sim.depth_noise import DepthNoise
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode
 from csr_ros.sim.metrics import RoomRMetrics, episode_metrics
@@ -53,6 +59,10 @@ __all__ = [
 ]
 
 
+# The moved distances (m) the val calibration tries for the 3D rows (the scene-feature rows sweep thresholds).
+MOVED_DISTANCE_GRID = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4)
+
+
 @dataclass(frozen=True)
 class Setting:
     """One row of the rearrangement table."""
@@ -63,7 +73,12 @@ class Setting:
     matching: str = "learned"
     encoder: str = "shipped"
     averaging: str = "ema"
+    depth: str = "none"
     what: str = ""
+
+    @property
+    def geometric(self) -> bool:
+        return self.depth != "none"
 
 
 NO_OP = "no-op agent"
@@ -72,6 +87,28 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("CSR (GT-BT)", "heuristic", "gt", "learned", what="inferred matching"),
     Setting("CSR (GT-T)", "heuristic", "learned", "learned", what="inferred boxes as well"),
     Setting("CSR (full)", "coverage", "learned", "learned", what="the coverage explorer as well"),
+    # 3D grounding: the same rows with the depth sensor and the camera pose.
+    Setting(
+        "CSR 3D (GT-MBT)",
+        "heuristic",
+        "gt",
+        "gt",
+        depth="noisy",
+        what="ground-truth matching; moved by 3D displacement",
+    ),
+    Setting("CSR 3D (GT-BT)", "heuristic", "gt", "learned", depth="noisy", what="3D-gated inferred matching"),
+    Setting("CSR 3D (GT-T)", "heuristic", "learned", "learned", depth="noisy", what="inferred boxes as well"),
+    Setting(
+        "CSR 3D (full)", "coverage", "learned", "learned", depth="noisy", what="the coverage explorer as well"
+    ),
+    Setting(
+        "CSR 3D (full, perfect depth)",
+        "coverage",
+        "learned",
+        "learned",
+        depth="perfect",
+        what="the full 3D row without depth noise",
+    ),
     # The baselines change one thing against GT-BT, where the encoder's matching is what is measured.
     Setting(
         "random features (GT-BT)",
@@ -101,11 +138,13 @@ def setting_by_name(name: str) -> Setting:
 
 @dataclass
 class Frame:
-    """One encoded observation: kept boxes, their ground-truth instance (-1: on no object), features."""
+    """One encoded observation: kept boxes, their ground-truth instance (-1: on no object), features, and
+    per depth mode ("noisy", "perfect") the boxes' 3D grounding and the frame's view."""
 
     boxes: np.ndarray
     instance_ids: np.ndarray
     features: FrameFeatures
+    grounding: dict[str, tuple[Lifted | None, CameraView | None]] = field(default_factory=dict)
 
 
 @dataclass
@@ -122,13 +161,16 @@ def build_phase(
     frames: Sequence[Frame],
     mapping: MapConfig,
     gt_matching: bool,
+    depth: str = "none",
 ) -> BuiltPhase:
-    """The phase's CSR and state graph, with M_CSR or with the ground-truth matching."""
+    """The phase's CSR and state graph, with M_CSR or with the ground-truth matching; with a depth mode, the
+    frames' 3D grounding of that mode."""
     phase_map = PhaseMap.create(phase, mapping)
     node_of: dict[int, int] = {}
     assignments, ids = [], []
     for obs, frame in zip(observations, frames, strict=True):
-        local = to_local_graph(frame.features, obs.step, instance_ids=frame.instance_ids)
+        lifted, view = frame.grounding.get(depth, (None, None))
+        local = to_local_graph(frame.features, obs.step, frame.instance_ids, lifted, view)
         forced = None
         if gt_matching:
             forced = np.full(len(frame.instance_ids), -1, np.int64)
@@ -211,6 +253,8 @@ def execute_plan(
     max_actions: int = 500,
     max_replans: int = 5,
     tries_per_object: int = 3,
+    pickup_positions: dict[int, np.ndarray] | None = None,
+    place_positions: dict[int, np.ndarray] | None = None,
 ) -> ExecutionResult:
     """Run the rearrangement plan closed loop in `env`, from the agent's current pose.
 
@@ -218,16 +262,22 @@ def execute_plan(
     A failed move is replanned from the state the agent is in. Pickup and Place are tried from the states
     that saw the object largest first (nearest: Pickup reaches 1.5 m, Place snaps within 1.5 m of the goal),
     up to tries_per_object states each. pickup_boxes[(fused state, unshuffle node)] is the node's box in the
-    frame seen from that state (Pickup's target); place_boxes the same for walkthrough nodes.
+    frame seen from that state (Pickup's target); place_boxes the same for walkthrough nodes. With 3D
+    positions (unshuffle node -> where it is, walkthrough node -> where it belongs), the states within reach
+    of the position come first.
     """
     place_boxes = place_boxes or {}
+    pickup_positions = pickup_positions or {}
+    place_positions = place_positions or {}
 
     def by_view_size(node: int, phase: Phase, boxes: dict[tuple[int, int], np.ndarray]) -> list[int]:
         def area(s: int) -> float:
             b = boxes.get((s, node))
             return 0.0 if b is None else float((b[2] - b[0]) * (b[3] - b[1]))
 
-        return sorted(fused.states_seeing(node, phase), key=lambda s: -area(s))
+        positions = pickup_positions if phase == Phase.UNSHUFFLE else place_positions
+        near = set(states_within_reach(fused, fused.states_seeing(node, phase), positions.get(node), 1.5))
+        return sorted(fused.states_seeing(node, phase), key=lambda s: (s not in near, -area(s)))
 
     result = ExecutionResult()
 
@@ -269,7 +319,7 @@ def execute_plan(
         if start is None:  # off the state graph (should not happen: recoveries are undone)
             result.gave_up += len(remaining)
             break
-        plan = plan_rearrangement(fused, remaining, start_state=start)
+        plan = plan_rearrangement(fused, remaining, start, pickup_positions, place_positions)
         nxt = next((o for o in plan.objects if o.reachable), None)
         if nxt is None:
             result.gave_up += len(remaining)
@@ -329,6 +379,7 @@ class EpisodeRunner:
     max_actions: int = 500
     random_seed: int = 0
     bf16: bool | str = "auto"  # bf16 where the hardware has it (csr_ros.model.precision)
+    depth_noise: DepthNoise | None = DepthNoise()  # noqa: RUF009 - frozen: one shared default is safe
 
     def __post_init__(self) -> None:
         # The last episode's rendered and encoded frames: running it again (other thresholds, the figure)
@@ -337,7 +388,9 @@ class EpisodeRunner:
         from csr_ros.model.checkpoint import load_checkpoint, shipped_checkpoint
         from csr_ros.model.encoder import CSREncoder
 
-        self.env = RearrangementEnv()
+        self.env = RearrangementEnv(depth_noise=self.depth_noise)
+        size = self.env.image_size
+        self.intrinsics = Intrinsics.from_matrix(camera_matrix(size, size, self.env.fov_deg), size, size)
         self.detectors = {
             "gt": FrameDetector(replace(self.detection, backend="gt")),
             "learned": FrameDetector(replace(self.detection, backend="learned")),
@@ -418,14 +471,18 @@ class EpisodeRunner:
             log(f"    {setting.name:26s} {_short(result)}")
         if tracking_grid:
             frames = frames_of("coverage", "gt", "shipped")
+            learned = frames_of("coverage", "learned", "shipped")
             out["tracking"] = {
-                p.name.lower(): self.tracking(p, rendered["coverage"][p], frames[p], tracking_grid)
+                p.name.lower(): self.tracking(
+                    p, rendered["coverage"][p], frames[p], tracking_grid, learned[p]
+                )
                 for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
             }
             t = out["tracking"]["walkthrough"]
             log(
                 f"    tracking ARI (walkthrough) CSR {t['csr']:.3f}, No-Update {t['no_update']:.3f}, "
-                f"Opt {t['opt']:.3f} at {t['opt_threshold']:g}"
+                f"Opt {t['opt']:.3f} at {t['opt_threshold']:g}, 3D {t['csr_3d_gt']:.3f}; learned boxes "
+                f"{t['csr_learned']:.3f}, 3D {t['csr_3d_learned']:.3f}"
             )
         return out
 
@@ -435,10 +492,13 @@ class EpisodeRunner:
         observations: Sequence[Observation],
         frames: Sequence[Frame],
         grid: Sequence[float],
+        learned_frames: Sequence[Frame] | None = None,
     ) -> dict[str, float]:
         """Within-trajectory clustering ARI (ground-truth boxes): CSR at the configured threshold, No-Update
         (features frozen at first sight) and Opt (the best threshold of `grid` and the configured one for this
-        sequence: an oracle, never below CSR)."""
+        sequence: an oracle, never below CSR); then CSR with 3D grounding (noisy depth) on the same boxes
+        (csr_3d_gt) and, with learned_frames, CSR on the learned detector's boxes without and with 3D
+        (csr_learned, csr_3d_learned; scored on the boxes that overlap an object)."""
 
         def ari(mapping: MapConfig) -> float:
             return phase_ari(build_phase(phase, observations, frames, mapping, False))
@@ -446,7 +506,7 @@ class EpisodeRunner:
         thresholds = sorted({*grid, self.mapping.match_threshold})
         by_threshold = {t: ari(replace(self.mapping, match_threshold=t)) for t in thresholds}
         best = max(by_threshold, key=lambda t: by_threshold[t])
-        return {
+        out = {
             "csr": by_threshold[self.mapping.match_threshold],
             "no_update": ari(replace(self.mapping, averaging="first")),
             "opt": by_threshold[best],
@@ -454,13 +514,26 @@ class EpisodeRunner:
             "boxes": int(sum(len(f.instance_ids) for f in frames)),
             "instances": len({int(i) for f in frames for i in f.instance_ids.tolist()}),
         }
+        for name, frames_ in (("gt", frames), ("learned", learned_frames)):
+            if frames_ is None:
+                continue
+            if name == "learned":
+                out["csr_learned"] = phase_ari(build_phase(phase, observations, frames_, self.mapping, False))
+            out[f"csr_3d_{name}"] = phase_ari(
+                build_phase(phase, observations, frames_, self.mapping, False, "noisy")
+            )
+        return out
 
     def _encode(self, observations: Sequence[Observation], boxes: str, encoder: str) -> list[Frame]:
         detect, enc = self.detectors[boxes], self.encoders[encoder]
         frames = []
         for obs in observations:
             b, ids = detect.detect(obs.rgb, obs.boxes, obs.instance_ids)
-            frames.append(Frame(b, np.asarray(ids, np.int64), enc.encode_frame(obs.rgb, b)))
+            grounding = {
+                mode: detect.ground(b, depth, obs.camera_pose, self.intrinsics)
+                for mode, depth in (("noisy", obs.depth), ("perfect", obs.depth_true))
+            }
+            frames.append(Frame(b, np.asarray(ids, np.int64), enc.encode_frame(obs.rgb, b), grounding))
         return frames
 
     def _setting(
@@ -477,7 +550,7 @@ class EpisodeRunner:
         mapping = replace(self.mapping, averaging=setting.averaging)
         gt = setting.matching == "gt"
         built = {
-            p: build_phase(p, observations[p], frames[p], mapping, gt)
+            p: build_phase(p, observations[p], frames[p], mapping, gt, setting.depth)
             for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
         }
         w, u = built[Phase.WALKTHROUGH], built[Phase.UNSHUFFLE]
@@ -496,10 +569,12 @@ class EpisodeRunner:
         if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
             report = ChangeReport()
         else:
-            report = self._changes(w, u, gt, moved_threshold)
+            geo = setting.geometric
+            report = self._changes(w, u, gt, moved_threshold, geo)
             if sweep:
+                grid = MOVED_DISTANCE_GRID if geo else sweep
                 out["sweep"] = {
-                    f"{t:g}": _moved_scores(self._changes(w, u, gt, t), w, u, moved_truth) for t in sweep
+                    f"{t:g}": _moved_scores(self._changes(w, u, gt, t, geo), w, u, moved_truth) for t in grid
                 }
         out["changes"] = _moved_scores(report, w, u, moved_truth)
         if not execute:
@@ -513,9 +588,11 @@ class EpisodeRunner:
         self.env.reset(episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)
         pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
+        pickup, place = moved_positions(report)
         execution = execute_plan(
-            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions
-        )
+            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions,
+            pickup_positions=pickup, place_positions=place,
+        )  # fmt: skip
         metrics = episode_metrics(
             episode.poses(Phase.WALKTHROUGH), episode.poses(Phase.UNSHUFFLE), self.env.current_object_poses()
         )
@@ -527,15 +604,25 @@ class EpisodeRunner:
             )
         return out
 
-    def _changes(self, w: BuiltPhase, u: BuiltPhase, gt: bool, moved_threshold: float) -> ChangeReport:
+    def _changes(
+        self, w: BuiltPhase, u: BuiltPhase, gt: bool, moved: float, geometric: bool = False
+    ) -> ChangeReport:
+        """The change report; `moved` is the row's calibrated value: the scene-feature threshold, or with
+        geometry the moved distance (metres)."""
         matching = gt_object_matching(w, u) if gt else None
+        geometry = self.change_geometry(moved) if geometric else None
         return detect_changes(
             w.phase_map.scene_graph,
             u.phase_map.scene_graph,
             self.change.object_match_threshold,
-            moved_threshold,
+            self.change.moved_threshold if geometric else moved,
             object_matching=matching,
+            geometry=geometry,
         )
+
+    def change_geometry(self, moved_distance: float) -> ChangeGeometry:
+        """The geometric rule even when the configuration turns it off (the 3D rows always use it)."""
+        return replace(self.change, use_geometry=True, moved_distance_m=moved_distance).geometry()
 
 
 def episode_figure(

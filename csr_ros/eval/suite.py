@@ -39,6 +39,7 @@ from csr_ros.sim.rooms import SEED_SPLITS
 
 TRACKING_GRID = (0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97)
 MOVED_GRID = (0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 0.995)
+FIGURE_SETTING = "CSR 3D (full)"  # the row drawn in episode.png: the default system, end to end
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ def _run_episode(
             sweep=MOVED_GRID if not execute else (),
             tracking_grid=TRACKING_GRID if execute else (),
             log=lines.append,
-            figure_setting=SETTINGS[0].name if figure_path else None,
+            figure_setting=FIGURE_SETTING if figure_path else None,
         )
         if figure_path:
             save_png(figure_path, _RUNNER.figure)
@@ -153,23 +154,26 @@ def run_episodes(
 
 
 def choose_thresholds(
-    val: Sequence[dict[str, Any]], default: float
+    val: Sequence[dict[str, Any]], default: float, default_distance: float
 ) -> tuple[dict[str, float], list[list[str]]]:
-    """Per row, the moved threshold with the best mean F1 on val (ties: the one nearest the default)."""
-    from csr_ros.eval.rearrangement import SETTINGS
+    """Per row, the moved value with the best mean F1 on val (ties: the one nearest the default): the scene-
+    feature threshold (MOVED_GRID), or for a 3D row the moved distance in metres (MOVED_DISTANCE_GRID)."""
+    from csr_ros.eval.rearrangement import MOVED_DISTANCE_GRID, SETTINGS
 
     chosen, table = {}, []
     for s in SETTINGS:
+        grid, base = (MOVED_DISTANCE_GRID, default_distance) if s.geometric else (MOVED_GRID, default)
         scores = {}
-        for t in MOVED_GRID:
+        for t in grid:
             # An episode with no sweep (a phase without any graph) found nothing: F1 0.
             per = [e["settings"][s.name].get("sweep", {}).get(f"{t:g}", {"f1": 0.0})["f1"] for e in val]
             scores[t] = float(np.mean(per)) if per else 0.0
-        best = max(MOVED_GRID, key=lambda t: (scores[t], -abs(t - default)))
+        best = max(grid, key=lambda t: (scores[t], -abs(t - base)))
         if scores[best] == 0.0:
-            best = default  # nothing found at any threshold: keep the configured one
+            best = base  # nothing found at any value: keep the configured one
         chosen[s.name] = best
-        table.append([s.name] + [f"{scores[t]:.2f}" for t in MOVED_GRID] + [f"{best:g}"])
+        unit = " m" if s.geometric else ""
+        table.append([s.name] + [f"{t:g}{unit}: {scores[t]:.2f}" for t in grid] + [f"{best:g}{unit}"])
     return chosen, table
 
 
@@ -209,12 +213,17 @@ def rearrangement_table(rows: Sequence[dict[str, Any]]) -> str:
 def tracking_summary(episodes: Sequence[dict[str, Any]]) -> tuple[dict[str, Any], str]:
     per = [t for e in episodes for t in e.get("tracking", {}).values()]
     out: dict[str, Any] = {"sequences": len(per)}
-    for key in ("csr", "no_update", "opt"):
-        values = [p[key] for p in per if not math.isnan(p[key])]  # NaN: fewer than 2 boxes to cluster
+    names = {
+        "csr": "CSR, appearance only (GT boxes)", "no_update": "No-Update (GT boxes)",
+        "opt": "Opt (best threshold per sequence, GT boxes)", "csr_3d_gt": "CSR 3D (GT boxes, noisy depth)",
+        "csr_learned": "CSR, appearance only (learned boxes)",
+        "csr_3d_learned": "CSR 3D (learned boxes, noisy depth)",
+    }  # fmt: skip
+    for key in names:
+        values = [p[key] for p in per if key in p and not math.isnan(p[key])]  # NaN: under 2 boxes to cluster
         out[key] = float(np.mean(values)) if values else math.nan
         out[key + "_std"] = float(np.std(values)) if values else math.nan
-    names = {"csr": "CSR", "no_update": "No-Update", "opt": "Opt (best threshold per sequence)"}
-    rows = [[names[k], f"{out[k]:.3f}", f"{out[k + '_std']:.3f}"] for k in ("csr", "no_update", "opt")]
+    rows = [[names[k], f"{out[k]:.3f}", f"{out[k + '_std']:.3f}"] for k in names]
     return out, format_table(["method", f"mean ARI ({len(per)} sequences)", "std"], rows)
 
 
@@ -453,7 +462,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     sections: list[str] = [f"# csr_ros evaluation ({size_name} size)", "", f"Machine: {machine()}.", ""]
 
     # 1. calibration on val
-    thresholds = {s.name: change.moved_threshold for s in SETTINGS}
+    thresholds = {
+        s.name: change.moved_distance_m if s.geometric else change.moved_threshold for s in SETTINGS
+    }
     if val_n:
         record = out / "calibration_episodes.jsonl"
         record.unlink(missing_ok=True)
@@ -463,8 +474,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         failed_val = [e["room_seed"] for e in val if "error" in e]
         val = [e for e in val if "error" not in e]
         report["failed_val_episodes"] = failed_val
-        thresholds, table = choose_thresholds(val, change.moved_threshold)
-        text = format_table(["row"] + [f"F1@{t:g}" for t in MOVED_GRID] + ["chosen"], table)
+        thresholds, table = choose_thresholds(val, change.moved_threshold, change.moved_distance_m)
+        width = max(len(r) for r in table) - 2
+        text = format_table(["row"] + [f"F1 at value {k + 1}" for k in range(width)] + ["chosen"],
+                            [r[:-1] + [""] * (width + 1 - len(r)) + r[-1:] for r in table])  # fmt: skip
         log("[calibration] moved-object F1 on val per moved threshold:\n" + text)
         (out / "calibration.json").write_text(
             json.dumps({"episodes": val, "thresholds": thresholds}, indent=1)
@@ -501,7 +514,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     table = rearrangement_table(rows)
     log("[rearrangement] RoomR metrics (mean over test episodes, %):\n" + table)
     report["rearrangement"] = rows
-    what = "\n".join(f"- {s.name}: {s.what}; moved threshold {thresholds[s.name]:g}" for s in SETTINGS)
+    what = "\n".join(
+        f"- {s.name}: {s.what}; " + (f"moved distance {thresholds[s.name]:g} m" if s.geometric
+                                    else f"moved threshold {thresholds[s.name]:g}")
+        for s in SETTINGS
+    )  # fmt: skip
     sections += [
         f"## Rearrangement ({len(test)} test episodes, rooms {test_seeds[0]}-{test_seeds[-1]}, closed loop"
         + (f"; failed and left out: {failed}" if failed else "")

@@ -1,0 +1,242 @@
+"""3D-grounded CSR in the core: M_CSR gated by distance, robust node positions, views and their persistence,
+geometric change detection (displacement, gone/appeared with visibility), and 3D plan goals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from csr_ros.core.change_detection import (
+    EVIDENCE_DISPLACED,
+    EVIDENCE_GONE_APPEARED,
+    EVIDENCE_SCENE_FEATURE,
+    ChangeGeometry,
+    detect_changes,
+)
+from csr_ros.core.geometry import CameraView, Intrinsics
+from csr_ros.core.local_graph import LocalGraph
+from csr_ros.core.persistence import load_graphs, save_graphs
+from csr_ros.core.phase_map import MapConfig, PhaseMap
+from csr_ros.core.planner import plan_rearrangement
+from csr_ros.core.scene_graph import POSITION_WINDOW, GeometricMatching, SceneGraph, graphs_equal
+from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.types import AgentPose, Phase
+
+L, LO = 4, 3
+K = Intrinsics(112.0, 112.0, 112.0, 112.0, 224, 224)
+GEOMETRY = GeometricMatching(match_threshold=0.3, distance_weight=0.5, gate_m=0.25, gate_extent_factor=0.5)
+
+
+def unit(*v: float) -> np.ndarray:
+    x = np.asarray(v, np.float64)
+    return x / np.linalg.norm(x)
+
+
+def frame(step: int, features: list, positions: list | None, obj: list | None = None,
+          extents: list | None = None, view: CameraView | None = None) -> LocalGraph:  # fmt: skip
+    n = len(features)
+    nf = np.array(features, np.float64).reshape(n, L)
+    of = np.array(obj if obj is not None else [[1.0, 0.0, 0.0]] * n, np.float64).reshape(n, LO)
+    grounding = {}
+    if positions is not None:
+        valid = np.array([p is not None for p in positions], bool)
+        grounding = dict(
+            positions=np.array([p if p is not None else (0, 0, 0) for p in positions], np.float64).reshape(
+                n, 3
+            ),
+            extents=np.array(extents if extents is not None else [0.1] * n, np.float64),
+            position_valid=valid,
+        )
+    return LocalGraph(np.tile([0, 0, 10, 10.0], (n, 1)), nf, np.ones((n * (n - 1), L)), of, step,
+                      view=view, **grounding)  # fmt: skip
+
+
+A = unit(1, 0, 0, 0)
+A2 = unit(1, 0.05, 0, 0)  # a look-alike of A
+
+
+# ---------------------------------------------------------------------------------------- M_CSR
+def test_a_look_alike_far_away_is_a_new_node_with_geometry_and_merged_without() -> None:
+    for geometry, nodes in ((GEOMETRY, 2), (None, 1)):
+        g = SceneGraph(L, LO, 0.5, "ema", geometry)
+        g.update(frame(0, [A], [(0.0, 0.0, 0.5)]))
+        result = g.update(frame(1, [A2], [(3.0, 0.0, 0.5)]))  # 3 m away: refused by the 0.25 m gate
+        assert g.num_nodes == nodes, geometry
+        assert result.assignment.tolist() == ([1] if geometry else [0])
+
+
+def test_within_the_gate_a_weaker_appearance_match_is_accepted() -> None:
+    g = SceneGraph(L, LO, 0.9, "ema", GEOMETRY)  # appearance alone would need cosine > 0.9
+    g.update(frame(0, [A], [(1.0, 1.0, 0.5)]))
+    seen_again = unit(1, 0.8, 0, 0)  # cosine 0.78 with A
+    assert g.update(frame(1, [seen_again], [(1.05, 1.0, 0.5)])).assignment.tolist() == [0]
+    assert g.num_nodes == 1
+
+
+def test_the_gate_grows_with_the_extent_of_large_objects() -> None:
+    g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
+    g.update(frame(0, [A], [(0.0, 0.0, 0.5)], extents=[2.0]))  # a table: gate max(0.25, 0.5 * 2) = 1 m
+    assert g.update(frame(1, [A], [(0.8, 0.0, 0.5)], extents=[2.0])).assignment.tolist() == [0]
+
+
+def test_nodes_without_positions_fall_back_to_appearance() -> None:
+    g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
+    g.update(frame(0, [A], [None]))
+    assert g.update(frame(1, [A2], [(9.0, 0.0, 0.0)])).assignment.tolist() == [0]
+    assert g.position_valid.tolist() == [True]  # the first valid observation gives the position
+
+
+def test_node_position_is_the_median_of_its_recent_observations() -> None:
+    g = SceneGraph(L, LO, 0.5, "ema", None)  # appearance matching: every frame merges into node 0
+    xs = [1.0, 1.02, 0.98, 5.0, 1.01]  # one stray depth reading at 5 m
+    for k, x in enumerate(xs):
+        g.update(frame(k, [A], [(x, 0.0, 0.0)]))
+    assert g.positions[0][0] == pytest.approx(1.01)
+    for k in range(POSITION_WINDOW + 3):  # the window keeps the latest observations only
+        g.update(frame(10 + k, [A], [(2.0, 0.0, 0.0)]))
+    assert g.positions[0][0] == pytest.approx(2.0)
+    assert g.node(0).position_valid and g.node(0).extent == pytest.approx(0.1)
+
+
+def test_grounded_graph_with_views_persists_exactly(tmp_path) -> None:
+    view = CameraView(np.eye(4), K, np.full((8, 8), 2.5, np.float32))
+    pm = PhaseMap.create(Phase.WALKTHROUGH, MapConfig(match_threshold=0.5))
+    pm.add_frame(frame(0, [A, unit(0, 1, 0, 0)], [(0, 0, 1), None], view=view), AgentPose(0, 0, 0, 0))
+    pm.add_frame(LocalGraph.empty(1, L, LO), AgentPose(0, 0, 90, 0))
+    g = pm.scene_graph
+    assert len(g.views) == 1 and g.geometry == MapConfig().geometry()
+    path = save_graphs(tmp_path / "g.npz", g)
+    back = load_graphs(path).scene_graph
+    assert graphs_equal(g, back) and back.geometry == g.geometry
+    assert np.array_equal(back.views[0].depth, view.depth) and np.array_equal(back.views[0].pose, view.pose)
+    with pytest.raises(ValueError, match="differs"):
+        g.add_view(CameraView(np.eye(4), K, np.zeros((4, 4), np.float32)))
+    with pytest.raises(ValueError, match="exceeds"):
+        SceneGraph(L, LO).add_view(CameraView(np.eye(4), K, np.zeros((65, 65), np.float32)))
+
+
+def test_version_1_graph_files_still_load_without_positions() -> None:
+    g = SceneGraph(L, LO)
+    g.update(frame(0, [A], None))
+    meta, arrays = g.to_arrays()
+    meta["format_version"] = 1
+    meta.pop("geometry"), meta.pop("num_views")
+    old = {k: v for k, v in arrays.items() if not k.startswith(("view_", "node_position", "node_extent"))}
+    back = SceneGraph.from_arrays(meta, old)
+    assert back.num_nodes == 1 and not back.position_valid.any() and back.views == []
+
+
+def test_crafted_grounding_arrays_are_refused() -> None:
+    g = SceneGraph(L, LO)
+    g.update(frame(0, [A], [(1.0, 2.0, 3.0)]))
+    meta, arrays = g.to_arrays()
+    bad = dict(arrays, node_position_valid=np.array([False]))
+    with pytest.raises(ValueError, match="exactly where"):
+        SceneGraph.from_arrays(meta, bad)
+    with pytest.raises(ValueError, match="1e6"):
+        SceneGraph.from_arrays(meta, dict(arrays, node_positions=np.array([[1e9, 0.0, 0.0]])))
+    with pytest.raises(ValueError, match="num_views"):
+        SceneGraph.from_arrays(dict(meta, num_views=10**9), arrays)
+
+
+# ---------------------------------------------------------------------------------------- change detection
+def graph_of(
+    objects: list[tuple[np.ndarray, tuple | None, float]], views: list[CameraView] = ()
+) -> SceneGraph:
+    """A graph with one node per (object feature, position, extent); scene features all equal."""
+    g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
+    feats = [unit(1, k, k * k, 0) for k in range(len(objects))]  # distinct scene features: no merging
+    g.update(frame(0, feats, [o[1] for o in objects], obj=[o[0] for o in objects],
+                   extents=[o[2] for o in objects]), assignment=np.full(len(objects), -1))  # fmt: skip
+    for v in views:
+        g.add_view(v)
+    return g
+
+
+def view_towards(target: np.ndarray, depth_m: float, occluded: bool = False) -> CameraView:
+    """A camera 2 m from target along -x, looking at it, seeing a wall at depth_m (or something at 0.5 m)."""
+    t = np.eye(4)
+    t[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    t[:3, 3] = target - np.array([2.0, 0.0, 0.0])
+    return CameraView(t, K, np.full((8, 8), 0.5 if occluded else depth_m, np.float32))
+
+
+CUP, BOOK, TABLE = unit(1, 0, 0), unit(0, 1, 0), unit(0, 0, 1)
+GEO = ChangeGeometry(min_place_views=1)
+
+
+def test_a_small_move_on_the_same_receptacle_is_displaced() -> None:
+    w = graph_of([(CUP, (1.0, 1.0, 0.8), 0.1), (TABLE, (1.0, 1.3, 0.4), 1.5)])
+    u = graph_of([(CUP, (1.0, 1.4, 0.8), 0.1), (TABLE, (1.1, 1.3, 0.4), 1.5)])
+    report = detect_changes(w, u, 0.4, 0.8, geometry=GEO)
+    assert report.method == "geometric"
+    moved = report.moved
+    assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in moved] == [(0, 0, EVIDENCE_DISPLACED)]
+    assert moved[0].displacement == pytest.approx(0.4)
+    assert not report.matches[1].moved  # the table's 10 cm spread is under its extent-grown moved distance
+
+
+def test_an_object_that_went_far_is_gone_and_appeared_when_both_places_were_seen() -> None:
+    old, new = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9])
+    w = graph_of([(CUP, tuple(old), 0.1), (BOOK, (2.0, 0.0, 0.8), 0.2)], [view_towards(new, 2.5)])
+    u = graph_of([(CUP, tuple(new), 0.1), (BOOK, (2.0, 0.0, 0.8), 0.2)], [view_towards(old, 2.5)])
+    report = detect_changes(w, u, 0.4, 0.8, geometry=GEO)
+    moved = report.moved
+    assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in moved] == [
+        (0, 0, EVIDENCE_GONE_APPEARED)
+    ]
+    assert moved[0].walkthrough_place_views == 1 and moved[0].unshuffle_place_views == 1
+    np.testing.assert_allclose(moved[0].walkthrough_position, old)
+    np.testing.assert_allclose(moved[0].unshuffle_position, new)
+    assert report.gone == [] and report.appeared == []
+
+
+def test_an_occluded_old_place_is_not_evidence_that_the_object_went() -> None:
+    old, new = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9])
+    w = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5)])
+    u = graph_of([(CUP, tuple(new), 0.1)], [view_towards(old, 2.5, occluded=True)])
+    report = detect_changes(w, u, 0.4, 0.8, geometry=GEO)
+    # The cup's new place was seen empty in the walkthrough, so it appeared; nothing says it left the old one.
+    assert report.moved == [] and report.gone == [] and report.appeared == [0]
+    assert report.unmatched_walkthrough == [0] and report.unmatched_unshuffle == [0]
+
+
+def test_furniture_and_unseen_places_are_never_called_moved() -> None:
+    w = graph_of([(TABLE, (1.0, 1.0, 0.4), 2.0)], [view_towards(np.array([5.0, 5.0, 0.4]), 2.5)])
+    u = graph_of([(TABLE, (5.0, 5.0, 0.4), 2.0)], [view_towards(np.array([1.0, 1.0, 0.4]), 2.5)])
+    assert detect_changes(w, u, 0.4, 0.8, geometry=GEO).moved == []
+
+
+def test_without_positions_the_scene_feature_rule_decides() -> None:
+    w, u = SceneGraph(L, LO), SceneGraph(L, LO)
+    w.update(frame(0, [A], None, obj=[CUP]))
+    u.update(frame(0, [unit(0, 1, 0, 0)], None, obj=[CUP]))
+    report = detect_changes(w, u, 0.4, 0.8, geometry=GEO)
+    assert report.method == EVIDENCE_SCENE_FEATURE
+    assert [m.evidence for m in report.moved] == [EVIDENCE_SCENE_FEATURE]
+
+
+def test_an_oracle_matching_is_decided_by_displacement() -> None:
+    w = graph_of([(CUP, (1.0, 1.0, 0.8), 0.1), (BOOK, (2.0, 0.0, 0.8), 0.2)])
+    u = graph_of([(BOOK, (2.0, 0.02, 0.8), 0.2), (CUP, (3.0, 1.0, 0.8), 0.1)])
+    report = detect_changes(w, u, 0.4, 0.8, object_matching=np.array([1, 0]), geometry=GEO)
+    assert [(m.walkthrough_node, m.unshuffle_node, m.moved) for m in report.matches] == [
+        (0, 1, True), (1, 0, False),
+    ]  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------- plan goals
+def test_plan_goals_are_the_states_within_reach_of_the_3d_position() -> None:
+    sg = StateGraph()
+    far = sg.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [0], Phase.UNSHUFFLE)
+    sg.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [0], Phase.WALKTHROUGH, previous_state=far)
+    a = sg.add_observation(AgentPose(0.25, 0.0, 0.0, 0.0), [], Phase.UNSHUFFLE, "MoveAhead", True, far)
+    near = sg.add_observation(AgentPose(0.5, 0.0, 0.0, 0.0), [0], Phase.UNSHUFFLE, "MoveAhead", True, a)
+    object_at = {0: np.array([2.0, 0.0, 0.8])}  # 2 m from the start state, 1.5 m from `near`
+    without = plan_rearrangement(sg, [(0, 0)])
+    with_3d = plan_rearrangement(sg, [(0, 0)], pickup_positions=object_at)
+    assert without.objects[0].pickup_state == far
+    assert with_3d.objects[0].pickup_state == near
+    np.testing.assert_allclose(with_3d.objects[0].pickup_position, object_at[0])
+    with pytest.raises(ValueError, match="reach_m"):
+        plan_rearrangement(sg, [(0, 0)], reach_m=0.0)
