@@ -55,6 +55,7 @@ from std_msgs.msg import Header
 
 from csr_ros.core.change_detection import ChangeReport
 from csr_ros.core.geometry import (
+    ROOM_FRAME_ID,
     CameraView,
     Intrinsics,
     Lifted,
@@ -110,9 +111,6 @@ def make_header(stamp_ns: int = 0, frame_id: str = "") -> Header:
 
 def stamp_to_ns(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-ROOM_FRAME_ID = "room"
 
 
 def point_to_msg(p: np.ndarray | None) -> Point:

@@ -136,6 +136,7 @@ class ChangeConfig:
     max_movable_extent_m: float = _CHANGE.max_movable_extent_m
     min_observations: int = _CHANGE.min_observations
     pair_threshold: float = _CHANGE.pair_threshold
+    occupied_threshold: float = _CHANGE.occupied_threshold
 
     def geometry(self) -> ChangeGeometry | None:
         if not self.use_geometry:

@@ -17,12 +17,11 @@ from csr_ros.bag.episode_bag import (
     DEPTH_TOPIC,
     EpisodeBagWriter,
     encode_compressed_depth,
-    pose_matrix,
-    quaternion_xyzw,
     write_episode_bags,
 )
 from csr_ros.bag.reader import BagError, decode_depth, open_bag, read_episode
 from csr_ros.bag.typestore import csr_typestore
+from csr_ros.core.geometry import pose_from_quaternion
 from csr_ros.core.types import AgentPose
 from csr_ros.sim.types import Observation
 
@@ -134,24 +133,12 @@ def test_truncated_png_raises_bag_error() -> None:
         decode_depth(compressed_msg(COMPRESSED_DEPTH_FORMAT, bytes(12) + png8.tobytes()))
 
 
-def test_quaternion_round_trip() -> None:
-    rng = np.random.default_rng(5)
-    for _ in range(200):
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        t = pose_matrix(np.zeros(3), q)
-        back = quaternion_xyzw(t[:3, :3])
-        np.testing.assert_allclose(back, q if q[3] >= 0 else -q, atol=1e-12)
-    # The 180-degree turns, where w = 0 and naive formulas divide by zero.
-    for rot in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
-        np.testing.assert_allclose(pose_matrix(np.zeros(3), quaternion_xyzw(rot))[:3, :3], rot, atol=1e-12)
-
-
 def observations(n: int, with_depth: bool = True) -> list[Observation]:
     rng = np.random.default_rng(6)
     out = []
     for step in range(n):
-        t = pose_matrix(rng.uniform(-2, 2, 3), rng.normal(size=4))
+        q = rng.normal(size=4)
+        t = pose_from_quaternion(rng.uniform(-2, 2, 3), q / np.linalg.norm(q))
         out.append(
             Observation(
                 rgb=rng.integers(0, 256, (H, W, 3), dtype=np.uint8),

@@ -72,6 +72,11 @@ def test_pose_quaternion_round_trip() -> None:
         t = pose_from_quaternion(rng.standard_normal(3), q)
         p, q2 = quaternion_from_pose(t)
         np.testing.assert_allclose(pose_from_quaternion(p, q2), t, atol=1e-12)
+    # The 180-degree turns, where w = 0 and naive formulas divide by zero.
+    for rot in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
+        t = np.eye(4)
+        t[:3, :3] = rot
+        np.testing.assert_allclose(pose_from_quaternion(*quaternion_from_pose(t)), t, atol=1e-12)
     with pytest.raises(ValueError, match="unit length"):
         pose_from_quaternion(np.zeros(3), np.zeros(4))
     with pytest.raises(ValueError, match="NaN"):

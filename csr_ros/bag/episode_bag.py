@@ -74,6 +74,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from csr_ros.atomic_file import atomic_write
 from csr_ros.bag.typestore import csr_typestore
+from csr_ros.core.geometry import ROOM_FRAME_ID, quaternion_from_pose
 from csr_ros.core.types import Phase
 from csr_ros.sim.types import Observation
 
@@ -94,7 +95,6 @@ DETECTION_ARRAY_TYPE = "csr_msgs/msg/DetectionArray"
 POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
 
 CAMERA_FRAME_ID = "camera"
-ROOM_FRAME_ID = "room"
 JPEG_FORMAT = "rgb8; jpeg compressed bgr8"
 COMPRESSED_DEPTH_FORMAT = "16UC1; compressedDepth png"
 DEPTH_ENCODING = "16UC1"  # millimetres, 0 = no reading
@@ -218,40 +218,6 @@ def encode_compressed_depth(depth: np.ndarray, level: int = DEPTH_PNG_COMPRESSIO
         raise RuntimeError("OpenCV failed to PNG-encode the depth image")
     header = np.frombuffer(DEPTH_CONFIG_HEADER.pack(0, 0.0, 0.0), np.uint8)
     return np.concatenate([header, png.reshape(-1)])
-
-
-def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix."""
-    m = np.asarray(rotation, np.float64)
-    # Shepperd's method: build from the largest of the four squared components, for accuracy.
-    sq = np.array(
-        [1 + m[0, 0] - m[1, 1] - m[2, 2], 1 - m[0, 0] + m[1, 1] - m[2, 2], 1 - m[0, 0] - m[1, 1] + m[2, 2],
-         1 + m[0, 0] + m[1, 1] + m[2, 2]]
-    )  # fmt: skip
-    k = int(np.argmax(sq))
-    r = math.sqrt(max(sq[k], 1e-300)) / 2.0
-    x_y_z_w = {
-        0: (r, (m[0, 1] + m[1, 0]) / (4 * r), (m[0, 2] + m[2, 0]) / (4 * r), (m[2, 1] - m[1, 2]) / (4 * r)),
-        1: ((m[0, 1] + m[1, 0]) / (4 * r), r, (m[1, 2] + m[2, 1]) / (4 * r), (m[0, 2] - m[2, 0]) / (4 * r)),
-        2: ((m[0, 2] + m[2, 0]) / (4 * r), (m[1, 2] + m[2, 1]) / (4 * r), r, (m[1, 0] - m[0, 1]) / (4 * r)),
-        3: ((m[2, 1] - m[1, 2]) / (4 * r), (m[0, 2] - m[2, 0]) / (4 * r), (m[1, 0] - m[0, 1]) / (4 * r), r),
-    }[k]
-    q = np.array(x_y_z_w)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
-def pose_matrix(position: np.ndarray, quaternion_xyzw_: np.ndarray) -> np.ndarray:
-    """(4, 4) homogeneous transform from a position and a quaternion (x, y, z, w; normalised here)."""
-    x, y, z, w = np.asarray(quaternion_xyzw_, np.float64) / np.linalg.norm(quaternion_xyzw_)
-    t = np.eye(4)
-    t[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
-    t[:3, 3] = position
-    return t
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -468,8 +434,7 @@ class EpisodeBagWriter:
 
     def _camera_pose(self, stamp_ns: int, t_room_camera: np.ndarray) -> Any:
         t = self._types
-        q = quaternion_xyzw(t_room_camera[:3, :3])
-        p = t_room_camera[:3, 3]
+        p, q = quaternion_from_pose(t_room_camera)
         pose = t["geometry_msgs/msg/Pose"](
             position=t["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
             orientation=t["geometry_msgs/msg/Quaternion"](

@@ -44,9 +44,9 @@ from csr_ros.bag.episode_bag import (
     EPISODE_FILE,
     GT_DETECTIONS_TOPIC,
     IMAGE_TOPIC,
-    pose_matrix,
 )
 from csr_ros.bag.typestore import csr_typestore
+from csr_ros.core.geometry import pose_from_quaternion
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.sim.types import Observation
 
@@ -273,10 +273,10 @@ def decode_camera_pose(msg: Any) -> np.ndarray:
     """(4, 4) float64 transform of a geometry_msgs PoseStamped (or Pose)."""
     pose = msg.pose if hasattr(msg, "pose") else msg
     p, q = pose.position, pose.orientation
-    quat = np.array([q.x, q.y, q.z, q.w], np.float64)
-    if not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
-        raise BagError(f"camera pose has an invalid quaternion {quat.tolist()}")
-    return pose_matrix(np.array([p.x, p.y, p.z], np.float64), quat)
+    try:
+        return pose_from_quaternion((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+    except ValueError as exc:
+        raise BagError(f"camera pose is invalid: {exc}") from None
 
 
 def read_episode_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:

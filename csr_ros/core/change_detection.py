@@ -13,9 +13,9 @@ Two rules decide what moved:
   2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
-     `geometry.views_seeing`) and no unshuffle object like it stands within the gate; an occluded or unvisited
-     place is no evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough
-     views;
+     `geometry.views_seeing`) and no movable unshuffle object like it (object cosine above
+     occupied_threshold) stands within its gate; an occluded or unvisited place is no evidence. Unmatched
+     unshuffle objects "appeared" by the same test against the walkthrough views;
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves.
   Objects larger than max_movable_extent_m (furniture) and nodes seen fewer than min_observations times are
   never called gone or appeared. A matched pair where either position is missing falls back to the scene-
@@ -64,6 +64,7 @@ class ChangeGeometry:
     max_movable_extent_m: float = 1.2
     min_observations: int = 1
     pair_threshold: float = 0.3
+    occupied_threshold: float = 0.6
 
     def __post_init__(self) -> None:
         for name in (
@@ -78,6 +79,7 @@ class ChangeGeometry:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"change geometry {name} must be an integer >= 0, got {v!r}")
         validate_threshold(self.pair_threshold, "pair_threshold")
+        validate_threshold(self.occupied_threshold, "occupied_threshold")
 
 
 @dataclass(frozen=True)
@@ -275,7 +277,6 @@ def _geometric(
     # 2. gone and appeared: unmatched, movable, seen enough, and their place seen without them
     matched_u = np.zeros(n_u, bool)
     matched_u[u_rows] = True
-    alike = similarity > object_match_threshold
 
     def candidates(valid: np.ndarray, extents: np.ndarray, counts: np.ndarray, unmatched: np.ndarray,
                    occupied: np.ndarray) -> np.ndarray:  # fmt: skip
@@ -287,9 +288,16 @@ def _geometric(
             & ~occupied
         )
 
+    # A place is still occupied when an object of movable size that looks like the candidate stands within the
+    # candidate's own gate (a duplicate node of the same object, or it matched something else).
+    own_gate_w = np.maximum(g.gate_m, g.gate_extent_factor * we)[:, None]
+    own_gate_u = np.maximum(g.gate_m, g.gate_extent_factor * ue)[None, :]
+    look_alike = similarity > g.occupied_threshold
+    occupies_w = both & (distance <= own_gate_w) & look_alike & (ue <= g.max_movable_extent_m)[None, :]
+    occupies_u = both & (distance <= own_gate_u) & look_alike & (we <= g.max_movable_extent_m)[:, None]
     w_unmatched = assignment < 0
-    w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched, (in_place & alike).any(axis=1))
-    u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, (in_place & alike).any(axis=0))
+    w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched, occupies_w.any(axis=1))
+    u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, occupies_u.any(axis=0))
     w_views = views_seeing(wp[w_cand], unshuffle.views,
                            g.visibility_tolerance_m + g.visibility_extent_factor * we[w_cand])  # fmt: skip
     u_views = views_seeing(up[u_cand], walkthrough.views,

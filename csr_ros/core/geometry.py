@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "ROOM_FRAME_ID",
     "CameraView",
     "ground_frame",
     "Intrinsics",
@@ -42,6 +43,8 @@ __all__ = [
     "views_seeing",
 ]
 
+# The frame_id of camera poses and of every 3D position (the simulator's room frame, z up).
+ROOM_FRAME_ID = "room"
 # Rotation blocks further than this from orthonormal are rejected (float32 messages carry ~1e-7).
 _ROTATION_TOL = 1e-3
 

@@ -39,10 +39,10 @@ from csr_ros.bag.episode_bag import (
     depth_to_mm,
     encode_compressed_depth,
     encode_jpeg,
-    quaternion_xyzw,
 )
 from csr_ros.conversions import (
     boxes_from_msg,
+    camera_pose_to_msg,
     detections_to_msg,
     make_header,
     pose_to_msg,
@@ -196,12 +196,9 @@ class SimRobot(Node):
                 )  # fmt: skip
             self.depth_pub.publish(depth_msg)
         if obs.camera_pose is not None:
-            q = quaternion_xyzw(obs.camera_pose[:3, :3])
-            p = obs.camera_pose[:3, 3]
-            pose_msg = PoseStamped(header=make_header(stamp_ns, ROOM_FRAME_ID))
-            pose_msg.pose.position.x, pose_msg.pose.position.y, pose_msg.pose.position.z = map(float, p)
-            o = pose_msg.pose.orientation
-            o.x, o.y, o.z, o.w = map(float, q)
+            pose_msg = PoseStamped(
+                header=make_header(stamp_ns, ROOM_FRAME_ID), pose=camera_pose_to_msg(obs.camera_pose)
+            )
             self.camera_pose_pub.publish(pose_msg)
         self.image_pub.publish(CompressedImage(header=header, format=JPEG_FORMAT, data=jpeg.tobytes()))
         self.gt_pub.publish(
