@@ -8,8 +8,8 @@ Two rules decide what moved:
   the cosine between its SCENE node features is < moved_threshold strictly.
 - "geometric" (`ChangeGeometry`, when both graphs have node positions):
   1. objects are matched by object features plus position: cos - distance_weight * distance, a pair refused
-     when farther apart than the gate max(gate_m, gate_extent_factor * extent) (an object that went far is
-     not the same object "in place"); a match when the score is above object_match_threshold;
+     when farther apart than the gate max(gate_m, gate_extent_factor * the smaller extent) (an object that
+     went far is not the same object "in place"); a match when the score is above object_match_threshold;
   2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
@@ -240,7 +240,7 @@ def _geometric(
     n_w, n_u = walkthrough.num_nodes, unshuffle.num_nodes
     both = wv[:, None] & uv[None, :]
     distance = np.linalg.norm(wp[:, None, :] - up[None, :, :], axis=2)
-    gate = np.maximum(g.gate_m, g.gate_extent_factor * np.maximum(we[:, None], ue[None, :]))
+    gate = np.maximum(g.gate_m, g.gate_extent_factor * np.minimum(we[:, None], ue[None, :]))
     in_place = both & (distance <= gate)
 
     # 1. in-place matching by object features plus position

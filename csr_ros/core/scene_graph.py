@@ -17,8 +17,9 @@ the latest observation x, because a zero vector has no direction.
 its observations had depth: the coordinate-wise median of its last POSITION_WINDOW valid observations (robust
 to a stray depth reading). With a `GeometricMatching`, M_CSR scores a local node i against a global node j,
 both with positions, as cos(i, j) - distance_weight * |p_i - p_j|, and refuses the pair outright when the
-distance exceeds the gate max(gate_m, gate_extent_factor * max(extent_i, extent_j)) (large objects are seen
-from their near surface, so their lifted positions spread more); such a pair matches when the score is above
+distance exceeds the gate max(gate_m, gate_extent_factor * min(extent_i, extent_j)) (large objects are seen
+in parts, so their lifted positions spread by about their size; the smaller extent keeps a small object
+off a large one's node); such a pair matches when the score is above
 geometry.match_threshold. A pair where either position is missing is scored by appearance alone against
 match_threshold, exactly as without geometry. The graph also keeps the camera views of its frames
 (`CameraView`: pose and coarse depth), which change detection uses to decide what was seen.
@@ -92,11 +93,12 @@ class GeometricMatching:
                 raise ValueError(f"geometry {name} must be a finite number >= 0, got {v!r}")
 
     def gates(self, extents_a: np.ndarray, extents_b: np.ndarray) -> np.ndarray:
-        """(n, m) gate distances of every pair."""
-        larger = np.maximum(
+        """(n, m) gate distances of every pair: from the SMALLER extent, so a cup is never close enough to a
+        table's node because the table is large, while two views of the table may differ by its size."""
+        smaller = np.minimum(
             np.asarray(extents_a, np.float64)[:, None], np.asarray(extents_b, np.float64)[None]
         )
-        return np.maximum(self.gate_m, self.gate_extent_factor * larger)
+        return np.maximum(self.gate_m, self.gate_extent_factor * smaller)
 
 
 @dataclass(frozen=True, eq=False)
