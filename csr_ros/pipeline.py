@@ -137,6 +137,7 @@ class ChangeConfig:
     min_observations: int = _CHANGE.min_observations
     pair_threshold: float = _CHANGE.pair_threshold
     occupied_threshold: float = _CHANGE.occupied_threshold
+    in_place_threshold: float = _CHANGE.in_place_threshold
 
     def geometry(self) -> ChangeGeometry | None:
         if not self.use_geometry:

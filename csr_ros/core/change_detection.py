@@ -9,7 +9,9 @@ Two rules decide what moved:
 - "geometric" (`ChangeGeometry`, when both graphs have node positions):
   1. objects are matched by object features plus position: cos - distance_weight * distance, a pair refused
      when farther apart than the gate max(gate_m, gate_extent_factor * the smaller extent) (an object that
-     went far is not the same object "in place"); a match when the score is above object_match_threshold;
+     went far is not the same object "in place"); the assignment maximises that score, and a pair matches
+     when its object cosine is above in_place_threshold (the shipped object encoder puts different objects
+     at a cosine of 0.7 +- 0.2 and one object near 1, so the paper's 0.4 would take any neighbour);
   2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
@@ -63,8 +65,9 @@ class ChangeGeometry:
     visibility_extent_factor: float = 0.5
     max_movable_extent_m: float = 1.2
     min_observations: int = 1
-    pair_threshold: float = 0.3
-    occupied_threshold: float = 0.6
+    in_place_threshold: float = 0.9
+    pair_threshold: float = 0.9
+    occupied_threshold: float = 0.9
 
     def __post_init__(self) -> None:
         for name in (
@@ -79,6 +82,7 @@ class ChangeGeometry:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"change geometry {name} must be an integer >= 0, got {v!r}")
         validate_threshold(self.pair_threshold, "pair_threshold")
+        validate_threshold(self.in_place_threshold, "in_place_threshold")
         validate_threshold(self.occupied_threshold, "occupied_threshold")
 
 
@@ -250,7 +254,9 @@ def _geometric(
         assignment = np.full(n_w, -1, np.int64)
         if n_w and n_u:
             rows, cols = linear_sum_assignment(score, maximize=True)
-            ok = score[rows, cols].astype(np.float64) > object_match_threshold
+            ok = (score[rows, cols] > _REFUSED) & (
+                similarity[rows, cols].astype(np.float64) > g.in_place_threshold
+            )
             assignment[rows[ok]] = cols[ok]
     else:
         assignment = _check_oracle(object_matching, n_w, n_u)

@@ -80,10 +80,10 @@ _INITIAL_EDGE_CAPACITY = 64
 class GeometricMatching:
     """M_CSR's 3D gate and weight (see the module docstring); the graph_builder's geometry parameters."""
 
-    match_threshold: float = 0.3
-    distance_weight: float = 0.5  # score lost per metre of distance
-    gate_m: float = 0.25
-    gate_extent_factor: float = 0.5
+    match_threshold: float = 0.2
+    distance_weight: float = 0.0  # score lost per metre of distance
+    gate_m: float = 0.15
+    gate_extent_factor: float = 1.0
 
     def __post_init__(self) -> None:
         validate_threshold(self.match_threshold, "geometry match_threshold")
