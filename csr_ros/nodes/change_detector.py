@@ -68,8 +68,12 @@ class ChangeDetector(Node):
                                                "(furniture) are never called moved (m)")),
             min_observations=int(declare(self, "min_observations", 1, "nodes seen fewer times are never "
                                          "called gone or appeared")),
-            pair_threshold=float(declare(self, "pair_threshold", 0.3, "gone and appeared objects pair into a"
+            in_place_threshold=float(declare(self, "in_place_threshold", 0.9, "in-place matching: an object "
+                                             "pair within the gate matches above this object cosine")),
+            pair_threshold=float(declare(self, "pair_threshold", 0.9, "gone and appeared objects pair into a"
                                          " move above this object-feature cosine")),
+            occupied_threshold=float(declare(self, "occupied_threshold", 0.9, "a place is still occupied "
+                                             "when a look-alike above this object cosine stands there")),
         )  # fmt: skip
         self.geometry = geometry if use_geometry else None
         path = declare(self, "walkthrough_graph_path", "", "saved walkthrough graph used for every episode "

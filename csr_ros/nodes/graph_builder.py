@@ -65,14 +65,14 @@ class GraphBuilder(Node):
             rotation_tolerance_deg=float(declare(self, "rotation_tolerance_deg", 10.0, "same state (deg)")),
             use_geometry=bool(declare(self, "use_geometry", True, "M_CSR gates and weights by 3D distance "
                                       "where both nodes have positions (false: appearance only)")),
-            geometric_match_threshold=float(declare(self, "geometric_match_threshold", 0.3, "with positions,"
+            geometric_match_threshold=float(declare(self, "geometric_match_threshold", 0.2, "with positions,"
                                                     " a pair matches when cosine - distance_weight * "
                                                     "distance is strictly above this")),
-            distance_weight=float(declare(self, "distance_weight", 0.5, "score lost per metre of distance")),
-            gate_m=float(declare(self, "gate_m", 0.25, "pairs farther apart than max(gate_m, "
+            distance_weight=float(declare(self, "distance_weight", 0.0, "score lost per metre of distance")),
+            gate_m=float(declare(self, "gate_m", 0.15, "pairs farther apart than max(gate_m, "
                                  "gate_extent_factor * extent) never match (m)")),
-            gate_extent_factor=float(declare(self, "gate_extent_factor", 0.5, "the gate grows with the "
-                                             "larger object's extent")),
+            gate_extent_factor=float(declare(self, "gate_extent_factor", 1.0, "the gate grows with the "
+                                             "smaller object's extent")),
         )  # fmt: skip
         # Validate the graph options now rather than at the first frame.
         SceneGraph(1, 1, self.config.match_threshold, self.config.averaging, self.config.geometry())

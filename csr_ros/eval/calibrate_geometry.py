@@ -1,0 +1,185 @@
+"""calibrate_geometry: choose the 3D parameters of M_CSR and of the geometric change rule on val episodes.
+
+    calibrate_geometry --out results/geometry.json                  # 6 val episodes (rooms 101000-101005)
+    calibrate_geometry --episodes 1 --steps 10 --out /tmp/g.json    # a quick look at the harness
+
+Each val episode is simulated and encoded once per (trajectory, boxes): the heuristic trajectory with
+ground-truth boxes (the GT-BT row) and the coverage explorer with the learned detector's boxes (the full row),
+both with the noisy depth sensor. Then, without executing anything:
+1. every M_CSR geometry of MAP_GRID builds both phases' graphs, scored by tracking ARI (mean over both phases,
+   both settings and every episode);
+2. with the configured M_CSR geometry (every grid point's graphs would not fit in memory), every change-rule
+   setting of CHANGE_GRID is scored by the moved objects found and flagged (F1 over all episodes and both
+   settings).
+It prints both rankings and the chosen values (ties: the configured value) for config/csr.yaml, and writes
+everything to --out. Only val rooms are used: the test split never chooses anything. Episodes run in
+--workers processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import multiprocessing
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MAP_GRID = {
+    "geometric_match_threshold": (0.2, 0.4),
+    "gate_m": (0.1, 0.15, 0.25),
+    "distance_weight": (0.0, 0.25, 0.5),
+    "gate_extent_factor": (0.8, 1.0, 1.3),
+}
+CHANGE_GRID = {
+    "in_place_threshold": (0.8, 0.9, 0.95),
+    "min_place_views": (1, 2, 3),
+    "occupied_threshold": (0.85, 0.95),
+    "pair_threshold": (0.8, 0.9),
+    "min_observations": (1, 2),
+    "moved_distance_m": (0.1, 0.2, 0.3),
+}
+SETTINGS = (("heuristic", "gt"), ("coverage", "learned"))
+
+
+def grid_points(grid: dict[str, tuple]) -> list[dict[str, Any]]:
+    return [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
+
+
+def f1(found: int, flagged: int, truth: int) -> float:
+    """F1 of moved-object detection from counts (found true moves, flagged pairs, true moves)."""
+    return 2.0 * found / (flagged + truth) if flagged + truth else 0.0
+
+
+def score_episode(seed: int, steps: int, params_path: str | None) -> dict[str, Any]:
+    """ARIs per MAP_GRID point, (found, flagged, moved) per CHANGE_GRID point: one episode, both settings."""
+    import torch
+
+    from csr_ros.core.change_detection import detect_changes
+    from csr_ros.core.types import Phase
+    from csr_ros.eval.calibrate import moved_f1
+    from csr_ros.eval.rearrangement import EpisodeRunner, Setting, build_phase, phase_ari
+    from csr_ros.pipeline import load_pipeline_configs
+    from csr_ros.sim.episode import make_episode
+
+    torch.set_num_threads(1)
+    detection, mapping, change = load_pipeline_configs(params_path)
+    runner = EpisodeRunner(mapping, change, detection, steps=steps)
+    truth = {int(i) for i in make_episode(seed).moved}
+    phases = (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
+    aris: list[list[float]] = [[] for _ in grid_points(MAP_GRID)]
+    counts = [[0, 0, 0] for _ in grid_points(CHANGE_GRID)]
+    try:
+        for trajectory, boxes in SETTINGS:
+            runner.run(
+                seed, [Setting("calibration", trajectory, boxes, "learned", depth="noisy")], execute=False
+            )
+            _, rendered, encoded = runner._last_episode  # the frames the run above rendered and encoded
+            observations, frames = rendered[trajectory], encoded[(trajectory, boxes, "shipped")]
+
+            def build(m: Any) -> list[Any]:
+                return [build_phase(p, observations[p], frames[p], m, False, "noisy") for p in phases]  # noqa: B023
+
+            for k, params in enumerate(grid_points(MAP_GRID)):
+                aris[k].extend(phase_ari(b) for b in build(replace(mapping, **params)))
+            w, u = build(mapping)
+            for k, params in enumerate(grid_points(CHANGE_GRID)):
+                counts[k][2] += len(truth)
+                if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
+                    continue
+                geometry = replace(change, use_geometry=True, **params).geometry()
+                report = detect_changes(
+                    w.phase_map.scene_graph, u.phase_map.scene_graph, change.object_match_threshold,
+                    change.moved_threshold, geometry=geometry,
+                )  # fmt: skip
+                pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
+                _, recall, _ = moved_f1(pairs, w.node_instance, u.node_instance, truth)
+                counts[k][0] += round(recall * len(truth))
+                counts[k][1] += len(pairs)
+    finally:
+        runner.close()
+    return {"seed": seed, "moved": sorted(truth), "ari": aris, "change": counts}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="calibrate_geometry", description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__,
+    )  # fmt: skip
+    parser.add_argument("--episodes", type=int, default=6, help="val episodes (rooms 101000, 101001, ...)")
+    parser.add_argument("--steps", type=int, default=150, help="step budget per phase")
+    parser.add_argument("--workers", type=int, default=2, help="episode processes")
+    parser.add_argument("--params", default=None, help="node parameter file (default: config/csr.yaml)")
+    parser.add_argument("--out", type=Path, required=True, help="JSON file for every score")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.steps < 1 or args.workers < 1:
+        parser.error("--episodes, --steps and --workers must be >= 1")
+
+    from csr_ros.pipeline import load_pipeline_configs
+    from csr_ros.sim.rooms import SEED_SPLITS
+
+    _, mapping, _ = load_pipeline_configs(args.params)
+    seeds = [SEED_SPLITS["val"][0] + 1000 + k for k in range(args.episodes)]
+    map_grid, change_grid = grid_points(MAP_GRID), grid_points(CHANGE_GRID)
+    t0 = time.perf_counter()
+    print(
+        f"[calibrate_geometry] {len(seeds)} val episodes (rooms {seeds[0]}-{seeds[-1]}), {len(map_grid)} "
+        f"M_CSR geometries, {len(change_grid)} change rules, {args.workers} workers",
+        flush=True,
+    )
+    episodes = []
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(args.workers, ctx) as pool:
+        futures = [pool.submit(score_episode, s, args.steps, args.params) for s in seeds]
+        for k, future in enumerate(futures):
+            episodes.append(future.result())
+            print(f"[calibrate_geometry] episode {k + 1}/{len(seeds)} (room {seeds[k]}) scored, "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
+
+    configured = {k: getattr(mapping, k) for k in MAP_GRID}
+    mean_ari = [float(np.nanmean([a for e in episodes for a in e["ari"][k]])) for k in range(len(map_grid))]
+    ranking = sorted(range(len(map_grid)), key=lambda k: (-mean_ari[k], map_grid[k] != configured))
+    scores = []
+    for k, params in enumerate(change_grid):
+        found, flagged, moved = (sum(e["change"][k][i] for e in episodes) for i in range(3))
+        scores.append(
+            {**params, "found": found, "flagged": flagged, "moved": moved, "f1": f1(found, flagged, moved)}
+        )
+    scores.sort(key=lambda r: (-r["f1"], r["flagged"]))
+    print("[calibrate_geometry] M_CSR geometry by tracking ARI (both phases, GT-BT and full settings):")
+    for k in ranking[:10]:
+        print(
+            f"  ARI {mean_ari[k]:.3f}  {map_grid[k]}"
+            + ("  (configured)" if map_grid[k] == configured else "")
+        )
+    print("[calibrate_geometry] change rule with the configured geometry, by moved-object F1:")
+    for r in scores[:10]:
+        print(f"  F1 {r['f1']:.3f}  found {r['found']}/{r['moved']}, flagged {r['flagged']}  "
+              f"{ {k: r[k] for k in CHANGE_GRID} }")  # fmt: skip
+    chosen = {
+        "graph_builder": map_grid[ranking[0]],
+        "change_detector": {k: scores[0][k] for k in CHANGE_GRID},
+    }
+    print("[calibrate_geometry] chosen (config/csr.yaml):")
+    for section, values in chosen.items():
+        print(f"  {section}: " + ", ".join(f"{k}: {v}" for k, v in values.items()))
+    if chosen["graph_builder"] != configured:
+        print("[calibrate_geometry] the configured M_CSR geometry is not the best: the change scores are for "
+              "the configured one; set the chosen geometry and run again")  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    result = {"seeds": seeds, "steps": args.steps, "map_grid": map_grid, "ari": mean_ari,
+              "change_scores": scores, "chosen": chosen, "episodes": episodes}  # fmt: skip
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"[calibrate_geometry] wrote {args.out} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
