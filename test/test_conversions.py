@@ -151,3 +151,104 @@ def test_pose_round_trip_and_nan() -> None:
     bad.yaw_deg = math.nan
     with pytest.raises(ValueError, match="non-finite"):
         pose_from_msg(bad)
+
+
+# ---------------------------------------------------------------------------------------- 3D grounding
+def grounded_frame(n: int, step: int = 0) -> LocalGraph:
+    from csr_ros.core.geometry import CameraView, Intrinsics
+
+    base = frame(n, step)
+    t = np.eye(4)
+    t[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    t[:3, 3] = (1.0, 2.0, 1.5)
+    view = CameraView(t, Intrinsics(112.0, 112.0, 112.0, 112.0, 224, 224),
+                      np.round(np.linspace(0.5, 4.0, 64).reshape(8, 8), 3).astype(np.float32))  # fmt: skip
+    valid = np.arange(n) % 2 == 0
+    return LocalGraph(base.boxes, base.node_features, base.edge_features, base.object_features, step,
+                      positions=np.arange(3 * n, dtype=float).reshape(n, 3) / 7, extents=np.full(n, 0.25),
+                      position_valid=valid, view=view)  # fmt: skip
+
+
+def test_grounded_local_graph_and_scene_graph_round_trip() -> None:
+    from csr_ros.conversions import scene_graph_from_msg
+    from csr_ros.core.phase_map import MapConfig
+    from csr_ros.core.scene_graph import graphs_equal
+
+    local = grounded_frame(3)
+    det = detections_to_msg(local.boxes, make_header(5), 224, 224, lifted=_lifted(local), view=local.view)
+    back = local_graph_from_msg(local_graph_to_msg(local, det))
+    np.testing.assert_array_equal(back.position_valid, local.position_valid)
+    np.testing.assert_allclose(back.positions, local.positions, atol=0)
+    np.testing.assert_allclose(back.extents, local.extents)
+    np.testing.assert_allclose(back.view.pose, local.view.pose, atol=1e-12)
+    np.testing.assert_array_equal(back.view.depth, local.view.depth)  # whole millimetres survive exactly
+    graph = SceneGraph(6, 3, 0.5, "ema", MapConfig().geometry())
+    graph.update(local)
+    graph.add_view(local.view)
+    rebuilt = scene_graph_from_msg(scene_graph_to_msg(graph, make_header(0), "e", 0))
+    np.testing.assert_allclose(rebuilt.positions, graph.positions)
+    assert rebuilt.position_valid.tolist() == graph.position_valid.tolist()
+    assert len(rebuilt.views) == 1 and np.array_equal(rebuilt.views[0].depth, graph.views[0].depth)
+    assert rebuilt.geometry is not None and graphs_equal(rebuilt, scene_graph_from_msg(scene_graph_to_msg(
+        rebuilt, make_header(0), "e", 0)))  # fmt: skip
+
+
+def _lifted(local: LocalGraph):  # noqa: ANN202
+    from csr_ros.core.geometry import Lifted
+
+    return Lifted(local.positions, local.extents, local.position_valid)
+
+
+def test_hostile_3d_fields_are_refused_with_a_reason() -> None:
+    local = grounded_frame(2)
+
+    def fresh():  # noqa: ANN202 - a new message each time: the cases mutate it
+        det = detections_to_msg(local.boxes, make_header(5), 224, 224, lifted=_lifted(local), view=local.view)
+        return local_graph_to_msg(local, det)
+
+    msg = fresh()
+    msg.detections.detections[0].position.x = math.nan  # a valid position that is NaN
+    with pytest.raises(ValueError, match="NaN"):
+        local_graph_from_msg(msg)
+    msg = fresh()
+    msg.detections.detections[0].extent = -1.0
+    with pytest.raises(ValueError, match="negative"):
+        local_graph_from_msg(msg)
+    for field, value, match in (
+        ("depth_grid_width", 1000, "grid"),
+        ("depth_grid_height", 7, "expected"),
+        ("fx", 0.0, "focal"),
+    ):
+        msg = fresh()
+        setattr(msg.detections.view, field, value)
+        with pytest.raises(ValueError, match=match):
+            local_graph_from_msg(msg)
+    msg = fresh()
+    msg.detections.view.pose.orientation.w = 5.0  # not a unit quaternion
+    with pytest.raises(ValueError, match="unit"):
+        local_graph_from_msg(msg)
+    msg = fresh()
+    msg.detections.detections[1].position.x = math.nan  # invalid positions are ignored, NaN or not
+    assert not local_graph_from_msg(msg).position_valid[1]
+
+
+def test_change_report_and_plan_carry_positions() -> None:
+    from csr_ros.core.change_detection import ChangeGeometry
+
+    w, u = SceneGraph(6, 3, 0.5), SceneGraph(6, 3, 0.5)
+    w.update(grounded_frame(1))
+    moved = LocalGraph([[0.0, 0.0, 10.0, 10.0]], w.node_features, np.zeros((0, 6)), w.object_features, 0,
+                       positions=w.positions + [0.0, 0.3, 0.0], extents=[0.1], position_valid=[True])  # fmt: skip
+    u.update(moved)
+    report = detect_changes(w, u, 0.4, 0.8, geometry=ChangeGeometry())
+    msg = change_report_to_msg(report, make_header(0), "e", 1, 1)
+    assert msg.method == "geometric" and len(msg.matches) == 1
+    m = msg.matches[0]
+    assert m.moved and m.evidence == "displaced" and m.positions_valid
+    assert m.displacement_m == pytest.approx(0.3) and m.unshuffle_position.y == pytest.approx(1 / 7 + 0.3)
+    sg = StateGraph()
+    sg.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [0], Phase.WALKTHROUGH)
+    sg.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [0], Phase.UNSHUFFLE, previous_state=0)
+    plan = plan_rearrangement(sg, [(0, 0)], None, {0: np.array([0.0, 0.3, 0.0])}, {0: np.zeros(3)})
+    pm = rearrangement_plan_to_msg(plan, make_header(0), "e").objects[0]
+    assert pm.pickup_position_valid and pm.place_position_valid and pm.pickup_position.y == pytest.approx(0.3)
