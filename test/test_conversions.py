@@ -237,8 +237,9 @@ def test_change_report_and_plan_carry_positions() -> None:
 
     w, u = SceneGraph(6, 3, 0.5), SceneGraph(6, 3, 0.5)
     w.update(grounded_frame(1))
+    there = w.positions + [0.0, 0.3, 0.0]
     moved = LocalGraph([[0.0, 0.0, 10.0, 10.0]], w.node_features, np.zeros((0, 6)), w.object_features, 0,
-                       positions=w.positions + [0.0, 0.3, 0.0], extents=[0.1], position_valid=[True])  # fmt: skip
+                       positions=there, extents=[0.1], position_valid=[True])  # fmt: skip
     u.update(moved)
     report = detect_changes(w, u, 0.4, 0.8, geometry=ChangeGeometry())
     msg = change_report_to_msg(report, make_header(0), "e", 1, 1)
