@@ -79,6 +79,12 @@ def test_demo_writes_the_result_folder(demo_run: tuple[Path, str]) -> None:
         "room200000.unshuffle.npz",
     }
     assert "moved:" in stdout and "plan:" in stdout and "nodes for" in stdout
+    # 3D grounding end to end: the detector lifted every frame's boxes, the graphs hold positions and views.
+    for phase in ("walkthrough", "unshuffle"):
+        phase_map, _ = load_phase_map(out / "graphs" / f"room200000.{phase}.npz")
+        graph = phase_map.scene_graph
+        assert len(graph.views) == 151 and graph.geometry is not None
+        assert graph.position_valid.mean() > 0.9, graph.position_valid
 
 
 def test_revisions_are_monotonic_and_every_frame_is_merged(demo_run: tuple[Path, str]) -> None:
@@ -142,9 +148,21 @@ def test_ros_pipeline_matches_the_in_process_run(demo_run: tuple[Path, str]) -> 
                 f"phase {phase} frame {k}: ROS {a.tolist()} vs in-process {b.tolist()}"
             )
     report = recording["/csr/changes"][-1]
-    ros_matches = [(m.walkthrough_node_id, m.unshuffle_node_id, bool(m.moved)) for m in report.matches]
-    ref_matches = [(m.walkthrough_node, m.unshuffle_node, m.moved) for m in reference.changes.matches]
+    # With depth on (the shipped bags have it), both sides decide by the geometric rule.
+    assert report.method == reference.changes.method == "geometric"
+    ros_matches = [
+        (m.walkthrough_node_id, m.unshuffle_node_id, bool(m.moved), m.evidence) for m in report.matches
+    ]
+    ref_matches = [
+        (m.walkthrough_node, m.unshuffle_node, m.moved, m.evidence) for m in reference.changes.matches
+    ]
     assert ros_matches == ref_matches
+    np.testing.assert_allclose(
+        [m.displacement_m for m in report.matches], [m.displacement for m in reference.changes.matches],
+        rtol=1e-6, equal_nan=True,
+    )  # fmt: skip
+    assert list(report.gone_walkthrough_node_ids) == reference.changes.gone
+    assert list(report.appeared_unshuffle_node_ids) == reference.changes.appeared
     np.testing.assert_allclose(
         [m.scene_similarity for m in report.matches], [m.scene_similarity for m in reference.changes.matches],
         atol=1e-5,

@@ -383,5 +383,5 @@ def ground_frame(
         depth, (config.view_grid, config.view_grid), 0.25, config.min_depth_m, config.max_depth_m
     )
     # Whole millimetres, as csr_msgs/CameraView carries them: a view decides the same in-process and via ROS.
-    grid = (np.round(grid.astype(np.float64) * 1000.0) / 1000.0).astype(np.float32)
+    grid = np.round(grid.astype(np.float64) * 1000.0).astype(np.float32) / np.float32(1000.0)
     return lifted, CameraView(camera_pose, intrinsics, grid)

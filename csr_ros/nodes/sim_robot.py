@@ -45,6 +45,7 @@ from csr_ros.conversions import (
     camera_pose_to_msg,
     detections_to_msg,
     make_header,
+    point_from_msg,
     pose_to_msg,
     stamp_to_ns,
     state_graph_from_msg,
@@ -290,9 +291,15 @@ class SimRobot(Node):
         )
         self.env.reset(self.episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(self.last_pose)
+        # The plan's 3D goals (from the change report's positions), as the in-process evaluation uses them.
+        pickup = {o.unshuffle_node_id: point_from_msg(o.pickup_position)
+                  for o in self.plan.objects if o.pickup_position_valid}  # fmt: skip
+        place = {o.walkthrough_node_id: point_from_msg(o.place_position)
+                 for o in self.plan.objects if o.place_position_valid}  # fmt: skip
         execution = execute_plan(
-            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions
-        )
+            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions,
+            pickup_positions=pickup, place_positions=place,
+        )  # fmt: skip
         m = episode_metrics(
             self.episode.poses(Phase.WALKTHROUGH),
             self.episode.poses(Phase.UNSHUFFLE),
