@@ -14,7 +14,14 @@ import pytest
 import torch
 
 from csr_ros.eval import suite
-from csr_ros.eval.rearrangement import NO_OP, SETTINGS, EpisodeRunner, setting_by_name, summarize
+from csr_ros.eval.rearrangement import (
+    MOVED_DISTANCE_GRID,
+    NO_OP,
+    SETTINGS,
+    EpisodeRunner,
+    setting_by_name,
+    summarize,
+)
 from csr_ros.pipeline import load_pipeline_configs
 
 SEED = 201_000  # a test-split room the suite's reduced size also runs
@@ -72,7 +79,11 @@ def _episode(moved: int, found: int, success: bool) -> dict:
         "execution": {"actions": 10},
         "ari": {"walkthrough": 0.5, "unshuffle": 0.7},
         "changes": {"correct": found, "flagged": found + 1},
-        "sweep": {f"{t:g}": {"f1": 1.0 if t == 0.95 else 0.2} for t in suite.MOVED_GRID},
+        "sweep": {
+            **{f"{t:g}": {"f1": 1.0 if t == 0.95 else 0.2} for t in suite.MOVED_GRID},
+            # the 3D rows sweep moved distances in metres
+            **{f"{t:g}": {"f1": 1.0 if t == 0.2 else 0.1} for t in MOVED_DISTANCE_GRID},
+        },
     }
     return {"moved": list(range(moved)), NO_OP: noop, "settings": {s.name: setting for s in SETTINGS}}
 
@@ -86,8 +97,10 @@ def test_summary_means_and_threshold_choice() -> None:
     assert full["success"] == 50.0 and full["fixed_strict"] == 50.0 and full["energy"] == 50.0
     assert (full["moved_found"], full["moved_total"], full["flagged"]) == (1, 6, 3)
     assert full["ari"] == pytest.approx(0.6) and full["actions"] == 10.0
-    chosen, table = suite.choose_thresholds(episodes, 0.8)
-    assert set(chosen.values()) == {0.95} and len(table) == len(SETTINGS)
+    chosen, table = suite.choose_thresholds(episodes, 0.8, 0.15)
+    assert {chosen[s.name] for s in SETTINGS if not s.geometric} == {0.95}
+    assert {chosen[s.name] for s in SETTINGS if s.geometric} == {0.2}
+    assert len(table) == len(SETTINGS)
     text = suite.rearrangement_table(rows)
     for s in SETTINGS:
         assert s.name in text
