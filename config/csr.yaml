@@ -51,7 +51,7 @@ graph_builder:
     use_geometry: true
     geometric_match_threshold: 0.2
     distance_weight: 0.0
-    gate_m: 0.15
+    gate_m: 0.1
     gate_extent_factor: 1.0
 
 change_detector:
@@ -70,17 +70,20 @@ change_detector:
     gate_m: 0.5
     gate_extent_factor: 0.5
     in_place_threshold: 0.9
+    # ... and its scene cosine must exceed this: shuffles often swap look-alikes between places, and the
+    # scene features tell those apart (one object in both phases: 0.8 +- 0.1; two objects: 0.3 +- 0.2).
+    in_place_scene_threshold: 0.55
     # A matched object moved when it is farther than moved_distance_m + moved_extent_factor * extent.
-    moved_distance_m: 0.15
+    moved_distance_m: 0.3
     moved_extent_factor: 0.25
     # Gone / appeared: the place was seen by at least min_place_views views of the other phase (the depth there
     # not nearer than the place minus visibility_tolerance_m + visibility_extent_factor * extent), no look-alike
     # above occupied_threshold stands there, the object is not furniture (extent <= max_movable_extent_m)
     # and was seen min_observations times; the gone and the appeared pair into moves above pair_threshold.
-    min_place_views: 2
+    min_place_views: 1
     visibility_tolerance_m: 0.1
     visibility_extent_factor: 0.5
-    occupied_threshold: 0.9
+    occupied_threshold: 0.95
     max_movable_extent_m: 1.2
     min_observations: 1
     pair_threshold: 0.9

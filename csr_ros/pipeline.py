@@ -138,6 +138,7 @@ class ChangeConfig:
     pair_threshold: float = _CHANGE.pair_threshold
     occupied_threshold: float = _CHANGE.occupied_threshold
     in_place_threshold: float = _CHANGE.in_place_threshold
+    in_place_scene_threshold: float = _CHANGE.in_place_scene_threshold
 
     def geometry(self) -> ChangeGeometry | None:
         if not self.use_geometry:

@@ -237,7 +237,7 @@ def test_change_report_and_plan_carry_positions() -> None:
 
     w, u = SceneGraph(6, 3, 0.5), SceneGraph(6, 3, 0.5)
     w.update(grounded_frame(1))
-    there = w.positions + [0.0, 0.3, 0.0]
+    there = w.positions + [0.0, 0.5, 0.0]
     moved = LocalGraph([[0.0, 0.0, 10.0, 10.0]], w.node_features, np.zeros((0, 6)), w.object_features, 0,
                        positions=there, extents=[0.1], position_valid=[True])  # fmt: skip
     u.update(moved)
@@ -246,7 +246,7 @@ def test_change_report_and_plan_carry_positions() -> None:
     assert msg.method == "geometric" and len(msg.matches) == 1
     m = msg.matches[0]
     assert m.moved and m.evidence == "displaced" and m.positions_valid
-    assert m.displacement_m == pytest.approx(0.3) and m.unshuffle_position.y == pytest.approx(1 / 7 + 0.3)
+    assert m.displacement_m == pytest.approx(0.5) and m.unshuffle_position.y == pytest.approx(1 / 7 + 0.5)
     sg = StateGraph()
     sg.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [0], Phase.WALKTHROUGH)
     sg.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [0], Phase.UNSHUFFLE, previous_state=0)

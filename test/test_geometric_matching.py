@@ -3,6 +3,8 @@ geometric change detection (displacement, gone/appeared with visibility), and 3D
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -240,3 +242,33 @@ def test_plan_goals_are_the_states_within_reach_of_the_3d_position() -> None:
     np.testing.assert_allclose(with_3d.objects[0].pickup_position, object_at[0])
     with pytest.raises(ValueError, match="reach_m"):
         plan_rearrangement(sg, [(0, 0)], reach_m=0.0)
+
+
+def test_look_alikes_that_swapped_places_are_two_moves_not_two_objects_in_place() -> None:
+    # Two mugs the object encoder can hardly tell apart (cosine 0.95) swap places; scene features differ.
+    mug_a, mug_b = unit(1, 0.2, 0), unit(1, -0.1, 0.1)
+    here, there = np.array([1.0, 1.0, 0.8]), np.array([3.0, 1.0, 0.8])
+
+    def graph(
+        objects: list[tuple[np.ndarray, np.ndarray, np.ndarray]], views: list[CameraView]
+    ) -> SceneGraph:
+        g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
+        local = frame(0, [o[1] for o in objects], [tuple(o[2]) for o in objects], obj=[o[0] for o in objects],
+                      extents=[0.1] * len(objects))  # fmt: skip
+        g.update(local, assignment=np.full(len(objects), -1))
+        for v in views:
+            g.add_view(v)
+        return g
+
+    scene_a, scene_b = unit(1, 0, 0, 0), unit(0, 1, 0, 0)
+    views = [view_towards(here, 2.5), view_towards(there, 2.5)]
+    w = graph([(mug_a, scene_a, here), (mug_b, scene_b, there)], views)
+    u = graph([(mug_b, scene_b, here), (mug_a, scene_a, there)], views)
+    rule = ChangeGeometry(min_place_views=1, occupied_threshold=0.99, pair_threshold=0.9)
+    report = detect_changes(w, u, 0.4, 0.8, geometry=rule)
+    assert sorted((m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved) == [
+        (0, 1, EVIDENCE_GONE_APPEARED), (1, 0, EVIDENCE_GONE_APPEARED),
+    ]  # fmt: skip
+    # Without the scene-feature check the look-alikes are taken for the same objects, in place.
+    blind = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, in_place_scene_threshold=-1.0))
+    assert blind.moved == []

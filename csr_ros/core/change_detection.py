@@ -11,7 +11,9 @@ Two rules decide what moved:
      when farther apart than the gate max(gate_m, gate_extent_factor * the smaller extent) (an object that
      went far is not the same object "in place"); the assignment maximises that score, and a pair matches
      when its object cosine is above in_place_threshold (the shipped object encoder puts different objects
-     at a cosine of 0.7 +- 0.2 and one object near 1, so the paper's 0.4 would take any neighbour);
+     at a cosine of 0.7 +- 0.2 and one object near 1, so the paper's 0.4 would take any neighbour) and its
+     scene cosine above in_place_scene_threshold (rooms are shuffled by swapping look-alikes between places,
+     and the scene features tell those apart);
   2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
@@ -58,16 +60,17 @@ class ChangeGeometry:
     distance_weight: float = 0.5
     gate_m: float = 0.5
     gate_extent_factor: float = 0.5
-    moved_distance_m: float = 0.15
+    moved_distance_m: float = 0.3
     moved_extent_factor: float = 0.25
-    min_place_views: int = 2
+    min_place_views: int = 1
     visibility_tolerance_m: float = 0.1
     visibility_extent_factor: float = 0.5
     max_movable_extent_m: float = 1.2
     min_observations: int = 1
     in_place_threshold: float = 0.9
+    in_place_scene_threshold: float = 0.55
     pair_threshold: float = 0.9
-    occupied_threshold: float = 0.9
+    occupied_threshold: float = 0.95
 
     def __post_init__(self) -> None:
         for name in (
@@ -83,6 +86,7 @@ class ChangeGeometry:
                 raise ValueError(f"change geometry {name} must be an integer >= 0, got {v!r}")
         validate_threshold(self.pair_threshold, "pair_threshold")
         validate_threshold(self.in_place_threshold, "in_place_threshold")
+        validate_threshold(self.in_place_scene_threshold, "in_place_scene_threshold")
         validate_threshold(self.occupied_threshold, "occupied_threshold")
 
 
@@ -248,9 +252,13 @@ def _geometric(
     in_place = both & (distance <= gate)
 
     # 1. in-place matching by object features plus position
+    # Scene features tell instances apart better than object features here (the same object in both phases:
+    # 0.8 +- 0.1, different objects 0.3 +- 0.2 on val), so a look-alike that took the place is not the object.
+    scene_all = walkthrough.node_features @ unshuffle.node_features.T if n_w and n_u else np.zeros((n_w, n_u))
+    same_here = in_place & (scene_all > g.in_place_scene_threshold)
     if object_matching is None:
         score = np.where(both, similarity - g.distance_weight * distance, similarity)
-        score = np.where(both & ~in_place, _REFUSED, score)
+        score = np.where(both & ~same_here, _REFUSED, score)
         assignment = np.full(n_w, -1, np.int64)
         if n_w and n_u:
             rows, cols = linear_sum_assignment(score, maximize=True)
@@ -299,6 +307,7 @@ def _geometric(
     own_gate_w = np.maximum(g.gate_m, g.gate_extent_factor * we)[:, None]
     own_gate_u = np.maximum(g.gate_m, g.gate_extent_factor * ue)[None, :]
     look_alike = similarity > g.occupied_threshold
+    look_alike &= scene_all > g.in_place_scene_threshold
     occupies_w = both & (distance <= own_gate_w) & look_alike & (ue <= g.max_movable_extent_m)[None, :]
     occupies_u = both & (distance <= own_gate_u) & look_alike & (we <= g.max_movable_extent_m)[:, None]
     w_unmatched = assignment < 0

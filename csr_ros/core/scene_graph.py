@@ -82,7 +82,7 @@ class GeometricMatching:
 
     match_threshold: float = 0.2
     distance_weight: float = 0.0  # score lost per metre of distance
-    gate_m: float = 0.15
+    gate_m: float = 0.1
     gate_extent_factor: float = 1.0
 
     def __post_init__(self) -> None:

@@ -39,12 +39,12 @@ MAP_GRID = {
     "gate_extent_factor": (0.8, 1.0, 1.3),
 }
 CHANGE_GRID = {
-    "in_place_threshold": (0.8, 0.9, 0.95),
-    "min_place_views": (1, 2, 3),
-    "occupied_threshold": (0.85, 0.95),
-    "pair_threshold": (0.8, 0.9),
-    "min_observations": (1, 2),
-    "moved_distance_m": (0.1, 0.2, 0.3),
+    "in_place_threshold": (0.8, 0.9),
+    "in_place_scene_threshold": (0.0, 0.4, 0.55, 0.7),
+    "min_place_views": (1, 3),
+    "occupied_threshold": (0.9, 0.95),
+    "pair_threshold": (0.75, 0.85, 0.9),
+    "moved_distance_m": (0.2, 0.3),
 }
 SETTINGS = (("heuristic", "gt"), ("coverage", "learned"))
 
@@ -58,7 +58,9 @@ def f1(found: int, flagged: int, truth: int) -> float:
     return 2.0 * found / (flagged + truth) if flagged + truth else 0.0
 
 
-def score_episode(seed: int, steps: int, params_path: str | None) -> dict[str, Any]:
+def score_episode(
+    seed: int, steps: int, params_path: str | None, change_only: bool = False
+) -> dict[str, Any]:
     """ARIs per MAP_GRID point, (found, flagged, moved) per CHANGE_GRID point: one episode, both settings."""
     import torch
 
@@ -88,6 +90,8 @@ def score_episode(seed: int, steps: int, params_path: str | None) -> dict[str, A
                 return [build_phase(p, observations[p], frames[p], m, False, "noisy") for p in phases]  # noqa: B023
 
             for k, params in enumerate(grid_points(MAP_GRID)):
+                if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
+                    continue
                 aris[k].extend(phase_ari(b) for b in build(replace(mapping, **params)))
             w, u = build(mapping)
             for k, params in enumerate(grid_points(CHANGE_GRID)):
@@ -117,6 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=150, help="step budget per phase")
     parser.add_argument("--workers", type=int, default=2, help="episode processes")
     parser.add_argument("--params", default=None, help="node parameter file (default: config/csr.yaml)")
+    parser.add_argument("--change-only", action="store_true", help="score the configured M_CSR geometry only")
     parser.add_argument("--out", type=Path, required=True, help="JSON file for every score")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.steps < 1 or args.workers < 1:
@@ -137,15 +142,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     episodes = []
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(args.workers, ctx) as pool:
-        futures = [pool.submit(score_episode, s, args.steps, args.params) for s in seeds]
+        futures = [pool.submit(score_episode, s, args.steps, args.params, args.change_only) for s in seeds]
         for k, future in enumerate(futures):
             episodes.append(future.result())
             print(f"[calibrate_geometry] episode {k + 1}/{len(seeds)} (room {seeds[k]}) scored, "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
 
     configured = {k: getattr(mapping, k) for k in MAP_GRID}
-    mean_ari = [float(np.nanmean([a for e in episodes for a in e["ari"][k]])) for k in range(len(map_grid))]
-    ranking = sorted(range(len(map_grid)), key=lambda k: (-mean_ari[k], map_grid[k] != configured))
+    mean_ari = [
+        float(np.nanmean([a for e in episodes for a in e["ari"][k]] or [np.nan]))
+        for k in range(len(map_grid))
+    ]
+    ranking = sorted((k for k in range(len(map_grid)) if not np.isnan(mean_ari[k])),
+                     key=lambda k: (-mean_ari[k], map_grid[k] != configured))  # fmt: skip
     scores = []
     for k, params in enumerate(change_grid):
         found, flagged, moved = (sum(e["change"][k][i] for e in episodes) for i in range(3))

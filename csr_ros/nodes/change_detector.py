@@ -53,11 +53,11 @@ class ChangeDetector(Node):
                                  "max(gate_m, gate_extent_factor * extent) are not one object in place")),
             gate_extent_factor=float(declare(self, "gate_extent_factor", 0.5, "the in-place gate grows with "
                                              "the object's extent")),
-            moved_distance_m=float(declare(self, "moved_distance_m", 0.15, "a matched object moved when its "
+            moved_distance_m=float(declare(self, "moved_distance_m", 0.3, "a matched object moved when its "
                                            "displacement exceeds this + moved_extent_factor * extent (m)")),
             moved_extent_factor=float(declare(self, "moved_extent_factor", 0.25, "large objects' positions "
                                               "spread more: the moved distance grows with the extent")),
-            min_place_views=int(declare(self, "min_place_views", 2, "views of the other phase that must have "
+            min_place_views=int(declare(self, "min_place_views", 1, "views of the other phase that must have "
                                         "seen a place empty for gone/appeared")),
             visibility_tolerance_m=float(declare(self, "visibility_tolerance_m", 0.1, "a place is seen when "
                                                  "the depth there is no nearer than it minus this plus "
@@ -70,9 +70,12 @@ class ChangeDetector(Node):
                                          "called gone or appeared")),
             in_place_threshold=float(declare(self, "in_place_threshold", 0.9, "in-place matching: an object "
                                              "pair within the gate matches above this object cosine")),
+            in_place_scene_threshold=float(declare(self, "in_place_scene_threshold", 0.55, "in-place "
+                                                   "matching: the pair's scene cosine must exceed this too "
+                                                   "(a look-alike that took the place is another object)")),
             pair_threshold=float(declare(self, "pair_threshold", 0.9, "gone and appeared objects pair into a"
                                          " move above this object-feature cosine")),
-            occupied_threshold=float(declare(self, "occupied_threshold", 0.9, "a place is still occupied "
+            occupied_threshold=float(declare(self, "occupied_threshold", 0.95, "a place is still occupied "
                                              "when a look-alike above this object cosine stands there")),
         )  # fmt: skip
         self.geometry = geometry if use_geometry else None

@@ -69,7 +69,7 @@ class GraphBuilder(Node):
                                                     " a pair matches when cosine - distance_weight * "
                                                     "distance is strictly above this")),
             distance_weight=float(declare(self, "distance_weight", 0.0, "score lost per metre of distance")),
-            gate_m=float(declare(self, "gate_m", 0.15, "pairs farther apart than max(gate_m, "
+            gate_m=float(declare(self, "gate_m", 0.1, "pairs farther apart than max(gate_m, "
                                  "gate_extent_factor * extent) never match (m)")),
             gate_extent_factor=float(declare(self, "gate_extent_factor", 1.0, "the gate grows with the "
                                              "smaller object's extent")),
