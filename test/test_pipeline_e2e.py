@@ -121,7 +121,11 @@ def test_plan_is_non_empty_and_valid_on_the_fused_state_graph(demo_run: tuple[Pa
     walkthrough, _ = load_phase_map(out / "graphs" / "room200000.walkthrough.npz")
     unshuffle, _ = load_phase_map(out / "graphs" / "room200000.unshuffle.npz")
     fused = fuse_state_graphs(walkthrough.state_graph, unshuffle.state_graph)
-    assert plan["objects"] and plan["actions"]
+    changes = json.loads((out / "changes.json").read_text())
+    flagged = {(m["walkthrough_node_id"], m["unshuffle_node_id"]) for m in changes["matches"] if m["moved"]}
+    # One plan per flagged object (none when nothing was flagged), each executable on the fused state graph.
+    assert {(o["walkthrough_node_id"], o["unshuffle_node_id"]) for o in plan["objects"]} == flagged
+    assert bool(plan["actions"]) == any(o["reachable"] for o in plan["objects"])
     assert execute_plan(fused, plan) == []
 
 

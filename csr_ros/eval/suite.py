@@ -477,7 +477,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         thresholds, table = choose_thresholds(val, change.moved_threshold, change.moved_distance_m)
         width = max(len(r) for r in table) - 2
         text = format_table(["row"] + [f"F1 at value {k + 1}" for k in range(width)] + ["chosen"],
-                            [r[:-1] + [""] * (width + 1 - len(r)) + r[-1:] for r in table])  # fmt: skip
+                            [r[:-1] + [""] * (width + 2 - len(r)) + r[-1:] for r in table])  # fmt: skip
         log("[calibration] moved-object F1 on val per moved threshold:\n" + text)
         (out / "calibration.json").write_text(
             json.dumps({"episodes": val, "thresholds": thresholds}, indent=1)

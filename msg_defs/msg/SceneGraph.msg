@@ -17,8 +17,8 @@ SceneEdge[] edges               # in insertion order
 # M_CSR's 3D gate (nodes with positions): score = cosine - distance_weight * distance, refused beyond
 # max(gate_m, gate_extent_factor * extent), a match above geometric_match_threshold.
 bool geometric_matching         # false: appearance only (the paper's matching)
-float32 geometric_match_threshold
+float32 geometric_match_threshold  # within the gate, a match above this score (0 when not geometric)
 float32 distance_weight         # per metre
-float32 gate_m
-float32 gate_extent_factor
+float32 gate_m                  # metres
+float32 gate_extent_factor      # the gate grows with the smaller object's extent times this
 CameraView[] views              # the camera views of the frames merged (with depth), oldest first
