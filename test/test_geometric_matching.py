@@ -272,3 +272,13 @@ def test_look_alikes_that_swapped_places_are_two_moves_not_two_objects_in_place(
     # Without the scene-feature check the look-alikes are taken for the same objects, in place.
     blind = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, in_place_scene_threshold=-1.0))
     assert blind.moved == []
+
+
+def test_a_graph_keeps_the_latest_views_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    from csr_ros.core import scene_graph
+
+    monkeypatch.setattr(scene_graph, "MAX_VIEWS", 3)
+    g = SceneGraph(L, LO)
+    for k in range(5):
+        g.add_view(CameraView(np.eye(4), K, np.full((2, 2), 1.0 + k, np.float32)))
+    assert [float(v.depth[0, 0]) for v in g.views] == [3.0, 4.0, 5.0]

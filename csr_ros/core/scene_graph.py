@@ -337,8 +337,11 @@ class SceneGraph:
         return list(self._views)
 
     def add_view(self, view: CameraView) -> None:
-        """Record one frame's camera view (every frame with depth, with or without detections)."""
+        """Record one frame's camera view (every frame with depth, with or without detections). A graph keeps
+        the latest MAX_VIEWS: the oldest evidence goes first, so a long run never stops merging frames."""
         self.check_view(view)
+        if len(self._views) >= MAX_VIEWS:
+            del self._views[0]
         self._views.append(view)
 
     def check_view(self, view: CameraView) -> None:
@@ -351,8 +354,6 @@ class SceneGraph:
             )
         if max(view.depth.shape) > MAX_VIEW_GRID:
             raise ValueError(f"view depth grid {view.depth.shape} exceeds {MAX_VIEW_GRID} cells a side")
-        if len(self._views) >= MAX_VIEWS:
-            raise ValueError(f"this graph already holds the most views a graph may hold ({MAX_VIEWS})")
 
     @property
     def revision(self) -> int:
