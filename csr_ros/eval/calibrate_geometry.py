@@ -83,8 +83,7 @@ def score_episode(
             runner.run(
                 seed, [Setting("calibration", trajectory, boxes, "learned", depth="noisy")], execute=False
             )
-            _, rendered, encoded = runner._last_episode  # the frames the run above rendered and encoded
-            observations, frames = rendered[trajectory], encoded[(trajectory, boxes, "shipped")]
+            observations, frames = runner.last_frames(trajectory, boxes)
 
             def build(m: Any) -> list[Any]:
                 return [build_phase(p, observations[p], frames[p], m, False, "noisy") for p in phases]  # noqa: B023

@@ -486,6 +486,16 @@ class EpisodeRunner:
             )
         return out
 
+    def last_frames(
+        self, trajectory: str, boxes: str, encoder: str = "shipped"
+    ) -> tuple[dict[Phase, list[Observation]], dict[Phase, list[Frame]]]:
+        """The observations and encoded frames of the last episode run, for one (trajectory, boxes, encoder)
+        it used (KeyError otherwise): calibration re-builds graphs from them without simulating again."""
+        if self._last_episode is None:
+            raise KeyError("no episode has run yet")
+        _, rendered, encoded = self._last_episode
+        return rendered[trajectory], encoded[(trajectory, boxes, encoder)]
+
     def tracking(
         self,
         phase: Phase,
