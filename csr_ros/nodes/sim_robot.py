@@ -35,7 +35,6 @@ from csr_ros.bag.episode_bag import (
     COMPRESSED_DEPTH_FORMAT,
     DEPTH_ENCODING,
     JPEG_FORMAT,
-    ROOM_FRAME_ID,
     depth_to_mm,
     encode_compressed_depth,
     encode_jpeg,
@@ -50,6 +49,7 @@ from csr_ros.conversions import (
     stamp_to_ns,
     state_graph_from_msg,
 )
+from csr_ros.core.geometry import ROOM_FRAME_ID
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import (
     RELIABLE_QOS,
