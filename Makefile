@@ -8,7 +8,7 @@ MSG_BUILD := $(CURDIR)/build/csr_msgs
 CMAKE_GENERATOR := $(if $(shell command -v ninja 2>/dev/null),Ninja,Unix Makefiles)
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv)
-PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard config/*.yaml) $(wildcard bags/room*/*/*) \
+PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(shell find config -name '*.yaml') $(wildcard bags/room*/*/*) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
 .PHONY: setup test demo eval eval-full weights lint bench bench-sim bench-pipeline bags clean help
@@ -83,35 +83,32 @@ eval: setup
 eval-full: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_eval --out results-full --full
 
-# The shipped checkpoints, from seeds: the training set, the training triplets (hard negatives), the eight
-# scene-encoder stages, the object encoder (from the fifth stage) and the detector, the float16 exports.
+# The shipped checkpoints, from seeds: the training set and the training triplets (hard negatives), then the
+# scene-encoder stages in the order of their names (config/training/scene/NN_*.yaml; each names in init_from the
+# stage it starts from), each with its float16 export; the object encoder (from the fifth stage), the detector.
 WEIGHTS := csr_ros/model/weights
+SCENE_STAGES := $(sort $(wildcard config/training/scene/*.yaml))
 weights: setup
 	$(BIN)/build_dataset --rooms 120 --out data/train.npz --min-box-fraction 0.004
-	$(BIN)/train_encoder --config config/train_scene.yaml --data data/train.npz --out runs/scene
-	$(BIN)/train_encoder --config config/train_scene_continue.yaml --data data/train.npz --out runs/scene_continue
 	$(BIN)/build_retrieval_set --split train --rooms 120 --per-room 40 --seed 1 --out data/train_triplets.npz
 	$(BIN)/build_retrieval_set --split train --rooms 360 --per-room 40 --seed 1 --out data/train_triplets_360.npz
-	$(BIN)/train_encoder --config config/train_scene_hard.yaml --data data/train.npz --out runs/scene_hard
-	$(BIN)/train_encoder --config config/train_scene_hard_more.yaml --data data/train.npz --out runs/scene_hard_more
-	$(BIN)/export_encoder runs/scene_hard_more/encoder.pt --out runs/scene_hard_more/encoder_half.pt --half
 	$(BIN)/build_retrieval_set --split train --rooms 360 --first-seed 360 --per-room 40 --seed 5 \
 		--out data/train_triplets_360_719.npz
-	$(BIN)/train_encoder --config config/train_scene_hard_fresh.yaml --data data/train.npz --out runs/scene_hard_fresh
-	$(BIN)/export_encoder runs/scene_hard_fresh/encoder.pt --out runs/scene_hard_fresh/encoder_half.pt --half
 	$(BIN)/build_retrieval_set --split train --rooms 360 --first-seed 720 --per-room 40 --seed 6 \
 		--out data/train_triplets_720_1079.npz
-	$(BIN)/train_encoder --config config/train_scene_stage6.yaml --data data/train.npz --out runs/scene_stage6
-	$(BIN)/export_encoder runs/scene_stage6/encoder.pt --out runs/scene_stage6/encoder_half.pt --half
 	$(BIN)/build_retrieval_set --split train --rooms 180 --first-seed 1300 --per-room 40 --seed 8 --moved-query \
 		--out data/train_triplets_1300_1479_mq.npz
-	$(BIN)/train_encoder --config config/train_scene_stage7.yaml --data data/train.npz --out runs/scene_stage7
 	$(BIN)/build_retrieval_set --split train --rooms 180 --first-seed 1480 --per-room 40 --seed 9 --poses 60 \
 		--out data/train_triplets_1480_1659_p60.npz
-	$(BIN)/train_encoder --config config/train_scene_stage8.yaml --data data/train.npz --out runs/scene_stage8
-	$(BIN)/train_encoder --config config/train_object.yaml --data data/train.npz --out runs/object
+	@set -e; for config in $(SCENE_STAGES); do stage=runs/scene/$$(basename $$config .yaml); \
+		echo "[weights] scene stage $$config -> $$stage"; \
+		$(BIN)/train_encoder --config $$config --data data/train.npz --out $$stage; \
+		$(BIN)/export_encoder $$stage/encoder.pt --out $$stage/encoder_half.pt --half; \
+	done
+	$(BIN)/train_encoder --config config/training/object.yaml --data data/train.npz --out runs/object
 	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 2500 --batch-size 16 --seed 0
-	$(BIN)/export_encoder runs/scene_stage8/encoder.pt --out $(WEIGHTS)/scene.pt --half
+	$(BIN)/export_encoder $(lastword $(SCENE_STAGES:config/training/scene/%.yaml=runs/scene/%))/encoder.pt \
+		--out $(WEIGHTS)/scene.pt --half
 	$(BIN)/export_encoder runs/object/encoder.pt --out $(WEIGHTS)/object.pt --half
 	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
 

@@ -1,4 +1,5 @@
-"""Locate and read csr_ros parameter files (ROS 2 --params-file YAML) without ROS.
+"""Locate the shipped files (the parameter file, the sample episode) and read parameter files (ROS 2
+--params-file YAML) without ROS.
 
 Nodes get their parameters from ROS; the plain-Python commands (benchmarks, evaluation) read the same
 sections here so that one file in config/ is the single source of defaults.
@@ -25,6 +26,19 @@ def default_config_path() -> Path:
     if installed.is_file():
         return installed
     raise FileNotFoundError(f"no {DEFAULT_CONFIG_NAME} in {source_tree.parent} or {installed.parent}")
+
+
+def default_episode() -> Path:
+    """The shipped episode: ./bags/room200000 (a checkout), else the installed share/csr_ros/bags copy."""
+    candidates = [
+        Path.cwd() / "bags" / "room200000",
+        Path(__file__).resolve().parents[1] / "bags" / "room200000",
+        Path(sys.prefix) / "share" / "csr_ros" / "bags" / "room200000",
+    ]
+    for path in candidates:
+        if (path / "walkthrough").is_dir():
+            return path
+    return candidates[-1]
 
 
 def load_node_params(node_name: str, path: str | os.PathLike[str] | None = None) -> dict[str, Any]:

@@ -30,8 +30,18 @@ LONGEST_FILES_FIRST = (
 )
 
 
+# Tests that start ROS processes: test/ros/ and test/e2e/ (`-m "not ros"` runs the rest without a ROS graph).
+ROS_DIRS = ("ros", "e2e")
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
+    for item in items:
+        relative = item.path.relative_to(REPO_ROOT / "test").parts
+        if relative[0] in ROS_DIRS:
+            item.add_marker(pytest.mark.ros)
+        if item.path.name in rank:
+            item.add_marker(pytest.mark.slow)
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file keeps its own order
 
 

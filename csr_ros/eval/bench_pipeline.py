@@ -27,16 +27,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from csr_ros import processes
 from csr_ros.bag.reader import decode, open_bag, read_episode
-from csr_ros.config import default_config_path
-from csr_ros.conversions import stamp_to_ns
+from csr_ros.config import default_config_path, default_episode
 from csr_ros.core.phase_map import PhaseMap
 from csr_ros.eval.report import format_table
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
+from csr_ros.nodes.conversions import stamp_to_ns
 from csr_ros.pipeline import FrameDetector, load_pipeline_configs
-from csr_ros.tools import launch
-from csr_ros.tools.demo import default_episode
 
 TOPICS = ("/camera/image_raw/compressed", "/csr/detections", "/csr/local_graph", "/csr/graph_updates")
 
@@ -80,21 +79,21 @@ def through_ros(
 ) -> tuple[dict[str, float], dict]:
     recording = work / "recording"
     recorder = [sys.executable, "-m", "csr_ros.tools.echo", *TOPICS, "--record", str(recording), "--quiet"]
-    launcher = launch.Launcher()
+    launcher = processes.Launcher()
     params = default_config_path()
     specs = [
-        launch.ProcessSpec("detector", launch.node_command("detector", params)),
-        launch.ProcessSpec("encoder", launch.node_command("encoder", params, [f"threads:={threads}"])),
-        launch.ProcessSpec("graph_builder", launch.node_command("graph_builder", params)),
-        launch.ProcessSpec("recorder", recorder),
+        processes.ProcessSpec("detector", processes.node_command("detector", params)),
+        processes.ProcessSpec("encoder", processes.node_command("encoder", params, [f"threads:={threads}"])),
+        processes.ProcessSpec("graph_builder", processes.node_command("graph_builder", params)),
+        processes.ProcessSpec("recorder", recorder),
     ]
     wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1]"
-    extra = launch.pace_params(pace) + ([f"duration_s:={seconds}"] if seconds else [])
-    player = launch.ProcessSpec(
+    extra = processes.pace_params(pace) + ([f"duration_s:={seconds}"] if seconds else [])
+    player = processes.ProcessSpec(
         "bag_player",
-        launch.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait, *extra]),
+        processes.node_command("bag_player", params, [f"bags:=[{bag}]", f"rate:={rate}", wait, *extra]),
     )
-    code = launch.run(launcher, specs, player, until=None, drain_timeout_s=5.0)
+    code = processes.run(launcher, specs, player, until=None, drain_timeout_s=5.0)
     if code != 0:
         raise RuntimeError(f"the node graph exited with code {code}")
     arrivals: dict[str, dict[int, int]] = {t: {} for t in TOPICS}

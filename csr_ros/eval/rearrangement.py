@@ -31,15 +31,15 @@ from csr_ros.bag.episode_bag import camera_matrix
 from csr_ros.core.change_detection import ChangeGeometry, ChangeReport, detect_changes
 from csr_ros.core.geometry import CameraView, Intrinsics, Lifted
 from csr_ros.core.phase_map import MapConfig, PhaseMap
-from csr_ros.core.planner import plan_rearrangement, states_within_reach
-from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
-from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
+from csr_ros.core.state_graph import fuse_state_graphs
+from csr_ros.core.types import Phase
 from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1, moved_found
 from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
 from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector, moved_positions, node_instances
 from csr_ros.sim.depth_noise import DepthNoise
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode
+from csr_ros.sim.execute import ExecutionResult, ViewIndex, add_views, execute_plan
 from csr_ros.sim.metrics import RoomRMetrics, episode_metrics
 from csr_ros.sim.record import simulate_phase
 from csr_ros.sim.trajectories import DEFAULT_STEP_BUDGET
@@ -49,11 +49,7 @@ __all__ = [
     "NO_OP",
     "SETTINGS",
     "EpisodeRunner",
-    "ViewIndex",
-    "add_views",
-    "ExecutionResult",
     "Setting",
-    "execute_plan",
     "setting_by_name",
     "summarize",
 ]
@@ -212,157 +208,6 @@ def gt_object_matching(walk: BuiltPhase, unshuffle: BuiltPhase) -> np.ndarray:
             out[node] = u
             used.add(u)
     return out
-
-
-# --------------------------------------------------------------------------------------- execution
-
-
-@dataclass
-class ExecutionResult:
-    """What the agent did with the plan: actions taken, failures, replans, objects picked and placed."""
-
-    actions: int = 0
-    failed_actions: int = 0
-    replans: int = 0
-    picked: int = 0
-    placed: int = 0
-    gave_up: int = 0
-    trace: list[tuple[str, bool]] = field(default_factory=list)
-    poses: list[AgentPose] = field(default_factory=list)  # the agent's pose after each action
-
-
-ViewIndex = dict[tuple[int, int], np.ndarray]  # (fused state, global node) -> the node's box seen from there
-
-
-def add_views(
-    views: ViewIndex, fused: StateGraph, pose: AgentPose, assignment: np.ndarray, boxes: np.ndarray
-) -> None:
-    """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
-    from a state wins. These are Pickup's targets and what orders the states by view size."""
-    state = fused.find_state(pose)
-    for node, box in zip(np.asarray(assignment).tolist(), boxes, strict=True):
-        views.setdefault((state, node), box)
-
-
-def execute_plan(
-    env: RearrangementEnv,
-    fused: StateGraph,
-    moved: Sequence[tuple[int, int]],
-    pickup_boxes: ViewIndex,
-    place_boxes: ViewIndex | None = None,
-    max_actions: int = 500,
-    max_replans: int = 5,
-    tries_per_object: int = 3,
-    pickup_positions: dict[int, np.ndarray] | None = None,
-    place_positions: dict[int, np.ndarray] | None = None,
-) -> ExecutionResult:
-    """Run the rearrangement plan closed loop in `env`, from the agent's current pose.
-
-    Objects are served greedily as `plan_rearrangement` orders them, replanned from wherever the agent is.
-    A failed move is replanned from the state the agent is in. Pickup and Place are tried from the states
-    that saw the object largest first (nearest: Pickup reaches 1.5 m, Place snaps within 1.5 m of the goal),
-    up to tries_per_object states each. pickup_boxes[(fused state, unshuffle node)] is the node's box in the
-    frame seen from that state (Pickup's target); place_boxes the same for walkthrough nodes. With 3D
-    positions (unshuffle node -> where it is, walkthrough node -> where it belongs), the states within reach
-    of the position come first.
-    """
-    place_boxes = place_boxes or {}
-    pickup_positions = pickup_positions or {}
-    place_positions = place_positions or {}
-
-    def by_view_size(node: int, phase: Phase, boxes: dict[tuple[int, int], np.ndarray]) -> list[int]:
-        def area(s: int) -> float:
-            b = boxes.get((s, node))
-            return 0.0 if b is None else float((b[2] - b[0]) * (b[3] - b[1]))
-
-        positions = pickup_positions if phase == Phase.UNSHUFFLE else place_positions
-        near = set(states_within_reach(fused, fused.states_seeing(node, phase), positions.get(node), 1.5))
-        return sorted(fused.states_seeing(node, phase), key=lambda s: (s not in near, -area(s)))
-
-    result = ExecutionResult()
-
-    def act(action: str, target: np.ndarray | None = None) -> bool:
-        if result.actions >= max_actions:
-            return False
-        obs = env.step(action, target)
-        result.actions += 1
-        result.failed_actions += not obs.action_success
-        result.trace.append((action, obs.action_success))
-        result.poses.append(obs.pose)
-        return obs.action_success
-
-    def here() -> int | None:
-        return fused.find_state(env.pose)
-
-    def go_to(goals: list[int]) -> int | None:
-        """Walk to the nearest goal state, replanning after a failed move; the state reached or None."""
-        for _ in range(max_replans + 1):
-            start = here()
-            found = None if start is None else fused.shortest_path_states(start, goals)
-            if found is None:
-                return None
-            ok = True
-            for action in found[0]:
-                if result.actions >= max_actions:
-                    return None
-                if not act(action):
-                    ok = False
-                    break
-            if ok:
-                return here()
-            result.replans += 1
-        return None
-
-    remaining = list(moved)
-    while remaining and result.actions < max_actions:
-        start = here()
-        if start is None:  # off the state graph (should not happen: recoveries are undone)
-            result.gave_up += len(remaining)
-            break
-        plan = plan_rearrangement(fused, remaining, start, pickup_positions, place_positions)
-        nxt = next((o for o in plan.objects if o.reachable), None)
-        if nxt is None:
-            result.gave_up += len(remaining)
-            break
-        pair = (nxt.walkthrough_node, nxt.unshuffle_node)
-        remaining.remove(pair)
-        picked = False
-        # The planner's pickup state is the one it proved can reach a place state: try it if the others fail.
-        goals = by_view_size(nxt.unshuffle_node, Phase.UNSHUFFLE, pickup_boxes)[:tries_per_object]
-        if nxt.pickup_state is not None and nxt.pickup_state not in goals:
-            goals.append(nxt.pickup_state)
-        for goal in goals:
-            state = go_to([goal])
-            if state is None:
-                continue
-            box = pickup_boxes.get((state, nxt.unshuffle_node))
-            if box is not None and act(PICKUP, box):
-                picked = True
-                break
-        if not picked:
-            result.gave_up += 1
-            continue
-        result.picked += 1
-        placed = False
-        for goal in by_view_size(nxt.walkthrough_node, Phase.WALKTHROUGH, place_boxes)[:tries_per_object]:
-            if go_to([goal]) is not None and act(PLACE):
-                placed = True
-                break
-        # Put it down near where the agent stands rather than hold it forever: look down, turn, retry; then
-        # undo the turns, so the agent is back on a state of the graph for the next object.
-        undo: list[str] = []
-        for recover, inverse in (("LookDown", "LookUp"), *[("RotateLeft", "RotateRight")] * 3):
-            if placed or result.actions >= max_actions:
-                break
-            if act(PLACE):
-                placed = True
-            elif act(recover):
-                undo.append(inverse)
-                placed = act(PLACE)
-        for inverse in reversed(undo):
-            act(inverse)
-        result.placed += placed
-    return result
 
 
 # ---------------------------------------------------------------------------------------- episodes
@@ -649,8 +494,8 @@ def episode_figure(
     the walkthrough and unshuffle frames of every moved object (found or missed)."""
     import cv2
 
-    from csr_ros.eval.episode_figure import FrameView, draw_summary
-    from csr_ros.sim.draw import draw_episode
+    from csr_ros.viz.episode_figure import FrameView, draw_summary
+    from csr_ros.viz.top_down import draw_episode
 
     views = {
         p: [

@@ -82,8 +82,8 @@ def _init_worker(steps: int, config_path: str | None) -> None:
 def _run_episode(
     seed: int, execute: bool, thresholds: dict[str, float] | None, figure_path: str | None = None
 ) -> tuple[dict[str, Any], list[str]]:
-    from csr_ros.eval.episode_figure import save_png
     from csr_ros.eval.rearrangement import SETTINGS
+    from csr_ros.viz.episode_figure import save_png
 
     lines: list[str] = []
     t0 = time.perf_counter()
@@ -229,8 +229,8 @@ def tracking_summary(episodes: Sequence[dict[str, Any]]) -> tuple[dict[str, Any]
 
 def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[str, Any]:
     """Held-out sets of test rooms (built once, cached in out/data), then eval_representation."""
+    from csr_ros.datasets import heldout
     from csr_ros.eval import eval_representation
-    from csr_ros.model import heldout
 
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)

@@ -137,7 +137,8 @@ register_config(EncoderConfig("fast", image_size=128, width=32))
 # "fast" at 192 px (2.25x the pixels): the weights are the same shapes, so it can start from a "fast" encoder.
 register_config(EncoderConfig("fast192", image_size=192, width=32))
 # "fast192" seeing a window of half (a third) of the frame's side around each pair, zoomed 2x (3x): an
-# experiment that did not beat the whole frame (config/experiments/stage9_window*.yaml; README, Encoders).
+# experiment that did not beat the whole frame (config/training/experiments/stage9_window*.yaml;
+# docs/encoders.md).
 register_config(EncoderConfig("fast192_window50", image_size=192, width=32, pair_window=0.5))
 register_config(EncoderConfig("fast192_window33", image_size=192, width=32, pair_window=0.33))
 register_config(

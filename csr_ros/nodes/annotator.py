@@ -16,10 +16,10 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.bag.reader import decode_image
-from csr_ros.conversions import boxes_from_msg, stamp_to_ns
-from csr_ros.eval.episode_figure import GREEN, RED, label_boxes
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, SNAPSHOT_QOS, declare, run_node
-from csr_ros.stamp_cache import StampPairer
+from csr_ros.nodes.conversions import boxes_from_msg, stamp_to_ns
+from csr_ros.nodes.stamp_cache import StampPairer
+from csr_ros.viz.episode_figure import GREEN, RED, label_boxes
 
 
 class Annotator(Node):

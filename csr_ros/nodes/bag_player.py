@@ -25,7 +25,6 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 from csr_ros.bag.reader import Bag, open_bag
-from csr_ros.conversions import stamp_to_ns
 from csr_ros.nodes.common import (
     RELIABLE_QOS,
     declare,
@@ -34,7 +33,8 @@ from csr_ros.nodes.common import (
     spin_until_window,
     wait_for_subscriptions,
 )
-from csr_ros.pacing import InFlightWindow
+from csr_ros.nodes.conversions import stamp_to_ns
+from csr_ros.nodes.pacing import InFlightWindow
 
 
 def message_class(msgtype: str) -> type | None:

@@ -18,7 +18,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from csr_ros.pacing import InFlightWindow
+from csr_ros.nodes.pacing import InFlightWindow
 
 # Camera-like streams. Best effort subscribers match both best-effort (real cameras) and reliable
 # (bag_player) publishers; depth 10 rides out a slow callback without loss on loopback.

@@ -31,12 +31,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from csr_ros.bag.reader import decode_depth, decode_image
-from csr_ros.conversions import camera_pose_from_msg, detections_to_msg, stamp_to_ns
 from csr_ros.core.geometry import Intrinsics, LiftConfig, ground_frame
 from csr_ros.core.phase_map import select_detections
 from csr_ros.model.proposals import propose
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
-from csr_ros.stamp_cache import FrameAssembler
+from csr_ros.nodes.conversions import camera_pose_from_msg, detections_to_msg, stamp_to_ns
+from csr_ros.nodes.stamp_cache import FrameAssembler
 
 BACKENDS = ("learned", "gt", "proposals")
 

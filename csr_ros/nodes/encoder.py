@@ -20,12 +20,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.bag.reader import decode_image
-from csr_ros.conversions import boxes_from_msg, local_graph_to_msg, stamp_to_ns
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 from csr_ros.model.precision import AUTO
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
-from csr_ros.stamp_cache import StampPairer
+from csr_ros.nodes.conversions import boxes_from_msg, local_graph_to_msg, stamp_to_ns
+from csr_ros.nodes.stamp_cache import StampPairer
 
 
 class Encoder(Node):

@@ -29,7 +29,13 @@ from csr_msgs.srv import GetSceneGraph, LoadSceneGraph, SaveSceneGraph
 from rclpy.node import Node
 from std_msgs.msg import Header
 
-from csr_ros.conversions import (
+from csr_ros.core.persistence import GraphFileError
+from csr_ros.core.phase_map import MapConfig, PhaseMap, load_phase_map, save_phase_map
+from csr_ros.core.scene_graph import SceneGraph
+from csr_ros.core.state_graph import fuse_state_graphs
+from csr_ros.core.types import Phase
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, final_log, run_node
+from csr_ros.nodes.conversions import (
     graph_update_to_msg,
     local_graph_from_msg,
     make_header,
@@ -38,12 +44,6 @@ from csr_ros.conversions import (
     stamp_to_ns,
     state_graph_to_msg,
 )
-from csr_ros.core.persistence import GraphFileError
-from csr_ros.core.phase_map import MapConfig, PhaseMap, load_phase_map, save_phase_map
-from csr_ros.core.scene_graph import SceneGraph
-from csr_ros.core.state_graph import fuse_state_graphs
-from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, final_log, run_node
 
 Slot = tuple[str, int]  # (episode_id, phase)
 

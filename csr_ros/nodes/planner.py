@@ -18,7 +18,11 @@ from csr_msgs.msg import StateGraph as StateGraphMsg
 from csr_msgs.srv import PlanToNode
 from rclpy.node import Node
 
-from csr_ros.conversions import (
+from csr_ros.core.planner import plan_rearrangement
+from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.types import Phase
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
+from csr_ros.nodes.conversions import (
     make_header,
     point_from_msg,
     pose_from_msg,
@@ -26,10 +30,6 @@ from csr_ros.conversions import (
     stamp_to_ns,
     state_graph_from_msg,
 )
-from csr_ros.core.planner import plan_rearrangement
-from csr_ros.core.state_graph import StateGraph
-from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
 
 
 class Planner(Node):

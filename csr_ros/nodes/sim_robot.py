@@ -39,16 +39,6 @@ from csr_ros.bag.episode_bag import (
     encode_compressed_depth,
     encode_jpeg,
 )
-from csr_ros.conversions import (
-    boxes_from_msg,
-    camera_pose_to_msg,
-    detections_to_msg,
-    make_header,
-    point_from_msg,
-    pose_to_msg,
-    stamp_to_ns,
-    state_graph_from_msg,
-)
 from csr_ros.core.geometry import ROOM_FRAME_ID
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import (
@@ -60,7 +50,17 @@ from csr_ros.nodes.common import (
     spin_until_window,
     wait_for_subscriptions,
 )
-from csr_ros.pacing import InFlightWindow
+from csr_ros.nodes.conversions import (
+    boxes_from_msg,
+    camera_pose_to_msg,
+    detections_to_msg,
+    make_header,
+    point_from_msg,
+    pose_to_msg,
+    stamp_to_ns,
+    state_graph_from_msg,
+)
+from csr_ros.nodes.pacing import InFlightWindow
 from csr_ros.sim.types import Observation
 
 PHASE_NAMES = {Phase.WALKTHROUGH: "walkthrough", Phase.UNSHUFFLE: "unshuffle"}
@@ -257,7 +257,7 @@ class SimRobot(Node):
         return spin_until_window(self, self.window, room, "csr/graph_updates")
 
     def run(self) -> None:
-        from csr_ros.eval.rearrangement import ViewIndex, add_views, execute_plan
+        from csr_ros.sim.execute import ViewIndex, add_views, execute_plan
         from csr_ros.sim.metrics import episode_metrics
 
         targets = [

@@ -30,29 +30,16 @@ import numpy as np
 
 from csr_ros.bag.episode_bag import write_json_atomic
 from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
-from csr_ros.config import default_config_path
-from csr_ros.conversions import stamp_to_ns
-from csr_ros.eval.episode_figure import FrameView, draw_summary, save_png
+from csr_ros.config import default_config_path, default_episode
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.detect import shipped_detector
 from csr_ros.model.detector import greedy_assignment
+from csr_ros.nodes.conversions import stamp_to_ns
 from csr_ros.pipeline import score_run
 from csr_ros.tools import launch
+from csr_ros.viz.episode_figure import FrameView, draw_summary, save_png
 
 RECORDED_TOPICS = ("/csr/plan", "/csr/changes", "/csr/graph_updates", "/csr/detections")
-
-
-def default_episode() -> Path:
-    """The shipped episode: ./bags/room200000 (a checkout), else the installed share/csr_ros/bags copy."""
-    candidates = [
-        Path.cwd() / "bags" / "room200000",
-        Path(__file__).resolve().parents[2] / "bags" / "room200000",
-        Path(sys.prefix) / "share" / "csr_ros" / "bags" / "room200000",
-    ]
-    for path in candidates:
-        if (path / "walkthrough").is_dir():
-            return path
-    return candidates[-1]
 
 
 def message_dict(msg: Any) -> Any:

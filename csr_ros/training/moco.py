@@ -1,0 +1,469 @@
+"""MoCo v2 training of the CSR encoders (paper Sec. 3.1; He et al. 2020, Chen et al. 2020).
+
+A query encoder is trained by SGD; a key encoder follows it by momentum (0.999). Each sample is a positive
+pair (the same ordered pair of object instances seen from two poses for the scene encoder; the same instance
+in two room configurations for the object encoder); the negatives are earlier keys held in queues, one queue
+per sample kind (nodes and edges apart, as in the official code). The loss is InfoNCE at temperature 0.07.
+RGB is augmented (ColorJitter + RandomGrayscale, csr_ros.training.augment); the box masks are not. An optional
+random crop that keeps the pair in view (`crop_min_scale`) moves image and masks together.
+
+With one process there is no cross-GPU "shuffle BN"; keys are encoded in two shuffled halves instead, so a
+query's positive key never shares batch-norm statistics with the same batch composition (MoCo's guard
+against the network cheating through BN statistics).
+
+Training state (both encoders, optimiser, queues, RNG states, losses) is saved as a plain dict of tensors
+and numbers, loadable with torch.load(weights_only=True), so training resumes exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 - the usual torch alias
+
+from csr_ros.atomic_file import atomic_write
+from csr_ros.model.encoder import (
+    CSREncoder,
+    EncoderConfig,
+    box_masks,
+    get_config,
+    normalize_rgb,
+    pair_crops,
+    resize_rgb,
+)
+from csr_ros.model.precision import AUTO, resolve_bf16
+from csr_ros.training.augment import ColorAugment, crop_around_pair
+
+STATE_FORMAT = "csr_ros.moco_state"
+STATE_VERSION = 1
+NODE, EDGE = 0, 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters (defaults: the paper's MoCo v2 settings where it states them)."""
+
+    encoder: str = "fast"  # EncoderConfig name (csr_ros.model.encoder registry)
+    kind: str = "scene"  # "scene" (nodes and edges) or "object" (nodes across configurations)
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 0.03
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    temperature: float = 0.07
+    key_momentum: float = 0.999
+    queue_size: int = 1024  # per queue
+    warmup_steps: int = 50
+    seed: int = 0
+    # bf16 autocast: true, false, or "auto" (where the hardware has it: csr_ros.model.precision).
+    bf16: bool | str = AUTO
+    device: str = "auto"  # "auto": CUDA when present, else CPU
+    log_every: int = 20
+    checkpoint_every: int = 200
+    augment: dict[str, float] = field(default_factory=dict)  # ColorAugment overrides
+    # Geometric augmentation (training.augment.crop_around_pair): every query, key and hard negative is
+    # a random crop of side fraction [crop_min_scale, 1] that keeps its pair in view (1.0: off, the paper).
+    crop_min_scale: float = 1.0
+    rooms_per_batch: int = 0  # scene pairs of a batch from this many rooms (0: uniform over all groups)
+    # Draw the batch as this many frame pairs (all shared objects of two views; 0: off), see
+    # TrainingSet.sample_frame_pairs; and score each query against the batch's other keys as well.
+    frame_pairs_per_batch: int = 0
+    in_batch_negatives: bool = False
+    # Start from the weights of an encoder checkpoint of the same network ("" = random init; its input size
+    # may differ), e.g. the object encoder from the scene encoder: it begins with features that already tell
+    # objects apart.
+    init_from: str = ""
+    # Explicit hard negatives (scene encoder): this many samples of each batch are triplets of a training
+    # triplet set (`build_retrieval_set --split train`, path in `hard_negatives`): the same view as the
+    # positive key with one object of the pair moved. Queue negatives come from other rooms and
+    # configurations, whose floor, walls and light differ, so they never ask for the pair's relation.
+    hard_negatives: str = ""
+    hard_negatives_per_batch: int = 0
+    # Weight of a second, two-way InfoNCE term (the positive against its own hard negative only). In the full
+    # softmax a hard negative is one of ~1,000 logits and gets a small share of the gradient.
+    hard_negative_weight: float = 0.0
+    # Share of the hard-negative triplets that have a moved query (a set built with --moved-query) turned
+    # round: query and positive after the move, negative before. Unturned, every negative moves an object
+    # away from where the room's queries show it, so an encoder that has seen the room could score how
+    # typical a layout is instead of comparing the views.
+    turn_round_fraction: float = 0.0
+    # Hard negatives whose moved box shifts less than small_shift_px (of the triplet set's frame) between the
+    # positive and the negative view, where encoders are near chance, are drawn small_shift_weight times as
+    # often as the others (1: uniform).
+    small_shift_weight: int = 1
+    small_shift_px: float = 40.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("scene", "object"):
+            raise ValueError(f"kind must be 'scene' or 'object', got {self.kind!r}")
+        for name in ("steps", "batch_size", "queue_size", "log_every", "checkpoint_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.batch_size < 2:
+            raise ValueError("batch_size must be >= 2 (keys are encoded in two halves)")
+        for name in ("lr", "temperature"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.hard_negatives_per_batch < 0 or self.hard_negatives_per_batch > self.batch_size:
+            raise ValueError(
+                f"hard_negatives_per_batch must be in [0, batch_size], got {self.hard_negatives_per_batch}"
+            )
+        if self.hard_negatives_per_batch and (self.kind != "scene" or not self.hard_negatives):
+            raise ValueError("hard_negatives_per_batch needs kind 'scene' and a hard_negatives triplet set")
+        if not self.hard_negative_weight >= 0.0:
+            raise ValueError(f"hard_negative_weight must be >= 0, got {self.hard_negative_weight}")
+        if not 0.0 <= self.turn_round_fraction <= 1.0:
+            raise ValueError(f"turn_round_fraction must be in [0, 1], got {self.turn_round_fraction}")
+        if self.turn_round_fraction and not self.hard_negatives_per_batch:
+            raise ValueError("turn_round_fraction needs hard negatives (hard_negatives_per_batch > 0)")
+        if not (isinstance(self.small_shift_weight, int) and self.small_shift_weight >= 1):
+            raise ValueError(f"small_shift_weight must be an integer >= 1, got {self.small_shift_weight!r}")
+        if not self.small_shift_px > 0.0:
+            raise ValueError(f"small_shift_px must be > 0, got {self.small_shift_px}")
+        if self.small_shift_weight > 1 and not self.hard_negatives_per_batch:
+            raise ValueError("small_shift_weight needs hard negatives (hard_negatives_per_batch > 0)")
+        if not 0.0 < self.crop_min_scale <= 1.0:
+            raise ValueError(f"crop_min_scale must be in (0, 1], got {self.crop_min_scale}")
+        resolve_bf16(self.bf16)  # ValueError for anything but true, false, "auto"
+        if not 0.0 <= self.key_momentum < 1.0:
+            raise ValueError(f"key_momentum must be in [0, 1), got {self.key_momentum}")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown training options {unknown}; known: {sorted(known)}")
+        return cls(**values)
+
+
+@dataclass
+class PairBatch:
+    """A batch of positive pairs. Images are uint8 (B, H, W, 3); boxes (B, 4) pixels of those images;
+    kind (B,) int: NODE or EDGE (which queue the sample's negatives come from). group (B,) int, optional:
+    samples with equal group are the same positive, never each other's in-batch negative.
+    negative_*, optional: one hard negative for each of the batch's FIRST len(negative_images) samples."""
+
+    query_images: np.ndarray
+    query_boxes_i: np.ndarray
+    query_boxes_j: np.ndarray
+    key_images: np.ndarray
+    key_boxes_i: np.ndarray
+    key_boxes_j: np.ndarray
+    kind: np.ndarray
+    group: np.ndarray | None = None
+    negative_images: np.ndarray | None = None
+    negative_boxes_i: np.ndarray | None = None
+    negative_boxes_j: np.ndarray | None = None
+
+
+class PairSampler(Protocol):
+    def __call__(self, rng: np.random.Generator, batch: int) -> PairBatch: ...
+
+
+def choose_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class MocoTrainer:
+    """One MoCo v2 run: build with a sampler, call `train()`; `save`/`load` resume it exactly."""
+
+    def __init__(self, config: TrainConfig, sampler: PairSampler, log: Callable[[str], None] = print) -> None:
+        self.config = config
+        self.sampler = sampler
+        self.log = log
+        self.encoder_config: EncoderConfig = get_config(config.encoder)
+        self.device = choose_device(config.device)
+        self.bf16 = resolve_bf16(config.bf16, self.device)
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.query = CSREncoder(self.encoder_config).to(self.device)
+        if config.init_from:
+            from csr_ros.model.checkpoint import load_checkpoint
+
+            start, start_config, _ = load_checkpoint(config.init_from)
+            # Another input size of the same network is fine (e.g. "fast" -> "fast192"): the weights fit.
+            if not start_config.same_weights_as(self.encoder_config):
+                found, wanted = start_config.name, config.encoder
+                raise ValueError(
+                    f"init_from {config.init_from}: config {found!r} has other weights than {wanted!r}"
+                )
+            self.query.load_state_dict(start.state_dict())
+        self.key = copy.deepcopy(self.query)
+        for p in self.key.parameters():
+            p.requires_grad_(False)
+        if self.device.type == "cpu":
+            self.query = self.query.to(memory_format=torch.channels_last)
+            self.key = self.key.to(memory_format=torch.channels_last)
+        self.optimizer = torch.optim.SGD(
+            self.query.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+        )
+        dim = self.encoder_config.embedding_dim
+        self.queues = F.normalize(torch.randn(2, config.queue_size, dim, generator=self.generator), dim=2)
+        self.queue_ptr = [0, 0]
+        self.step = 0
+        self.losses: list[float] = []
+        self.augment = ColorAugment(**config.augment)
+
+    # ------------------------------------------------------------------------------------------ inputs
+    def _inputs(
+        self, images: np.ndarray, boxes_i: np.ndarray, boxes_j: np.ndarray, augment: bool = True
+    ) -> torch.Tensor:
+        """Encoder inputs, augmented unless augment=False: the encoder's pair window (if its config has one),
+        the random crop (if configured), then the RGB jitter after resizing (fewer pixels to augment)."""
+        size = self.encoder_config.image_size
+        hw = images.shape[1:3]
+        window = self.encoder_config.pair_window
+        if window < 1:
+            images, boxes_i, boxes_j = pair_crops(images, boxes_i, boxes_j, size, window)
+            hw = (size, size)
+        crop = self.config.crop_min_scale
+        if augment and crop < 1.0:
+            images, boxes_i, boxes_j = crop_around_pair(images, boxes_i, boxes_j, size, crop, self.generator)
+            hw = (size, size)
+        rgb = resize_rgb(images, size)
+        if augment:
+            rgb = self.augment(rgb, self.generator)
+        masks = [box_masks(boxes_i, hw, size), box_masks(boxes_j, hw, size)]
+        x = torch.cat([normalize_rgb(rgb), masks[0].unsqueeze(1), masks[1].unsqueeze(1)], dim=1).to(
+            self.device
+        )
+        return x.contiguous(memory_format=torch.channels_last) if self.device.type == "cpu" else x
+
+    def _autocast(self) -> Any:
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
+
+    def learning_rate(self, step: int) -> float:
+        """Linear warm-up, then the cosine schedule to 0 at the last step."""
+        c = self.config
+        if step < c.warmup_steps:
+            return c.lr * (step + 1) / c.warmup_steps
+        progress = (step - c.warmup_steps) / max(1, c.steps - c.warmup_steps)
+        return c.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    # -------------------------------------------------------------------------------------------- step
+    @torch.no_grad()
+    def _momentum_update(self) -> None:
+        m = self.config.key_momentum
+        for pk, pq in zip(self.key.parameters(), self.query.parameters(), strict=True):
+            pk.mul_(m).add_(pq.detach(), alpha=1.0 - m)
+        for bk, bq in zip(self.key.buffers(), self.query.buffers(), strict=True):
+            bk.copy_(bq)
+
+    @torch.no_grad()
+    def _encode_keys(self, x: torch.Tensor) -> torch.Tensor:
+        perm = torch.randperm(x.shape[0], generator=self.generator).to(self.device)
+        half = x.shape[0] // 2
+        with self._autocast():
+            parts = [self.key(x[perm[:half]]), self.key(x[perm[half:]])]
+        k = torch.cat(parts).float()
+        out = torch.empty_like(k)
+        out[perm] = k
+        return F.normalize(out, dim=1)
+
+    def train_step(self) -> float:
+        """One SGD step on one batch; returns the loss."""
+        c = self.config
+        batch = self.sampler(self.rng, c.batch_size)
+        x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
+        x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)
+        kind = torch.as_tensor(np.asarray(batch.kind, np.int64), device=self.device)
+
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate(self.step)
+        self.query.train()
+        self.key.train()
+        with self._autocast():
+            q = self.query(x_q)
+        q = F.normalize(q.float(), dim=1)
+        self._momentum_update()
+        k = self._encode_keys(x_k)
+
+        queues = self.queues.to(self.device)
+        l_pos = (q * k).sum(dim=1, keepdim=True)
+        # Each sample's negatives come from its own kind's queue.
+        l_neg = torch.where((kind == NODE).unsqueeze(1), q @ queues[NODE].T, q @ queues[EDGE].T)
+        parts = [l_pos]
+        if c.in_batch_negatives:
+            parts.append(self._in_batch_logits(q, k, kind, batch.group))
+        hard = None
+        if batch.negative_images is not None and len(batch.negative_images):
+            hard = self._hard_negative_logits(q, batch)
+            parts.append(hard)
+        logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
+        loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
+        if hard is not None and c.hard_negative_weight > 0:
+            t = len(batch.negative_images)
+            two_way = torch.cat([l_pos[:t], hard[:t]], dim=1) / c.temperature
+            loss = loss + c.hard_negative_weight * F.cross_entropy(
+                two_way, torch.zeros(t, dtype=torch.long, device=self.device)
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self._enqueue(k.detach().cpu(), kind.cpu())
+        self.step += 1
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise FloatingPointError(f"loss became {value} at step {self.step}")
+        self.losses.append(value)
+        return value
+
+    def _in_batch_logits(
+        self, q: torch.Tensor, k: torch.Tensor, kind: torch.Tensor, group: np.ndarray | None
+    ) -> torch.Tensor:
+        """q against every other key of the batch of the same kind; the same positive is masked out."""
+        sims = q @ k.T
+        if group is None:
+            group = np.arange(len(q))
+        g = torch.as_tensor(np.asarray(group, np.int64), device=q.device)
+        invalid = (g.unsqueeze(0) == g.unsqueeze(1)) | (kind.unsqueeze(0) != kind.unsqueeze(1))
+        # -1/tau-scaled masking: a large negative logit, finite so an all-masked row stays finite.
+        return sims.masked_fill(invalid, -1e4)
+
+    def _hard_negative_logits(self, q: torch.Tensor, batch: PairBatch) -> torch.Tensor:
+        """(B, 1): each of the first T queries against its own hard negative (a key-encoder key, like the
+        positive); the other rows get a large negative logit (no hard negative)."""
+        assert batch.negative_images is not None
+        t = len(batch.negative_images)
+        x_n = self._inputs(batch.negative_images, batch.negative_boxes_i, batch.negative_boxes_j)
+        # Shuffled halves need >= 2 rows each for batch-norm statistics; fewer are encoded in eval mode.
+        n = self._encode_keys(x_n) if t >= 4 else self._encode_few_keys(x_n)
+        column = torch.full((len(q), 1), -1e4, device=q.device)
+        column[:t, 0] = (q[:t] * n).sum(dim=1)
+        return column
+
+    @torch.no_grad()
+    def _encode_few_keys(self, x: torch.Tensor) -> torch.Tensor:
+        self.key.eval()
+        try:
+            with self._autocast():
+                return F.normalize(self.key(x).float(), dim=1)
+        finally:
+            self.key.train()
+
+    @torch.no_grad()
+    def evaluate(self, batch: PairBatch) -> tuple[float, float]:
+        """In-batch InfoNCE loss and top-1 accuracy of the query encoder (eval mode, no augmentation):
+        each query against all keys of the batch, its own key being the positive."""
+        self.query.eval()
+        x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j, augment=False)
+        x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j, augment=False)
+        q = F.normalize(self.query(x_q).float(), dim=1)
+        k = F.normalize(self.query(x_k).float(), dim=1)
+        logits = q @ k.T / self.config.temperature
+        labels = torch.arange(len(q), device=logits.device)
+        loss = float(F.cross_entropy(logits, labels))
+        accuracy = float((logits.argmax(dim=1) == labels).float().mean())
+        return loss, accuracy
+
+    def _enqueue(self, keys: torch.Tensor, kind: torch.Tensor) -> None:
+        size = self.config.queue_size
+        for group in (NODE, EDGE):
+            rows = keys[kind == group]
+            for start in range(0, len(rows), size):
+                chunk = rows[start : start + size]
+                ptr = self.queue_ptr[group]
+                idx = (torch.arange(len(chunk)) + ptr) % size
+                self.queues[group, idx] = chunk
+                self.queue_ptr[group] = int((ptr + len(chunk)) % size)
+
+    # ---------------------------------------------------------------------------------------- training
+    def train(
+        self, checkpoint_path: str | os.PathLike[str] | None = None, stop_after: int | None = None
+    ) -> None:
+        """Train to `config.steps` (or `stop_after` more steps), logging and checkpointing on the way."""
+        c = self.config
+        end = c.steps if stop_after is None else min(c.steps, self.step + stop_after)
+        t0, start_step = time.perf_counter(), self.step
+        while self.step < end:
+            loss = self.train_step()
+            if self.step % c.log_every == 0 or self.step == end:
+                done = self.step - start_step
+                elapsed = time.perf_counter() - t0
+                rate = done * c.batch_size / elapsed
+                eta = (end - self.step) * elapsed / max(done, 1)
+                recent = float(np.mean(self.losses[-c.log_every :]))
+                self.log(
+                    f"[train {c.kind}] step {self.step}/{c.steps} loss {loss:.3f} (mean {recent:.3f}) "
+                    f"lr {self.learning_rate(self.step - 1):.4f} {rate:.0f} pairs/s eta {eta / 60:.1f} min"
+                )
+            if checkpoint_path is not None and (self.step % c.checkpoint_every == 0 or self.step == end):
+                self.save(checkpoint_path)
+
+    # -------------------------------------------------------------------------------------- save/load
+    def state(self) -> dict[str, Any]:
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "train_config": asdict(self.config),
+            "encoder_config": asdict(self.encoder_config),
+            "step": self.step,
+            "query": self.query.state_dict(),
+            "key": self.key.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "queues": self.queues.clone(),
+            "queue_ptr": list(self.queue_ptr),
+            "torch_rng": self.generator.get_state(),
+            "torch_global_rng": torch.get_rng_state(),
+            "numpy_rng": self.rng.bit_generator.state,
+            "losses": list(self.losses),
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Atomically write the training state (temp file + rename)."""
+        path = Path(path)
+        with atomic_write(path) as f:
+            torch.save(self.state(), f)
+        return path
+
+    @classmethod
+    def resume(
+        cls,
+        path: str | os.PathLike[str],
+        sampler: PairSampler,
+        log: Callable[[str], None] = print,
+        steps: int | None = None,
+    ) -> MocoTrainer:
+        """A trainer continuing exactly where the saved state stopped (optionally with a new step total)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"training state not found: {path}")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises assorted types for corrupt or foreign files
+            raise ValueError(f"{path} is not a readable training state: {exc}") from exc
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise ValueError(f"{path} is not a csr_ros MoCo training state")
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(
+                f"{path} has training state version {state.get('version')}; "
+                f"this csr_ros reads {STATE_VERSION}"
+            )
+        values = dict(state["train_config"])
+        if steps is not None:
+            values["steps"] = steps
+        trainer = cls(TrainConfig.from_dict(values), sampler, log)
+        trainer.query.load_state_dict(state["query"])
+        trainer.key.load_state_dict(state["key"])
+        trainer.optimizer.load_state_dict(state["optimizer"])
+        trainer.queues = state["queues"].clone()
+        trainer.queue_ptr = [int(v) for v in state["queue_ptr"]]
+        trainer.generator.set_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_global_rng"])
+        trainer.rng.bit_generator.state = state["numpy_rng"]
+        trainer.step = int(state["step"])
+        trainer.losses = [float(v) for v in state["losses"]]
+        return trainer

@@ -1,0 +1,285 @@
+"""`train_encoder`: MoCo v2 training of the scene or object encoder on a simulator training set.
+
+    train_encoder --config config/training/scene/01_base.yaml --data data/train.npz --out runs/scene/01_base
+        [--steps N]
+
+The run keeps its resumable state in ``<out>/state.pt`` (rerunning the same command resumes from it) and at
+the end exports the query encoder as an inference checkpoint ``<out>/encoder.pt`` (csr_ros.model.checkpoint,
+loadable with weights_only) with the training facts in its ``extra``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from csr_ros.datasets.heldout import RetrievalSet
+from csr_ros.datasets.training_set import PairIndices, TrainingSet, check_split
+from csr_ros.model.checkpoint import save_checkpoint
+from csr_ros.training.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
+
+
+def _batch(data: TrainingSet, query: PairIndices, key: PairIndices) -> PairBatch:
+    return PairBatch(
+        data.decode(query.frames),
+        query.rect_i,
+        query.rect_j,
+        data.decode(key.frames),
+        key.rect_i,
+        key.rect_j,
+        np.where(query.is_node, NODE, EDGE),
+        query.group,
+    )
+
+
+def make_sampler(  # noqa: ANN201 - a PairSampler
+    data: TrainingSet, kind: str, rooms_per_batch: int = 0, frame_pairs_per_batch: int = 0
+):
+    """The positive-pair sampler of a training set for the scene or the object encoder."""
+    if frame_pairs_per_batch > 0:
+        across = kind == "object"
+        return lambda rng, batch: _batch(
+            data, *data.sample_frame_pairs(rng, batch, frame_pairs_per_batch, across)
+        )
+    if kind == "scene":
+        return lambda rng, batch: _batch(data, *data.sample_scene_pairs(rng, batch, rooms_per_batch))
+    return lambda rng, batch: _batch(data, *data.sample_object_pairs(rng, batch))
+
+
+def with_hard_negatives(  # noqa: ANN201 - a PairSampler
+    base,  # noqa: ANN001 - a PairSampler
+    data: TrainingSet,
+    triplets: RetrievalSet,
+    per_batch: int,
+    turn_round_fraction: float = 0.0,
+    small_shift_weight: int = 1,
+    small_shift_px: float = 40.0,
+):
+    """`base` with its batch's first `per_batch` samples replaced by triplets (query, positive key, hard
+    negative) drawn from `triplets`: uniformly, or with the triplets whose moved box shifts less than
+    `small_shift_px` drawn `small_shift_weight` times as often. A triplet's group is the training set's group
+    of the same pair and configuration, so a base sample of that pair is never its in-batch negative.
+
+    A share `turn_round_fraction` of the triplets that have a moved query is turned round: the query's pose
+    after the move, keyed to the negative's view, against the positive's view (the pair before the move)."""
+    if not 0.0 <= turn_round_fraction <= 1.0:
+        raise ValueError(f"turn_round_fraction must be in [0, 1], got {turn_round_fraction}")
+    if small_shift_weight < 1:
+        raise ValueError(f"small_shift_weight must be >= 1, got {small_shift_weight}")
+    # What is drawn: each triplet once, the small-shift ones (small_shift_weight - 1) more times.
+    draw = np.arange(len(triplets))
+    if small_shift_weight > 1:
+        small = draw[triplets.moved_box_shift < small_shift_px]
+        draw = np.concatenate([draw, np.repeat(small, small_shift_weight - 1)])
+    if turn_round_fraction and triplets.moved_query_frame is None:
+        raise ValueError("turning triplets round needs a triplet set built with --moved-query")
+    if turn_round_fraction and not triplets.has_moved_query.any():
+        raise ValueError("no triplet of the set has a moved query (the pair never shows after the move)")
+    groups = data.scene_group_ids(
+        triplets.room, np.zeros(len(triplets), np.int64), triplets.instance_i, triplets.instance_j
+    )
+    # Pairs the training set has no group for (a box under its cut) get ids no base sample uses.
+    groups = np.where(groups >= 0, groups, -1 - np.arange(len(triplets)))
+    kind = np.where(triplets.is_node, NODE, EDGE)
+
+    def sample(rng: np.random.Generator, batch: int) -> PairBatch:
+        rest = base(rng, batch - per_batch) if batch > per_batch else None
+        t = draw[rng.integers(len(draw), size=per_batch)]
+        q_frame, q_boxes = triplets.query_frame[t], triplets.query_boxes[t]
+        k_frame, k_boxes = triplets.positive_frame[t], triplets.positive_boxes[t]
+        n_frame, n_boxes = triplets.negative_frame[t], triplets.negative_boxes[t]
+        if turn_round_fraction:
+            turn = triplets.has_moved_query[t] & (rng.random(per_batch) < turn_round_fraction)
+            per_box = turn[:, None, None]
+            q_frame = np.where(turn, triplets.moved_query_frame[t], q_frame)
+            q_boxes = np.where(per_box, triplets.moved_query_boxes[t], q_boxes)
+            k_frame, n_frame = np.where(turn, n_frame, k_frame), np.where(turn, k_frame, n_frame)
+            k_boxes, n_boxes = np.where(per_box, n_boxes, k_boxes), np.where(per_box, k_boxes, n_boxes)
+        head = PairBatch(
+            triplets.decode(q_frame),
+            q_boxes[:, 0],
+            q_boxes[:, 1],
+            triplets.decode(k_frame),
+            k_boxes[:, 0],
+            k_boxes[:, 1],
+            kind[t],
+            groups[t],
+            triplets.decode(n_frame),
+            n_boxes[:, 0],
+            n_boxes[:, 1],
+        )
+        if rest is None:
+            return head
+        if rest.query_images.shape[1:] != head.query_images.shape[1:]:
+            raise ValueError(
+                f"hard-negative frames are {head.query_images.shape[1:3]}, training frames "
+                f"{rest.query_images.shape[1:3]}: build both at one image size"
+            )
+        group_rest = rest.group if rest.group is not None else -1 - len(groups) - np.arange(len(rest.kind))
+        joined = {
+            name: np.concatenate([getattr(head, name), getattr(rest, name)])
+            for name in (
+                "query_images",
+                "query_boxes_i",
+                "query_boxes_j",
+                "key_images",
+                "key_boxes_i",
+                "key_boxes_j",
+                "kind",
+            )
+        }
+        return PairBatch(
+            **joined,
+            group=np.concatenate([head.group, group_rest]),
+            negative_images=head.negative_images,
+            negative_boxes_i=head.negative_boxes_i,
+            negative_boxes_j=head.negative_boxes_j,
+        )
+
+    return sample
+
+
+def _config_values(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The options of a YAML config; `base: other.yaml` (relative to this file) is read first, then these
+    override it, so a training stage states only what differs from the stage it extends."""
+    if path.resolve() in chain:
+        raise ValueError(f"{path}: 'base' chain loops back: {' -> '.join(str(p) for p in (*chain, path))}")
+    try:
+        values = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"training config not found: {path}") from None
+    except (IsADirectoryError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: not a readable YAML config ({type(exc).__name__})") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: expected a mapping of training options")
+    base = values.pop("base", None)
+    if base is None:
+        return values
+    if not isinstance(base, str) or not base:
+        raise ValueError(f"{path}: 'base' must name another config file, got {base!r}")
+    merged = _config_values(path.parent / base, (*chain, path.resolve()))
+    merged.update(values)
+    return merged
+
+
+def load_train_config(path: Path, overrides: dict[str, Any]) -> TrainConfig:
+    """The TrainConfig of a YAML file (see `_config_values` for its `base` key), with overrides not None."""
+    values = _config_values(path)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return TrainConfig.from_dict(values)
+
+
+def _log_line(line: str) -> None:
+    # Flushed, so that progress shows in a log file while the run goes on.
+    print(line, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="train_encoder", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, required=True, help="training options (YAML), see config/")
+    parser.add_argument("--data", type=Path, required=True, help="training set from build_dataset")
+    parser.add_argument("--out", type=Path, required=True, help="run directory (state.pt, encoder.pt)")
+    parser.add_argument("--steps", type=int, default=None, help="override the number of steps")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        config = load_train_config(args.config, {"steps": args.steps})
+        data = TrainingSet.load(args.data)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"[train_encoder] error: {exc}", file=sys.stderr)
+        return 1
+    sampler = make_sampler(data, config.kind, config.rooms_per_batch, config.frame_pairs_per_batch)
+    if config.hard_negatives_per_batch:
+        try:
+            triplets = RetrievalSet.load(config.hard_negatives)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"[train_encoder] error: hard negatives: {exc}", file=sys.stderr)
+            return 1
+        # Hard negatives may come from more training rooms than the MoCo pairs, never from val or test.
+        try:
+            check_split(
+                sorted(set(triplets.room.tolist())), {"train"}, f"hard negatives {config.hard_negatives}"
+            )
+        except ValueError as exc:
+            print(
+                f"[train_encoder] error: {exc}; build them with build_retrieval_set --split train",
+                file=sys.stderr,
+            )
+            return 1
+        try:
+            sampler = with_hard_negatives(
+                sampler,
+                data,
+                triplets,
+                config.hard_negatives_per_batch,
+                config.turn_round_fraction,
+                config.small_shift_weight,
+                config.small_shift_px,
+            )
+        except ValueError as exc:
+            print(f"[train_encoder] error: hard negatives {config.hard_negatives}: {exc}", file=sys.stderr)
+            return 1
+        print(
+            f"[train_encoder] {config.hard_negatives_per_batch} hard-negative triplets per batch from "
+            f"{config.hard_negatives} ({len(triplets)} triplets)",
+            flush=True,
+        )
+        if config.turn_round_fraction:
+            movable = int(triplets.has_moved_query.sum())
+            print(
+                f"[train_encoder] turning {config.turn_round_fraction:.0%} of the {movable} triplets with a "
+                f"moved query round ({config.turn_round_fraction * movable / len(triplets):.0%} of all)",
+                flush=True,
+            )
+    if config.crop_min_scale < 1.0:
+        print(
+            f"[train_encoder] random crops of side {config.crop_min_scale:.0%}-100 % of each frame, "
+            "each holding its pair",
+            flush=True,
+        )
+    state = args.out / "state.pt"
+    if state.is_file():
+        trainer = MocoTrainer.resume(state, sampler, log=_log_line, steps=config.steps)
+        print(f"[train_encoder] resuming {state} at step {trainer.step}/{trainer.config.steps}", flush=True)
+    else:
+        trainer = MocoTrainer(config, sampler, log=_log_line)
+    print(
+        f"[train_encoder] {config.kind} encoder '{config.encoder}' on {args.data} "
+        f"({data.num_frames} frames), device {trainer.device}, bf16 {trainer.bf16} ({config.bf16}), "
+        f"{torch.get_num_threads()} threads",
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    trainer.train(state)
+    elapsed = time.perf_counter() - t0
+    extra = {
+        "kind": config.kind,
+        "train_config": {k: v for k, v in trainer.state()["train_config"].items()},
+        "steps": trainer.step,
+        "final_loss_mean_100": float(np.mean(trainer.losses[-100:])) if trainer.losses else None,
+        "data": str(args.data),
+        "data_meta": {k: v for k, v in data.meta.items() if isinstance(v, int | float | str | list)},
+        "train_seconds_this_run": elapsed,
+        "hardware": f"{platform.machine()} {platform.processor() or ''}".strip()
+        + (f", {torch.cuda.get_device_name()}" if trainer.device.type == "cuda" else ", CPU"),
+        "torch": torch.__version__,
+    }
+    out = save_checkpoint(
+        args.out / "encoder.pt", trainer.query.float().eval(), trainer.encoder_config, extra
+    )
+    print(f"[train_encoder] wrote {out} after {trainer.step} steps ({elapsed / 60:.1f} min this run)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
