@@ -2,163 +2,46 @@
 
 `build_training_set` captures `configurations` x `poses` random-pose frames per training room
 (`sim.captures.capture_room`), keeps the boxes of at least 0.8% of the image (the paper's training cut) and
-writes everything into ONE .npz (no pickle): every frame as JPEG bytes, concatenated, with offsets; per-frame
-(room, configuration, pose) arrays; per-box arrays (frame, box, instance id, pickupable), sorted by frame; and
-a JSON metadata member. `TrainingSet.load` reads it back and precomputes the positive groups for MoCo:
+writes everything into ONE .npz (`datasets.npz`): every frame as JPEG bytes, concatenated, with offsets;
+per-frame (room, configuration, pose) arrays; per-box arrays (frame, box, instance id, pickupable), sorted by
+frame; and a JSON metadata member. `TrainingSet.load` reads it back and precomputes the positive groups for
+MoCo (`datasets.groups`):
 
 - scene positives: the same ORDERED pair of instances (i, j) in the same (room, configuration), seen from two
   different frames; i == j are node groups, i != j edge groups; batches alternate nodes and edges 50/50;
 - object positives: the same instance in two different configurations of the same room.
-
-The file helpers here (`write_npz_atomic`, `read_npz`, `JpegFrames`) are shared with `model.heldout`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-import zipfile
-from collections import OrderedDict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
-from datetime import UTC, datetime
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from csr_ros.atomic_file import atomic_write
+from csr_ros.datasets.groups import frame_box_starts, object_groups, scene_groups
+from csr_ros.datasets.npz import (
+    DEFAULT_CACHE_FRAMES,
+    DEFAULT_JPEG_QUALITY,
+    FRAME_MEMBERS,
+    DatasetError,
+    FrameStore,
+    NpzSet,
+    Progress,
+    check_split,
+    run_build,
+    set_metadata,
+    write_set,
+)
 from csr_ros.sim.captures import DEFAULT_CONFIGURATIONS, DEFAULT_POSES, capture_room
-from csr_ros.sim.rooms import split_of
 
 TRAINING_FORMAT = "csr_ros.training_set"
 TRAINING_VERSION = 1
 TRAIN_MIN_BOX_FRACTION = 0.008  # the paper drops boxes under 0.8% of the image for training
-DEFAULT_JPEG_QUALITY = 95
-DEFAULT_CACHE_FRAMES = 512  # ~75 MB of decoded 224 px frames
-
-Progress = Callable[[str], None]
-
-
-class DatasetError(ValueError):
-    """A dataset file that is missing, unreadable, of another kind or of an unsupported version."""
-
-
-# ------------------------------------------------------------------------------------------- file helpers
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY) -> bytes:
-    """JPEG bytes of an RGB (H, W, 3) uint8 image."""
-    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"expected an RGB (H, W, 3) uint8 image, got {rgb.dtype} {rgb.shape}")
-    # OpenCV encodes BGR; swap so that the file holds the true colours.
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise RuntimeError("cv2.imencode failed to encode a frame as JPEG")
-    return buf.tobytes()
-
-
-def pack_jpegs(blobs: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenated bytes (uint8) and offsets (int64, len + 1) of a list of encoded images."""
-    offsets = np.zeros(len(blobs) + 1, np.int64)
-    offsets[1:] = np.cumsum([len(b) for b in blobs])
-    data = np.frombuffer(b"".join(blobs), np.uint8) if blobs else np.zeros(0, np.uint8)
-    return data, offsets
-
-
-def metadata_array(meta: dict) -> np.ndarray:
-    """A JSON dict as a uint8 array, so that the .npz needs no pickle."""
-    return np.frombuffer(json.dumps(meta, sort_keys=True).encode("utf-8"), np.uint8)
-
-
-def write_npz_atomic(path: str | Path, arrays: dict[str, np.ndarray]) -> int:
-    """Write `arrays` to `path` (.npz, uncompressed: JPEG does not compress further) atomically; its size.
-
-    The file is written next to the target and renamed over it, so a crash never leaves a half-written
-    dataset under the final name.
-    """
-    path = Path(path)
-    with atomic_write(path) as f:
-        np.savez(f, **arrays)
-    return path.stat().st_size
-
-
-def read_npz(
-    path: str | Path, fmt: str, version: int, required: Iterable[str]
-) -> tuple[dict, dict[str, np.ndarray]]:
-    """Metadata and arrays of a dataset file, with DatasetError for anything wrong with it."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"dataset file {str(path)!r} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise DatasetError(f"dataset file {str(path)!r} is corrupt or not an .npz: {exc}") from exc
-    if "metadata" not in arrays:
-        raise DatasetError(f"dataset file {str(path)!r} has no metadata member; not a csr_ros dataset")
-    try:
-        meta = json.loads(arrays.pop("metadata").tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"dataset file {str(path)!r} has unreadable metadata: {exc}") from exc
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        got = meta.get("format") if isinstance(meta, dict) else None
-        raise DatasetError(f"dataset file {str(path)!r} holds {got!r}, expected {fmt!r}")
-    if meta.get("version") != version:
-        raise DatasetError(
-            f"dataset file {str(path)!r} is version {meta.get('version')!r}; this code reads version "
-            f"{version}; regenerate it"
-        )
-    missing = sorted(set(required) - set(arrays))
-    if missing:
-        raise DatasetError(f"dataset file {str(path)!r} lacks members {missing}")
-    return meta, arrays
-
-
-class JpegFrames:
-    """Frames stored as concatenated JPEG bytes + offsets, decoded on demand with an LRU cache."""
-
-    def __init__(self, data: np.ndarray, offsets: np.ndarray, cache_frames: int = DEFAULT_CACHE_FRAMES):
-        if offsets.ndim != 1 or offsets.size < 1 or offsets[0] != 0 or offsets[-1] != data.size:
-            raise DatasetError("frame offsets do not match the JPEG byte array")
-        if np.any(np.diff(offsets) <= 0):
-            raise DatasetError("frame offsets are not strictly increasing")
-        self._data = data
-        self._offsets = offsets
-        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
-        self.cache_frames = int(cache_frames)
-
-    def __len__(self) -> int:
-        return self._offsets.size - 1
-
-    def _one(self, k: int) -> np.ndarray:
-        hit = self._cache.get(k)
-        if hit is not None:
-            self._cache.move_to_end(k)
-            return hit
-        if not 0 <= k < len(self):
-            raise IndexError(f"frame index {k} out of range [0, {len(self)})")
-        bgr = cv2.imdecode(self._data[self._offsets[k] : self._offsets[k + 1]], cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise DatasetError(f"frame {k} is not a decodable JPEG")
-        rgb = np.ascontiguousarray(bgr[..., ::-1])
-        rgb.setflags(write=False)  # cached and shared: callers get a copy through decode()
-        if self.cache_frames > 0:
-            self._cache[k] = rgb
-            while len(self._cache) > self.cache_frames:
-                self._cache.popitem(last=False)
-        return rgb
-
-    def decode(self, frame_indices: int | Sequence[int] | np.ndarray) -> np.ndarray:
-        """RGB uint8 images (n, H, W, 3) of the given frames ((H, W, 3) for a single int)."""
-        if np.ndim(frame_indices) == 0:
-            return self._one(int(frame_indices)).copy()
-        idx = np.asarray(frame_indices, np.int64).ravel()
-        if idx.size == 0:
-            raise ValueError("decode needs at least one frame index")
-        return np.stack([self._one(int(k)) for k in idx])
 
 
 def _fmt_duration(seconds: float) -> str:
@@ -166,31 +49,6 @@ def _fmt_duration(seconds: float) -> str:
     if seconds < 90:
         return f"{seconds:.1f} s"
     return f"{int(seconds // 60)} min {int(seconds % 60):02d} s"
-
-
-def check_split(room_seeds: Sequence[int], allowed: set[str], what: str) -> list[int]:
-    """The seeds as ints; ValueError if empty, duplicated or outside the allowed splits."""
-    seeds = [int(s) for s in room_seeds]
-    if not seeds:
-        raise ValueError(f"{what} needs at least one room seed")
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"{what}: duplicate room seeds in {seeds}")
-    try:
-        outside = {s: split_of(s) for s in seeds}
-    except ValueError as exc:
-        raise ValueError(f"{what}: {exc}") from None
-    outside = {s: split for s, split in outside.items() if split not in allowed}
-    if outside:
-        listed = ", ".join(f"{s} ({split})" for s, split in list(outside.items())[:5])
-        more = f" and {len(outside) - 5} more" if len(outside) > 5 else ""
-        noun = "seed" if len(outside) == 1 else "seeds"
-        raise ValueError(
-            f"{what} takes rooms of the {'/'.join(sorted(allowed))} split only, not {noun} {listed}{more}"
-        )
-    return seeds
-
-
-# --------------------------------------------------------------------------------------------- building
 
 
 def build_training_set(
@@ -215,10 +73,7 @@ def build_training_set(
         raise ValueError(f"jpeg_quality must be in [1, 100], got {jpeg_quality!r}")
     say = progress or (lambda _msg: None)
     start = time.monotonic()
-    blobs: list[bytes] = []
-    frame_room: list[int] = []
-    frame_conf: list[int] = []
-    frame_pose: list[tuple[float, float, float, float]] = []
+    store = FrameStore(jpeg_quality)
     box_frame: list[np.ndarray] = []
     box_xyxy: list[np.ndarray] = []
     box_inst: list[np.ndarray] = []
@@ -230,12 +85,7 @@ def build_training_set(
             # capture_room applies the cut already; re-applying it makes the file's guarantee explicit.
             area = (cap.boxes[:, 2] - cap.boxes[:, 0]) * (cap.boxes[:, 3] - cap.boxes[:, 1])
             keep = area >= min_area
-            k = len(blobs)
-            blobs.append(encode_jpeg(cap.rgb, jpeg_quality))
-            frame_room.append(seed)
-            frame_conf.append(cap.configuration)
-            p = cap.pose
-            frame_pose.append((p.x, p.y, p.yaw_deg, p.horizon_deg))
+            k = store.add(seed, cap.configuration, cap)
             box_frame.append(np.full(int(keep.sum()), k, np.int32))
             box_xyxy.append(cap.boxes[keep].astype(np.float32))
             box_inst.append(cap.instance_ids[keep].astype(np.int32))
@@ -244,183 +94,45 @@ def build_training_set(
         elapsed = time.monotonic() - start
         eta = elapsed / (r + 1) * (len(seeds) - r - 1)
         say(
-            f"build_training_set: room {r + 1}/{len(seeds)} (seed {seed}): {len(blobs)} frames, "
+            f"build_training_set: room {r + 1}/{len(seeds)} (seed {seed}): {len(store)} frames, "
             f"{n_boxes} boxes, elapsed {_fmt_duration(elapsed)}, ETA {_fmt_duration(eta)}"
         )
-    data, offsets = pack_jpegs(blobs)
     arrays = {
-        "jpeg": data,
-        "jpeg_offsets": offsets,
-        "frame_room": np.asarray(frame_room, np.int64),
-        "frame_configuration": np.asarray(frame_conf, np.int32),
-        "frame_pose": np.asarray(frame_pose, np.float32).reshape(-1, 4),
+        **store.arrays(with_moved=False),
         "box_frame": np.concatenate(box_frame) if box_frame else np.zeros(0, np.int32),
         "box_xyxy": np.concatenate(box_xyxy).reshape(-1, 4) if box_xyxy else np.zeros((0, 4), np.float32),
         "box_instance": np.concatenate(box_inst) if box_inst else np.zeros(0, np.int32),
         "box_pickupable": np.concatenate(box_pick) if box_pick else np.zeros(0, bool),
     }
-    groups = _scene_groups(arrays)
-    objects = _object_groups(arrays)
-    generation_s = time.monotonic() - start
-    meta = {
-        "format": TRAINING_FORMAT,
-        "version": TRAINING_VERSION,
-        "room_seeds": seeds,
-        "configurations": int(configurations),
-        "poses_per_configuration": int(poses),
-        "min_box_fraction": float(min_box_fraction),
-        "image_size": int(image_size),
-        "jpeg_quality": int(jpeg_quality),
-        "num_frames": len(blobs),
-        "num_boxes": n_boxes,
-        "num_node_groups": int(groups.num_nodes),
-        "num_edge_groups": int(groups.num_edges),
-        "num_object_groups": int(objects.num_groups),
-        "generation_s": round(generation_s, 3),
-        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-    }
-    arrays["metadata"] = metadata_array(meta)
-    size = write_npz_atomic(out_path, arrays)
-    meta["file_bytes"] = size
+    groups = scene_groups(arrays)
+    objects = object_groups(arrays)
+    meta = set_metadata(
+        TRAINING_FORMAT,
+        TRAINING_VERSION,
+        seeds,
+        start,
+        configurations=int(configurations),
+        poses_per_configuration=int(poses),
+        min_box_fraction=float(min_box_fraction),
+        image_size=int(image_size),
+        jpeg_quality=int(jpeg_quality),
+        num_frames=len(store),
+        num_boxes=n_boxes,
+        num_node_groups=int(groups.num_nodes),
+        num_edge_groups=int(groups.num_edges),
+        num_object_groups=int(objects.num_groups),
+    )
+    size = write_set(out_path, arrays, meta)
     say(
         f"build_training_set: wrote {out_path}: {meta['num_frames']} frames, {n_boxes} boxes "
-        f"({n_boxes / max(1, len(blobs)):.2f} per frame), {groups.num_nodes} node groups, "
+        f"({n_boxes / max(1, len(store)):.2f} per frame), {groups.num_nodes} node groups, "
         f"{groups.num_edges} edge groups, {objects.num_groups} object groups, {size / 1e6:.1f} MB, "
-        f"generated in {_fmt_duration(generation_s)}"
+        f"generated in {_fmt_duration(meta['generation_s'])}"
     )
     return meta
 
 
-# ----------------------------------------------------------------------------------------------- groups
-
-
-@dataclass(frozen=True)
-class _SceneGroups:
-    """Groups of (frame, box row i, box row j) that see the same ordered instance pair in one configuration.
-
-    Groups 0 .. num_nodes-1 are nodes (i == j), the rest edges; entries of group g are
-    entries[offsets[g]:offsets[g + 1]], each from a different frame, at least two per group.
-    """
-
-    offsets: np.ndarray
-    entries: np.ndarray  # (E, 3) int64: frame, box row i, box row j
-    num_nodes: int
-    keys: np.ndarray  # (G, 4) int64: room, configuration, instance i, instance j of each group
-
-    @property
-    def num_edges(self) -> int:
-        return self.offsets.size - 1 - self.num_nodes
-
-
-@dataclass(frozen=True)
-class _ObjectGroups:
-    """Per (room, instance) seen in >= 2 configurations: blocks of box rows, one block per configuration.
-
-    Group g owns blocks block_offsets[g]:block_offsets[g + 1]; block b owns rows[row_offsets[b]:...[b + 1]].
-    """
-
-    block_offsets: np.ndarray
-    row_offsets: np.ndarray
-    rows: np.ndarray
-
-    @property
-    def num_groups(self) -> int:
-        return self.block_offsets.size - 1
-
-
-def _frame_box_starts(box_frame: np.ndarray, num_frames: int) -> np.ndarray:
-    return np.searchsorted(box_frame, np.arange(num_frames + 1), side="left").astype(np.int64)
-
-
-def _scene_groups(a: dict[str, np.ndarray]) -> _SceneGroups:
-    num_frames = a["frame_room"].size
-    starts = _frame_box_starts(a["box_frame"], num_frames)
-    counts = np.diff(starts)
-    # All ordered pairs of box rows within each frame (n^2 per frame, i == j included).
-    pair_frames = np.repeat(np.arange(num_frames), counts**2)
-    first = np.repeat(starts[:-1], counts**2)
-    pair_start = np.repeat(np.cumsum(counts**2) - counts**2, counts**2)
-    within = np.arange(pair_frames.size) - pair_start
-    reps = np.repeat(counts, counts**2)
-    row_i = first + within // np.maximum(reps, 1)
-    row_j = first + within % np.maximum(reps, 1)
-    inst = a["box_instance"].astype(np.int64)
-    keys = np.stack(
-        [
-            (inst[row_i] != inst[row_j]).astype(np.int64),  # nodes sort first
-            a["frame_room"][pair_frames],
-            a["frame_configuration"][pair_frames].astype(np.int64),
-            inst[row_i],
-            inst[row_j],
-        ],
-        axis=1,
-    )
-    if keys.shape[0] == 0:
-        return _SceneGroups(np.zeros(1, np.int64), np.zeros((0, 3), np.int64), 0, np.zeros((0, 4), np.int64))
-    uniq, inverse, sizes = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-    # An instance appears once per frame, so a group's size is its number of distinct frames.
-    good = sizes >= 2
-    remap = np.full(uniq.shape[0], -1, np.int64)
-    remap[good] = np.arange(int(good.sum()))
-    gid = remap[inverse]
-    sel = np.nonzero(gid >= 0)[0]
-    order = sel[np.argsort(gid[sel], kind="stable")]
-    entries = np.stack([pair_frames[order], row_i[order], row_j[order]], axis=1).astype(np.int64)
-    offsets = np.zeros(int(good.sum()) + 1, np.int64)
-    offsets[1:] = np.cumsum(sizes[good])
-    num_nodes = int((uniq[good, 0] == 0).sum())
-    return _SceneGroups(offsets, entries, num_nodes, uniq[good, 1:].astype(np.int64))
-
-
-def _object_groups(a: dict[str, np.ndarray]) -> _ObjectGroups:
-    bf = a["box_frame"].astype(np.int64)
-    keys = np.stack(
-        [
-            a["frame_room"][bf],
-            a["box_instance"].astype(np.int64),
-            a["frame_configuration"][bf].astype(np.int64),
-        ],
-        axis=1,
-    )
-    if keys.shape[0] == 0:
-        return _ObjectGroups(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64))
-    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-    k = keys[order]
-    new_block = np.ones(k.shape[0], bool)
-    new_block[1:] = np.any(k[1:] != k[:-1], axis=1)
-    block_start = np.nonzero(new_block)[0]
-    block_key = k[block_start]
-    new_group = np.ones(block_key.shape[0], bool)
-    new_group[1:] = np.any(block_key[1:, :2] != block_key[:-1, :2], axis=1)
-    group_start = np.nonzero(new_group)[0]
-    blocks_per_group = np.diff(np.append(group_start, block_key.shape[0]))
-    keep_group = blocks_per_group >= 2  # seen in at least two configurations
-    block_ranges = np.append(block_start, k.shape[0])
-    rows: list[np.ndarray] = []
-    row_offsets = [0]
-    block_offsets = [0]
-    for g in np.nonzero(keep_group)[0]:
-        b0 = group_start[g]
-        for b in range(b0, b0 + blocks_per_group[g]):
-            chunk = order[block_ranges[b] : block_ranges[b + 1]]
-            rows.append(chunk)
-            row_offsets.append(row_offsets[-1] + chunk.size)
-        block_offsets.append(block_offsets[-1] + int(blocks_per_group[g]))
-    return _ObjectGroups(
-        np.asarray(block_offsets, np.int64),
-        np.asarray(row_offsets, np.int64),
-        np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, np.int64),
-    )
-
-
 # ---------------------------------------------------------------------------------------------- loading
-
-
-def _concat_pairs(a: PairIndices, b: PairIndices) -> PairIndices:
-    return PairIndices(
-        *(np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(PairIndices))
-    )
 
 
 @dataclass(frozen=True)
@@ -442,24 +154,20 @@ class PairIndices:
         return int(self.frames.size)
 
 
-_TRAINING_MEMBERS = (
-    "jpeg",
-    "jpeg_offsets",
-    "frame_room",
-    "frame_configuration",
-    "frame_pose",
-    "box_frame",
-    "box_xyxy",
-    "box_instance",
-    "box_pickupable",
-)
+def _concat_pairs(a: PairIndices, b: PairIndices) -> PairIndices:
+    return PairIndices(
+        *(np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(PairIndices))
+    )
 
 
-class TrainingSet:
+class TrainingSet(NpzSet):
     """A loaded training set: frames, boxes, and the positive groups for scene and object MoCo."""
 
+    FORMAT = TRAINING_FORMAT
+    VERSION = TRAINING_VERSION
+    MEMBERS = (*FRAME_MEMBERS, "box_frame", "box_xyxy", "box_instance", "box_pickupable")
+
     def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = DEFAULT_CACHE_FRAMES):
-        self.meta = meta
         self.frame_room = arrays["frame_room"].astype(np.int64)
         self.frame_configuration = arrays["frame_configuration"].astype(np.int64)
         self.frame_pose = arrays["frame_pose"].astype(np.float32)
@@ -478,19 +186,13 @@ class TrainingSet:
             raise DatasetError("per-box arrays have inconsistent lengths")
         if b and (np.any(np.diff(self.box_frame) < 0) or self.box_frame[0] < 0 or self.box_frame[-1] >= f):
             raise DatasetError("box frame indices are out of range or not sorted")
-        self.frames = JpegFrames(arrays["jpeg"], arrays["jpeg_offsets"].astype(np.int64), cache_frames)
+        super().__init__(meta, arrays, cache_frames)
         if len(self.frames) != f:
             raise DatasetError(f"{len(self.frames)} JPEG frames but {f} per-frame records")
-        self.frame_box_start = _frame_box_starts(self.box_frame, f)
-        self._scene = _scene_groups(arrays)
-        self._objects = _object_groups(arrays)
+        self.frame_box_start = frame_box_starts(self.box_frame, f)
+        self._scene = scene_groups(arrays)
+        self._objects = object_groups(arrays)
         self._group_index: dict[tuple[int, ...], int] | None = None
-
-    @classmethod
-    def load(cls, path: str | Path, cache_frames: int = DEFAULT_CACHE_FRAMES) -> TrainingSet:
-        """Read a file written by `build_training_set`; DatasetError if missing, corrupt, other version."""
-        meta, arrays = read_npz(path, TRAINING_FORMAT, TRAINING_VERSION, _TRAINING_MEMBERS)
-        return cls(meta, arrays, cache_frames)
 
     # ------------------------------------------------------------------------------------- statistics
 
@@ -775,25 +477,8 @@ class TrainingSet:
         config = self.frame_configuration[frames].astype(np.int64)
         return ((room * 64 + config) * 4096 + inst_i) * 4096 + inst_j
 
-    def decode(self, frame_indices: int | Sequence[int] | np.ndarray) -> np.ndarray:
-        """RGB uint8 images (n, H, W, 3) of frames (LRU-cached decoding)."""
-        return self.frames.decode(frame_indices)
 
-
-__all__ = [
-    "DatasetError",
-    "JpegFrames",
-    "PairIndices",
-    "TrainingSet",
-    "build_training_set",
-    "check_split",
-    "encode_jpeg",
-    "main",
-    "metadata_array",
-    "pack_jpegs",
-    "read_npz",
-    "write_npz_atomic",
-]
+__all__ = ["TRAINING_FORMAT", "TRAINING_VERSION", "PairIndices", "TrainingSet", "build_training_set", "main"]
 
 
 # --------------------------------------------------------------------------------------------------- CLI
@@ -814,20 +499,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.rooms < 1:
         p.error("--rooms must be >= 1")
-    try:
-        build_training_set(
-            range(args.first_seed, args.first_seed + args.rooms),
-            args.out,
-            configurations=args.configurations,
-            poses=args.poses,
-            min_box_fraction=args.min_box_fraction,
-            jpeg_quality=args.jpeg_quality,
-            progress=lambda m: print(m, flush=True),
-        )
-    except ValueError as exc:
-        print(f"build_dataset: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_build(
+        "build_dataset",
+        build_training_set,
+        range(args.first_seed, args.first_seed + args.rooms),
+        args.out,
+        configurations=args.configurations,
+        poses=args.poses,
+        min_box_fraction=args.min_box_fraction,
+        jpeg_quality=args.jpeg_quality,
+    )
 
 
 if __name__ == "__main__":

@@ -32,8 +32,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 
-from csr_ros.datasets.heldout import ObjectMatchingSet, ProbeSet, RetrievalSet
-from csr_ros.datasets.training_set import DatasetError
+from csr_ros.datasets.npz import DatasetError
+from csr_ros.datasets.object_matching import ObjectMatchingSet
+from csr_ros.datasets.probes import ProbeSet
+from csr_ros.datasets.retrieval import RetrievalSet
 from csr_ros.model.checkpoint import CheckpointError, load_checkpoint
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, get_config, make_input
 from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE

@@ -229,7 +229,9 @@ def tracking_summary(episodes: Sequence[dict[str, Any]]) -> tuple[dict[str, Any]
 
 def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[str, Any]:
     """Held-out sets of test rooms (built once, cached in out/data), then eval_representation."""
-    from csr_ros.datasets import heldout
+    from csr_ros.datasets.object_matching import main as object_matching_main
+    from csr_ros.datasets.probes import main as probe_main
+    from csr_ros.datasets.retrieval import main as retrieval_main
     from csr_ros.eval import eval_representation
 
     data = out / "data"
@@ -242,9 +244,9 @@ def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[st
     rooms = str(size.representation_rooms)
     per_room, per_class = str(size.retrieval_per_room), str(size.probe_max_per_class)
     sets = (
-        (retrieval, "retrieval triplets", heldout.retrieval_main, ["--per-room", per_room]),
-        (probes, "probe sets", heldout.probe_main, ["--max-per-class", per_class]),
-        (objects, "object-matching views (walkthrough, unshuffle)", heldout.object_matching_main, []),
+        (retrieval, "retrieval triplets", retrieval_main, ["--per-room", per_room]),
+        (probes, "probe sets", probe_main, ["--max-per-class", per_class]),
+        (objects, "object-matching views (walkthrough, unshuffle)", object_matching_main, []),
     )
     for path, what, build, options in sets:
         if not path.exists():

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from csr_ros.atomic_file import atomic_write
-from csr_ros.datasets.training_set import DatasetError, TrainingSet
+from csr_ros.datasets.npz import DatasetError
+from csr_ros.datasets.training_set import TrainingSet
 from csr_ros.model.detect import save_detector
 from csr_ros.model.detector import (
     IMAGENET_MEAN,

@@ -21,8 +21,9 @@ import numpy as np
 import torch
 import yaml
 
-from csr_ros.datasets.heldout import RetrievalSet
-from csr_ros.datasets.training_set import PairIndices, TrainingSet, check_split
+from csr_ros.datasets.npz import check_split
+from csr_ros.datasets.retrieval import RetrievalSet
+from csr_ros.datasets.training_set import PairIndices, TrainingSet
 from csr_ros.model.checkpoint import save_checkpoint
 from csr_ros.training.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
 

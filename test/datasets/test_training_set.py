@@ -1,4 +1,4 @@
-"""Encoder datasets: the training set (positives, 0.8% cut, file format) and the held-out evaluation sets."""
+"""The encoders' training set: positives, the 0.8% cut, the file format, batches."""
 
 from __future__ import annotations
 
@@ -8,35 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from csr_ros.core.types import AgentPose, Phase
-from csr_ros.datasets.heldout import (
-    PROBE_TASKS,
-    ObjectMatchingSet,
-    ProbeSet,
-    RetrievalSet,
-    build_object_matching_set,
-    build_probe_sets,
-    build_retrieval_triplets,
-    object_matching_main,
-    probe_main,
-)
-from csr_ros.datasets.training_set import DatasetError, TrainingSet, build_training_set, main, pack_jpegs
-from csr_ros.sim.boxes import boxes_from_mask
+from csr_ros.core.types import AgentPose
+from csr_ros.datasets.npz import DatasetError, pack_jpegs
+from csr_ros.datasets.training_set import TrainingSet, build_training_set, main
 from csr_ros.sim.captures import capture_room
-from csr_ros.sim.episode import make_episode
-from csr_ros.sim.rooms import configure_room, generate_room
-from csr_ros.sim.world import RoomWorld
 
 TRAIN_SEEDS = [0, 1]
 CONFS, POSES = 2, 4
 CUT = 0.008 * 224 * 224
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - w * h
-    return float(w * h / union)
 
 
 def _pose(row: np.ndarray) -> AgentPose:
@@ -228,196 +207,6 @@ def test_decode_cache_is_bounded(train_file: Path) -> None:
     ts.decode([1, 2, 3])
     assert len(ts.frames._cache) == 2
     np.testing.assert_array_equal(ts.decode(0), first)
-
-
-# ---------------------------------------------------------------------------------------------- held out
-
-
-@pytest.fixture(scope="module")
-def retrieval(tmp_path_factory: pytest.TempPathFactory) -> RetrievalSet:
-    path = tmp_path_factory.mktemp("ret") / "ret.npz"
-    build_retrieval_triplets([100_000], path, per_room=8, node_fraction=0.25, poses=12, progress=None)
-    return RetrievalSet.load(path)
-
-
-def test_retrieval_negative_moves_exactly_one_object_of_the_pair(retrieval: RetrievalSet) -> None:
-    rs = retrieval
-    assert len(rs) >= 4 and rs.is_node.any() and not rs.is_node.all()
-    assert (rs.query_frame != rs.positive_frame).all()
-    assert (rs.frame_moved[rs.negative_frame]).all() and not rs.frame_moved[rs.positive_frame].any()
-    world = RoomWorld(configure_room(generate_room(100_000), 0))
-    try:
-        for t in range(len(rs)):
-            q, p, n = rs.query_frame[t], rs.positive_frame[t], rs.negative_frame[t]
-            assert _pose(rs.frame_pose[q]) != _pose(rs.frame_pose[p])
-            np.testing.assert_array_equal(rs.frame_pose[p], rs.frame_pose[n])  # the negative is from pose B
-            i, j, moved = rs.instance_i[t], rs.instance_j[t], rs.moved_instance[t]
-            assert moved in (i, j) and world.is_pickupable(int(moved))
-            k_moved = 0 if moved == i else 1
-            assert _iou(rs.positive_boxes[t, k_moved], rs.negative_boxes[t, k_moved]) < 0.5
-            if i != j:
-                assert _iou(rs.positive_boxes[t, 1 - k_moved], rs.negative_boxes[t, 1 - k_moved]) >= 0.9
-            assert np.abs(rs.decode(p).astype(int) - rs.decode(n).astype(int)).mean() > 0.05
-            # Query and positive are the untouched room: re-rendering gives their boxes back.
-            for frame, boxes in ((q, rs.query_boxes[t]), (p, rs.positive_boxes[t])):
-                got, ids = boxes_from_mask(world.render(_pose(rs.frame_pose[frame]))[1], 0.004)
-                np.testing.assert_array_equal(got[ids == i][0], boxes[0])
-                np.testing.assert_array_equal(got[ids == j][0], boxes[1])
-    finally:
-        world.close()
-
-
-def test_retrieval_refuses_train_rooms(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="test/val split only"):
-        build_retrieval_triplets([5], tmp_path / "r.npz", progress=None)
-    with pytest.raises(DatasetError, match="does not exist"):
-        RetrievalSet.load(tmp_path / "r.npz")
-
-
-@pytest.fixture(scope="module")
-def probes(tmp_path_factory: pytest.TempPathFactory) -> ProbeSet:
-    path = tmp_path_factory.mktemp("probe") / "probe.npz"
-    build_probe_sets([200_000, 200_001], path, configurations=2, poses=10, progress=None)
-    return ProbeSet.load(path)
-
-
-def test_probe_labels_follow_the_simulator_contacts(probes: ProbeSet) -> None:
-    ps = probes
-    rng = np.random.default_rng(0)
-    picks = {
-        task: rng.choice(np.nonzero(ps.task == t)[0], 12, replace=False) for t, task in enumerate(PROBE_TASKS)
-    }
-    worlds: dict[tuple[int, int], RoomWorld] = {}
-    try:
-        for task, idx in picks.items():
-            for s in idx:
-                f = ps.frame[s]
-                key = (int(ps.frame_room[f]), int(ps.frame_configuration[f]))
-                if key not in worlds:
-                    worlds[key] = RoomWorld(configure_room(generate_room(key[0]), key[1]))
-                w = worlds[key]
-                i, j, label = int(ps.instance_i[s]), int(ps.instance_j[s]), int(ps.label[s])
-                sup = {k: w.supporting_receptacle(k) if w.is_pickupable(k) else None for k in (i, j)}
-                if task == "support":
-                    expected = 0 if sup[j] == i else 1 if sup[i] == j else 2
-                else:
-                    assert sup[i] is not None and sup[j] is not None
-                    expected = 0 if sup[i] == sup[j] else 1
-                assert label == expected, (task, i, j, sup)
-                got, ids = boxes_from_mask(w.render(_pose(ps.frame_pose[f]))[1], 0.004)
-                np.testing.assert_array_equal(got[ids == i][0], ps.box_i[s])
-                np.testing.assert_array_equal(got[ids == j][0], ps.box_j[s])
-    finally:
-        for w in worlds.values():
-            w.close()
-
-
-def test_probe_sets_are_balanced_with_an_80_20_split(probes: ProbeSet) -> None:
-    ps = probes
-    for task, classes in PROBE_TASKS.items():
-        train, test = ps.samples(task, "train"), ps.samples(task, "test")
-        n_train, n_test = np.bincount(train.labels, minlength=len(classes)), np.bincount(test.labels)
-        assert (
-            len(set(n_train.tolist())) == 1 and len(set(n_test.tolist())) == 1 and len(n_test) == len(classes)
-        )
-        per_class = n_train[0] + n_test[0]
-        assert n_train[0] == round(0.8 * per_class) and per_class >= 5
-        assert ps.num_classes(task) == len(classes)
-    assert (ps.frame_room >= 200_000).all()
-
-
-def test_probe_refuses_train_rooms_and_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(ValueError, match="test/val split only"):
-        build_probe_sets([100_000, 12], tmp_path / "p.npz", progress=None)
-    with pytest.raises(SystemExit):
-        probe_main(
-            ["--split", "val", "--rooms", "2", "--first-seed", "109999", "--out", str(tmp_path / "p.npz")]
-        )
-    assert "leave the val split" in capsys.readouterr().err
-    assert not (tmp_path / "p.npz").exists()
-
-
-@pytest.fixture(scope="module")
-def object_views(tmp_path_factory: pytest.TempPathFactory) -> ObjectMatchingSet:
-    path = tmp_path_factory.mktemp("objects") / "objects.npz"
-    build_object_matching_set([100_000], path, poses=10, views=2, progress=None)
-    return ObjectMatchingSet.load(path)
-
-
-def test_object_views_are_the_episode_walkthrough_and_unshuffle(object_views: ObjectMatchingSet) -> None:
-    ov = object_views
-    episode = make_episode(100_000)
-    assert ov.meta["across"] == "unshuffle" and len(ov) >= 10
-    state0, state1 = ov.configuration == 0, ov.configuration == 1
-    # Every instance has views in both states, at most 2 in each, each view in a frame of its own state.
-    for state in (state0, state1):
-        assert set(ov.instance[state].tolist()) == set(ov.instance.tolist())
-        assert np.bincount(ov.instance[state]).max() <= 2
-    np.testing.assert_array_equal(ov.frame_configuration[ov.frame], ov.configuration)
-    np.testing.assert_array_equal(ov.moved, np.isin(ov.instance, episode.moved))
-    assert ov.moved.any()  # room 100000's episode moves an object that both states show
-    world = RoomWorld(generate_room(100_000))
-
-    def boxes_in(phase: Phase, v: int) -> tuple[np.ndarray, np.ndarray]:
-        world.arrange_objects(episode.poses(phase))
-        return boxes_from_mask(world.render(_pose(ov.frame_pose[ov.frame[v]]))[1], 0.004)
-
-    try:
-        np.testing.assert_array_equal(ov.pickupable, [world.is_pickupable(int(i)) for i in ov.instance])
-        for state, phase, other in (
-            (state0, Phase.WALKTHROUGH, Phase.UNSHUFFLE),
-            (state1, Phase.UNSHUFFLE, Phase.WALKTHROUGH),
-        ):
-            # A few views of each state and every moved view: the box is the instance's in that state only.
-            for v in [*np.flatnonzero(state)[:3], *np.flatnonzero(state & ov.moved)]:
-                got, ids = boxes_in(phase, int(v))
-                np.testing.assert_array_equal(got[ids == ov.instance[v]][0], ov.box[v])
-                if ov.moved[v]:
-                    got, ids = boxes_in(other, int(v))
-                    there = got[ids == ov.instance[v]]
-                    assert not there.size or not np.array_equal(there[0], ov.box[v])
-    finally:
-        world.close()
-
-
-def test_object_views_across_configurations_and_bad_input(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    path = tmp_path / "conf.npz"
-    assert (
-        object_matching_main(
-            [
-                "--split",
-                "test",
-                "--rooms",
-                "1",
-                "--across",
-                "configurations",
-                "--poses",
-                "6",
-                "--out",
-                str(path),
-            ]
-        )
-        == 0
-    )
-    ov = ObjectMatchingSet.load(path)
-    assert ov.meta["across"] == "configurations" and (ov.frame_room == 200_000).all()
-    # By construction (a new configuration re-places every object): the documented meaning of `moved` there.
-    np.testing.assert_array_equal(ov.moved, ov.pickupable)
-    with pytest.raises(ValueError, match="test/val split only, not seeds 7 \\(train\\), 8 \\(train\\)"):
-        build_object_matching_set([7, 8], tmp_path / "o.npz", progress=None)
-    with pytest.raises(ValueError, match="build_object_matching_set: room seed 150000 is in no split"):
-        build_object_matching_set([150_000], tmp_path / "o.npz", progress=None)
-    with pytest.raises(ValueError, match="across must be one of"):
-        build_object_matching_set([100_000], tmp_path / "o.npz", across="poses", progress=None)
-    with pytest.raises(DatasetError, match="does not exist"):
-        ObjectMatchingSet.load(tmp_path / "o.npz")
-    with pytest.raises(DatasetError):
-        ProbeSet.load(path)  # another format
-    with pytest.raises(SystemExit):
-        object_matching_main(["--split", "val", "--rooms", "1", "--across", "x", "--out", str(tmp_path)])
-    assert "invalid choice" in capsys.readouterr().err
 
 
 def test_room_focused_scene_batches(train_set: TrainingSet) -> None:

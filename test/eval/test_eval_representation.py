@@ -9,14 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from csr_ros.datasets.heldout import (
-    ObjectMatchingSet,
-    RetrievalSet,
-    build_object_matching_set,
-    build_probe_sets,
-    build_retrieval_triplets,
-)
-from csr_ros.datasets.training_set import DatasetError, encode_jpeg, pack_jpegs
+from csr_ros.datasets.npz import DatasetError, encode_jpeg, pack_jpegs
+from csr_ros.datasets.object_matching import ObjectMatchingSet, build_object_matching_set
+from csr_ros.datasets.probes import build_probe_sets
+from csr_ros.datasets.retrieval import RetrievalSet, build_retrieval_triplets
 from csr_ros.eval import eval_representation
 from csr_ros.eval.eval_representation import (
     SHIFT_BINS_PX,

@@ -9,7 +9,8 @@ import pytest
 import torch
 import yaml
 
-from csr_ros.datasets.heldout import RetrievalSet, build_retrieval_triplets, retrieval_main
+from csr_ros.datasets.retrieval import RetrievalSet, build_retrieval_triplets
+from csr_ros.datasets.retrieval import main as retrieval_main
 from csr_ros.datasets.training_set import TrainingSet, build_training_set
 from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.training.moco import EDGE, NODE
@@ -117,7 +118,7 @@ def test_pose_seed_draws_other_views_of_the_room(turned, tmp_path: Path) -> None
 
 
 def test_a_moved_query_set_with_missing_or_misshaped_arrays_is_refused(turned) -> None:
-    from csr_ros.datasets.training_set import DatasetError
+    from csr_ros.datasets.npz import DatasetError
 
     with np.load(turned[1]) as z:
         arrays = {k: z[k] for k in z.files}
