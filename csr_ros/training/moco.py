@@ -88,14 +88,6 @@ class TrainConfig:
     # configurations, whose floor, walls and light differ, so they never ask for the pair's relation.
     hard_negatives: str = ""
     hard_negatives_per_batch: int = 0
-    # Weight of a second, two-way InfoNCE term (the positive against its own hard negative only). In the full
-    # softmax a hard negative is one of ~1,000 logits and gets a small share of the gradient.
-    hard_negative_weight: float = 0.0
-    # Share of the hard-negative triplets that have a moved query (a set built with --moved-query) turned
-    # round: query and positive after the move, negative before. Unturned, every negative moves an object
-    # away from where the room's queries show it, so an encoder that has seen the room could score how
-    # typical a layout is instead of comparing the views.
-    turn_round_fraction: float = 0.0
     # Hard negatives whose moved box shifts less than small_shift_px (of the triplet set's frame) between the
     # positive and the negative view, where encoders are near chance, are drawn small_shift_weight times as
     # often as the others (1: uniform).
@@ -119,12 +111,6 @@ class TrainConfig:
             )
         if self.hard_negatives_per_batch and (self.kind != "scene" or not self.hard_negatives):
             raise ValueError("hard_negatives_per_batch needs kind 'scene' and a hard_negatives triplet set")
-        if not self.hard_negative_weight >= 0.0:
-            raise ValueError(f"hard_negative_weight must be >= 0, got {self.hard_negative_weight}")
-        if not 0.0 <= self.turn_round_fraction <= 1.0:
-            raise ValueError(f"turn_round_fraction must be in [0, 1], got {self.turn_round_fraction}")
-        if self.turn_round_fraction and not self.hard_negatives_per_batch:
-            raise ValueError("turn_round_fraction needs hard negatives (hard_negatives_per_batch > 0)")
         if not (isinstance(self.small_shift_weight, int) and self.small_shift_weight >= 1):
             raise ValueError(f"small_shift_weight must be an integer >= 1, got {self.small_shift_weight!r}")
         if not self.small_shift_px > 0.0:
@@ -304,12 +290,6 @@ class MocoTrainer:
             parts.append(hard)
         logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
         loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
-        if hard is not None and c.hard_negative_weight > 0:
-            t = len(batch.negative_images)
-            two_way = torch.cat([l_pos[:t], hard[:t]], dim=1) / c.temperature
-            loss = loss + c.hard_negative_weight * F.cross_entropy(
-                two_way, torch.zeros(t, dtype=torch.long, device=self.device)
-            )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

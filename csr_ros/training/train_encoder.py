@@ -60,19 +60,13 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     data: TrainingSet,
     triplets: RetrievalSet,
     per_batch: int,
-    turn_round_fraction: float = 0.0,
     small_shift_weight: int = 1,
     small_shift_px: float = 40.0,
 ):
     """`base` with its batch's first `per_batch` samples replaced by triplets (query, positive key, hard
     negative) drawn from `triplets`: uniformly, or with the triplets whose moved box shifts less than
     `small_shift_px` drawn `small_shift_weight` times as often. A triplet's group is the training set's group
-    of the same pair and configuration, so a base sample of that pair is never its in-batch negative.
-
-    A share `turn_round_fraction` of the triplets that have a moved query is turned round: the query's pose
-    after the move, keyed to the negative's view, against the positive's view (the pair before the move)."""
-    if not 0.0 <= turn_round_fraction <= 1.0:
-        raise ValueError(f"turn_round_fraction must be in [0, 1], got {turn_round_fraction}")
+    of the same pair and configuration, so a base sample of that pair is never its in-batch negative."""
     if small_shift_weight < 1:
         raise ValueError(f"small_shift_weight must be >= 1, got {small_shift_weight}")
     # What is drawn: each triplet once, the small-shift ones (small_shift_weight - 1) more times.
@@ -80,10 +74,6 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     if small_shift_weight > 1:
         small = draw[triplets.moved_box_shift < small_shift_px]
         draw = np.concatenate([draw, np.repeat(small, small_shift_weight - 1)])
-    if turn_round_fraction and triplets.moved_query_frame is None:
-        raise ValueError("turning triplets round needs a triplet set built with --moved-query")
-    if turn_round_fraction and not triplets.has_moved_query.any():
-        raise ValueError("no triplet of the set has a moved query (the pair never shows after the move)")
     groups = data.scene_group_ids(
         triplets.room, np.zeros(len(triplets), np.int64), triplets.instance_i, triplets.instance_j
     )
@@ -97,13 +87,6 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
         q_frame, q_boxes = triplets.query_frame[t], triplets.query_boxes[t]
         k_frame, k_boxes = triplets.positive_frame[t], triplets.positive_boxes[t]
         n_frame, n_boxes = triplets.negative_frame[t], triplets.negative_boxes[t]
-        if turn_round_fraction:
-            turn = triplets.has_moved_query[t] & (rng.random(per_batch) < turn_round_fraction)
-            per_box = turn[:, None, None]
-            q_frame = np.where(turn, triplets.moved_query_frame[t], q_frame)
-            q_boxes = np.where(per_box, triplets.moved_query_boxes[t], q_boxes)
-            k_frame, n_frame = np.where(turn, n_frame, k_frame), np.where(turn, k_frame, n_frame)
-            k_boxes, n_boxes = np.where(per_box, n_boxes, k_boxes), np.where(per_box, k_boxes, n_boxes)
         head = PairBatch(
             triplets.decode(q_frame),
             q_boxes[:, 0],
@@ -223,7 +206,6 @@ def main(argv: list[str] | None = None) -> int:
                 data,
                 triplets,
                 config.hard_negatives_per_batch,
-                config.turn_round_fraction,
                 config.small_shift_weight,
                 config.small_shift_px,
             )
@@ -235,13 +217,6 @@ def main(argv: list[str] | None = None) -> int:
             f"{config.hard_negatives} ({len(triplets)} triplets)",
             flush=True,
         )
-        if config.turn_round_fraction:
-            movable = int(triplets.has_moved_query.sum())
-            print(
-                f"[train_encoder] turning {config.turn_round_fraction:.0%} of the {movable} triplets with a "
-                f"moved query round ({config.turn_round_fraction * movable / len(triplets):.0%} of all)",
-                flush=True,
-            )
     if config.crop_min_scale < 1.0:
         print(
             f"[train_encoder] random crops of side {config.crop_min_scale:.0%}-100 % of each frame, "

@@ -222,23 +222,3 @@ def test_hard_negative_options_are_checked() -> None:
         TrainConfig(hard_negatives="x.npz", hard_negatives_per_batch=4, kind="object")
     with pytest.raises(ValueError, match="hard_negatives_per_batch"):
         TrainConfig(hard_negatives="x.npz", hard_negatives_per_batch=65, batch_size=64)
-
-
-def test_hard_negative_weight_adds_the_two_way_term() -> None:
-    """With the weight, a negative identical to the positive adds about weight * log 2 (both logits equal)."""
-    batch = toy_sampler(np.random.default_rng(6), 16)
-    batch.negative_images, batch.negative_boxes_i, batch.negative_boxes_j = (
-        batch.key_images,
-        batch.key_boxes_i,
-        batch.key_boxes_j,
-    )
-    still = dict.fromkeys(MILD_AUGMENT, 0.0)
-    losses = []
-    for weight in (0.0, 1.0):
-        cfg = config(
-            augment=still, hard_negatives="x.npz", hard_negatives_per_batch=16, hard_negative_weight=weight
-        )
-        losses.append(MocoTrainer(cfg, lambda rng, n: batch, log=lambda s: None).train_step())
-    assert 0.5 < losses[1] - losses[0] < 0.9
-    with pytest.raises(ValueError, match="hard_negative_weight"):
-        TrainConfig(hard_negative_weight=-1.0)

@@ -131,54 +131,6 @@ def test_a_moved_query_set_with_missing_or_misshaped_arrays_is_refused(turned) -
         RetrievalSet({}, bad)
 
 
-def test_turned_triplets_swap_positive_and_negative_for_the_moved_query(files, turned) -> None:
-    data, trip = TrainingSet.load(files[0]), RetrievalSet.load(turned[1])
-
-    def batch(fraction: float, seed: int, size: int):  # noqa: ANN202 - a PairBatch
-        sampler = with_hard_negatives(
-            make_sampler(data, "scene"), data, trip, size, turn_round_fraction=fraction
-        )
-        return sampler(np.random.default_rng(seed), size)
-
-    plain, turned_batch = batch(0.0, 3, 6), batch(1.0, 3, 6)
-    shown = trip.moved_query_frame >= 0
-    drawn = np.random.default_rng(3).integers(len(trip), size=6)  # the sampler's first draw: its triplets
-    swapped = 0
-    for r, t in enumerate(drawn):
-        np.testing.assert_array_equal(plain.key_boxes_i[r], trip.positive_boxes[t, 0])
-        if not shown[t]:  # nothing to turn round with: the triplet as it is
-            for name in ("query_images", "query_boxes_i", "key_images", "key_boxes_i", "negative_images"):
-                np.testing.assert_array_equal(getattr(turned_batch, name)[r], getattr(plain, name)[r])
-            continue
-        swapped += 1
-        np.testing.assert_array_equal(turned_batch.query_images[r], trip.decode(trip.moved_query_frame[t]))
-        np.testing.assert_array_equal(turned_batch.query_boxes_i[r], trip.moved_query_boxes[t, 0])
-        np.testing.assert_array_equal(turned_batch.query_boxes_j[r], trip.moved_query_boxes[t, 1])
-        for a, b in (("key", "negative"), ("negative", "key")):
-            for field in ("images", "boxes_i", "boxes_j"):
-                got, want = getattr(turned_batch, f"{a}_{field}")[r], getattr(plain, f"{b}_{field}")[r]
-                np.testing.assert_array_equal(got, want)
-    assert swapped > 0
-    # A share between 0 and 1 turns about that share of the triplets that can turn, and no other.
-    can_turn = were_turned = 0
-    for seed in range(10):
-        t = np.random.default_rng(seed).integers(len(trip), size=64)  # the sampler's draw, as above
-        b = batch(0.5, seed, 64)
-        # A turned key is the negative view, whose moved box differs from the positive's (IoU < 0.5).
-        kept = (b.key_boxes_i == trip.positive_boxes[t, 0]).all(1) & (
-            b.key_boxes_j == trip.positive_boxes[t, 1]
-        ).all(1)
-        assert not (~kept & ~shown[t]).any()
-        can_turn += int(shown[t].sum())
-        were_turned += int((~kept).sum())
-    assert 0.35 < were_turned / can_turn < 0.65, (were_turned, can_turn)
-    with pytest.raises(ValueError, match="--moved-query"):
-        unturnable = RetrievalSet.load(turned[0])
-        with_hard_negatives(make_sampler(data, "scene"), data, unturnable, 2, turn_round_fraction=0.5)
-    with pytest.raises(ValueError, match="must be in"):
-        with_hard_negatives(make_sampler(data, "scene"), data, trip, 2, turn_round_fraction=2.0)
-
-
 def _drawn_triplets(batch, trip: RetrievalSet, count: int) -> list[int]:
     """The triplet index of each of a batch's first `count` (hard-negative) rows, found by its boxes."""
     known = np.concatenate([trip.query_boxes, trip.positive_boxes, trip.negative_boxes], axis=1)
@@ -222,34 +174,6 @@ def test_small_shift_weight_draws_the_small_shift_triplets_that_much_more_often(
         TrainConfig(small_shift_weight=3)
     with pytest.raises(ValueError, match="small_shift_px must be"):
         TrainConfig(small_shift_px=0.0)
-
-
-def test_turn_round_fraction_is_checked(
-    tmp_path: Path, files, turned, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from csr_ros.training.moco import TrainConfig
-
-    with pytest.raises(ValueError, match="turn_round_fraction must be in"):
-        TrainConfig(turn_round_fraction=1.5)
-    with pytest.raises(ValueError, match="needs hard negatives"):
-        TrainConfig(turn_round_fraction=0.5)
-    train, triplets = files  # built without --moved-query
-    cfg = _config(tmp_path, triplets, turn_round_fraction=0.5)
-    assert main(["--config", str(cfg), "--data", str(train), "--out", str(tmp_path / "run")]) == 1
-    assert "built with --moved-query" in capsys.readouterr().err
-    # A moved-query set trains, and the log says what share of all triplets is turned.
-    cfg = _config(tmp_path, turned[1], turn_round_fraction=0.5)
-    assert main(["--config", str(cfg), "--data", str(train), "--out", str(tmp_path / "ok")]) == 0
-    trip = RetrievalSet.load(turned[1])
-    movable = int((trip.moved_query_frame >= 0).sum())
-    assert f"turning 50% of the {movable} triplets with a moved query round" in capsys.readouterr().out
-    # A set where no pair shows after the move has nothing to turn.
-    with np.load(turned[1]) as z:
-        arrays = {k: z[k] for k in z.files}
-    arrays["moved_query_frame"] = np.full_like(arrays["moved_query_frame"], -1)
-    with pytest.raises(ValueError, match="no triplet of the set has a moved query"):
-        with_hard_negatives(make_sampler(TrainingSet.load(train), "scene"), TrainingSet.load(train),
-                            RetrievalSet({}, arrays), 2, turn_round_fraction=0.5)  # fmt: skip
 
 
 def _config(tmp_path: Path, triplets: Path, **extra: object) -> Path:
