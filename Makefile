@@ -76,7 +76,7 @@ test: setup
 demo: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_demo --episode bags/room200000 --out runs/demo
 
-# The evaluation suite (README "Results"): every table, results/report.md, results/report.json.
+# The evaluation suite (docs/results.md): every table, results/report.md, results/report.json.
 eval: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_eval --out results
 

@@ -130,8 +130,8 @@ def get_config(name: str) -> EncoderConfig:
         raise KeyError(f"unknown encoder config {name!r}; known: {sorted(CONFIGS)}") from None
 
 
-# The paper's setting; "fast" is the CPU-friendly candidate (PLATFORM.md: ~3.5x fewer pixels, 1/4 the
-# channels' FLOPs); "tiny" exists for tests only.
+# The paper's setting; "fast" is the CPU-friendly candidate (~3.5x fewer pixels, 1/4 the channels' FLOPs);
+# "tiny" exists for tests only.
 register_config(EncoderConfig("paper", image_size=224, width=64))
 register_config(EncoderConfig("fast", image_size=128, width=32))
 # "fast" at 192 px (2.25x the pixels): the weights are the same shapes, so it can start from a "fast" encoder.

@@ -2,7 +2,7 @@
 
 bf16 pays only where the hardware computes in it: CUDA GPUs that support it, and CPUs with AMX or
 AVX512-BF16. Elsewhere (an AVX2-only CPU, say) PyTorch emulates bf16 and falls back to slow convolution
-kernels: the shipped encoders ran 6.4x slower in bf16 than in fp32 on an AVX2 AMD EPYC (README, Speed).
+kernels: the shipped encoders ran 6.4x slower in bf16 than in fp32 on an AVX2 AMD EPYC (docs/benchmarks.md).
 """
 
 from __future__ import annotations

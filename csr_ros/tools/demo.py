@@ -195,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matmuls: threads only add stalls (see README)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matmuls: threads only stall (docs/benchmarks.md)
     recorder = [sys.executable, "-m", "csr_ros.tools.echo", *RECORDED_TOPICS, "--record",
                 str(out / "recording"), "--count", "1", "--until-topic", "/csr/plan", "--quiet"]  # fmt: skip
     launch_args = [

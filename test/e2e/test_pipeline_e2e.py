@@ -105,7 +105,7 @@ def test_graph_sizes_and_moved_objects_against_ground_truth(demo_run: tuple[Path
         assert s["frames"] == 151
         # Close to the instances seen: neither merging everything nor a node per frame.
         assert 0.5 * s["instances_seen"] <= s["nodes"] <= 2.0 * s["instances_seen"], s
-    # Which objects moved: the shipped encoders do not find them yet (README, Encoders), so this checks that
+    # Which objects moved: the shipped encoders do not find them yet (docs/results.md), so this checks that
     # the summary reports exactly what the change report flagged, against the bag's ground truth.
     changes = json.loads((out / "changes.json").read_text())
     flagged = [(m["walkthrough_node_id"], m["unshuffle_node_id"]) for m in changes["matches"] if m["moved"]]

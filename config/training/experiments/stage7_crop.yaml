@@ -1,7 +1,7 @@
 # Experiment, not shipped: the plain seventh stage (2,000 steps from the six-stage encoder on hard negatives
 # from rooms 1300-1479) with random crops of 40-100 % of each frame that keep the pair in view. It cut the
 # gap between training views and new views from 16 points to 3-4; retrieval on new rooms stayed within noise
-# (README, Encoders). crop_min_scale 0.6 gave the same.
+# (docs/encoders.md). crop_min_scale 0.6 gave the same.
 base: ../scene/06_fresh_rooms.yaml
 seed: 7
 steps: 2000

@@ -3,7 +3,7 @@
 # (1660-1839: build_retrieval_set --split train --first-seed 1660 --rooms 180 --per-room 40 --seed 10
 # --poses 60 --out data/train_triplets_1660_1839_p60.npz; 7,182 triplets, 141 MB, 34 min). On 100 val rooms
 # 65.8 % retrieval (stage 8: 65.7), on test 63.6 (65.1): at 192 px, too, fresh rooms stop paying after two
-# stages (README, Encoders).
+# stages (docs/encoders.md).
 base: ../scene/08_poses60.yaml
 seed: 10
 hard_negatives: data/train_triplets_1660_1839_p60.npz

@@ -3,7 +3,7 @@
 # stage (config/training/scene/08_poses60.yaml, through its float16 export) on hard negatives from 90 fresh training
 # rooms with 60 views each (build_retrieval_set --split train --first-seed 1660 --rooms 90 --per-room 40
 # --seed 10 --poses 60 --out data/train_triplets_1660_1749_p60.npz). On 100 val rooms 64.2 % retrieval
-# (shipped: 65.7), on test 64.1 (65.2), and no gain at the shifts under 20 px (README, Encoders).
+# (shipped: 65.7), on test 64.1 (65.2), and no gain at the shifts under 20 px (docs/encoders.md).
 base: ../scene/08_poses60.yaml
 encoder: fast192_window33
 seed: 10

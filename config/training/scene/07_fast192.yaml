@@ -2,7 +2,7 @@
 # its float16 export) fine-tuned at 192 px (encoder "fast192": the same network, 2.25x the pixels; the
 # backbone is average-pooled, so the 128-px weights carry over) for 1,000 steps on hard negatives from 180
 # training rooms no earlier stage saw (1300-1479, with moved queries). On 100 val rooms it took retrieval from
-# 61.9 to 64.6 % (README, Encoders).
+# 61.9 to 64.6 % (docs/encoders.md).
 base: 06_fresh_rooms.yaml
 encoder: fast192
 seed: 7
