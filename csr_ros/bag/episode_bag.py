@@ -1,43 +1,9 @@
 """Record one phase (walkthrough or unshuffle) of a simulator episode as a rosbag2 bag, through rosbags.
 
-A bag holds up to six topics, one message of each per step, all sharing one header stamp:
-
-- the image, in one of two forms (``image_format``), named the way image_transport names its transports:
-  - ``"raw"``: ``/camera/image_raw`` as sensor_msgs/msg/Image, encoding ``rgb8``, exact pixels;
-  - ``"jpeg"`` (default, ~10x smaller): ``/camera/image_raw/compressed`` as sensor_msgs/msg/CompressedImage,
-    JPEG at ``jpeg_quality`` (default 90), format ``"rgb8; jpeg compressed bgr8"``: the string
-    compressed_image_transport writes, so its subscribers (and rqt) decode it back to rgb8. The JPEG holds BGR
-    pixels, as every JPEG written by OpenCV-based ROS code does;
-- the depth (REP 118: planar depth, z along the optical axis, aligned pixel for pixel with the image), in one
-  of three forms (``depth_format``):
-  - ``"png"`` (default): ``/camera/depth/image_raw/compressedDepth`` as sensor_msgs/msg/CompressedImage in
-    compressed_depth_image_transport's layout: format ``"16UC1; compressedDepth png"``, data = its 12-byte
-    ConfigHeader (int32 compression format 0 = INV_DEPTH, then two float32 depth quantisation parameters,
-    unused for 16UC1 and written as 0) followed by the PNG of the 16-bit image;
-  - ``"raw"``: ``/camera/depth/image_raw`` as sensor_msgs/msg/Image, encoding ``16UC1``;
-  - ``"none"``: no depth topic.
-  Both forms hold millimetres (uint16), 0 = no reading; csr_ros.bag.reader.decode_depth reads them (and
-  32FC1 metres) back;
-- ``/camera/pose`` (``camera_pose=True``, default): geometry_msgs/msg/PoseStamped, frame_id ``"room"``, the
-  pose of the camera optical frame (frame_id ``"camera"``: x right, y down, z forward, REP 103) in the room
-  frame (csr_ros.sim.world.optical_pose), quaternion x, y, z, w;
-- ``/camera/camera_info``: sensor_msgs/msg/CameraInfo, pinhole from the field of view, plumb_bob with zero
-  distortion, R identity, P = [K | 0];
-- ``/agent/step``: csr_msgs/msg/AgentStep (episode, phase, step index, action, success, pose, end_of_phase on
-  the last step);
-- ``/csr/gt/detections``: csr_msgs/msg/DetectionArray of the ground-truth boxes (instance id, pickupable,
-  score 1.0, image size).
-
-Camera topics (image, depth, camera_info, detections) use frame_id ``"camera"``. Header stamps are
+What a bag holds (topics, message types, encodings, QoS, the per-step receive-time order) is described in
+topics.py; the messages of one step are built by messages.py. Header stamps are
 ``start_time_ns + step_index * period`` (defaults: a fixed epoch and 0.2 s, so bags are byte-for-byte
-reproducible). The bag's own receive time of each message is its header stamp plus 0-5 us in the fixed topic
-order camera_info, depth, camera pose, image, detections, agent step (absent topics leave no gap): tools
-that order by receive time (ros2 bag play, our reader) then replay one step in a defined order, with the
-AgentStep that may carry end_of_phase last.
-
-Every topic is recorded with one offered QoS profile, reliable / volatile / keep-last 10 with infinite
-deadline, lifespan and lease: a reliable publisher on replay serves both reliable and best-effort
-(sensor-data) subscribers, which a best-effort profile would not.
+reproducible).
 
 Episode metadata (object poses in both configurations, seeds, ...) goes to ``csr_episode.json`` in the bag
 directory (written atomically after the bag is closed), and the same JSON, compact, is stored in
@@ -53,59 +19,51 @@ import json
 import math
 import os
 import shutil
-import struct
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
-import cv2
 import numpy as np
-from rosbags.interfaces import (
-    Connection,
-    Qos,
-    QosDurability,
-    QosHistory,
-    QosLiveliness,
-    QosReliability,
-    QosTime,
-)
+from rosbags.interfaces import Connection
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from csr_ros.atomic_file import atomic_write
+from csr_ros.bag.encoding import DEFAULT_JPEG_QUALITY, DEPTH_ENCODING
+from csr_ros.bag.messages import (
+    agent_step_msg,
+    camera_info_msg,
+    camera_pose_msg,
+    depth_msg,
+    detections_msg,
+    image_msg,
+)
+from csr_ros.bag.topics import (
+    AGENT_STEP_TOPIC,
+    AGENT_STEP_TYPE,
+    CAMERA_INFO_TOPIC,
+    CAMERA_INFO_TYPE,
+    CAMERA_POSE_TOPIC,
+    COMPRESSED_DEPTH_TOPIC,
+    COMPRESSED_IMAGE_TOPIC,
+    COMPRESSED_IMAGE_TYPE,
+    CUSTOM_DATA_KEY,
+    DEPTH_TOPIC,
+    DETECTION_ARRAY_TYPE,
+    EPISODE_FILE,
+    GT_DETECTIONS_TOPIC,
+    IMAGE_TOPIC,
+    IMAGE_TYPE,
+    MAX_TOPICS_PER_STEP,
+    OFFERED_QOS,
+    POSE_STAMPED_TYPE,
+    TOPIC_ORDER_OFFSET_NS,
+)
 from csr_ros.bag.typestore import csr_typestore
-from csr_ros.core.geometry import ROOM_FRAME_ID, quaternion_from_pose
+from csr_ros.core.geometry import ROOM_FRAME_ID
 from csr_ros.core.types import Phase
 from csr_ros.sim.types import Observation
 
-IMAGE_TOPIC = "/camera/image_raw"
-COMPRESSED_IMAGE_TOPIC = "/camera/image_raw/compressed"
-CAMERA_INFO_TOPIC = "/camera/camera_info"
-AGENT_STEP_TOPIC = "/agent/step"
-GT_DETECTIONS_TOPIC = "/csr/gt/detections"
-DEPTH_TOPIC = "/camera/depth/image_raw"
-COMPRESSED_DEPTH_TOPIC = "/camera/depth/image_raw/compressedDepth"
-CAMERA_POSE_TOPIC = "/camera/pose"
-
-IMAGE_TYPE = "sensor_msgs/msg/Image"
-COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
-CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
-AGENT_STEP_TYPE = "csr_msgs/msg/AgentStep"
-DETECTION_ARRAY_TYPE = "csr_msgs/msg/DetectionArray"
-POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
-
-CAMERA_FRAME_ID = "camera"
-JPEG_FORMAT = "rgb8; jpeg compressed bgr8"
-COMPRESSED_DEPTH_FORMAT = "16UC1; compressedDepth png"
-DEPTH_ENCODING = "16UC1"  # millimetres, 0 = no reading
-# compressed_depth_image_transport's ConfigHeader: enum compressionFormat (int32; INV_DEPTH = 0) and float
-# depthParam[2] (the inverse-depth quantisation, used only for 32FC1), little-endian, no padding: 12 bytes.
-DEPTH_CONFIG_HEADER = struct.Struct("<iff")
-# zlib level of recorded depth PNGs. 9 is the smallest (bags/ has a size limit) but slow: a 224 x 224 noisy
-# frame takes ~40 ms at 9, ~3 ms at 6 (+5% bytes), ~1.5 ms at 3 (+24%); live publishers pass a lower level.
-DEPTH_PNG_COMPRESSION = 9
-EPISODE_FILE = "csr_episode.json"
-CUSTOM_DATA_KEY = "csr_episode"
 EPISODE_FORMAT = "csr_episode"
 EPISODE_FORMAT_VERSION = 2  # 2: depth, camera pose and depth_noise fields
 
@@ -113,10 +71,6 @@ EPISODE_FORMAT_VERSION = 2  # 2: depth, camera pose and depth_noise fields
 DEFAULT_START_TIME_NS = 1_704_067_200 * 1_000_000_000
 DEFAULT_PERIOD_S = 0.2
 DEFAULT_FOV_DEG = 90.0
-DEFAULT_JPEG_QUALITY = 90
-# Receive-time offset between the topics of one step (see the module docstring).
-TOPIC_ORDER_OFFSET_NS = 1_000
-MAX_TOPICS_PER_STEP = 6
 
 StorageName = Literal["mcap", "sqlite3"]
 ImageFormat = Literal["jpeg", "raw"]
@@ -125,19 +79,6 @@ STORAGES: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP, "sqlite3": Sto
 IMAGE_FORMATS = ("jpeg", "raw")
 DEPTH_FORMATS = ("png", "raw", "none")
 
-# rmw's "infinite" duration as Fast DDS reports it, which is what rosbag2 (Jazzy) records.
-_INFINITE = QosTime(9_223_372_036, 854_775_807)
-OFFERED_QOS = Qos(
-    QosHistory.KEEP_LAST,
-    10,
-    QosReliability.RELIABLE,
-    QosDurability.VOLATILE,
-    _INFINITE,
-    _INFINITE,
-    QosLiveliness.AUTOMATIC,
-    _INFINITE,
-    False,
-)
 # Files a bag directory may hold; overwrite=True removes a directory only if it holds nothing else.
 _BAG_FILE_SUFFIXES = (".mcap", ".db3", ".db3-journal", ".db3-wal", ".db3-shm", ".yaml", ".json", ".tmp")
 
@@ -191,33 +132,6 @@ def to_jsonable(value: Any) -> Any:
     raise TypeError(
         f"episode metadata value of type {type(value).__name__} is not JSON-serialisable: {value!r}"
     )
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY) -> np.ndarray:
-    """JPEG bytes (uint8) of an RGB image, as the bags store it (OpenCV encodes BGR: "compressed bgr8")."""
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
-    )
-    if not ok:
-        raise RuntimeError("OpenCV failed to JPEG-encode the image")
-    return buf.reshape(-1)
-
-
-def depth_to_mm(depth: np.ndarray) -> np.ndarray:
-    """(H, W) uint16 millimetres of float metres (0 for no reading, NaN, negative; clipped at 65.535 m)."""
-    d = np.asarray(depth, np.float64)
-    mm = np.where(np.isfinite(d) & (d > 0.0), np.rint(d * 1000.0), 0.0)
-    return np.clip(mm, 0, 65535).astype(np.uint16)
-
-
-def encode_compressed_depth(depth: np.ndarray, level: int = DEPTH_PNG_COMPRESSION) -> np.ndarray:
-    """compressedDepth payload (uint8) of float metres: the 12-byte ConfigHeader, then a 16-bit PNG of mm
-    (zlib `level` 0-9)."""
-    ok, png = cv2.imencode(".png", depth_to_mm(depth), [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
-    if not ok:
-        raise RuntimeError("OpenCV failed to PNG-encode the depth image")
-    header = np.frombuffer(DEPTH_CONFIG_HEADER.pack(0, 0.0, 0.0), np.uint8)
-    return np.concatenate([header, png.reshape(-1)])
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -368,126 +282,7 @@ class EpisodeBagWriter:
         else:
             self.abort()
 
-    # -- messages ------------------------------------------------------------------------------------------
-
-    def _header(self, stamp_ns: int, frame_id: str) -> Any:
-        t = self._types
-        stamp = t["builtin_interfaces/msg/Time"](
-            sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000
-        )
-        return t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
-
-    def _camera_info(self, stamp_ns: int, width: int, height: int) -> Any:
-        t = self._types
-        k = camera_matrix(width, height, self.fov_deg)
-        p = np.hstack([k, np.zeros((3, 1))])
-        roi = t["sensor_msgs/msg/RegionOfInterest"](
-            x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
-        )
-        return t[CAMERA_INFO_TYPE](
-            header=self._header(stamp_ns, CAMERA_FRAME_ID),
-            height=height,
-            width=width,
-            distortion_model="plumb_bob",
-            d=np.zeros(5),
-            k=k.reshape(-1),
-            r=np.eye(3).reshape(-1),
-            p=p.reshape(-1),
-            binning_x=0,
-            binning_y=0,
-            roi=roi,
-        )
-
-    def _image(self, stamp_ns: int, rgb: np.ndarray) -> Any:
-        header = self._header(stamp_ns, CAMERA_FRAME_ID)
-        if self.image_format == "raw":
-            height, width = rgb.shape[:2]
-            return self._types[IMAGE_TYPE](
-                header=header,
-                height=height,
-                width=width,
-                encoding="rgb8",
-                is_bigendian=0,
-                step=width * 3,
-                data=np.ascontiguousarray(rgb).reshape(-1),
-            )
-        data = encode_jpeg(rgb, self.jpeg_quality)
-        return self._types[COMPRESSED_IMAGE_TYPE](header=header, format=JPEG_FORMAT, data=data)
-
-    def _depth(self, stamp_ns: int, depth: np.ndarray) -> Any:
-        header = self._header(stamp_ns, CAMERA_FRAME_ID)
-        if self.depth_format == "raw":
-            mm = depth_to_mm(depth)
-            height, width = mm.shape
-            return self._types[IMAGE_TYPE](
-                header=header,
-                height=height,
-                width=width,
-                encoding=DEPTH_ENCODING,
-                is_bigendian=0,
-                step=width * 2,
-                data=np.frombuffer(mm.astype("<u2").tobytes(), np.uint8),
-            )
-        return self._types[COMPRESSED_IMAGE_TYPE](
-            header=header, format=COMPRESSED_DEPTH_FORMAT, data=encode_compressed_depth(depth)
-        )
-
-    def _camera_pose(self, stamp_ns: int, t_room_camera: np.ndarray) -> Any:
-        t = self._types
-        p, q = quaternion_from_pose(t_room_camera)
-        pose = t["geometry_msgs/msg/Pose"](
-            position=t["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
-            orientation=t["geometry_msgs/msg/Quaternion"](
-                x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
-            ),
-        )
-        return t[POSE_STAMPED_TYPE](header=self._header(stamp_ns, ROOM_FRAME_ID), pose=pose)
-
-    def _detections(self, stamp_ns: int, obs: Observation, boxes: np.ndarray, width: int, height: int) -> Any:
-        t = self._types
-        detection = t["csr_msgs/msg/Detection"]
-        detections = [
-            detection(
-                x_min=float(b[0]),
-                y_min=float(b[1]),
-                x_max=float(b[2]),
-                y_max=float(b[3]),
-                score=1.0,
-                instance_id=int(i),
-                pickupable=bool(p),
-                # Ground-truth boxes are 2D; the detector node lifts them with the bag's depth and pose.
-                position=t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
-                extent=0.0,
-                position_valid=False,
-            )
-            for b, i, p in zip(boxes, obs.instance_ids, obs.pickupable, strict=True)
-        ]
-        return t[DETECTION_ARRAY_TYPE](
-            header=self._header(stamp_ns, CAMERA_FRAME_ID),
-            image_width=width,
-            image_height=height,
-            detections=detections,
-            view=_no_view(t),
-        )
-
-    def _agent_step(self, stamp_ns: int, obs: Observation, end_of_phase: bool) -> Any:
-        t = self._types
-        pose = t["csr_msgs/msg/AgentPose"](
-            x=float(obs.pose.x),
-            y=float(obs.pose.y),
-            yaw_deg=float(obs.pose.yaw_deg),
-            horizon_deg=float(obs.pose.horizon_deg),
-        )
-        return t[AGENT_STEP_TYPE](
-            header=self._header(stamp_ns, ""),
-            episode_id=self.episode_id,
-            phase=int(self.phase),
-            step_index=int(obs.step),
-            action=str(obs.action),
-            action_success=bool(obs.action_success),
-            pose=pose,
-            end_of_phase=bool(end_of_phase),
-        )
+    # -- writing -------------------------------------------------------------------------------------------
 
     def _check(self, obs: Observation) -> np.ndarray:
         rgb = obs.rgb
@@ -553,16 +348,20 @@ class EpisodeBagWriter:
         height, width = obs.rgb.shape[:2]
         stamp = self.start_time_ns + int(obs.step) * self.period_ns
         store = csr_typestore()
+        t = self._types
         # Built and serialised before writing anything, so that a bad observation leaves the bag unchanged.
-        messages = [(CAMERA_INFO_TOPIC, self._camera_info(stamp, width, height))]
+        k = camera_matrix(width, height, self.fov_deg)
+        messages = [(CAMERA_INFO_TOPIC, camera_info_msg(t, stamp, k, width, height))]
         if self.depth_topic is not None:
-            messages.append((self.depth_topic, self._depth(stamp, obs.depth)))
+            messages.append((self.depth_topic, depth_msg(t, stamp, obs.depth, self.depth_format)))
         if self.camera_pose:
-            messages.append((CAMERA_POSE_TOPIC, self._camera_pose(stamp, np.asarray(obs.camera_pose, float))))
+            messages.append(
+                (CAMERA_POSE_TOPIC, camera_pose_msg(t, stamp, np.asarray(obs.camera_pose, float)))
+            )
         messages += [
-            (self.image_topic, self._image(stamp, obs.rgb)),
-            (GT_DETECTIONS_TOPIC, self._detections(stamp, obs, boxes, width, height)),
-            (AGENT_STEP_TOPIC, self._agent_step(stamp, obs, end_of_phase)),
+            (self.image_topic, image_msg(t, stamp, obs.rgb, self.image_format, self.jpeg_quality)),
+            (GT_DETECTIONS_TOPIC, detections_msg(t, stamp, obs, boxes, width, height)),
+            (AGENT_STEP_TOPIC, agent_step_msg(t, stamp, obs, self.episode_id, self.phase, end_of_phase)),
         ]
         payloads = [
             (self._connections[topic], store.serialize_cdr(msg, self._connections[topic].msgtype))
@@ -635,17 +434,6 @@ class EpisodeBagWriter:
                 writer.abort()
             finally:
                 shutil.rmtree(self.path, ignore_errors=True)
-
-
-def _no_view(t: Any) -> Any:
-    """An empty csr_msgs/CameraView (valid false): the recorded boxes carry no view of their own."""
-    point = t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0)
-    quat = t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
-    return t["csr_msgs/msg/CameraView"](
-        valid=False, frame_id="", pose=t["geometry_msgs/msg/Pose"](position=point, orientation=quat),
-        fx=0.0, fy=0.0, cx=0.0, cy=0.0, width=0, height=0, depth_grid_width=0, depth_grid_height=0,
-        depth_mm=np.zeros(0, np.uint16),
-    )  # fmt: skip
 
 
 def write_episode_bags(

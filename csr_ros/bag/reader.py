@@ -32,14 +32,14 @@ import yaml
 from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.serde import SerdeError
 
-from csr_ros.bag.episode_bag import (
+from csr_ros.bag.encoding import DEPTH_CONFIG_HEADER
+from csr_ros.bag.topics import (
     AGENT_STEP_TOPIC,
     CAMERA_INFO_TOPIC,
     CAMERA_POSE_TOPIC,
     COMPRESSED_DEPTH_TOPIC,
     COMPRESSED_IMAGE_TOPIC,
     CUSTOM_DATA_KEY,
-    DEPTH_CONFIG_HEADER,
     DEPTH_TOPIC,
     EPISODE_FILE,
     GT_DETECTIONS_TOPIC,

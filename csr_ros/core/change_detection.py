@@ -35,7 +35,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from csr_ros.core.geometry import views_seeing
-from csr_ros.core.scene_graph import SceneGraph, hungarian_match, validate_threshold
+from csr_ros.core.matching import hungarian_match, validate_threshold
+from csr_ros.core.scene_graph import SceneGraph
 
 __all__ = [
     "EVIDENCE_DISPLACED",

@@ -14,8 +14,9 @@ from typing import Any
 import numpy as np
 
 from csr_ros.core.local_graph import LocalGraph
+from csr_ros.core.matching import GeometricMatching
 from csr_ros.core.persistence import GraphFileError, load_graphs, save_graphs
-from csr_ros.core.scene_graph import GeometricMatching, SceneGraph, UpdateResult
+from csr_ros.core.scene_graph import SceneGraph, UpdateResult
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import AgentPose, Phase
 

@@ -5,7 +5,8 @@ from (poses equal within 0.1 m and 10 deg are one state) and whose edges are the
 the agent from one pose to another. The walkthrough and unshuffle graphs are fused at their shared start
 state, and breadth-first search over the fused graph plans rearrangement (see planner.py).
 
-Pure Python / numpy: no ROS and no torch import here.
+The array form used for persistence (`to_arrays` / `from_arrays`) is described and validated in
+state_graph_arrays.py. Pure Python / numpy: no ROS and no torch import here.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from csr_ros.core.state_graph_arrays import ACTION_INDEX, read_header, read_states, state_graph_to_arrays
 from csr_ros.core.types import ACTIONS, INVERSE_ACTIONS, NAVIGATION_ACTIONS, AgentPose, Phase
 
 __all__ = [
@@ -35,10 +37,7 @@ DEFAULT_ROTATION_TOLERANCE_DEG = 10.0
 # (0.4 - 0.3 evaluates to 0.10000000000000003, which must still count as "0.1 m apart").
 _SLACK = 1e-9
 
-_FORMAT = "csr_ros.state_graph"
-_VERSION = 1
 _NAV_INDEX: dict[str, int] = {a: i for i, a in enumerate(NAVIGATION_ACTIONS)}
-_ACTION_INDEX: dict[str, int] = {a: i for i, a in enumerate(ACTIONS)}
 
 
 def _yaw_difference_deg(a: float, b: float) -> float:
@@ -293,7 +292,7 @@ class StateGraph:
         Pickup and Place add no transition (the agent did not move). An action outside ACTIONS: ValueError.
         """
         phase = _as_phase(phase)
-        if action is not None and action not in _ACTION_INDEX:
+        if action is not None and action not in ACTION_INDEX:
             raise ValueError(f"unknown action {action!r}; expected one of {list(ACTIONS)}")
         ids = _as_node_ids(visible_node_ids)
         if previous_state is not None:
@@ -383,174 +382,24 @@ class StateGraph:
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """Plain (JSON-able metadata, numeric arrays) form of the graph; from_arrays inverts it exactly.
 
-        Arrays: poses (n, 4) float64 [x, y, yaw, horizon]; state_phase_mask (n,) uint8, bit p set when the
-        state holds a visible set for phase p (possibly empty); per phase (name in lower case)
-        visible_offsets_<phase> (n + 1,) int64 and visible_ids_<phase> int64, sorted within each state
-        (CSR layout); transitions (k, 3) int64 [source, target, index into ACTIONS];
-        transition_inferred (k,) uint8. Transitions are in transitions() order.
+        The layout is described in state_graph_arrays.py.
         """
-        n = len(self._states)
-        poses = np.empty((n, 4), dtype=np.float64)
-        mask = np.zeros(n, dtype=np.uint8)
-        for s in self._states:
-            p = s.pose
-            poses[s.id] = (p.x, p.y, p.yaw_deg, p.horizon_deg)
-            for phase in s.visible:
-                mask[s.id] |= 1 << int(phase)
-        arrays: dict[str, np.ndarray] = {"poses": poses, "state_phase_mask": mask}
-        for phase in Phase:
-            offsets = np.zeros(n + 1, dtype=np.int64)
-            chunks: list[list[int]] = []
-            for s in self._states:
-                ids = sorted(s.visible.get(phase, ()))
-                chunks.append(ids)
-                offsets[s.id + 1] = offsets[s.id] + len(ids)
-            flat = [i for c in chunks for i in c]
-            arrays[f"visible_offsets_{phase.name.lower()}"] = offsets
-            arrays[f"visible_ids_{phase.name.lower()}"] = np.asarray(flat, dtype=np.int64).reshape(-1)
-        trs = self.transitions()
-        tr_arr = np.asarray(
-            [(t.source, t.target, _ACTION_INDEX[t.action]) for t in trs], dtype=np.int64
-        ).reshape(-1, 3)
-        arrays["transitions"] = tr_arr
-        arrays["transition_inferred"] = np.asarray([t.inferred for t in trs], dtype=np.uint8).reshape(-1)
-        meta: dict[str, Any] = {
-            "format": _FORMAT,
-            "version": _VERSION,
-            "position_tolerance_m": self._pos_tol,
-            "rotation_tolerance_deg": self._rot_tol,
-            "start_state": self._start_state,
-            "conflicts": self._conflicts,
-            "num_states": n,
-            "num_transitions": len(trs),
-            "phases": [p.name for p in Phase],
-            "actions": list(ACTIONS),
-        }
-        return meta, arrays
+        return state_graph_to_arrays(self)
 
     @classmethod
     def from_arrays(cls, meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> StateGraph:
         """Rebuild a graph from to_arrays output, validating everything (ValueError on any inconsistency)."""
-        if not isinstance(meta, Mapping):
-            raise ValueError(f"state graph metadata must be a mapping, got {type(meta).__name__}")
-        for key in (
-            "position_tolerance_m",
-            "rotation_tolerance_deg",
-            "start_state",
-            "conflicts",
-            "num_states",
-        ):
-            if key not in meta:
-                raise ValueError(f"state graph metadata is missing {key!r}")
-        if meta.get("format", _FORMAT) != _FORMAT:
-            raise ValueError(f"not a state graph: format is {meta.get('format')!r}, expected {_FORMAT!r}")
-        if meta.get("version", _VERSION) != _VERSION:
-            raise ValueError(f"unsupported state graph version {meta.get('version')!r} (expected {_VERSION})")
-        if "actions" in meta and list(meta["actions"]) != list(ACTIONS):
-            raise ValueError(
-                f"state graph action vocabulary {meta['actions']!r} differs from {list(ACTIONS)}"
-            )
-
+        read_header(meta)
         graph = cls(meta["position_tolerance_m"], meta["rotation_tolerance_deg"])
-        n = _meta_int(meta, "num_states")
-        conflicts = _meta_int(meta, "conflicts")
-
-        poses = _get_array(arrays, "poses", "f")
-        if poses.shape != (n, 4):
-            raise ValueError(f"poses must have shape ({n}, 4), got {poses.shape}")
-        if not np.all(np.isfinite(poses)):
-            raise ValueError("poses contain NaN or infinite values")
-        mask = _get_array(arrays, "state_phase_mask", "iu")
-        if mask.shape != (n,):
-            raise ValueError(f"state_phase_mask must have shape ({n},), got {mask.shape}")
-        if np.any(mask < 0) or np.any(mask >= (1 << len(Phase))):
-            raise ValueError("state_phase_mask has bits for unknown phases")
-
-        visible: list[dict[Phase, set[int]]] = [{} for _ in range(n)]
-        for i in range(n):
-            for phase in Phase:
-                if int(mask[i]) >> int(phase) & 1:
-                    visible[i][phase] = set()
-        for phase in Phase:
-            name = phase.name.lower()
-            offsets = _get_array(arrays, f"visible_offsets_{name}", "iu")
-            ids = _get_array(arrays, f"visible_ids_{name}", "iu")
-            if offsets.shape != (n + 1,):
-                raise ValueError(f"visible_offsets_{name} must have shape ({n + 1},), got {offsets.shape}")
-            if ids.ndim != 1:
-                raise ValueError(f"visible_ids_{name} must be 1-D, got shape {ids.shape}")
-            if offsets[0] != 0 or offsets[-1] != ids.shape[0] or np.any(np.diff(offsets) < 0):
-                raise ValueError(
-                    f"visible_offsets_{name} must start at 0, not decrease, end at len(visible_ids_{name})"
-                )
-            if np.any(ids < 0):
-                raise ValueError(f"visible_ids_{name} holds negative node ids")
-            for i in range(n):
-                chunk = ids[offsets[i] : offsets[i + 1]]
-                if chunk.size == 0:
-                    continue
-                if np.any(np.diff(chunk) <= 0):
-                    raise ValueError(f"visible_ids_{name} of state {i} are not strictly increasing")
-                if phase not in visible[i]:
-                    raise ValueError(f"state {i} has {name} visible ids but its phase mask lacks {name}")
-                visible[i][phase] = {int(v) for v in chunk}
-
-        for i in range(n):
-            x, y, yaw, hor = (float(v) for v in poses[i])
-            sid = graph._new_state(AgentPose(x, y, yaw, hor))
-            graph._states[sid].visible = visible[i]
-
-        start = meta["start_state"]
-        if n == 0:
-            if start is not None:
-                raise ValueError(f"start_state must be None for an empty graph, got {start!r}")
-        else:
-            start = _meta_int(meta, "start_state")
-            if not 0 <= start < n:
-                raise ValueError(f"start_state {start} out of range (graph has {n} states)")
-        graph._start_state = start
-
-        trs = _get_array(arrays, "transitions", "iu")
-        inferred = _get_array(arrays, "transition_inferred", "iub")
-        if trs.ndim != 2 or trs.shape[1] != 3:
-            raise ValueError(f"transitions must have shape (k, 3), got {trs.shape}")
-        k = trs.shape[0]
-        if inferred.shape != (k,):
-            raise ValueError(f"transition_inferred must have shape ({k},), got {inferred.shape}")
-        if "num_transitions" in meta and _meta_int(meta, "num_transitions") != k:
-            raise ValueError(f"metadata says {meta['num_transitions']} transitions, arrays hold {k}")
-        if np.any((inferred != 0) & (inferred != 1)):
-            raise ValueError("transition_inferred must hold only 0 or 1")
-        for row, flag in zip(trs.tolist(), inferred.tolist(), strict=True):
-            src, dst, a = row
-            if not (0 <= src < n and 0 <= dst < n):
-                raise ValueError(f"transition {row} references a state outside 0..{n - 1}")
-            if src == dst:
-                raise ValueError(f"transition {row} is a self-loop")
-            if not 0 <= a < len(NAVIGATION_ACTIONS):
-                raise ValueError(f"transition {row} has action index {a}, not a navigation action of ACTIONS")
-            action = ACTIONS[a]
-            if action in graph._out[src]:
-                raise ValueError(f"duplicate transition from state {src} with action {action}")
-            graph._out[src][action] = Transition(src, dst, action, bool(flag))
-        graph._conflicts = conflicts
+        loaded = read_states(meta, arrays)
+        for pose, visible in zip(loaded.poses, loaded.visible, strict=True):
+            sid = graph._new_state(pose)
+            graph._states[sid].visible = visible
+        graph._start_state = loaded.start_state
+        for src, dst, action, inferred in loaded.transitions:
+            graph._out[src][action] = Transition(src, dst, action, inferred)
+        graph._conflicts = loaded.conflicts
         return graph
-
-
-def _meta_int(meta: Mapping[str, Any], key: str) -> int:
-    v = meta[key]
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-        raise ValueError(f"metadata {key!r} must be a non-negative integer, got {v!r}")
-    return int(v)
-
-
-def _get_array(arrays: Mapping[str, np.ndarray], key: str, kinds: str) -> np.ndarray:
-    if key not in arrays:
-        raise ValueError(f"state graph arrays are missing {key!r}")
-    arr = np.asarray(arrays[key])
-    if arr.dtype.kind not in kinds:
-        raise ValueError(f"array {key!r} has dtype {arr.dtype}, expected kind in {kinds!r}")
-    return arr
 
 
 def _check_single_phase(graph: StateGraph, phase: Phase, role: str) -> None:

@@ -28,7 +28,8 @@ import numpy as np
 
 from csr_ros.config import load_node_params
 from csr_ros.core.local_graph import LocalGraph
-from csr_ros.core.scene_graph import AVERAGING_MODES, SceneGraph
+from csr_ros.core.merging import AVERAGING_MODES
+from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.eval.report import format_table, positive_int_list
 
 TARGET_NODES = 500

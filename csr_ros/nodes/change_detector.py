@@ -18,11 +18,14 @@ from rclpy.node import Node
 from std_srvs.srv import Trigger
 
 from csr_ros.core.change_detection import ChangeGeometry, detect_changes
+from csr_ros.core.matching import validate_threshold
 from csr_ros.core.phase_map import load_phase_map
-from csr_ros.core.scene_graph import SceneGraph, validate_threshold
+from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
-from csr_ros.nodes.conversions import change_report_to_msg, make_header, scene_graph_from_msg, stamp_to_ns
+from csr_ros.nodes.conversions import make_header, stamp_to_ns
+from csr_ros.nodes.graph_conversions import scene_graph_from_msg
+from csr_ros.nodes.report_conversions import change_report_to_msg
 
 WALKTHROUGH, UNSHUFFLE = int(Phase.WALKTHROUGH), int(Phase.UNSHUFFLE)
 

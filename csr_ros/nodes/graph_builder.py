@@ -35,15 +35,8 @@ from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, final_log, run_node
-from csr_ros.nodes.conversions import (
-    graph_update_to_msg,
-    local_graph_from_msg,
-    make_header,
-    pose_from_msg,
-    scene_graph_to_msg,
-    stamp_to_ns,
-    state_graph_to_msg,
-)
+from csr_ros.nodes.conversions import local_graph_from_msg, make_header, pose_from_msg, stamp_to_ns
+from csr_ros.nodes.graph_conversions import graph_update_to_msg, scene_graph_to_msg, state_graph_to_msg
 
 Slot = tuple[str, int]  # (episode_id, phase)
 

@@ -22,14 +22,9 @@ from csr_ros.core.planner import plan_rearrangement
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
-from csr_ros.nodes.conversions import (
-    make_header,
-    point_from_msg,
-    pose_from_msg,
-    rearrangement_plan_to_msg,
-    stamp_to_ns,
-    state_graph_from_msg,
-)
+from csr_ros.nodes.conversions import make_header, point_from_msg, pose_from_msg, stamp_to_ns
+from csr_ros.nodes.graph_conversions import state_graph_from_msg
+from csr_ros.nodes.report_conversions import rearrangement_plan_to_msg
 
 
 class Planner(Node):

@@ -31,7 +31,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
-from csr_ros.bag.episode_bag import (
+from csr_ros.bag.encoding import (
     COMPRESSED_DEPTH_FORMAT,
     DEPTH_ENCODING,
     JPEG_FORMAT,
@@ -58,8 +58,8 @@ from csr_ros.nodes.conversions import (
     point_from_msg,
     pose_to_msg,
     stamp_to_ns,
-    state_graph_from_msg,
 )
+from csr_ros.nodes.graph_conversions import state_graph_from_msg
 from csr_ros.nodes.pacing import InFlightWindow
 from csr_ros.sim.types import Observation
 

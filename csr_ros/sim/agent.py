@@ -25,7 +25,7 @@ import numpy as np
 from csr_ros.core.types import NAVIGATION_ACTIONS, AgentPose
 
 if TYPE_CHECKING:
-    from csr_ros.sim.rooms import RoomSpec
+    from csr_ros.sim.room_spec import RoomSpec
 
 GRID_STEP = 0.25
 AGENT_RADIUS = 0.2

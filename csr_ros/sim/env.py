@@ -37,9 +37,10 @@ from csr_ros.sim.boxes import DEFAULT_MIN_FRACTION, boxes_from_mask
 from csr_ros.sim.depth_noise import DepthNoise
 from csr_ros.sim.episode import Episode
 from csr_ros.sim.gl import mujoco
+from csr_ros.sim.mjcf import yaw_quat
 from csr_ros.sim.rooms import DROP_GAP, generate_room
 from csr_ros.sim.types import ObjectPose, Observation
-from csr_ros.sim.world import RoomWorld, yaw_quat
+from csr_ros.sim.world import RoomWorld
 
 INTERACTION_DISTANCE = 1.5
 _DROP_ROWS = (0.5, 0.6, 0.7, 0.8, 0.9)

@@ -149,7 +149,8 @@ def _check_int(name: str, value: object, lo: int, hi: int) -> int:
 
 def make_episode(room_seed: int, episode_seed: int | None = None, num_shuffled: int | None = None) -> Episode:
     """Build the room of room_seed, shuffle objects, and record both configurations (see module doc)."""
-    from csr_ros.sim.world import RoomWorld, yaw_quat  # mujoco is imported only when episodes are made
+    from csr_ros.sim.mjcf import yaw_quat
+    from csr_ros.sim.world import RoomWorld  # mujoco is imported only when episodes are made
 
     room_seed = _check_int("room_seed", room_seed, 0, MAX_SEED)
     episode_seed = (

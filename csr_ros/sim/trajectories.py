@@ -27,7 +27,7 @@ import numpy as np
 from csr_ros.core.types import NAVIGATION_ACTIONS, AgentPose, Phase
 from csr_ros.sim.agent import GRID_STEP, HORIZONS, YAWS, GridNavigator
 from csr_ros.sim.episode import Episode
-from csr_ros.sim.rooms import ReceptacleSpec
+from csr_ros.sim.room_spec import ReceptacleSpec
 from csr_ros.sim.types import Observation
 
 if TYPE_CHECKING:

@@ -17,10 +17,13 @@ from csr_ros.core.change_detection import (
 )
 from csr_ros.core.geometry import CameraView, Intrinsics
 from csr_ros.core.local_graph import LocalGraph
+from csr_ros.core.matching import GeometricMatching
+from csr_ros.core.merging import POSITION_WINDOW
 from csr_ros.core.persistence import load_graphs, save_graphs
 from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import plan_rearrangement
-from csr_ros.core.scene_graph import POSITION_WINDOW, GeometricMatching, SceneGraph, graphs_equal
+from csr_ros.core.scene_graph import SceneGraph
+from csr_ros.core.scene_graph_arrays import graphs_equal
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import AgentPose, Phase
 

@@ -12,7 +12,8 @@ import pytest
 from csr_ros.core import persistence
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.persistence import GraphFileError, load_graphs, save_graphs
-from csr_ros.core.scene_graph import SceneGraph, graphs_equal
+from csr_ros.core.scene_graph import SceneGraph
+from csr_ros.core.scene_graph_arrays import graphs_equal
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import AgentPose, Phase
 

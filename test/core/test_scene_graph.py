@@ -13,7 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csr_ros.core.local_graph import LocalGraph, edge_pairs
-from csr_ros.core.scene_graph import POSITION_WINDOW, SceneGraph, graphs_equal, hungarian_match
+from csr_ros.core.matching import hungarian_match
+from csr_ros.core.merging import POSITION_WINDOW
+from csr_ros.core.scene_graph import SceneGraph
+from csr_ros.core.scene_graph_arrays import graphs_equal
 from csr_ros.eval import bench_graph_update
 
 L = 4  # scene/edge feature dim of the crafted cases

@@ -15,19 +15,16 @@ from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.nodes.conversions import (
-    change_report_to_msg,
     detections_to_msg,
-    graph_update_to_msg,
     local_graph_from_msg,
     local_graph_to_msg,
     make_header,
     pose_from_msg,
     pose_to_msg,
-    rearrangement_plan_to_msg,
-    scene_graph_to_msg,
     stamp_to_ns,
-    state_graph_to_msg,
 )
+from csr_ros.nodes.graph_conversions import graph_update_to_msg, scene_graph_to_msg, state_graph_to_msg
+from csr_ros.nodes.report_conversions import change_report_to_msg, rearrangement_plan_to_msg
 
 
 def frame(n: int, step: int = 0, seed: int = 0) -> LocalGraph:
@@ -171,8 +168,8 @@ def grounded_frame(n: int, step: int = 0) -> LocalGraph:
 
 def test_grounded_local_graph_and_scene_graph_round_trip() -> None:
     from csr_ros.core.phase_map import MapConfig
-    from csr_ros.core.scene_graph import graphs_equal
-    from csr_ros.nodes.conversions import scene_graph_from_msg
+    from csr_ros.core.scene_graph_arrays import graphs_equal
+    from csr_ros.nodes.graph_conversions import scene_graph_from_msg
 
     local = grounded_frame(3)
     det = detections_to_msg(local.boxes, make_header(5), 224, 224, lifted=_lifted(local), view=local.view)

@@ -26,7 +26,7 @@ def _messages(stamp_ns: int, depth_m: float = 2.0, corrupt_depth: bool = False, 
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import CompressedImage, Image
 
-    from csr_ros.bag.episode_bag import COMPRESSED_DEPTH_FORMAT, encode_compressed_depth
+    from csr_ros.bag.encoding import COMPRESSED_DEPTH_FORMAT, encode_compressed_depth
     from csr_ros.nodes.conversions import camera_pose_to_msg, detections_to_msg
 
     rgb = np.full((H, W, 3), 120, np.uint8)

@@ -24,13 +24,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.types import Phase
-from csr_ros.nodes.conversions import (
-    detections_to_msg,
-    local_graph_from_msg,
-    local_graph_to_msg,
-    make_header,
-    scene_graph_to_msg,
-)
+from csr_ros.nodes.conversions import detections_to_msg, local_graph_from_msg, local_graph_to_msg, make_header
+from csr_ros.nodes.graph_conversions import scene_graph_to_msg
 
 LOCAL_TOPIC = "/csr_test/local_graph"
 SCENE_TOPIC = "/csr_test/scene_graph"

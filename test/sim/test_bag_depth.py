@@ -10,16 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from csr_ros.bag.episode_bag import (
-    CAMERA_POSE_TOPIC,
-    COMPRESSED_DEPTH_FORMAT,
-    COMPRESSED_DEPTH_TOPIC,
-    DEPTH_TOPIC,
-    EpisodeBagWriter,
-    encode_compressed_depth,
-    write_episode_bags,
-)
+from csr_ros.bag import episode_bag
+from csr_ros.bag.encoding import COMPRESSED_DEPTH_FORMAT, encode_compressed_depth
+from csr_ros.bag.episode_bag import EpisodeBagWriter, write_episode_bags
 from csr_ros.bag.reader import BagError, decode_depth, open_bag, read_episode
+from csr_ros.bag.topics import CAMERA_POSE_TOPIC, COMPRESSED_DEPTH_TOPIC, DEPTH_TOPIC
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.core.geometry import pose_from_quaternion
 from csr_ros.core.types import AgentPose
@@ -216,24 +211,24 @@ def test_writer_needs_depth_and_pose_unless_told_otherwise(tmp_path: Path) -> No
     assert read_episode(tmp_path / "f").steps[0].depth is None
 
 
-def test_corrupt_depth_in_a_bag_is_a_bag_error(tmp_path: Path) -> None:
+def test_corrupt_depth_in_a_bag_is_a_bag_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     obs = observations(2)
     store = csr_typestore()
     path = tmp_path / "bad"
     with EpisodeBagWriter(path, "ep", 0) as writer:
         writer.write(obs[0])
         # Corrupt the PNG the writer is about to store: only the payload's first bytes after the header.
-        real = writer._depth
+        real = episode_bag.depth_msg
 
-        def broken(stamp_ns: int, depth: np.ndarray) -> object:
-            msg = real(stamp_ns, depth)
+        def broken(t: object, stamp_ns: int, depth: np.ndarray, depth_format: str) -> object:
+            msg = real(t, stamp_ns, depth, depth_format)
             data = np.array(msg.data, copy=True)
             data[12:20] = 0
             return store.types["sensor_msgs/msg/CompressedImage"](
                 header=msg.header, format=msg.format, data=data
             )
 
-        writer._depth = broken  # type: ignore[method-assign]
+        monkeypatch.setattr(episode_bag, "depth_msg", broken)
         writer.write(obs[1], end_of_phase=True)
     with pytest.raises(BagError, match="compressedDepth.*no PNG"):
         read_episode(path)

@@ -18,22 +18,24 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from csr_ros.bag.episode_bag import (
+    DEFAULT_PERIOD_S,
+    DEFAULT_START_TIME_NS,
+    EpisodeBagWriter,
+    write_episode_bags,
+)
+from csr_ros.bag.reader import BagError, decode, iter_messages, open_bag, read_episode, read_episode_metadata
+from csr_ros.bag.topics import (
     AGENT_STEP_TOPIC,
     CAMERA_INFO_TOPIC,
     CAMERA_POSE_TOPIC,
     COMPRESSED_DEPTH_TOPIC,
     COMPRESSED_IMAGE_TOPIC,
     CUSTOM_DATA_KEY,
-    DEFAULT_PERIOD_S,
-    DEFAULT_START_TIME_NS,
     DEPTH_TOPIC,
     EPISODE_FILE,
     GT_DETECTIONS_TOPIC,
     IMAGE_TOPIC,
-    EpisodeBagWriter,
-    write_episode_bags,
 )
-from csr_ros.bag.reader import BagError, decode, iter_messages, open_bag, read_episode, read_episode_metadata
 from csr_ros.core.types import ACTIONS, AgentPose, Phase
 from csr_ros.sim.types import Observation
 

@@ -7,16 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from csr_ros.sim.rooms import (
-    FURNITURE_GAP,
-    OBJECT_FAMILIES,
-    RECEPTACLE_KINDS,
-    SEED_SPLITS,
-    WALL_KINDS,
-    generate_room,
-    split_of,
-    split_seeds,
-)
+from csr_ros.sim.objects import OBJECT_FAMILIES
+from csr_ros.sim.receptacles import FURNITURE_GAP, RECEPTACLE_KINDS, WALL_KINDS
+from csr_ros.sim.rooms import SEED_SPLITS, generate_room, split_of, split_seeds
 
 SEEDS = list(range(12)) + [100_000, 100_001, 200_000, 200_001, 2**32 - 1]
 

@@ -14,8 +14,9 @@ from csr_ros.core.types import AgentPose
 from csr_ros.sim import gl
 from csr_ros.sim.agent import GridNavigator
 from csr_ros.sim.boxes import boxes_from_mask
+from csr_ros.sim.mjcf import build_mjcf
 from csr_ros.sim.rooms import generate_room
-from csr_ros.sim.world import RoomWorld, build_mjcf
+from csr_ros.sim.world import RoomWorld
 
 SEEDS = (1, 3, 6)
 
