@@ -1,8 +1,9 @@
 """sim_robot: the simulator as the robot, closed loop through the node graph.
 
 It runs one rearrangement episode: each exploration phase's (open-loop) trajectory is rendered, then
-published at `rate_hz` like a camera would (camera frames, depth, the camera pose, agent steps and
-ground-truth boxes, on the topics and with the types of a recorded bag, all of one frame with one stamp;
+published at `rate_hz` like a camera would (camera frames, depth, the camera pose, the CameraInfo of the
+simulator's pinhole camera, agent steps and ground-truth boxes, on the topics and with the types of a
+recorded bag, all of one frame with one stamp;
 depth as compressedDepth PNG, or 16UC1 with `depth_format` raw; with `max_in_flight` > 0 it also waits for
 the pipeline's graph updates, which a simulator can and a camera cannot); then it waits for the planner's
 plan, executes it in the simulator closed loop (replanning when an action fails: the evaluation suite's
@@ -29,12 +30,14 @@ from csr_msgs.msg import RearrangementPlan as RearrangementPlanMsg
 from csr_msgs.msg import StateGraph as StateGraphMsg
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from std_msgs.msg import Header
 
-from csr_ros.bag.encoding import (
+from csr_ros.bag.episode_bag import (
     COMPRESSED_DEPTH_FORMAT,
     DEPTH_ENCODING,
     JPEG_FORMAT,
+    camera_matrix,
     depth_to_mm,
     encode_compressed_depth,
     encode_jpeg,
@@ -58,14 +61,24 @@ from csr_ros.nodes.conversions import (
     point_from_msg,
     pose_to_msg,
     stamp_to_ns,
+    state_graph_from_msg,
 )
-from csr_ros.nodes.graph_conversions import state_graph_from_msg
 from csr_ros.nodes.pacing import InFlightWindow
 from csr_ros.sim.types import Observation
 
 PHASE_NAMES = {Phase.WALKTHROUGH: "walkthrough", Phase.UNSHUFFLE: "unshuffle"}
 # zlib level of the live depth PNG: ~1.5 ms a frame instead of ~40 ms at the recorder's 9, ~25% more bytes.
 LIVE_DEPTH_PNG_COMPRESSION = 3
+
+
+def camera_info(header: Header, width: int, height: int, fov_deg: float) -> CameraInfo:
+    """The CameraInfo of the simulator's ideal pinhole camera (no distortion), as a recorded bag has it."""
+    k = camera_matrix(width, height, fov_deg)
+    return CameraInfo(
+        header=header, height=height, width=width, distortion_model="plumb_bob", d=[0.0] * 5,
+        k=k.reshape(-1).tolist(), r=np.eye(3).reshape(-1).tolist(),
+        p=np.hstack([k, np.zeros((3, 1))]).reshape(-1).tolist(),
+    )  # fmt: skip
 
 
 class SimRobot(Node):
@@ -130,6 +143,7 @@ class SimRobot(Node):
         else:
             self.depth_pub = self.create_publisher(Image, "camera/depth/image_raw", RELIABLE_QOS)
         self.camera_pose_pub = self.create_publisher(PoseStamped, "camera/pose", RELIABLE_QOS)
+        self.camera_info_pub = self.create_publisher(CameraInfo, "camera/camera_info", RELIABLE_QOS)
         self.step_pub = self.create_publisher(AgentStep, "agent/step", RELIABLE_QOS)
         self.gt_pub = self.create_publisher(DetectionArray, "csr/gt/detections", RELIABLE_QOS)
         self.create_subscription(DetectionArray, "csr/detections", self.on_detections, RELIABLE_QOS)
@@ -180,8 +194,9 @@ class SimRobot(Node):
         header = make_header(stamp_ns, "camera")
         jpeg = encode_jpeg(obs.rgb)
         h, w = obs.rgb.shape[:2]
-        # Depth and pose before the image, as in a recorded bag: a node that waits for all three of a stamp
-        # has them by the time the image arrives.
+        # CameraInfo, depth and pose before the image, as in a recorded bag: a node that waits for all of a
+        # stamp has them by the time the image arrives.
+        self.camera_info_pub.publish(camera_info(header, w, h, self.env.fov_deg))
         if obs.depth is not None:
             if self.depth_format == "png":
                 depth_msg = CompressedImage(

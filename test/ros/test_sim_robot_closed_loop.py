@@ -5,6 +5,7 @@ detects the changes and plans, and the robot executes the plan in the simulator.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,10 +20,12 @@ def launch(args: list[str], env: dict[str, str], timeout: float = 600) -> subpro
 
 def test_episode_closed_loop_through_the_node_graph(tmp_path: Path, ros_env: dict[str, str]) -> None:
     result_path = tmp_path / "result.json"
-    # Ground-truth boxes and the heuristic views keep it short; a moved threshold of 1.0 flags every matched
-    # object, so the plan has objects to fetch and the robot really executes Pickup and Place.
+    # Ground-truth boxes and the heuristic views keep it short; the scene-feature rule with a moved threshold
+    # of 1.0 flags every matched object, so the plan has objects to fetch and the robot really executes
+    # Pickup and Place (the geometric rule, which the 3D boxes would otherwise select, may flag none).
     args = ["--sim-room", str(SEED), "--set", "detector.backend=gt", "--set", "encoder.threads=1",
-            "--set", "change_detector.moved_threshold=1.0", "--set", "sim_robot.trajectory=heuristic",
+            "--set", "change_detector.moved_threshold=1.0", "--set", "change_detector.use_geometry=false",
+            "--set", "sim_robot.trajectory=heuristic",
             "--set", "sim_robot.steps=30", "--set", f"sim_robot.result_path={result_path}",
             "--set", "sim_robot.max_actions=300", "--pace", "2"]  # fmt: skip
     out = launch(args, ros_env)
@@ -34,6 +37,9 @@ def test_episode_closed_loop_through_the_node_graph(tmp_path: Path, ros_env: dic
     # Every frame the robot sent came back as a graph update: with --pace the simulator waits for the
     # pipeline, so a slow CPU drops nothing.
     assert result["graph_updates"] == result["frames_sent"] > 0, result
+    # sim_robot sends each frame's CameraInfo, so the detector lifts the boxes to 3D as from a bag.
+    arrays, grounded = map(int, re.search(r"(\d+) detection arrays \((\d+) with 3D\)", out.stdout).groups())
+    assert grounded >= arrays - 2 > 0, logs  # the first frames may come before the CameraInfo subscription
     assert result["plan_objects"] > 0, result
     # The action budget may run out with one object in hand.
     assert result["actions"] > 0 and result["picked"] >= 1, result
