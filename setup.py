@@ -47,6 +47,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),  # ros2 launch csr_ros csr.launch.py
         # The sample episodes, so the demo and the benchmarks find them in an installed package too.
         *[
             (f"share/{PACKAGE}/{d.rstrip('/')}", sorted(f for f in glob(f"{d}*") if os.path.isfile(f)))
