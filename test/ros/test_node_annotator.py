@@ -1,4 +1,4 @@
-"""The annotator, in the real node graph: labelled images come out, one per merged frame, scaled up."""
+"""The annotator in the real node graph, paced: labelled images come out, one per merged frame, scaled up."""
 
 from __future__ import annotations
 
@@ -18,8 +18,10 @@ def test_annotator_publishes_labelled_frames(ros_env: dict[str, str], tmp_path: 
     rec = tmp_path / "rec"
     echo = f"{sys.executable} -m csr_ros.tools.echo"
     recorder = f"{echo} /csr/annotated_image --record {rec} --count 10 --quiet"
+    # Paced: the bag_player waits for each frame's graph update (at most 2 out), so however loaded the
+    # machine, the encoder drops no frame and every frame reaches the annotator with its node ids.
     command = [
-        sys.executable, "-m", "csr_ros.tools.launch", "--bags", str(BAG), "--rate", "3",
+        sys.executable, "-m", "csr_ros.tools.launch", "--bags", str(BAG), "--rate", "3", "--pace", "2",
         "--nodes", "detector", "encoder", "graph_builder", "annotator", "--set", "encoder.threads=1",
         "--until", "rec", "--extra", f"rec={recorder}", "--drain-timeout", "30",
     ]  # fmt: skip
