@@ -33,15 +33,15 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from csr_ros.bag.episode_bag import (
+from csr_ros.bag.encoding import (
     COMPRESSED_DEPTH_FORMAT,
     DEPTH_ENCODING,
     JPEG_FORMAT,
-    camera_matrix,
     depth_to_mm,
     encode_compressed_depth,
     encode_jpeg,
 )
+from csr_ros.bag.episode_bag import camera_matrix
 from csr_ros.core.geometry import ROOM_FRAME_ID
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import (
@@ -61,8 +61,8 @@ from csr_ros.nodes.conversions import (
     point_from_msg,
     pose_to_msg,
     stamp_to_ns,
-    state_graph_from_msg,
 )
+from csr_ros.nodes.graph_conversions import state_graph_from_msg
 from csr_ros.nodes.pacing import InFlightWindow
 from csr_ros.sim.types import Observation
 
