@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 
 from csr_ros.bag.reader import RecordedPhase, RecordedStep
-from csr_ros.config import load_node_params
-from csr_ros.core.change_detection import ChangeGeometry, ChangeReport, detect_changes
-from csr_ros.core.geometry import CameraView, Intrinsics, LiftConfig, Lifted, ground_frame
-from csr_ros.core.phase_map import MapConfig, PhaseMap, select_detections
+from csr_ros.config import load_node_params, make_config
+from csr_ros.core.change_detection import ChangeConfig, ChangeReport, detect_changes
+from csr_ros.core.detections import DetectionConfig, select_detections
+from csr_ros.core.geometry import CameraView, Intrinsics, Lifted, ground_frame
+from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import Phase
@@ -41,43 +42,17 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class DetectionConfig:
-    """The detector node's options: the backend, the box filter (min_area in pixels; max_detections <= 0
-    keeps all) and the 3D grounding (use_depth and the lifting parameters of `LiftConfig`)."""
-
-    backend: str = "learned"
-    min_area: float = 200.0
-    max_detections: int = 20
-    score_threshold: float = 0.3
-    checkpoint: str = ""
-    use_depth: bool = True
-    depth_central_fraction: float = 0.5
-    min_depth_m: float = 0.1
-    max_depth_m: float = 10.0
-    view_grid: int = 32
-
-    def lift_config(self) -> LiftConfig:
-        return LiftConfig(central_fraction=self.depth_central_fraction, min_depth_m=self.min_depth_m,
-                          max_depth_m=self.max_depth_m, view_grid=self.view_grid)  # fmt: skip
-
-
 class FrameDetector:
     """Boxes of a recorded step as the detector node would publish them, plus the ground-truth instance of
     each box (for scoring only: a learned box takes the instance of the true box it overlaps with IoU >= 0.5,
     else -1)."""
 
     def __init__(self, config: DetectionConfig) -> None:
+        from csr_ros.model.detect import box_source
+
         self.config = config
         self.lift = config.lift_config()
-        self.model = None
-        if config.backend == "learned":
-            from csr_ros.model.detect import LearnedDetector, shipped_detector
-
-            path = config.checkpoint or shipped_detector()
-            self.model = LearnedDetector(path, score_threshold=config.score_threshold, max_detections=0)
-        elif config.backend not in ("gt", "proposals"):
-            raise ValueError(f"unknown detector backend {config.backend!r}")
+        self.source = box_source(config.backend, config.checkpoint, config.score_threshold)
 
     def __call__(self, step: RecordedStep) -> tuple[np.ndarray, np.ndarray]:
         return self.detect(step.rgb, step.boxes, step.instance_ids, step.scores)
@@ -87,16 +62,11 @@ class FrameDetector:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Boxes of one frame (image + its ground truth: a recorded step or a live simulator observation)."""
         c = self.config
-        if c.backend == "gt":
+        if self.source is None:  # gt
             scores = np.ones(len(gt_boxes), np.float32) if gt_scores is None else gt_scores
             keep = select_detections(gt_boxes, scores, c.min_area, c.max_detections)
             return gt_boxes[keep], gt_ids[keep]
-        if self.model is not None:
-            boxes, scores = self.model.detect(rgb)
-        else:
-            from csr_ros.model.proposals import propose
-
-            boxes, scores = propose(rgb)
+        boxes, scores = self.source(rgb)
         boxes = boxes[select_detections(boxes, scores, c.min_area, c.max_detections)]
         return boxes, greedy_assignment(boxes, gt_boxes, gt_ids)
 
@@ -112,39 +82,6 @@ class FrameDetector:
         if not self.config.use_depth or depth is None or camera_pose is None or intrinsics is None:
             return None, None
         return ground_frame(boxes, depth, intrinsics, camera_pose, self.lift)
-
-
-_CHANGE = ChangeGeometry()  # the flat ChangeConfig fields default to the core's
-
-
-@dataclass(frozen=True)
-class ChangeConfig:
-    """The change detector's thresholds (CSR Sec. 4) and, with use_geometry, the geometric rule's parameters
-    (the fields of `ChangeGeometry`, flat as the node declares them)."""
-
-    object_match_threshold: float = 0.4
-    moved_threshold: float = 0.8
-    use_geometry: bool = True
-    distance_weight: float = _CHANGE.distance_weight
-    gate_m: float = _CHANGE.gate_m
-    gate_extent_factor: float = _CHANGE.gate_extent_factor
-    moved_distance_m: float = _CHANGE.moved_distance_m
-    moved_extent_factor: float = _CHANGE.moved_extent_factor
-    min_place_views: int = _CHANGE.min_place_views
-    visibility_tolerance_m: float = _CHANGE.visibility_tolerance_m
-    visibility_extent_factor: float = _CHANGE.visibility_extent_factor
-    max_movable_extent_m: float = _CHANGE.max_movable_extent_m
-    min_observations: int = _CHANGE.min_observations
-    pair_threshold: float = _CHANGE.pair_threshold
-    occupied_threshold: float = _CHANGE.occupied_threshold
-    in_place_threshold: float = _CHANGE.in_place_threshold
-    in_place_scene_threshold: float = _CHANGE.in_place_scene_threshold
-
-    def geometry(self) -> ChangeGeometry | None:
-        if not self.use_geometry:
-            return None
-        names = ChangeGeometry.__dataclass_fields__
-        return ChangeGeometry(**{k: getattr(self, k) for k in names})
 
 
 def phase_intrinsics(recorded: RecordedPhase) -> Intrinsics | None:
@@ -170,9 +107,7 @@ def load_pipeline_configs(path: str | None = None) -> tuple[DetectionConfig, Map
     """The three configs from a params file (default: the shipped config/csr.yaml), node by node."""
 
     def pick(cls: type, section: str) -> Any:
-        params = load_node_params(section, path)
-        names = cls.__dataclass_fields__
-        return cls(**{k: v for k, v in params.items() if k in names})
+        return make_config(cls, load_node_params(section, path))
 
     return (
         pick(DetectionConfig, "detector"),

@@ -29,11 +29,12 @@ Two rules decide what moved:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from csr_ros.config import param
 from csr_ros.core.geometry import views_seeing
 from csr_ros.core.matching import hungarian_match, validate_threshold
 from csr_ros.core.scene_graph import SceneGraph
@@ -42,6 +43,7 @@ __all__ = [
     "EVIDENCE_DISPLACED",
     "EVIDENCE_GONE_APPEARED",
     "EVIDENCE_SCENE_FEATURE",
+    "ChangeConfig",
     "ChangeGeometry",
     "ChangeReport",
     "MatchedPair",
@@ -56,22 +58,51 @@ _REFUSED = -1e3
 
 @dataclass(frozen=True)
 class ChangeGeometry:
-    """Parameters of the geometric rule (the change_detector's geometry parameters)."""
+    """Parameters of the geometric rule (module docstring), calibrated on val episodes with calibrate_geometry
+    (docs/results.md)."""
 
-    distance_weight: float = 0.5
-    gate_m: float = 0.5
-    gate_extent_factor: float = 0.5
-    moved_distance_m: float = 0.3
-    moved_extent_factor: float = 0.25
-    min_place_views: int = 1
-    visibility_tolerance_m: float = 0.1
-    visibility_extent_factor: float = 0.5
-    max_movable_extent_m: float = 1.2
-    min_observations: int = 1
-    in_place_threshold: float = 0.9
-    in_place_scene_threshold: float = 0.55
-    pair_threshold: float = 0.9
-    occupied_threshold: float = 0.95
+    distance_weight: float = param(0.5, "in-place matching: score lost per metre between the two positions")
+    gate_m: float = param(
+        0.5,
+        "in-place matching: objects farther apart than max(gate_m, gate_extent_factor * extent) are not one "
+        "object in place (m)",
+    )
+    gate_extent_factor: float = param(0.5, "the in-place gate grows with the object's extent")
+    moved_distance_m: float = param(
+        0.3, "a matched object moved when its displacement exceeds this + moved_extent_factor * extent (m)"
+    )
+    moved_extent_factor: float = param(
+        0.25, "large objects' positions spread more: the moved distance grows with the extent"
+    )
+    min_place_views: int = param(
+        1, "views of the other phase that must have seen a place empty for gone/appeared"
+    )
+    visibility_tolerance_m: float = param(
+        0.1,
+        "a place is seen when the depth there is no nearer than it minus this plus visibility_extent_factor "
+        "* extent (m)",
+    )
+    visibility_extent_factor: float = param(0.5, "the visibility tolerance grows with the object's extent")
+    max_movable_extent_m: float = param(
+        1.2, "objects larger than this (furniture) are never called moved (m)"
+    )
+    min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
+    in_place_threshold: float = param(
+        0.9,
+        "in-place matching: an object pair within the gate matches above this object cosine (the shipped "
+        "object encoder puts different objects at 0.7 +- 0.2)",
+    )
+    in_place_scene_threshold: float = param(
+        0.55,
+        "in-place matching: the pair's scene cosine must exceed this too (a look-alike that took the place "
+        "is another object: one object 0.8 +- 0.1, two 0.3 +- 0.2)",
+    )
+    pair_threshold: float = param(
+        0.9, "gone and appeared objects pair into a move above this object-feature cosine"
+    )
+    occupied_threshold: float = param(
+        0.95, "a place is still occupied when a look-alike above this object cosine stands there"
+    )
 
     def __post_init__(self) -> None:
         for name in (
@@ -89,6 +120,39 @@ class ChangeGeometry:
         validate_threshold(self.in_place_threshold, "in_place_threshold")
         validate_threshold(self.in_place_scene_threshold, "in_place_scene_threshold")
         validate_threshold(self.occupied_threshold, "occupied_threshold")
+
+
+@dataclass(frozen=True)
+class ChangeConfig(ChangeGeometry):
+    """The change detector's algorithm parameters: the scene-feature rule's thresholds (CSR Sec. 4, the
+    paper's values) and, with use_geometry, the geometric rule's (the fields it inherits from
+    `ChangeGeometry`). With the shipped encoders calibrate_thresholds chose 0.8 / 0.97 for the scene-feature
+    rule (docs/encoders.md, thresholds); the paper's 0.4 / 0.8 stay the defaults."""
+
+    object_match_threshold: float = param(
+        0.4,
+        "walkthrough and unshuffle nodes are one object when their object-feature cosine is strictly above "
+        "this",
+    )
+    moved_threshold: float = param(
+        0.8, "a matched object moved when its scene-node cosine is strictly below this"
+    )
+    use_geometry: bool = param(
+        True,
+        "with node positions in both graphs, decide by 3D displacement and visibility (false: the paper's "
+        "scene-feature rule only)",
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        validate_threshold(self.object_match_threshold, "object_match_threshold")
+        validate_threshold(self.moved_threshold, "moved_threshold")
+
+    def geometry(self) -> ChangeGeometry | None:
+        """The geometric rule's parameters, or None when use_geometry is off."""
+        if not self.use_geometry:
+            return None
+        return ChangeGeometry(**{f.name: getattr(self, f.name) for f in fields(ChangeGeometry)})
 
 
 @dataclass(frozen=True)

@@ -7,51 +7,79 @@ The graph_builder node and the in-process pipeline both use it, so they cannot d
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from csr_ros.config import param
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.matching import GeometricMatching
 from csr_ros.core.persistence import GraphFileError, load_graphs, save_graphs
 from csr_ros.core.scene_graph import SceneGraph, UpdateResult
-from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.state_graph import DEFAULT_POSITION_TOLERANCE_M, DEFAULT_ROTATION_TOLERANCE_DEG, StateGraph
 from csr_ros.core.types import AgentPose, Phase
 
-__all__ = ["MapConfig", "PhaseMap", "load_phase_map", "save_phase_map", "select_detections"]
+__all__ = ["MapConfig", "PhaseMap", "load_phase_map", "save_phase_map"]
 
 
 _GEOMETRY = GeometricMatching()  # MapConfig's flat geometry fields default to the core's
+# MapConfig's name of each GeometricMatching field (the same name but for the threshold, which M_CSR has too).
+GEOMETRY_FIELDS = {f.name: "geometric_match_threshold" if f.name == "match_threshold" else f.name
+                   for f in fields(GeometricMatching)}  # fmt: skip
 
 
 @dataclass(frozen=True)
 class MapConfig:
-    """Graph-building options (the graph_builder section of config/csr.yaml).
+    """Graph-building options: the graph_builder's algorithm parameters (docs/nodes.md, graph_builder).
 
-    use_geometry: M_CSR's 3D gate and weight for nodes with positions (`GeometricMatching`, built from the
-    geometric_* / distance_weight / gate_* fields); frames without depth are matched by appearance alone
-    either way.
+    match_threshold is calibrated for the shipped encoders with calibrate_thresholds (docs/encoders.md,
+    thresholds): recalibrate it with every new encoder, on enough episodes. The geometric fields are those of
+    `GeometricMatching` (`GEOMETRY_FIELDS`), calibrated on val episodes with calibrate_geometry
+    (docs/results.md); frames without depth are matched by appearance alone either way.
     """
 
-    match_threshold: float = 0.5
-    averaging: str = "ema"
-    position_tolerance_m: float = 0.1
-    rotation_tolerance_deg: float = 10.0
-    use_geometry: bool = True
-    geometric_match_threshold: float = _GEOMETRY.match_threshold
-    distance_weight: float = _GEOMETRY.distance_weight
-    gate_m: float = _GEOMETRY.gate_m
-    gate_extent_factor: float = _GEOMETRY.gate_extent_factor
+    match_threshold: float = param(
+        0.65,
+        "M_CSR: a local node matches a global node when their cosine is strictly above this (the paper's "
+        "0.5; 0.65 is calibrated for the shipped encoder)",
+    )
+    averaging: str = param(
+        "ema",
+        "how matched features merge: 'ema' (normalise((old + new) / 2), the official code), 'mean' (the "
+        "count-weighted mean) or 'first' (never updated: the No-Update baseline)",
+    )
+    position_tolerance_m: float = param(DEFAULT_POSITION_TOLERANCE_M, "poses within this are one state (m)")
+    rotation_tolerance_deg: float = param(
+        DEFAULT_ROTATION_TOLERANCE_DEG, "... and with yaw and horizon each within this (deg)"
+    )
+    use_geometry: bool = param(
+        True,
+        "M_CSR gates and weights by 3D distance where both nodes have positions (false: appearance only)",
+    )
+    geometric_match_threshold: float = param(
+        _GEOMETRY.match_threshold,
+        "with positions, a pair matches when cosine - distance_weight * distance is strictly above this",
+    )
+    distance_weight: float = param(_GEOMETRY.distance_weight, "score lost per metre of distance")
+    gate_m: float = param(
+        _GEOMETRY.gate_m, "pairs farther apart than max(gate_m, gate_extent_factor * extent) never match (m)"
+    )
+    gate_extent_factor: float = param(
+        _GEOMETRY.gate_extent_factor, "the gate grows with the smaller object's extent"
+    )
+
+    def __post_init__(self) -> None:
+        # What the graphs would refuse at the first frame, refused now.
+        SceneGraph(1, 1, self.match_threshold, self.averaging, self.geometry())
+        StateGraph(self.position_tolerance_m, self.rotation_tolerance_deg)
 
     def geometry(self) -> GeometricMatching | None:
         """The scene graph's geometric matching, or None when use_geometry is off."""
         if not self.use_geometry:
             return None
-        return GeometricMatching(
-            self.geometric_match_threshold, self.distance_weight, self.gate_m, self.gate_extent_factor
-        )
+        return GeometricMatching(**{name: getattr(self, flat) for name, flat in GEOMETRY_FIELDS.items()})
 
 
 @dataclass
@@ -122,23 +150,6 @@ class PhaseMap:
         return result
 
 
-def select_detections(
-    boxes: np.ndarray, scores: np.ndarray, min_area: float, max_detections: int
-) -> np.ndarray:
-    """Indices of the boxes to keep: area >= min_area pixels, then the max_detections best by score (stable,
-    so equal scores keep their order); max_detections <= 0 keeps all. Returned in ascending order."""
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
-    if scores.shape[0] != boxes.shape[0]:
-        raise ValueError(f"{boxes.shape[0]} boxes but {scores.shape[0]} scores")
-    area = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
-    keep = np.flatnonzero(area >= float(min_area))
-    if max_detections > 0 and keep.size > max_detections:
-        order = np.argsort(-scores[keep], kind="stable")[:max_detections]
-        keep = np.sort(keep[order])
-    return keep
-
-
 def save_phase_map(path: str | Path, phase_map: PhaseMap, info: dict[str, Any] | None = None) -> Path:
     """Write a phase map (both graphs and where the trajectory stands) atomically; see persistence."""
     header = dict(info or {})
@@ -164,7 +175,6 @@ def load_phase_map(path: str | Path) -> tuple[PhaseMap, dict[str, Any]]:
         raise GraphFileError(f"{path} holds no state graph: not a saved trajectory")
     try:
         config = MapConfig(**info.get("map_config", {}))
-        config.geometry()  # validates the geometric fields
         phase = Phase(int(info.get("phase", Phase.WALKTHROUGH)))
     except (TypeError, ValueError) as exc:
         raise GraphFileError(f"{path}: invalid trajectory info: {exc}") from exc

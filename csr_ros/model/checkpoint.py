@@ -23,7 +23,17 @@ from torch import nn
 from csr_ros.atomic_file import atomic_write
 from csr_ros.model.encoder import CSREncoder, EncoderConfig
 
-__all__ = ["FORMAT", "VERSION", "CheckpointError", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
+__all__ = [
+    "FORMAT",
+    "SHIPPED_KINDS",
+    "VERSION",
+    "CheckpointError",
+    "load_checkpoint",
+    "read_checkpoint",
+    "resolve_checkpoint",
+    "save_checkpoint",
+    "shipped_checkpoint",
+]
 
 FORMAT = "csr_ros.encoder"
 VERSION = 1
@@ -194,11 +204,23 @@ def load_checkpoint(
 SHIPPED_DIR = Path(__file__).resolve().parent / "weights"
 
 
+SHIPPED_KINDS = ("scene", "object", "detector")
+
+
 def shipped_checkpoint(kind: str) -> Path:
-    """The checkpoint shipped with the package for `kind` ("scene" or "object"); see weights/MODEL_CARD.md."""
-    if kind not in ("scene", "object"):
-        raise ValueError(f"kind must be 'scene' or 'object', got {kind!r}")
+    """The checkpoint shipped with the package for `kind` ("scene", "object" or "detector"); see
+    weights/MODEL_CARD.md."""
+    if kind not in SHIPPED_KINDS:
+        raise ValueError(f"kind must be one of {SHIPPED_KINDS}, got {kind!r}")
     return SHIPPED_DIR / f"{kind}.pt"
+
+
+def resolve_checkpoint(path: str | os.PathLike[str] | None, kind: str) -> Path:
+    """The checkpoint a `path` option names: '' (or None) means the shipped one of `kind`
+    (`shipped_checkpoint`), as every checkpoint parameter and option says."""
+    if kind not in SHIPPED_KINDS:
+        raise ValueError(f"kind must be one of {SHIPPED_KINDS}, got {kind!r}")
+    return Path(path) if path else shipped_checkpoint(kind)
 
 
 def export_main(argv: list[str] | None = None) -> int:

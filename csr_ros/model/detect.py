@@ -1,8 +1,10 @@
-"""Detector checkpoints and inference: `LearnedDetector(path).detect(rgb)` -> boxes and objectness scores."""
+"""Detector checkpoints and inference: `LearnedDetector(path).detect(rgb)` -> boxes and objectness scores;
+`box_source`, the one place where a detector backend's name becomes the function that finds boxes."""
 
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -10,10 +12,11 @@ import numpy as np
 import torch
 
 from csr_ros.atomic_file import atomic_write
-from csr_ros.model.checkpoint import SHIPPED_DIR, CheckpointError, _json_extra
+from csr_ros.core.detections import BACKENDS
+from csr_ros.model.checkpoint import CheckpointError, _json_extra, resolve_checkpoint, shipped_checkpoint
 from csr_ros.model.detector import DetectorConfig, ObjectDetector, decode, normalize_images
 
-__all__ = ["LearnedDetector", "load_detector", "save_detector", "shipped_detector"]
+__all__ = ["BoxSource", "LearnedDetector", "box_source", "load_detector", "save_detector", "shipped_detector"]
 
 FORMAT = "csr_ros.detector"
 VERSION = 1
@@ -55,8 +58,29 @@ def load_detector(path: str | Path, device: str = "cpu") -> tuple[ObjectDetector
 
 
 def shipped_detector() -> Path:
-    """The detector checkpoint shipped with the package (see weights/MODEL_CARD.md)."""
-    return SHIPPED_DIR / "detector.pt"
+    """The detector checkpoint shipped with the package: `shipped_checkpoint("detector")`."""
+    return shipped_checkpoint("detector")
+
+
+BoxSource = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # RGB frame -> (boxes, scores)
+
+
+def box_source(backend: str, checkpoint: str | Path = "", score_threshold: float = 0.3) -> BoxSource | None:
+    """What finds the boxes of a frame for a detector backend (`csr_ros.core.detections.BACKENDS`):
+    "learned", the class-agnostic detector (checkpoint '' = the shipped one; boxes with an objectness of at
+    least score_threshold, all of them: the caller filters with `select_detections`); "proposals", the
+    classical OpenCV proposals; "gt", None: the boxes come with the frame (a bag's ground truth).
+    ValueError for another name."""
+    if backend == "learned":
+        path = resolve_checkpoint(checkpoint, "detector")
+        return LearnedDetector(path, score_threshold=score_threshold, max_detections=0).detect
+    if backend == "proposals":
+        from csr_ros.model.proposals import propose
+
+        return propose
+    if backend == "gt":
+        return None
+    raise ValueError(f"detector backend {backend!r} is not available; choose one of {BACKENDS}")
 
 
 class LearnedDetector:

@@ -17,12 +17,11 @@ from csr_msgs.msg import SceneGraph as SceneGraphMsg
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 
-from csr_ros.core.change_detection import ChangeGeometry, detect_changes
-from csr_ros.core.matching import validate_threshold
+from csr_ros.core.change_detection import ChangeConfig, detect_changes
 from csr_ros.core.phase_map import load_phase_map
 from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, declare_config, run_node
 from csr_ros.nodes.conversions import make_header, stamp_to_ns
 from csr_ros.nodes.graph_conversions import scene_graph_from_msg
 from csr_ros.nodes.report_conversions import change_report_to_msg
@@ -33,55 +32,8 @@ WALKTHROUGH, UNSHUFFLE = int(Phase.WALKTHROUGH), int(Phase.UNSHUFFLE)
 class ChangeDetector(Node):
     def __init__(self) -> None:
         super().__init__("change_detector")
-        self.object_match_threshold = validate_threshold(
-            declare(self, "object_match_threshold", 0.4, "walkthrough and unshuffle nodes are one object "
-                    "when their object-feature cosine is strictly above this"),
-            "object_match_threshold",
-        )  # fmt: skip
-        self.moved_threshold = validate_threshold(
-            declare(self, "moved_threshold", 0.8, "a matched object moved when its scene-node cosine is "
-                    "strictly below this"), "moved_threshold")  # fmt: skip
-        use_geometry = declare(
-            self,
-            "use_geometry",
-            True,
-            "with node positions in both graphs, decide by 3D "
-            "displacement and visibility (false: the paper's scene-feature rule only)",
-        )
-        # The geometric rule (csr_ros.core.change_detection.ChangeGeometry), one parameter per field.
-        geometry = ChangeGeometry(
-            distance_weight=float(declare(self, "distance_weight", 0.5, "in-place matching: score lost per "
-                                          "metre between the two positions")),
-            gate_m=float(declare(self, "gate_m", 0.5, "in-place matching: objects farther apart than "
-                                 "max(gate_m, gate_extent_factor * extent) are not one object in place")),
-            gate_extent_factor=float(declare(self, "gate_extent_factor", 0.5, "the in-place gate grows with "
-                                             "the object's extent")),
-            moved_distance_m=float(declare(self, "moved_distance_m", 0.3, "a matched object moved when its "
-                                           "displacement exceeds this + moved_extent_factor * extent (m)")),
-            moved_extent_factor=float(declare(self, "moved_extent_factor", 0.25, "large objects' positions "
-                                              "spread more: the moved distance grows with the extent")),
-            min_place_views=int(declare(self, "min_place_views", 1, "views of the other phase that must have "
-                                        "seen a place empty for gone/appeared")),
-            visibility_tolerance_m=float(declare(self, "visibility_tolerance_m", 0.1, "a place is seen when "
-                                                 "the depth there is no nearer than it minus this plus "
-                                                 "visibility_extent_factor * extent (m)")),
-            visibility_extent_factor=float(declare(self, "visibility_extent_factor", 0.5, "the visibility "
-                                                   "tolerance grows with the object's extent")),
-            max_movable_extent_m=float(declare(self, "max_movable_extent_m", 1.2, "objects larger than this "
-                                               "(furniture) are never called moved (m)")),
-            min_observations=int(declare(self, "min_observations", 1, "nodes seen fewer times are never "
-                                         "called gone or appeared")),
-            in_place_threshold=float(declare(self, "in_place_threshold", 0.9, "in-place matching: an object "
-                                             "pair within the gate matches above this object cosine")),
-            in_place_scene_threshold=float(declare(self, "in_place_scene_threshold", 0.55, "in-place "
-                                                   "matching: the pair's scene cosine must exceed this too "
-                                                   "(a look-alike that took the place is another object)")),
-            pair_threshold=float(declare(self, "pair_threshold", 0.9, "gone and appeared objects pair into a"
-                                         " move above this object-feature cosine")),
-            occupied_threshold=float(declare(self, "occupied_threshold", 0.95, "a place is still occupied "
-                                             "when a look-alike above this object cosine stands there")),
-        )  # fmt: skip
-        self.geometry = geometry if use_geometry else None
+        self.config = declare_config(self, ChangeConfig)
+        self.geometry = self.config.geometry()
         path = declare(self, "walkthrough_graph_path", "", "saved walkthrough graph used for every episode "
                        "instead of the live one ('' = live)")  # fmt: skip
         self.graphs: dict[tuple[str, int], tuple[int, SceneGraph]] = {}  # -> (stamp, graph)
@@ -99,8 +51,8 @@ class ChangeDetector(Node):
         self.create_subscription(AgentStep, "agent/step", self.on_step, RELIABLE_QOS)
         self.create_service(Trigger, "csr/detect_changes", self.on_trigger)
         self.get_logger().info(
-            f"csr/scene_graph -> csr/changes (object match > {self.object_match_threshold}, "
-            f"moved < {self.moved_threshold})"
+            f"csr/scene_graph -> csr/changes (object match > {self.config.object_match_threshold}, "
+            f"moved < {self.config.moved_threshold}, geometric rule {'on' if self.geometry else 'off'})"
         )
 
     def on_graph(self, msg: SceneGraphMsg) -> None:
@@ -138,7 +90,7 @@ class ChangeDetector(Node):
             return f"episode {episode_id!r}: need both a walkthrough and an unshuffle graph"
         try:
             report = detect_changes(
-                w_graph, unshuffle[1], self.object_match_threshold, self.moved_threshold,
+                w_graph, unshuffle[1], self.config.object_match_threshold, self.config.moved_threshold,
                 geometry=self.geometry,
             )  # fmt: skip
         except ValueError as exc:

@@ -1,4 +1,10 @@
-"""What every csr_ros node shares: parameter declaration, QoS profiles and the `main()` wrapper."""
+"""What every csr_ros node shares: parameter declaration, QoS profiles and the `main()` wrapper.
+
+A node declares its algorithm parameters from a core config dataclass (`declare_config`: each field with its
+default, type and description, csr_ros.config) and its own ones (topics, queues, ...) with `declare`; after
+start-up `run_node` warns once about any parameter given to the node (--params-file, -p) that it does not
+declare, which ROS would otherwise ignore in silence.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -18,7 +24,10 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from csr_ros.config import PARAMETER_TYPES, coerce, config_fields
 from csr_ros.nodes.pacing import InFlightWindow
+
+C = TypeVar("C")
 
 # Camera-like streams. Best effort subscribers match both best-effort (real cameras) and reliable
 # (bag_player) publishers; depth 10 rides out a slow callback without loss on loopback.
@@ -51,8 +60,10 @@ _ARRAY_TYPES = {
 def declare(node: Node, name: str, default: Any, description: str, array_of: type | None = None) -> Any:
     """Declare one parameter with its description and return its value.
 
-    An empty-list default needs `array_of` (rclpy cannot infer the element type of []); such a parameter
-    reads back as [] when unset.
+    The parameter's type is the default's; a scalar given with another type is refused with a ValueError
+    (the node exits 2 naming it), except an int for a float parameter (YAML and `-p x:=1` write 1.0 as 1),
+    taken as the float. An empty-list default needs `array_of` (rclpy cannot infer the element type of []);
+    such a parameter reads back as [] when unset.
     """
     descriptor = ParameterDescriptor(name=name, description=description)
     if isinstance(default, list) and not default:
@@ -60,8 +71,39 @@ def declare(node: Node, name: str, default: Any, description: str, array_of: typ
             raise ValueError(f"parameter {name}: an empty-list default needs array_of")
         value = node.declare_parameter(name, _ARRAY_TYPES[array_of], descriptor).value
         return [] if value is None else list(value)
+    overrides = parameter_overrides(node)
+    if name in overrides and type(default) in PARAMETER_TYPES:
+        given = coerce(name, overrides[name], type(default))
+        return node.declare_parameter(name, given, descriptor, ignore_override=True).value
     value = node.declare_parameter(name, default, descriptor).value
     return list(value) if isinstance(value, list | tuple) else value
+
+
+def parameter_overrides(node: Node) -> dict[str, Any]:
+    """The values given to this node at start-up (its --params-file sections, including /**, and -p), by
+    name. rclpy keeps them only in Node._parameter_overrides."""
+    return {name: p.value for name, p in getattr(node, "_parameter_overrides", {}).items()}
+
+
+def declare_config(node: Node, cls: type[C]) -> C:
+    """Declare every field of the config dataclass `cls` as a parameter (its default, type and description;
+    an int given for a float field is taken as a float) and return `cls` with the node's values. ValueError
+    (the node exits 2) for a value of the wrong type or one the dataclass refuses."""
+    return cls(**{f.name: declare(node, f.name, f.default, f.description) for f in config_fields(cls)})
+
+
+def undeclared_parameters(node: Node) -> list[str]:
+    """The parameters given to the node that it does not declare (a typo, or a parameter of another node)."""
+    return sorted(name for name in parameter_overrides(node) if not node.has_parameter(name))
+
+
+def warn_undeclared_parameters(node: Node) -> None:
+    """One warning line naming every parameter given to the node that it does not declare."""
+    if unknown := undeclared_parameters(node):
+        node.get_logger().warning(
+            f"ignoring parameters {node.get_name()} does not declare: {', '.join(unknown)} (a typo? "
+            "docs/nodes.md lists every parameter)"
+        )
 
 
 def spin_for(node: Node, seconds: float) -> None:
@@ -117,7 +159,7 @@ def wants_help(args: Sequence[str]) -> bool:
 def print_help(name: str, doc: str | None) -> None:
     print(f"usage: {name} [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]\n")
     print((doc or "").strip())
-    print("\nParameters, topics and services: README.md (The node graph); shipped values: config/csr.yaml.")
+    print("\nParameters and their defaults, topics, services: docs/nodes.md; overrides: config/csr.yaml.")
 
 
 def run_node(
@@ -140,6 +182,7 @@ def run_node(
         # __init__ leaves it half-built, and its __del__ then prints a traceback.
         executor = SingleThreadedExecutor() if run is None else None
         node = factory()
+        warn_undeclared_parameters(node)
         if executor is not None:
             rclpy.spin(node, executor)
         else:

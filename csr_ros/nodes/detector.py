@@ -1,6 +1,6 @@
 """detector: camera image (+ depth and camera pose) in, csr_msgs/DetectionArray out, stamped with the image's.
 
-Backends:
+Backends (`csr_ros.model.detect.box_source`, as in the in-process pipeline; options: `DetectionConfig`):
 - `learned` (default): the class-agnostic CenterNet of csr_ros.model.detect (shipped checkpoint), boxes with
   an objectness score >= score_threshold;
 - `gt`: the bag's ground-truth boxes (/csr/gt/detections), paired with each image by stamp;
@@ -25,40 +25,33 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
 from csr_msgs.msg import DetectionArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from csr_ros.bag.reader import decode_depth, decode_image
-from csr_ros.core.geometry import Intrinsics, LiftConfig, ground_frame
-from csr_ros.core.phase_map import select_detections
-from csr_ros.model.proposals import propose
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
+from csr_ros.core.detections import DetectionConfig, select_detections
+from csr_ros.core.geometry import Intrinsics, ground_frame
+from csr_ros.model.detect import box_source
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, declare_config, final_log, run_node
 from csr_ros.nodes.conversions import camera_pose_from_msg, detections_to_msg, stamp_to_ns
 from csr_ros.nodes.stamp_cache import FrameAssembler
-
-BACKENDS = ("learned", "gt", "proposals")
 
 
 class Detector(Node):
     def __init__(self) -> None:
         super().__init__("detector")
-        self.backend = declare(self, "backend", "learned", f"where boxes come from: {', '.join(BACKENDS)}")
+        self.config = c = declare_config(self, DetectionConfig)
+        self.backend, self.use_depth, self.lift = c.backend, c.use_depth, c.lift_config()
         compressed = declare(self, "compressed_image", True, "subscribe to a sensor_msgs/CompressedImage "
                              "(true) or a raw sensor_msgs/Image (false) on image_topic")  # fmt: skip
         image_topic = declare(self, "image_topic", "camera/image_raw/compressed", "camera image topic")
         gt_topic = declare(self, "gt_topic", "csr/gt/detections", "ground-truth boxes (backend gt)")
         out_topic = declare(self, "detections_topic", "csr/detections", "output DetectionArray topic")
-        self.min_area = float(declare(self, "min_area", 200.0, "drop boxes smaller than this (pixels)"))
-        self.max_detections = int(declare(self, "max_detections", 20, "keep at most this many boxes, best "
-                                          "score first (0: all); the encoder sees n^2 pairs"))  # fmt: skip
         cache = int(declare(self, "cache_size", 50, "unassembled messages held per stream"))
-        checkpoint = declare(self, "checkpoint", "", "learned backend: detector checkpoint ('' = shipped)")
-        score = float(declare(self, "score_threshold", 0.3, "learned backend: minimum objectness score"))
         threads = int(declare(self, "threads", 1, "learned backend: torch CPU threads (0: torch's default)"))
-        self.use_depth = bool(declare(self, "use_depth", True, "lift boxes to 3D with depth and the camera "
-                                      "pose (false: 2D only, the paper's appearance-only CSR)"))  # fmt: skip
         compressed_depth = declare(self, "compressed_depth", True, "depth as a compressedDepth "
                                    "CompressedImage (true) or a raw 16UC1/32FC1 Image (false)")  # fmt: skip
         depth_topic = declare(self, "depth_topic", "camera/depth/image_raw/compressedDepth", "depth image "
@@ -67,28 +60,9 @@ class Detector(Node):
                              "frame in the room frame, one per image")  # fmt: skip
         info_topic = declare(self, "camera_info_topic", "camera/camera_info", "CameraInfo (intrinsics)")
         wait = float(declare(self, "depth_wait_s", 0.5, "how long an image waits for its depth and pose"))
-        self.lift = LiftConfig(
-            central_fraction=float(declare(self, "depth_central_fraction", 0.5, "the middle part of a box "
-                                           "(per side) whose depth gives its position")),
-            min_depth_m=float(declare(self, "min_depth_m", 0.1, "nearer readings are no reading")),
-            max_depth_m=float(declare(self, "max_depth_m", 10.0, "farther readings are no reading")),
-            view_grid=int(declare(self, "view_grid", 32, "cells a side of the coarse depth kept per frame "
-                                  "for visibility checks (at most 64)")),
-        )  # fmt: skip
-        if self.backend not in BACKENDS:
-            raise ValueError(f"detector backend {self.backend!r} is not available; choose one of {BACKENDS}")
-        if self.min_area < 0:
-            raise ValueError(f"min_area must be >= 0, got {self.min_area}")
-        self.model = None
-        if self.backend == "learned":
-            import torch
-
-            from csr_ros.model.detect import LearnedDetector, shipped_detector
-
-            if threads > 0:
-                torch.set_num_threads(threads)
-            path = checkpoint or shipped_detector()
-            self.model = LearnedDetector(path, score_threshold=score, max_detections=0)
+        if threads > 0 and self.backend == "learned":
+            torch.set_num_threads(threads)
+        self.source = box_source(c.backend, c.checkpoint, c.score_threshold)
         self.failures: Counter[str] = Counter()
         self.intrinsics: Intrinsics | None = None
         required = ("image", "gt") if self.backend == "gt" else ("image",)
@@ -113,7 +87,7 @@ class Detector(Node):
         depth = f"; 3D from {depth_topic} + {pose_topic} + {info_topic}" if self.use_depth else "; 2D only"
         self.get_logger().info(
             f"backend {self.backend}: {source} -> {out_topic} "
-            f"(min_area {self.min_area:g} px, max_detections {self.max_detections}){depth}"
+            f"(min_area {c.min_area:g} px, max_detections {c.max_detections}){depth}"
         )
 
     # ------------------------------------------------------------------------------------------- inputs
@@ -170,9 +144,9 @@ class Detector(Node):
             ids = np.array([d.instance_id for d in dets], np.int64)
             pickupable = np.array([d.pickupable for d in dets], bool)
         else:
-            boxes, scores = self.model.detect(rgb) if self.model is not None else propose(rgb)
+            boxes, scores = self.source(rgb)
             ids, pickupable = None, None
-        keep = select_detections(boxes, scores, self.min_area, self.max_detections)
+        keep = select_detections(boxes, scores, self.config.min_area, self.config.max_detections)
         lifted, view = self.ground(frame, boxes[keep], (h, w))
         msg = detections_to_msg(
             boxes[keep], image.header, w, h, scores=np.asarray(scores)[keep],

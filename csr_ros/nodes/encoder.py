@@ -20,7 +20,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.bag.reader import decode_image
-from csr_ros.model.checkpoint import shipped_checkpoint
+from csr_ros.model.checkpoint import resolve_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 from csr_ros.model.precision import AUTO
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
@@ -49,8 +49,7 @@ class Encoder(Node):
             raise ValueError(f"queue_size must be >= 1, got {self.queue_size}")
         if threads > 0:
             torch.set_num_threads(threads)
-        scene_path = scene or str(shipped_checkpoint("scene"))
-        object_path = objects or str(shipped_checkpoint("object"))
+        scene_path, object_path = resolve_checkpoint(scene, "scene"), resolve_checkpoint(objects, "object")
         # Emulated bf16 (AVX2-only CPUs) is several times slower than fp32: true means "where it is fast".
         precision = AUTO if bf16 else False
         self.encoder = FrameEncoder(scene_path, object_path, device=device, batch_size=batch, bf16=precision)

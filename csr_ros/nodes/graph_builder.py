@@ -31,10 +31,9 @@ from std_msgs.msg import Header
 
 from csr_ros.core.persistence import GraphFileError
 from csr_ros.core.phase_map import MapConfig, PhaseMap, load_phase_map, save_phase_map
-from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
-from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, final_log, run_node
+from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, declare_config, final_log, run_node
 from csr_ros.nodes.conversions import local_graph_from_msg, make_header, pose_from_msg, stamp_to_ns
 from csr_ros.nodes.graph_conversions import graph_update_to_msg, scene_graph_to_msg, state_graph_to_msg
 
@@ -50,25 +49,7 @@ def slot_file_name(episode_id: str, phase: int) -> str:
 class GraphBuilder(Node):
     def __init__(self) -> None:
         super().__init__("graph_builder")
-        self.config = MapConfig(
-            match_threshold=float(declare(self, "match_threshold", 0.65, "M_CSR: a local node matches a "
-                                          "global node when their cosine is strictly above this")),
-            averaging=declare(self, "averaging", "ema", "'ema', 'mean' or 'first' (No-Update)"),
-            position_tolerance_m=float(declare(self, "position_tolerance_m", 0.1, "same state within (m)")),
-            rotation_tolerance_deg=float(declare(self, "rotation_tolerance_deg", 10.0, "same state (deg)")),
-            use_geometry=bool(declare(self, "use_geometry", True, "M_CSR gates and weights by 3D distance "
-                                      "where both nodes have positions (false: appearance only)")),
-            geometric_match_threshold=float(declare(self, "geometric_match_threshold", 0.2, "with positions,"
-                                                    " a pair matches when cosine - distance_weight * "
-                                                    "distance is strictly above this")),
-            distance_weight=float(declare(self, "distance_weight", 0.0, "score lost per metre of distance")),
-            gate_m=float(declare(self, "gate_m", 0.1, "pairs farther apart than max(gate_m, "
-                                 "gate_extent_factor * extent) never match (m)")),
-            gate_extent_factor=float(declare(self, "gate_extent_factor", 1.0, "the gate grows with the "
-                                             "smaller object's extent")),
-        )  # fmt: skip
-        # Validate the graph options now rather than at the first frame.
-        SceneGraph(1, 1, self.config.match_threshold, self.config.averaging, self.config.geometry())
+        self.config = declare_config(self, MapConfig)  # validated: a bad option fails now, not at a frame
         local_topic = declare(self, "local_graph_topic", "csr/local_graph", "input LocalGraph topic")
         step_topic = declare(self, "agent_step_topic", "agent/step", "input AgentStep topic")
         self.snapshot_period_s = float(

@@ -8,6 +8,7 @@ from the start (or the agent's latest state) to any node of either phase.
 
 from __future__ import annotations
 
+import inspect
 import sys
 from collections.abc import Sequence
 
@@ -26,12 +27,16 @@ from csr_ros.nodes.conversions import make_header, point_from_msg, pose_from_msg
 from csr_ros.nodes.graph_conversions import state_graph_from_msg
 from csr_ros.nodes.report_conversions import rearrangement_plan_to_msg
 
+# The planner's one parameter has its default in the core: plan_rearrangement's (the simulator's interaction
+# distance).
+REACH_M = inspect.signature(plan_rearrangement).parameters["reach_m"].default
+
 
 class Planner(Node):
     def __init__(self) -> None:
         super().__init__("planner")
-        self.reach_m = float(declare(self, "reach_m", 1.5, "pick up and place from states within this "
-                                     "horizontal distance of the 3D position, when known"))  # fmt: skip
+        self.reach_m = declare(self, "reach_m", REACH_M, "pick up and place from states within this "
+                               "horizontal distance of the 3D position, when known (m)")  # fmt: skip
         self.fused: dict[str, tuple[int, StateGraph]] = {}
         self.changes: dict[str, ChangeReportMsg] = {}
         self.planned: dict[str, tuple[int, int]] = {}  # episode -> (fused stamp, changes stamp) planned

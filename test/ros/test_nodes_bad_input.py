@@ -223,6 +223,7 @@ def test_each_node_starts_alone_with_its_parameter_file(
         proc.wait_for_log(r"waiting for subscribers" if node == "bag_player" else r"->", timeout=60)
         assert proc.stop() == 0, proc.log()
     assert "Traceback" not in proc.log()
+    assert "does not declare" not in proc.log()  # every key of config/csr.yaml is one of its parameters
 
 
 @pytest.mark.parametrize("backend", ["learned", "proposals"])
