@@ -9,9 +9,11 @@ run against the bag's ground truth (`ground_truth_summary`).
 
 from __future__ import annotations
 
+import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -21,10 +23,11 @@ from csr_ros.config import load_node_params, make_config
 from csr_ros.core.change_detection import ChangeConfig, ChangeReport, detect_changes
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.core.geometry import CameraView, Intrinsics, Lifted, ground_frame
+from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
-from csr_ros.core.types import Phase
+from csr_ros.core.types import AgentPose, Phase
 from csr_ros.model.detector import greedy_assignment
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 
@@ -35,6 +38,8 @@ __all__ = [
     "FrameDetector",
     "PhaseResult",
     "ground_truth_summary",
+    "MapFrame",
+    "build_phase_map",
     "load_pipeline_configs",
     "run_episode",
     "run_phase",
@@ -116,6 +121,17 @@ def load_pipeline_configs(path: str | None = None) -> tuple[DetectionConfig, Map
     )
 
 
+@dataclass(frozen=True)
+class MapFrame:
+    """One frame as the graph builder applies it: its local graph and the agent's step that led to it."""
+
+    local: LocalGraph
+    pose: AgentPose
+    action: str | None
+    action_success: bool
+    step_index: int
+
+
 @dataclass
 class PhaseResult:
     """One phase run: its map, and per frame the kept boxes' ground-truth ids and global assignment."""
@@ -126,14 +142,47 @@ class PhaseResult:
     instances_seen: set[int] = field(default_factory=set)
     revisions: list[int] = field(default_factory=list)
 
+    @cached_property
+    def node_instance(self) -> dict[int, int]:
+        """The majority ground-truth instance of each global node (read once the phase is built)."""
+        return node_instances(self.instance_ids, self.assignments)
 
-@dataclass
-class EpisodeResult:
-    walkthrough: PhaseResult
-    unshuffle: PhaseResult
-    fused_state_graph: StateGraph
-    changes: ChangeReport
-    plan: RearrangementPlan
+
+def build_phase_map(
+    phase: Phase,
+    frames: Iterable[MapFrame],
+    mapping: MapConfig,
+    gt_matching: bool = False,
+    timings: dict[str, list[float]] | None = None,
+) -> PhaseResult:
+    """The one in-process graph-building loop: every frame through `PhaseMap.add_frame`, as graph_builder
+    applies them. gt_matching: the ground-truth matching ablation (a box joins the node its instance first
+    got; boxes on no object are matched by M_CSR). timings["update_ms"] collects each update's time."""
+    result = PhaseResult(PhaseMap.create(phase, mapping))
+    node_of: dict[int, int] = {}
+    for frame in frames:
+        ids = np.asarray(frame.local.instance_ids, np.int64)
+        forced = None
+        if gt_matching:
+            forced = np.full(len(ids), -1, np.int64)
+            for k, inst in enumerate(ids.tolist()):
+                if inst >= 0 and inst in node_of and node_of[inst] not in forced:
+                    forced[k] = node_of[inst]
+        t0 = time.perf_counter()
+        update = result.phase_map.add_frame(
+            frame.local, frame.pose, frame.action, frame.action_success, frame.step_index, assignment=forced
+        )
+        if timings is not None:
+            timings.setdefault("update_ms", []).append((time.perf_counter() - t0) * 1e3)
+        assignment = update.assignment if update is not None else np.zeros(0, np.int64)
+        if gt_matching:
+            for inst, node in zip(ids.tolist(), assignment.tolist(), strict=True):
+                if inst >= 0:
+                    node_of.setdefault(inst, node)
+        result.instance_ids.append(ids)
+        result.assignments.append(assignment)
+        result.revisions.append(update.revision if update is not None else -1)
+    return result
 
 
 def run_phase(
@@ -143,26 +192,40 @@ def run_phase(
     mapping: MapConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
     detector: FrameDetector | None = None,
+    timings: dict[str, list[float]] | None = None,
 ) -> PhaseResult:
-    """Build one phase's scene and state graphs from its recorded frames (boxes from the backend)."""
-    mapping = mapping or MapConfig()
+    """Build one phase's scene and state graphs from its recorded frames: detect, ground, encode, then
+    `build_phase_map`. timings: per-frame milliseconds of each stage (detect_ms, encode_ms, update_ms)."""
     detector = detector or FrameDetector(detection)
-    phase_map = PhaseMap.create(recorded.phase, mapping)
-    result = PhaseResult(phase_map)
     intrinsics = phase_intrinsics(recorded)
-    for k, step in enumerate(recorded.steps):
-        boxes, instance_ids = detector(step)
-        lifted, view = detector.ground(boxes, step.depth, step.camera_pose, intrinsics)
-        features = encoder.encode_frame(step.rgb, boxes)
-        local = to_local_graph(features, step.step_index, instance_ids, lifted, view)
-        update = phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
-        result.instance_ids.append(instance_ids)
-        result.instances_seen.update(int(i) for i in step.instance_ids)
-        result.assignments.append(update.assignment)
-        result.revisions.append(update.revision)
-        if progress is not None:
-            progress(k + 1, len(recorded.steps))
+    clock: dict[str, list[float]] = timings if timings is not None else {}
+
+    def frames() -> Iterator[MapFrame]:
+        for k, step in enumerate(recorded.steps):
+            t0 = time.perf_counter()
+            boxes, instance_ids = detector(step)
+            lifted, view = detector.ground(boxes, step.depth, step.camera_pose, intrinsics)
+            t1 = time.perf_counter()
+            features = encoder.encode_frame(step.rgb, boxes)
+            clock.setdefault("detect_ms", []).append((t1 - t0) * 1e3)
+            clock.setdefault("encode_ms", []).append((time.perf_counter() - t1) * 1e3)
+            local = to_local_graph(features, step.step_index, instance_ids, lifted, view)
+            yield MapFrame(local, step.pose, step.action, step.action_success, step.step_index)
+            if progress is not None:
+                progress(k + 1, len(recorded.steps))
+
+    result = build_phase_map(recorded.phase, frames(), mapping or MapConfig(), timings=clock)
+    result.instances_seen = {int(i) for step in recorded.steps for i in step.instance_ids}
     return result
+
+
+@dataclass
+class EpisodeResult:
+    walkthrough: PhaseResult
+    unshuffle: PhaseResult
+    fused_state_graph: StateGraph
+    changes: ChangeReport
+    plan: RearrangementPlan
 
 
 def run_episode(

@@ -15,14 +15,14 @@ frames in flight): the throughput the node graph sustains without dropping a fra
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,46 +30,33 @@ import torch
 from csr_ros import processes
 from csr_ros.bag.reader import decode, open_bag, read_episode
 from csr_ros.config import default_config_path, default_episode
-from csr_ros.core.phase_map import PhaseMap
-from csr_ros.eval.report import format_table
+from csr_ros.eval.report import format_table, machine, write_json
 from csr_ros.model.checkpoint import shipped_checkpoint
-from csr_ros.model.inference import FrameEncoder, to_local_graph
+from csr_ros.model.inference import FrameEncoder
 from csr_ros.nodes.conversions import stamp_to_ns
-from csr_ros.pipeline import FrameDetector, load_pipeline_configs
+from csr_ros.pipeline import load_pipeline_configs, run_phase
 
 TOPICS = ("/camera/image_raw/compressed", "/csr/detections", "/csr/local_graph", "/csr/graph_updates")
 
 
 def in_process(bag: Path, threads: int, seconds: float = 0.0) -> dict[str, float]:
-    """The same work as the node graph (the detector backend of config/csr.yaml), frame by frame; with
-    `seconds`, the frames of the bag's first `seconds` only."""
+    """The same work as the node graph (the detector backend of config/csr.yaml), frame by frame, through
+    `pipeline.run_phase`; with `seconds`, the frames of the bag's first `seconds` only."""
     torch.set_num_threads(threads)
     detection, mapping, _ = load_pipeline_configs()
-    detector = FrameDetector(detection)
     encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16="auto")
     phase = read_episode(bag)
-    steps = phase.steps
     if seconds:
-        steps = [s for s in steps if s.stamp_ns < steps[0].stamp_ns + int(seconds * 1e9)]
-    phase_map = PhaseMap.create(phase.phase, mapping)
-    detect_ms, encode_ms, update_ms = [], [], []
+        first = phase.steps[0].stamp_ns
+        phase = replace(phase, steps=[s for s in phase.steps if s.stamp_ns < first + int(seconds * 1e9)])
+    timings: dict[str, list[float]] = {}
     t_start = time.perf_counter()
-    for step in steps:
-        t0 = time.perf_counter()
-        boxes, _ = detector(step)
-        t1 = time.perf_counter()
-        local = to_local_graph(encoder.encode_frame(step.rgb, boxes), step.step_index)
-        t2 = time.perf_counter()
-        phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
-        t3 = time.perf_counter()
-        detect_ms.append((t1 - t0) * 1e3)
-        encode_ms.append((t2 - t1) * 1e3)
-        update_ms.append((t3 - t2) * 1e3)
+    run_phase(phase, encoder, detection, mapping, timings=timings)
     wall = time.perf_counter() - t_start
-    total = np.add(np.add(detect_ms, encode_ms), update_ms)
+    total = np.sum([timings[k] for k in ("detect_ms", "encode_ms", "update_ms")], axis=0)
     return {
-        "frames": len(steps), "fps": len(steps) / wall, "detect_ms": float(np.median(detect_ms)),
-        "encode_ms": float(np.median(encode_ms)), "update_ms": float(np.median(update_ms)),
+        "frames": len(phase.steps), "fps": len(phase.steps) / wall,
+        **{k: float(np.median(timings[k])) for k in ("detect_ms", "encode_ms", "update_ms")},
         "total_ms": float(np.median(total)), "backend": detection.backend,
     }  # fmt: skip
 
@@ -126,6 +113,47 @@ def ros_row(label: str, r: dict[str, float]) -> list[str]:
     return [label, f"{r['frames']}/{r['frames_in']}", *(f"{r[k]:.1f}" for k in stages)]
 
 
+def benchmark(
+    episode: Path | None = None,
+    phase: str = "walkthrough",
+    rate: float = 4.0,
+    threads: int = 1,
+    seconds: float = 0.0,
+    pace: int = 0,
+) -> dict[str, Any]:
+    """The phase in-process, then through the node graph (and paced, with pace > 0); prints the tables and
+    returns the numbers (machine, in_process, ros, ros_paced, usage)."""
+    if pace < 0 or seconds < 0:
+        raise ValueError("pace and seconds must be >= 0")
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    bag = (episode or default_episode()) / phase
+    print(f"[bench_pipeline] {bag}, {machine()}, detector backend from config/csr.yaml", flush=True)
+    local = in_process(bag, threads, seconds)
+    with tempfile.TemporaryDirectory() as work:
+        ros, usage = through_ros(bag, rate, threads, Path(work), seconds=seconds)
+    paced = None
+    if pace:
+        with tempfile.TemporaryDirectory() as work:
+            paced, _ = through_ros(bag, rate, threads, Path(work), pace, seconds)
+    rows = [
+        ["in-process", f"{local['frames']}/{local['frames']}", f"{local['fps']:.1f}",
+         f"{local['detect_ms']:.1f}", f"{local['encode_ms']:.1f}", f"{local['update_ms']:.1f}",
+         f"{local['total_ms']:.1f}"],
+        ros_row(f"ROS at {rate:g}x", ros),
+    ]  # fmt: skip
+    if paced is not None:
+        rows.append(ros_row(f"ROS at {rate:g}x, paced ({pace} in flight)", paced))
+    headers = ["run", "frames merged", "frames/s", "detector ms", "encoder ms", "graph ms", "total ms"]
+    print(format_table(headers, rows))
+    print(f"ROS / in-process frames/s: {ros['fps'] / local['fps']:.2f} (median per-frame latency, same run)")
+    if paced is not None:
+        print(f"paced ROS / in-process frames/s: {paced['fps'] / local['fps']:.2f} (every frame merged)")
+    usage_rows = [[n, f"{u['cpu_s']:.1f}", f"{u['peak_rss_mb']:.0f}"] for n, u in usage.items()]
+    print(format_table(["process", "CPU s", "peak MB"], usage_rows))
+    return {"machine": machine(), "in_process": local, "ros": ros, "ros_paced": paced, "usage": usage}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench_pipeline", description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -145,40 +173,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.pace < 0 or args.seconds < 0:
         parser.error("--pace and --seconds must be >= 0")
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    bag = (args.episode or default_episode()) / args.phase
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, CPU only"
-    print(f"[bench_pipeline] {bag}, {machine}, detector backend from config/csr.yaml", flush=True)
-    local = in_process(bag, args.threads, args.seconds)
-    with tempfile.TemporaryDirectory() as work:
-        ros, usage = through_ros(bag, args.rate, args.threads, Path(work), seconds=args.seconds)
-    paced = None
-    if args.pace:
-        with tempfile.TemporaryDirectory() as work:
-            paced, _ = through_ros(bag, args.rate, args.threads, Path(work), args.pace, args.seconds)
-    rows = [
-        ["in-process", f"{local['frames']}/{local['frames']}", f"{local['fps']:.1f}",
-         f"{local['detect_ms']:.1f}", f"{local['encode_ms']:.1f}", f"{local['update_ms']:.1f}",
-         f"{local['total_ms']:.1f}"],
-        ros_row(f"ROS at {args.rate:g}x", ros),
-    ]  # fmt: skip
-    if paced is not None:
-        rows.append(ros_row(f"ROS at {args.rate:g}x, paced ({args.pace} in flight)", paced))
-    headers = ["run", "frames merged", "frames/s", "detector ms", "encoder ms", "graph ms", "total ms"]
-    print(format_table(headers, rows))
-    print(f"ROS / in-process frames/s: {ros['fps'] / local['fps']:.2f} (median per-frame latency, same run)")
-    if paced is not None:
-        print(f"paced ROS / in-process frames/s: {paced['fps'] / local['fps']:.2f} (every frame merged)")
-    usage_rows = [[n, f"{u['cpu_s']:.1f}", f"{u['peak_rss_mb']:.0f}"] for n, u in usage.items()]
-    print(format_table(["process", "CPU s", "peak MB"], usage_rows))
-    if args.json:
-        args.json.write_text(
-            json.dumps(
-                {"machine": machine, "in_process": local, "ros": ros, "ros_paced": paced, "usage": usage},
-                indent=1,
-            )
-        )
+    payload = benchmark(args.episode, args.phase, args.rate, args.threads, args.seconds, args.pace)
+    write_json(args.json, payload)
     return 0
 
 

@@ -28,36 +28,15 @@ import torch
 from csr_ros.bag.reader import RecordedPhase, read_episode
 from csr_ros.core.change_detection import detect_changes
 from csr_ros.core.local_graph import LocalGraph
-from csr_ros.core.phase_map import MapConfig, PhaseMap
+from csr_ros.core.phase_map import MapConfig
+from csr_ros.eval.metrics import MOVED_OUTCOMES, moved_breakdown, moved_f1, tracking_ari
 from csr_ros.eval.report import format_table
-from csr_ros.model.checkpoint import shipped_checkpoint
+from csr_ros.model.checkpoint import resolve_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
-from csr_ros.pipeline import DetectionConfig, FrameDetector, node_instances
+from csr_ros.pipeline import DetectionConfig, FrameDetector, MapFrame, PhaseResult, build_phase_map
 from csr_ros.sim.rooms import SEED_SPLITS
 
 THRESHOLDS = ("match_threshold", "object_match_threshold", "moved_threshold")
-
-
-def adjusted_rand_index(labels_true: np.ndarray, labels_pred: np.ndarray) -> float:
-    """ARI of two labelings (Hubert and Arabie 1985), from the contingency table; 1.0 for identical ones."""
-    labels_true, labels_pred = np.asarray(labels_true), np.asarray(labels_pred)
-    n = labels_true.size
-    if n < 2:
-        return 1.0
-    _, t = np.unique(labels_true, return_inverse=True)
-    _, p = np.unique(labels_pred, return_inverse=True)
-    table = np.zeros((t.max() + 1, p.max() + 1), np.int64)
-    np.add.at(table, (t, p), 1)
-
-    def pairs(x: np.ndarray) -> float:
-        return float((x * (x - 1) // 2).sum())
-
-    index, a, b = pairs(table), pairs(table.sum(1)), pairs(table.sum(0))
-    expected = a * b / (n * (n - 1) / 2)
-    top = (a + b) / 2
-    if top == expected:  # both labelings are all one cluster, or all singletons
-        return 1.0
-    return (index - expected) / (top - expected)
 
 
 @dataclass
@@ -77,69 +56,12 @@ def encode_phase(phase: RecordedPhase, encoder: FrameEncoder, detection: Detecti
     return EncodedPhase(phase, out)
 
 
-def build(encoded: EncodedPhase, config: MapConfig) -> tuple[PhaseMap, list[np.ndarray]]:
-    phase_map = PhaseMap.create(encoded.phase.phase, config)
-    assignments = []
-    for step, local in zip(encoded.phase.steps, encoded.locals, strict=True):
-        result = phase_map.add_frame(local, step.pose, step.action, step.action_success, step.step_index)
-        assignments.append(result.assignment)
-    return phase_map, assignments
-
-
-def tracking_ari(encoded: EncodedPhase, assignments: list[np.ndarray]) -> float:
-    truth = np.concatenate([loc.instance_ids for loc in encoded.locals])
-    pred = np.concatenate(assignments)
-    return adjusted_rand_index(truth, pred)
-
-
-def moved_found(
-    flagged: list[tuple[int, int]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
-) -> set[int]:
-    """The truly moved instances among flagged (walkthrough, unshuffle) node pairs: both nodes that instance
-    (an object split into two nodes counts once)."""
-    found = set()
-    for w, u in flagged:
-        inst = w_inst.get(w)
-        if inst is not None and inst == u_inst.get(u) and inst in truth:
-            found.add(inst)
-    return found
-
-
-MOVED_OUTCOMES = ("found", "paired_not_flagged", "not_paired", "no_node")
-
-
-def moved_breakdown(
-    matches: list[tuple[int, int, bool]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
-) -> dict[str, int]:
-    """Where each truly moved instance ends, from the change detector's (walkthrough node, unshuffle node,
-    flagged) matches: found (a flagged pair of its nodes), paired_not_flagged (its nodes were paired but
-    looked unmoved), not_paired (it has a node in both graphs, but they were not paired with each other:
-    paired with other nodes or left unmatched), no_node (in one graph or both, no node is it by majority:
-    never seen there, or merged into another object's node)."""
-    counts = dict.fromkeys(MOVED_OUTCOMES, 0)
-    w_nodes, u_nodes = set(w_inst.values()), set(u_inst.values())
-    for inst in truth:
-        pairs = [flag for w, u, flag in matches if w_inst.get(w) == inst and u_inst.get(u) == inst]
-        if any(pairs):
-            counts["found"] += 1
-        elif pairs:
-            counts["paired_not_flagged"] += 1
-        elif inst in w_nodes and inst in u_nodes:
-            counts["not_paired"] += 1
-        else:
-            counts["no_node"] += 1
-    return counts
-
-
-def moved_f1(
-    flagged: list[tuple[int, int]], w_inst: dict[int, int], u_inst: dict[int, int], truth: set[int]
-) -> tuple[float, float, float]:
-    """Precision, recall and F1 of flagged (walkthrough, unshuffle) node pairs against the moved instances."""
-    correct = moved_found(flagged, w_inst, u_inst, truth)
-    precision = len(correct) / len(flagged) if flagged else 0.0
-    recall = len(correct) / len(truth) if truth else 1.0
-    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    return precision, recall, f1
+def build(encoded: EncodedPhase, config: MapConfig) -> PhaseResult:
+    frames = (
+        MapFrame(local, step.pose, step.action, step.action_success, step.step_index)
+        for step, local in zip(encoded.phase.steps, encoded.locals, strict=True)
+    )
+    return build_phase_map(encoded.phase.phase, frames, config)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -157,8 +79,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     episodes = sorted(p for p in args.episodes.iterdir() if (p / "walkthrough").is_dir())
     lo, hi = SEED_SPLITS["val"]
-    encoder = FrameEncoder(args.scene_checkpoint or shipped_checkpoint("scene"),
-                           args.object_checkpoint or shipped_checkpoint("object"), bf16="auto")  # fmt: skip
+    scene, objects = (
+        resolve_checkpoint(args.scene_checkpoint, "scene"),
+        resolve_checkpoint(args.object_checkpoint, "object"),
+    )
+    encoder = FrameEncoder(scene, objects, bf16="auto")
     data = []
     for path in episodes:
         w, u = read_episode(path / "walkthrough"), read_episode(path / "unshuffle")
@@ -176,15 +101,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         built = []
         aris, ratios = [], []
         for w, u, moved in data:
-            wm, wa = build(w, MapConfig(match_threshold=match))
-            um, ua = build(u, MapConfig(match_threshold=match))
-            for enc, pm, a in ((w, wm, wa), (u, um, ua)):
-                aris.append(tracking_ari(enc, a))
-                seen = len({int(i) for loc in enc.locals for i in loc.instance_ids})
-                ratios.append(pm.scene_graph.num_nodes / max(1, seen))
-            w_inst = node_instances([loc.instance_ids for loc in w.locals], wa)
-            u_inst = node_instances([loc.instance_ids for loc in u.locals], ua)
-            built.append((wm, um, w_inst, u_inst, moved))
+            wr, ur = (build(x, MapConfig(match_threshold=match)) for x in (w, u))
+            for result in (wr, ur):
+                aris.append(tracking_ari(result.instance_ids, result.assignments))
+                seen = len({int(i) for ids in result.instance_ids for i in ids.tolist()})
+                ratios.append(result.phase_map.scene_graph.num_nodes / max(1, seen))
+            built.append((wr.phase_map, ur.phase_map, wr.node_instance, ur.node_instance, moved))
         for obj in args.object_match:
             for moved_t in args.moved:
                 scores = []

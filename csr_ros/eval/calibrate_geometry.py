@@ -11,7 +11,8 @@ both with the noisy depth sensor. Then, without executing anything:
 2. with the configured M_CSR geometry (every grid point's graphs would not fit in memory), every change-rule
    setting of CHANGE_GRID is scored by the moved objects found and flagged (F1 over all episodes and both
    settings).
-It prints both rankings and the chosen values (ties: the configured value) for config/csr.yaml, and writes
+It prints both rankings and the chosen values (ties: the configured value), for the shipped defaults or a
+parameter file, and writes
 everything to --out. Only val rooms are used: the test split never chooses anything. Episodes run in
 --workers processes.
 """
@@ -66,7 +67,7 @@ def score_episode(
 
     from csr_ros.core.change_detection import detect_changes
     from csr_ros.core.types import Phase
-    from csr_ros.eval.calibrate import moved_f1
+    from csr_ros.eval.metrics import moved_f1
     from csr_ros.eval.rearrangement import EpisodeRunner, Setting, build_phase, phase_ari
     from csr_ros.pipeline import load_pipeline_configs
     from csr_ros.sim.episode import make_episode
@@ -175,7 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "graph_builder": map_grid[ranking[0]],
         "change_detector": {k: scores[0][k] for k in CHANGE_GRID},
     }
-    print("[calibrate_geometry] chosen (config/csr.yaml):")
+    print("[calibrate_geometry] chosen (graph_builder / change_detector parameters):")
     for section, values in chosen.items():
         print(f"  {section}: " + ", ".join(f"{k}: {v}" for k, v in values.items()))
     if chosen["graph_builder"] != configured:

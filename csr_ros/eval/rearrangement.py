@@ -30,16 +30,25 @@ import numpy as np
 from csr_ros.bag.episode_bag import camera_matrix
 from csr_ros.core.change_detection import ChangeGeometry, ChangeReport, detect_changes
 from csr_ros.core.geometry import CameraView, Intrinsics, Lifted
-from csr_ros.core.phase_map import MapConfig, PhaseMap
+from csr_ros.core.local_graph import LocalGraph
+from csr_ros.core.phase_map import MapConfig
 from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
-from csr_ros.eval.calibrate import adjusted_rand_index, moved_f1, moved_found
+from csr_ros.eval.metrics import moved_f1, moved_found, tracking_ari
 from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
-from csr_ros.pipeline import ChangeConfig, DetectionConfig, FrameDetector, moved_positions, node_instances
+from csr_ros.pipeline import (
+    ChangeConfig,
+    DetectionConfig,
+    FrameDetector,
+    MapFrame,
+    PhaseResult,
+    build_phase_map,
+    moved_positions,
+)
 from csr_ros.sim.depth_noise import DepthNoise
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode
-from csr_ros.sim.execute import ExecutionResult, ViewIndex, add_views, execute_plan
+from csr_ros.sim.execute import ViewIndex, add_views, execute_plan
 from csr_ros.sim.metrics import RoomRMetrics, episode_metrics
 from csr_ros.sim.record import simulate_phase
 from csr_ros.sim.trajectories import DEFAULT_STEP_BUDGET
@@ -143,14 +152,6 @@ class Frame:
     grounding: dict[str, tuple[Lifted | None, CameraView | None]] = field(default_factory=dict)
 
 
-@dataclass
-class BuiltPhase:
-    phase_map: PhaseMap
-    assignments: list[np.ndarray]
-    instance_ids: list[np.ndarray]
-    node_instance: dict[int, int]  # majority ground-truth instance of each global node
-
-
 def build_phase(
     phase: Phase,
     observations: Sequence[Observation],
@@ -158,45 +159,27 @@ def build_phase(
     mapping: MapConfig,
     gt_matching: bool,
     depth: str = "none",
-) -> BuiltPhase:
+) -> PhaseResult:
     """The phase's CSR and state graph, with M_CSR or with the ground-truth matching; with a depth mode, the
     frames' 3D grounding of that mode."""
-    phase_map = PhaseMap.create(phase, mapping)
-    node_of: dict[int, int] = {}
-    assignments, ids = [], []
-    for obs, frame in zip(observations, frames, strict=True):
+
+    def local(obs: Observation, frame: Frame) -> LocalGraph:
         lifted, view = frame.grounding.get(depth, (None, None))
-        local = to_local_graph(frame.features, obs.step, frame.instance_ids, lifted, view)
-        forced = None
-        if gt_matching:
-            forced = np.full(len(frame.instance_ids), -1, np.int64)
-            for k, inst in enumerate(frame.instance_ids.tolist()):
-                if inst >= 0 and inst in node_of and node_of[inst] not in forced:
-                    forced[k] = node_of[inst]
-        result = phase_map.add_frame(
-            local, obs.pose, obs.action or None, obs.action_success, obs.step, assignment=forced
-        )
-        assignment = result.assignment if result is not None else np.zeros(0, np.int64)
-        if gt_matching:
-            for inst, node in zip(frame.instance_ids.tolist(), assignment.tolist(), strict=True):
-                if inst >= 0:
-                    node_of.setdefault(inst, node)
-        assignments.append(assignment)
-        ids.append(frame.instance_ids)
-    return BuiltPhase(phase_map, assignments, ids, node_instances(ids, assignments))
+        return to_local_graph(frame.features, obs.step, frame.instance_ids, lifted, view)
+
+    steps = (
+        MapFrame(local(obs, frame), obs.pose, obs.action or None, obs.action_success, obs.step)
+        for obs, frame in zip(observations, frames, strict=True)
+    )
+    return build_phase_map(phase, steps, mapping, gt_matching)
 
 
-def phase_ari(built: BuiltPhase) -> float:
+def phase_ari(built: PhaseResult) -> float:
     """Tracking ARI of a phase's node assignment against the boxes' instances (boxes on objects only)."""
-    truth = np.concatenate([np.zeros(0, np.int64), *built.instance_ids])
-    pred = np.concatenate([np.zeros(0, np.int64), *built.assignments])
-    on_object = truth >= 0
-    if on_object.sum() < 2:  # nothing to cluster: no score rather than a perfect one
-        return math.nan
-    return adjusted_rand_index(truth[on_object], pred[on_object])
+    return tracking_ari(built.instance_ids, built.assignments)
 
 
-def gt_object_matching(walk: BuiltPhase, unshuffle: BuiltPhase) -> np.ndarray:
+def gt_object_matching(walk: PhaseResult, unshuffle: PhaseResult) -> np.ndarray:
     """Per walkthrough node, the unshuffle node of the same instance (-1 when the instance has none)."""
     node_of = {inst: node for node, inst in unshuffle.node_instance.items() if inst >= 0}
     n = walk.phase_map.scene_graph.num_nodes
@@ -454,13 +437,22 @@ class EpisodeRunner:
         out["execution"] = {k: v for k, v in asdict(execution).items() if k not in ("trace", "poses")}
         out["metrics"] = _metrics_dict(metrics)
         if figure:
-            self.figure = episode_figure(
-                episode, setting, observations, frames, built, report, execution, out
+            from csr_ros.viz.episode_figure import FrameView, rearrangement_figure
+
+            views = {
+                p: [
+                    FrameView(o.rgb, f.boxes, f.instance_ids, a)
+                    for o, f, a in zip(observations[p], frames[p], b.assignments, strict=True)
+                ]
+                for p, b in built.items()
+            }
+            self.figure = rearrangement_figure(
+                episode, setting.name, observations, views, built, report, execution, out
             )
         return out
 
     def _changes(
-        self, w: BuiltPhase, u: BuiltPhase, gt: bool, moved: float, geometric: bool = False
+        self, w: PhaseResult, u: PhaseResult, gt: bool, moved: float, geometric: bool = False
     ) -> ChangeReport:
         """The change report; `moved` is the row's calibrated value: the scene-feature threshold, or with
         geometry the moved distance (metres)."""
@@ -480,76 +472,12 @@ class EpisodeRunner:
         return replace(self.change, use_geometry=True, moved_distance_m=moved_distance).geometry()
 
 
-def episode_figure(
-    episode: Episode,
-    setting: Setting,
-    observations: dict[Phase, list[Observation]],
-    frames: dict[Phase, list[Frame]],
-    built: dict[Phase, BuiltPhase],
-    report: ChangeReport,
-    execution: ExecutionResult,
-    result: dict[str, Any],
-) -> np.ndarray:
-    """One episode as a picture (RGB): the top-down room with both trajectories and the executed plan, beside
-    the walkthrough and unshuffle frames of every moved object (found or missed)."""
-    import cv2
-
-    from csr_ros.viz.episode_figure import FrameView, draw_summary
-    from csr_ros.viz.top_down import draw_episode
-
-    views = {
-        p: [
-            FrameView(o.rgb, f.boxes, f.instance_ids, a)
-            for o, f, a in zip(observations[p], frames[p], built[p].assignments, strict=True)
-        ]
-        for p in built
-    }
-    w, u = built[Phase.WALKTHROUGH], built[Phase.UNSHUFFLE]
-    found = {
-        w.node_instance.get(m.walkthrough_node)
-        for m in report.moved
-        if w.node_instance.get(m.walkthrough_node) == u.node_instance.get(m.unshuffle_node)
-    }
-    m = result["metrics"]
-    lines = [
-        f"room {episode.room_seed}, {setting.name}: {result['changes']['correct']} of "
-        f"{len(episode.moved)} moved "
-        f"found ({result['changes']['flagged']} flagged); plan executed in {execution.actions} actions",
-        f"end: {m['end_misplaced']} of {m['start_misplaced']} misplaced, Success {int(m['success'])}, "
-        f"%FixedStrict {100 * m['fixed_strict']:.0f}, %E {100 * m['energy']:.0f}",
-    ]
-    summary = draw_summary(
-        views[Phase.WALKTHROUGH],
-        views[Phase.UNSHUFFLE],
-        list(episode.moved),
-        {x.walkthrough_node for x in report.moved},
-        {x.unshuffle_node for x in report.moved},
-        found,
-        lines,
-    )
-    top = cv2.cvtColor(
-        draw_episode(
-            episode,
-            [o.pose for o in observations[Phase.WALKTHROUGH]],
-            [o.pose for o in observations[Phase.UNSHUFFLE]],
-            plan_poses=[observations[Phase.UNSHUFFLE][-1].pose, *execution.poses],
-        ),
-        cv2.COLOR_BGR2RGB,
-    )
-    height = max(top.shape[0], summary.shape[0])
-
-    def pad(img: np.ndarray) -> np.ndarray:
-        return np.vstack([img, np.full((height - img.shape[0], img.shape[1], 3), 255, np.uint8)])
-
-    return np.hstack([pad(top), np.full((height, 8, 3), 255, np.uint8), pad(summary)])
-
-
-def _num_nodes(built: BuiltPhase) -> int:
+def _num_nodes(built: PhaseResult) -> int:
     graph = built.phase_map.scene_graph
     return 0 if graph is None else graph.num_nodes
 
 
-def _moved_scores(report: ChangeReport, w: BuiltPhase, u: BuiltPhase, truth: set[int]) -> dict[str, Any]:
+def _moved_scores(report: ChangeReport, w: PhaseResult, u: PhaseResult, truth: set[int]) -> dict[str, Any]:
     flagged = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
     precision, recall, f1 = moved_f1(flagged, w.node_instance, u.node_instance, truth)
     correct = len(moved_found(flagged, w.node_instance, u.node_instance, truth))

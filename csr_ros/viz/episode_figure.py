@@ -6,9 +6,19 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
+
+from csr_ros.core.types import Phase
+
+if TYPE_CHECKING:
+    from csr_ros.core.change_detection import ChangeReport
+    from csr_ros.pipeline import PhaseResult
+    from csr_ros.sim.episode import Episode
+    from csr_ros.sim.execute import ExecutionResult
+    from csr_ros.sim.types import Observation
 
 SCALE = 2
 RED, GREEN, YELLOW, WHITE, GREY = (220, 40, 40), (60, 200, 90), (255, 215, 0), (255, 255, 255), (40, 40, 40)
@@ -129,3 +139,58 @@ def draw_summary(
 def save_png(path: str, rgb: np.ndarray) -> None:
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise OSError(f"cannot write {path}")
+
+
+def rearrangement_figure(
+    episode: Episode,
+    setting: str,
+    observations: dict[Phase, list[Observation]],
+    views: dict[Phase, list[FrameView]],
+    built: dict[Phase, PhaseResult],
+    report: ChangeReport,
+    execution: ExecutionResult,
+    result: dict[str, Any],
+) -> np.ndarray:
+    """One episode as a picture (RGB): the top-down room with both trajectories and the executed plan, beside
+    the walkthrough and unshuffle frames of every moved object (found or missed); `setting` names the
+    evaluation row."""
+    from csr_ros.viz.top_down import draw_episode
+
+    w, u = built[Phase.WALKTHROUGH], built[Phase.UNSHUFFLE]
+    found = {
+        w.node_instance.get(m.walkthrough_node)
+        for m in report.moved
+        if w.node_instance.get(m.walkthrough_node) == u.node_instance.get(m.unshuffle_node)
+    }
+    m = result["metrics"]
+    lines = [
+        f"room {episode.room_seed}, {setting}: {result['changes']['correct']} of "
+        f"{len(episode.moved)} moved "
+        f"found ({result['changes']['flagged']} flagged); plan executed in {execution.actions} actions",
+        f"end: {m['end_misplaced']} of {m['start_misplaced']} misplaced, Success {int(m['success'])}, "
+        f"%FixedStrict {100 * m['fixed_strict']:.0f}, %E {100 * m['energy']:.0f}",
+    ]
+    summary = draw_summary(
+        views[Phase.WALKTHROUGH],
+        views[Phase.UNSHUFFLE],
+        list(episode.moved),
+        {x.walkthrough_node for x in report.moved},
+        {x.unshuffle_node for x in report.moved},
+        found,
+        lines,
+    )
+    top = cv2.cvtColor(
+        draw_episode(
+            episode,
+            [o.pose for o in observations[Phase.WALKTHROUGH]],
+            [o.pose for o in observations[Phase.UNSHUFFLE]],
+            plan_poses=[observations[Phase.UNSHUFFLE][-1].pose, *execution.poses],
+        ),
+        cv2.COLOR_BGR2RGB,
+    )
+    height = max(top.shape[0], summary.shape[0])
+
+    def pad(img: np.ndarray) -> np.ndarray:
+        return np.vstack([img, np.full((height - img.shape[0], img.shape[1], 3), 255, np.uint8)])
+
+    return np.hstack([pad(top), np.full((height, 8, 3), 255, np.uint8), pad(summary)])

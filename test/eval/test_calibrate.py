@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csr_ros.eval.calibrate import adjusted_rand_index, moved_breakdown, moved_f1
+from csr_ros.eval.metrics import adjusted_rand_index, moved_breakdown, moved_f1
 
 
 def test_ari_known_values_and_invariances() -> None:
