@@ -17,17 +17,17 @@ this median ms (higher = faster). Reports, never asserts:
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
-from csr_ros.eval.report import format_table, positive_int_list
+from csr_ros.eval.report import cpu_name, format_table, positive_int_list, write_json
 from csr_ros.model.checkpoint import CheckpointError, read_checkpoint, shipped_checkpoint
 from csr_ros.model.encoder import CONFIGS, CSREncoder, EncoderConfig, get_config
 from csr_ros.model.inference import FrameEncoder
@@ -80,17 +80,6 @@ class Row:
     ratio_to_reference: float
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _boxes(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
     """n random boxes, 10-60% of the frame side, inside the frame."""
     wh = rng.uniform(0.1, 0.6, (n, 2)) * size
@@ -121,70 +110,48 @@ def _table(rows: list[Row]) -> str:
     return format_table(head, lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark; prints the machine, a table and returns 0."""
-    parser = argparse.ArgumentParser(prog="bench_encoder", description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--config",
-        default="shipped",
-        help=f"config to benchmark: 'shipped' (the shipped checkpoints' configs) or one of {sorted(CONFIGS)}",
-    )
-    parser.add_argument("--reference", default="paper", help="reference config, timed in fp32 only")
-    parser.add_argument(
-        "--also", action="append", default=[], metavar="CONFIG", help="more configs, each in fp32 and bf16"
-    )
-    parser.add_argument(
-        "--sizes", type=positive_int_list, default=None, help="boxes per frame (default 5,10,15)"
-    )
-    parser.add_argument("--repeats", type=int, default=None, help="timed rounds (default 5)")
-    parser.add_argument("--batch-size", type=int, default=100, help="pairs per forward pass (official: 100)")
-    parser.add_argument("--frame-size", type=int, default=224, help="side of the random source frame")
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--quick", action="store_true", help="tiny config, n=2,3, one round (for tests)")
-    parser.add_argument("--json", metavar="PATH", default=None, help="also write the results as JSON")
-    args = parser.parse_args(argv)
-    if args.quick:
-        args.config, args.reference = "tiny", "tiny"
-        args.sizes = args.sizes or [2, 3]
-        args.repeats = args.repeats or 1
-    sizes = sorted(set(args.sizes or [5, 10, 15]))
-    repeats = args.repeats or 5
-    if repeats < 1 or args.batch_size < 1 or args.frame_size < 16:
-        parser.error("--repeats and --batch-size must be positive, --frame-size >= 16")
-    try:
-        reference = get_config(args.reference)
-        pairs = [_pair(name) for name in [args.config, *args.also]]
-    except KeyError as exc:
-        parser.error(str(exc.args[0]))
-    except (FileNotFoundError, CheckpointError) as exc:
-        parser.error(f"--config shipped needs the shipped checkpoints: {exc}")
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    variants = [Variant(reference.name, reference, reference, False)]
+def benchmark(
+    config: str = "shipped",
+    reference: str = "paper",
+    also: Sequence[str] = (),
+    sizes: Sequence[int] = (5, 10, 15),
+    repeats: int = 5,
+    batch_size: int = 100,
+    frame_size: int = 224,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Time `reference` in fp32 and `config` (and `also`) in fp32 and bf16, side by side in rounds; prints
+    the machine and a table, returns the results (machine, options, configs, rows). KeyError for an
+    unknown config, FileNotFoundError/CheckpointError when "shipped" has no checkpoints."""
+    if repeats < 1 or batch_size < 1 or frame_size < 16:
+        raise ValueError("repeats and batch_size must be positive, frame_size >= 16")
+    options = {k: v for k, v in locals().items()}
+    sizes = sorted(set(sizes))
+    reference_config = get_config(reference)
+    pairs = [_pair(name) for name in [config, *also]]
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    variants = [Variant(reference_config.name, reference_config, reference_config, False)]
     for label, scene, object_ in pairs:
         for bf16 in (False, True):
             if not any((v.scene, v.object, v.bf16) == (scene, object_, bf16) for v in variants):
                 variants.append(Variant(label, scene, object_, bf16))
     encoders = [
-        FrameEncoder(CSREncoder(v.scene), CSREncoder(v.object), batch_size=args.batch_size, bf16=v.bf16)
+        FrameEncoder(CSREncoder(v.scene), CSREncoder(v.object), batch_size=batch_size, bf16=v.bf16)
         for v in variants
     ]
-    image = rng.integers(0, 256, (args.frame_size, args.frame_size, 3), dtype=np.uint8)
-    frames = {n: _boxes(rng, n, args.frame_size) for n in sizes}
+    image = rng.integers(0, 256, (frame_size, frame_size, 3), dtype=np.uint8)
+    frames = {n: _boxes(rng, n, frame_size) for n in sizes}
 
     flags = cpu_flags()
     print(
-        f"machine: {_cpu_name()}, cpu_count={os.cpu_count()}, torch {torch.__version__} "
+        f"machine: {cpu_name()}, cpu_count={os.cpu_count()}, torch {torch.__version__} "
         f"threads={torch.get_num_threads()}, cpu capability {torch.backends.cpu.get_cpu_capability()}, "
         f"amx_bf16={'amx_bf16' in flags}, avx512_bf16={'avx512_bf16' in flags}"
     )
     print(
-        f"load average {os.getloadavg()[0]:.2f}; frame {args.frame_size}px, batch {args.batch_size}, "
-        f"sizes {sizes}, repeats {repeats} (+1 warm-up), seed {args.seed}"
+        f"load average {os.getloadavg()[0]:.2f}; frame {frame_size}px, batch {batch_size}, "
+        f"sizes {sizes}, repeats {repeats} (+1 warm-up), seed {seed}"
     )
     t_start = time.perf_counter()
     times: dict[tuple[int, int], list[float]] = {(v, n): [] for v in range(len(variants)) for n in sizes}
@@ -223,27 +190,71 @@ def main(argv: list[str] | None = None) -> int:
             )
     print(_table(rows))
     print(
-        f"ratio = {reference.name} fp32 median ms / row median ms; inputs = n^2 scene pairs + n object inputs"
+        f"ratio = {reference_config.name} fp32 median ms / row median ms; "
+        "inputs = n^2 scene pairs + n object inputs"
     )
     print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
-    if args.json:
-        payload = {
-            "machine": {
-                "cpu": _cpu_name(),
-                "cpu_count": os.cpu_count(),
-                "torch": torch.__version__,
-                "threads": torch.get_num_threads(),
-                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                "amx_bf16": "amx_bf16" in flags,
-            },
-            "args": {k: v for k, v in vars(args).items() if k != "json"},
-            "configs": {
-                v.label: {"scene": v.scene.to_dict(), "object": v.object.to_dict()} for v in variants
-            },
-            "rows": [asdict(r) for r in rows],
-        }
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(payload, fh, indent=2)
+    return {
+        "machine": {
+            "cpu": cpu_name(),
+            "cpu_count": os.cpu_count(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "amx_bf16": "amx_bf16" in flags,
+        },
+        "args": {**options, "also": list(also), "sizes": sizes},
+        "configs": {v.label: {"scene": v.scene.to_dict(), "object": v.object.to_dict()} for v in variants},
+        "rows": [asdict(r) for r in rows],
+    }
+
+
+def quick_options() -> dict[str, Any]:
+    """The tiny run the tests and `csr_eval --tiny` use: the tiny config, n = 2, 3, one round."""
+    return {"config": "tiny", "reference": "tiny", "sizes": (2, 3), "repeats": 1}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; prints the machine, a table and returns 0."""
+    parser = argparse.ArgumentParser(prog="bench_encoder", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--config",
+        default="shipped",
+        help=f"config to benchmark: 'shipped' (the shipped checkpoints' configs) or one of {sorted(CONFIGS)}",
+    )
+    parser.add_argument("--reference", default="paper", help="reference config, timed in fp32 only")
+    parser.add_argument(
+        "--also", action="append", default=[], metavar="CONFIG", help="more configs, each in fp32 and bf16"
+    )
+    parser.add_argument(
+        "--sizes", type=positive_int_list, default=None, help="boxes per frame (default 5,10,15)"
+    )
+    parser.add_argument("--repeats", type=int, default=None, help="timed rounds (default 5)")
+    parser.add_argument("--batch-size", type=int, default=100, help="pairs per forward pass (official: 100)")
+    parser.add_argument("--frame-size", type=int, default=224, help="side of the random source frame")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="tiny config, n=2,3, one round (for tests)")
+    parser.add_argument("--json", metavar="PATH", default=None, help="also write the results as JSON")
+    args = parser.parse_args(argv)
+    options: dict[str, Any] = {"config": args.config, "reference": args.reference, "also": args.also}
+    if args.quick:
+        options.update(quick_options())
+    if args.sizes:
+        options["sizes"] = args.sizes
+    if args.repeats is not None:
+        options["repeats"] = args.repeats
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    try:
+        payload = benchmark(**options, batch_size=args.batch_size, frame_size=args.frame_size, seed=args.seed)
+    except ValueError as exc:
+        parser.error(str(exc))
+    except KeyError as exc:
+        parser.error(str(exc.args[0]))
+    except (FileNotFoundError, CheckpointError) as exc:
+        parser.error(f"--config shipped needs the shipped checkpoints: {exc}")
+    write_json(args.json, payload)
     return 0
 
 

@@ -16,21 +16,23 @@ fraction of re-observations matched to their own node, graph MB = SceneGraph.nby
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
 import time
 import tracemalloc
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
 from csr_ros.config import load_node_params
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.merging import AVERAGING_MODES
+from csr_ros.core.phase_map import MapConfig
 from csr_ros.core.scene_graph import SceneGraph
-from csr_ros.eval.report import format_table, positive_int_list
+from csr_ros.eval.report import format_table, machine, positive_int_list, write_json
 
 TARGET_NODES = 500
 TARGET_DETECTIONS = 20
@@ -171,59 +173,44 @@ def _table(rows: list[Row]) -> str:
     return format_table(head, lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark; prints a table and returns 0."""
-    parser = argparse.ArgumentParser(prog="bench_graph_update", description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--sizes", type=positive_int_list, default=[50, 100, 200, 500, 1000, 2000], help="graph sizes"
-    )
-    parser.add_argument("--detections", type=positive_int_list, default=[10, 30], help="detections per frame")
-    parser.add_argument("--dim", type=int, default=512, help="node/edge feature dim L")
-    parser.add_argument("--object-dim", type=int, default=None, help="object feature dim (default: --dim)")
-    parser.add_argument("--repeats", type=int, default=20, help="timed updates per line")
-    parser.add_argument("--seed", type=int, default=0)
-    config = load_node_params("graph_builder")
-    parser.add_argument(
-        "--averaging",
-        choices=AVERAGING_MODES,
-        default=config.get("averaging", "ema"),
-        help="feature averaging (default: graph_builder.averaging in config/csr.yaml)",
-    )
-    parser.add_argument("--json", metavar="PATH", default=None, help="also write the results as JSON")
-    args = parser.parse_args(argv)
-    if args.dim < 1 or args.repeats < 1 or (args.object_dim is not None and args.object_dim < 1):
-        parser.error("--dim, --object-dim and --repeats must be positive")
-
-    rng = np.random.default_rng(args.seed)
-    sizes = sorted(set(args.sizes))
+def benchmark(
+    sizes: Sequence[int] = (50, 100, 200, 500, 1000, 2000),
+    detections: Sequence[int] = (10, 30),
+    dim: int = 512,
+    object_dim: int | None = None,
+    repeats: int = 20,
+    seed: int = 0,
+    averaging: str = "ema",
+) -> dict[str, Any]:
+    """Time M_CSR updates as one graph per detection count grows through `sizes`; prints the machine, a
+    table and the target verdict, returns the results (machine, options, rows)."""
+    if dim < 1 or repeats < 1 or (object_dim is not None and object_dim < 1):
+        raise ValueError("dim, object_dim and repeats must be positive")
+    options = {k: v for k, v in locals().items()}
+    rng = np.random.default_rng(seed)
+    sizes = sorted(set(sizes))
     combos: list[tuple[int, int]] = []
     for size in sizes:
-        dets = set(args.detections)
+        dets = set(detections)
         if size == TARGET_NODES:
             dets.add(TARGET_DETECTIONS)
         combos += [(size, d) for d in sorted(dets)]
 
-    print(
-        f"machine: {platform.processor() or platform.machine()}, cpu_count={os.cpu_count()}, "
-        f"python {platform.python_version()}, numpy {np.__version__}"
-    )
+    print(f"machine: {machine()}, python {platform.python_version()}, numpy {np.__version__}")
     blas_threads = {k: os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if k in os.environ}
     print(f"load average {os.getloadavg()[0]:.2f}, BLAS thread env {blas_threads or 'unset'}")
-    print(
-        f"dim={args.dim} object_dim={args.object_dim or args.dim} averaging={args.averaging} "
-        f"repeats={args.repeats} seed={args.seed}"
-    )
+    print(f"dim={dim} object_dim={object_dim or dim} averaging={averaging} repeats={repeats} seed={seed}")
     rows: list[Row] = []
     t_start = time.perf_counter()
     # One growing graph per detection count, so the edge density matches the timed frames.
     for d in sorted({d for _, d in combos}):
-        graph = SceneGraph(args.dim, args.object_dim or args.dim, averaging=args.averaging)
+        graph = SceneGraph(dim, object_dim or dim, averaging=averaging)
         step = 0
         for size, dd in combos:
             if dd != d:
                 continue
             step = _grow(graph, rng, size, d, step)
-            rows.append(_measure(graph, rng, d, args.repeats, step))
+            rows.append(_measure(graph, rng, d, repeats, step))
     rows.sort(key=lambda r: (r.nodes, r.detections))
     print(_table(rows))
     print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
@@ -241,14 +228,42 @@ def main(argv: list[str] | None = None) -> int:
             f"({TARGET_DETECTIONS * (TARGET_DETECTIONS - 1)} edges): median {target.median_ms:.2f} ms, "
             f"p90 {target.p90_ms:.2f} ms per update -> {verdict} the {TARGET_MS:.0f} ms target"
         )
-    if args.json:
-        payload = {
-            "machine": {"processor": platform.processor(), "cpu_count": os.cpu_count()},
-            "args": {k: v for k, v in vars(args).items() if k != "json"},
-            "rows": [asdict(r) for r in rows],
-        }
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(payload, fh, indent=2)
+    return {
+        "machine": {"processor": machine(), "cpu_count": os.cpu_count()},
+        "args": {**options, "sizes": sizes, "detections": list(detections)},
+        "rows": [asdict(r) for r in rows],
+    }
+
+
+QUICK_OPTIONS = {"sizes": (50, 100), "detections": (10,), "repeats": 3}  # csr_eval --tiny
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; prints a table and returns 0."""
+    parser = argparse.ArgumentParser(prog="bench_graph_update", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--sizes", type=positive_int_list, default=[50, 100, 200, 500, 1000, 2000], help="graph sizes"
+    )
+    parser.add_argument("--detections", type=positive_int_list, default=[10, 30], help="detections per frame")
+    parser.add_argument("--dim", type=int, default=512, help="node/edge feature dim L")
+    parser.add_argument("--object-dim", type=int, default=None, help="object feature dim (default: --dim)")
+    parser.add_argument("--repeats", type=int, default=20, help="timed updates per line")
+    parser.add_argument("--seed", type=int, default=0)
+    config = load_node_params("graph_builder")
+    parser.add_argument(
+        "--averaging",
+        choices=AVERAGING_MODES,
+        default=config.get("averaging", MapConfig().averaging),
+        help="feature averaging (default: graph_builder.averaging in config/csr.yaml)",
+    )
+    parser.add_argument("--json", metavar="PATH", default=None, help="also write the results as JSON")
+    args = parser.parse_args(argv)
+    options = {k: v for k, v in vars(args).items() if k != "json"}
+    try:
+        payload = benchmark(**options)
+    except ValueError as exc:
+        parser.error(str(exc))
+    write_json(args.json, payload)
     return 0
 
 

@@ -32,11 +32,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 
-from csr_ros.datasets.npz import DatasetError
 from csr_ros.datasets.object_matching import ObjectMatchingSet
 from csr_ros.datasets.probes import ProbeSet
 from csr_ros.datasets.retrieval import RetrievalSet
-from csr_ros.model.checkpoint import CheckpointError, load_checkpoint
+from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, get_config, make_input
 from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 
@@ -270,6 +269,47 @@ def _shift_table(retrieval: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def evaluate_checkpoints(
+    checkpoint: Path | None,
+    object_checkpoint: Path | None,
+    retrieval_path: Path | None,
+    probes_path: Path | None,
+    objects_path: Path | None,
+    config: str | None = None,
+    seed: int = 0,
+) -> tuple[dict[str, dict[str, Any]], tuple[Any, Any, Any]]:
+    """Score the checkpoints and a random-init encoder (of `config`, default the first checkpoint's) on the
+    held-out sets given; returns (results per encoder, the loaded sets). The object checkpoint is scored on
+    the object-matching views only. Raises FileNotFoundError, CheckpointError, DatasetError, KeyError, or
+    ValueError when nothing is given to score."""
+    if retrieval_path is None and probes_path is None and objects_path is None:
+        raise ValueError("give --retrieval, --probes and/or --objects")
+    if object_checkpoint is not None and objects_path is None:
+        raise ValueError("--object-checkpoint is scored on --objects; give that set too")
+    retrieval = RetrievalSet.load(retrieval_path) if retrieval_path else None
+    probes = ProbeSet.load(probes_path) if probes_path else None
+    objects = ObjectMatchingSet.load(objects_path) if objects_path else None
+    # (name, model, config, scored on the retrieval and probe sets too)
+    models: list[tuple[str, CSREncoder, EncoderConfig, bool]] = []
+    for path, scene in ((checkpoint, True), (object_checkpoint, False)):
+        if path is not None:
+            model, model_config, _ = load_checkpoint(path)
+            name = f"CSR{'' if scene else ' object'} ({path.parent.name or path.name})"
+            models.append((name, model, model_config, scene))
+    base_config = get_config(config) if config else (models[0][2] if models else None)
+    if base_config is None:
+        raise ValueError("give --checkpoint, --object-checkpoint and/or --config")
+    torch.manual_seed(seed)
+    models.append((f"random init ({base_config.name})", CSREncoder(base_config), base_config, True))
+    results = {}
+    for name, model, model_config, scene in models:
+        if scene:
+            results[name] = evaluate(model, model_config, retrieval, probes, objects)
+        else:
+            results[name] = evaluate(model, model_config, None, None, objects)
+    return results, (retrieval, probes, objects)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="eval_representation", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, default=None, help="scene encoder checkpoint to evaluate")
@@ -296,31 +336,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give --retrieval, --probes and/or --objects")
     if args.object_checkpoint is not None and args.objects is None:
         parser.error("--object-checkpoint is scored on --objects; give that set too")
+    if args.checkpoint is None and args.object_checkpoint is None and args.config is None:
+        parser.error("give --checkpoint, --object-checkpoint and/or --config")
     try:
-        retrieval = RetrievalSet.load(args.retrieval) if args.retrieval else None
-        probes = ProbeSet.load(args.probes) if args.probes else None
-        objects = ObjectMatchingSet.load(args.objects) if args.objects else None
-        # (name, model, config, scored on the retrieval and probe sets too)
-        models: list[tuple[str, CSREncoder, EncoderConfig, bool]] = []
-        for path, scene in ((args.checkpoint, True), (args.object_checkpoint, False)):
-            if path is not None:
-                model, config, _ = load_checkpoint(path)
-                name = f"CSR{'' if scene else ' object'} ({path.parent.name or path.name})"
-                models.append((name, model, config, scene))
-        base_config = get_config(args.config) if args.config else (models[0][2] if models else None)
-        if base_config is None:
-            parser.error("give --checkpoint, --object-checkpoint and/or --config")
-    except (FileNotFoundError, CheckpointError, DatasetError, KeyError) as exc:
+        results, sets = evaluate_checkpoints(
+            args.checkpoint, args.object_checkpoint, args.retrieval, args.probes, args.objects,
+            args.config, args.seed,
+        )  # fmt: skip
+    except (ValueError, FileNotFoundError, KeyError) as exc:  # CheckpointError, DatasetError: ValueErrors
         print(f"[eval_representation] error: {exc}", file=sys.stderr)
         return 1
-    torch.manual_seed(args.seed)
-    models.append((f"random init ({base_config.name})", CSREncoder(base_config), base_config, True))
-    results = {}
-    for name, model, config, scene in models:
-        if scene:
-            results[name] = evaluate(model, config, retrieval, probes, objects)
-        else:
-            results[name] = evaluate(model, config, None, None, objects)
+    retrieval, probes, objects = sets
     print(f"{'encoder':28s} {'retrieval %':>20s}   {'linear probe %':>20s}   {'object matching %':>20s}")
     print(
         f"{'':28s} {'all':>6s} {'nodes':>6s} {'edges':>6s}   {'supp.':>6s} {'sibl.':>6s} {'mean':>6s}   "

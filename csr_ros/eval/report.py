@@ -1,9 +1,31 @@
-"""Small helpers shared by the benchmark and evaluation commands: argument types and aligned tables."""
+"""Helpers shared by the benchmark and evaluation commands: the machine, argument types, aligned tables."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what platform knows."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine() -> str:
+    """One line naming the machine a number was measured on."""
+    return f"{cpu_name()}, {platform.machine()}, {os.cpu_count()} cores, CPU only (no GPU)"
 
 
 def positive_int_list(text: str) -> list[int]:
@@ -24,3 +46,9 @@ def format_table(head: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
     out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))]
     out += [fmt.format(*line) for line in lines]
     return "\n".join(out)
+
+
+def write_json(path: str | Path | None, payload: dict[str, Any]) -> None:
+    """A benchmark's --json output (nothing without a path)."""
+    if path is not None:
+        Path(path).write_text(json.dumps(payload, indent=2, default=list), encoding="utf-8")

@@ -1,4 +1,4 @@
-"""csr_eval: the evaluation suite. Every number of the README's Results comes from here.
+"""csr_eval: the evaluation suite. Every number of docs/results.md comes from here.
 
     csr_eval --out results/            # reduced size: 6 val + 12 test episodes
     csr_eval --out results/ --full     # 100 val + 100 test episodes, the full held-out sets
@@ -21,19 +21,18 @@ import json
 import math
 import multiprocessing
 import os
-import platform
 import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from csr_ros.eval.report import format_table
+from csr_ros.eval.report import format_table, machine, write_json
 from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 from csr_ros.sim.rooms import SEED_SPLITS
 
@@ -228,84 +227,56 @@ def tracking_summary(episodes: Sequence[dict[str, Any]]) -> tuple[dict[str, Any]
 
 
 def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[str, Any]:
-    """Held-out sets of test rooms (built once, cached in out/data), then eval_representation."""
-    from csr_ros.datasets.object_matching import main as object_matching_main
-    from csr_ros.datasets.probes import main as probe_main
-    from csr_ros.datasets.retrieval import main as retrieval_main
-    from csr_ros.eval import eval_representation
-
-    data = out / "data"
-    data.mkdir(parents=True, exist_ok=True)
-    retrieval, probes, objects = (
-        data / f"test_retrieval_{size.representation_rooms}.npz",
-        data / f"test_probes_{size.representation_rooms}.npz",
-        data / f"test_objects_{size.representation_rooms}.npz",
-    )
-    rooms = str(size.representation_rooms)
-    per_room, per_class = str(size.retrieval_per_room), str(size.probe_max_per_class)
-    sets = (
-        (retrieval, "retrieval triplets", retrieval_main, ["--per-room", per_room]),
-        (probes, "probe sets", probe_main, ["--max-per-class", per_class]),
-        (objects, "object-matching views (walkthrough, unshuffle)", object_matching_main, []),
-    )
-    for path, what, build, options in sets:
-        if not path.exists():
-            log(f"[representation] building {what} on {rooms} test rooms")
-            if build(["--split", "test", "--rooms", rooms, "--out", str(path), *options]) != 0:
-                raise RuntimeError(f"building the {what} failed")
-    path = out / "representation.json"
+    """Held-out sets of test rooms (built once, cached in out/data), then the shipped encoders scored on them
+    beside a random-init one (eval_representation)."""
+    from csr_ros.datasets.object_matching import build_object_matching_set
+    from csr_ros.datasets.probes import build_probe_sets
+    from csr_ros.datasets.retrieval import build_retrieval_triplets
+    from csr_ros.eval.eval_representation import evaluate_checkpoints
     from csr_ros.model.checkpoint import shipped_checkpoint
 
-    code = eval_representation.main(
-        [
-            "--checkpoint",
-            str(shipped_checkpoint("scene")),
-            "--object-checkpoint",
-            str(shipped_checkpoint("object")),
-            "--retrieval",
-            str(retrieval),
-            "--probes",
-            str(probes),
-            "--objects",
-            str(objects),
-            "--json",
-            str(path),
-        ]
-    )
-    if code != 0:
-        raise RuntimeError(f"eval_representation exited with {code}")
-    return json.loads(path.read_text())
+    rooms = size.representation_rooms
+    lo = SEED_SPLITS["test"][0]
+    seeds = list(range(lo, lo + rooms))
+    data = out / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    sets = {
+        "retrieval": ("retrieval triplets", build_retrieval_triplets, {"per_room": size.retrieval_per_room}),
+        "probes": ("probe sets", build_probe_sets, {"max_per_class": size.probe_max_per_class}),
+        "objects": ("object-matching views (walkthrough, unshuffle)", build_object_matching_set, {}),
+    }
+    paths = {}
+    for name, (what, build, options) in sets.items():
+        paths[name] = data / f"test_{name}_{rooms}.npz"
+        if not paths[name].exists():
+            log(f"[representation] building {what} on {rooms} test rooms")
+            build(seeds, paths[name], progress=log, **options)
+    results, _ = evaluate_checkpoints(
+        shipped_checkpoint("scene"), shipped_checkpoint("object"),
+        paths["retrieval"], paths["probes"], paths["objects"],
+    )  # fmt: skip
+    text = json.dumps(results, indent=1)
+    (out / "representation.json").write_text(text)
+    return json.loads(text)  # as the report reads it back: JSON keys and lists
 
 
 def speed(out: Path, size: Size, log: Callable[[str], None]) -> dict[str, Any]:
+    """The three benchmarks, side by side in this run; each one's numbers also go to out/speed_*.json."""
+    from csr_ros.core.phase_map import MapConfig
     from csr_ros.eval import bench_encoder, bench_graph_update, bench_pipeline
 
     results = {}
     log("[speed] encoder: paper config (fp32, batch 100) and the shipped one, n = 5, 10, 15")
-    args = ["--json", str(out / "speed_encoder.json")]
-    args += ["--quick"] if size.quick else ["--repeats", str(size.encoder_repeats)]
-    if bench_encoder.main(args) != 0:
-        raise RuntimeError("bench_encoder failed")
-    results["encoder"] = json.loads((out / "speed_encoder.json").read_text())
+    options = bench_encoder.quick_options() if size.quick else {"repeats": size.encoder_repeats}
+    results["encoder"] = bench_encoder.benchmark(**options)
     log("[speed] graph update as the graph grows")
-    args = ["--json", str(out / "speed_graph.json")]
-    if size.quick:
-        args += ["--sizes", "50,100", "--detections", "10", "--repeats", "3"]
-    if bench_graph_update.main(args) != 0:
-        raise RuntimeError("bench_graph_update failed")
-    results["graph_update"] = json.loads((out / "speed_graph.json").read_text())
+    options = dict(bench_graph_update.QUICK_OPTIONS) if size.quick else {}
+    results["graph_update"] = bench_graph_update.benchmark(**options, averaging=MapConfig().averaging)
     log("[speed] the pipeline through ROS against in-process")
-    args = ["--json", str(out / "speed_pipeline.json")] + (["--seconds", "8"] if size.quick else [])
-    if bench_pipeline.main(args) != 0:
-        raise RuntimeError("bench_pipeline failed")
-    results["pipeline"] = json.loads((out / "speed_pipeline.json").read_text())
+    results["pipeline"] = bench_pipeline.benchmark(seconds=8.0 if size.quick else 0.0)
+    for name, payload in results.items():
+        write_json(out / f"speed_{name}.json", payload)
     return results
-
-
-def machine() -> str:
-    from csr_ros.eval.bench_encoder import _cpu_name
-
-    return f"{_cpu_name()}, {platform.machine()}, {os.cpu_count()} cores, CPU only (no GPU)"
 
 
 def _pct(v: float | None) -> str:
@@ -393,7 +364,113 @@ def speed_tables(results: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+@dataclass
+class SuiteRun:
+    """One csr_eval run: where it writes, how big it is, and the report it builds stage by stage."""
+
+    out: Path
+    size_name: str
+    size: Size
+    val_seeds: list[int]
+    test_seeds: list[int]
+    workers: int
+    params: str | None
+    log: Callable[[str], None]
+    report: dict[str, Any] = field(default_factory=dict)
+    sections: list[str] = field(default_factory=list)
+
+    def section(self, title: str, body: str, *extra: str) -> None:
+        """A report.md section: a title, a code block, then extra lines."""
+        self.sections += [f"## {title}", "", "```", body, "```", "", *extra]
+
+    def episodes(
+        self, seeds: list[int], execute: bool, thresholds: dict[str, float] | None, what: str, **kw: Any
+    ) -> tuple[list[dict[str, Any]], list[int], Path]:
+        """Run episodes, each result appended to out/<what>_episodes.jsonl; (the good results, the failed
+        seeds, the record)."""
+        record = self.out / f"{what}_episodes.jsonl"
+        record.unlink(missing_ok=True)
+        done = run_episodes(
+            seeds,
+            execute,
+            thresholds,
+            self.workers,
+            self.size.steps,
+            self.params,
+            self.log,
+            what,
+            record,
+            **kw,
+        )
+        return [e for e in done if "error" not in e], [e["room_seed"] for e in done if "error" in e], record
+
+
+def calibration_stage(run: SuiteRun, moved_threshold: float, moved_distance_m: float) -> dict[str, float]:
+    """1. On val, per rearrangement row, the moved value with the best change-detection F1."""
+    from csr_ros.eval.rearrangement import SETTINGS
+
+    thresholds = {s.name: moved_distance_m if s.geometric else moved_threshold for s in SETTINGS}
+    if run.val_seeds:
+        val, failed, _ = run.episodes(run.val_seeds, False, None, "calibration")
+        run.report["failed_val_episodes"] = failed
+        thresholds, table = choose_thresholds(val, moved_threshold, moved_distance_m)
+        width = max(len(r) for r in table) - 2
+        text = format_table(["row"] + [f"F1 at value {k + 1}" for k in range(width)] + ["chosen"],
+                            [r[:-1] + [""] * (width + 2 - len(r)) + r[-1:] for r in table])  # fmt: skip
+        run.log("[calibration] moved-object F1 on val per moved threshold:\n" + text)
+        (run.out / "calibration.json").write_text(
+            json.dumps({"episodes": val, "thresholds": thresholds}, indent=1)
+        )
+        seeds = run.val_seeds
+        title = (
+            f"Calibration: moved threshold per row ({len(seeds)} val episodes, rooms {seeds[0]}-{seeds[-1]})"
+        )
+        run.section(title, text)
+    run.report["moved_thresholds"] = thresholds
+    return thresholds
+
+
+def rearrangement_stage(run: SuiteRun, thresholds: dict[str, float]) -> list[dict[str, Any]]:
+    """2. The test episodes closed loop: the RoomR table (and the episode picture). Empty when all failed."""
+    from csr_ros.eval.rearrangement import NO_OP, SETTINGS, summarize
+
+    figure = run.out / "episode.png"
+    figure.unlink(missing_ok=True)
+    test, failed, record = run.episodes(run.test_seeds, True, thresholds, "rearrangement", figure_path=figure)
+    run.report["failed_test_episodes"] = failed
+    if not test:
+        run.log(f"[csr_eval] every test episode failed ({failed}); see {record}")
+        return []
+    if failed:
+        run.log(f"[csr_eval] {len(failed)} test episodes failed and are left out of every mean: {failed}")
+    rows = summarize(test, SETTINGS)
+    table = rearrangement_table(rows)
+    run.log("[rearrangement] RoomR metrics (mean over test episodes, %):\n" + table)
+    run.report["rearrangement"] = rows
+    what = [
+        f"- {s.name}: {s.what}; " + (f"moved distance {thresholds[s.name]:g} m" if s.geometric
+                                    else f"moved threshold {thresholds[s.name]:g}")
+        for s in SETTINGS
+    ]  # fmt: skip
+    seeds = run.test_seeds
+    title = f"Rearrangement ({len(test)} test episodes, rooms {seeds[0]}-{seeds[-1]}, closed loop"
+    title += (f"; failed and left out: {failed}" if failed else "") + ")"
+    run.section(title, table, f"- {NO_OP}: does nothing (the start state)", *what, "")
+    return test
+
+
+def tracking_stage(run: SuiteRun, test: list[dict[str, Any]]) -> None:
+    """3. Within-trajectory ARI on the same test episodes (ground-truth boxes, coverage trajectories)."""
+    tracking, table = tracking_summary(test)
+    run.log("[tracking] within-trajectory ARI, ground-truth boxes, coverage trajectories:\n" + table)
+    run.report["tracking"] = tracking
+    run.section("Tracking (ARI, ground-truth boxes, both phases of every test episode)", table)
+    if (run.out / "episode.png").is_file():  # the first test episode, drawn by the worker that ran it
+        run.sections += ["![episode](episode.png)", ""]
+
+
+def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, str, set[str]]:
+    """The options, the size's name and the stages to skip (argparse errors exit 2)."""
     parser = argparse.ArgumentParser(
         prog="csr_eval",
         description=__doc__.splitlines()[0],
@@ -421,14 +498,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--skip", default="", help="comma-separated stages to skip: representation,speed")
     args = parser.parse_args(argv)
-    chosen = SIZES["full" if args.full else "tiny" if args.tiny else "reduced"]
-    val_n = chosen.val_episodes if args.val_episodes is None else args.val_episodes
-    test_n = chosen.test_episodes if args.test_episodes is None else args.test_episodes
-    if val_n < 0 or test_n < 1 or args.workers < 1:
+    name = "full" if args.full else "tiny" if args.tiny else "reduced"
+    chosen = SIZES[name]
+    args.val_episodes = chosen.val_episodes if args.val_episodes is None else args.val_episodes
+    args.test_episodes = chosen.test_episodes if args.test_episodes is None else args.test_episodes
+    if args.val_episodes < 0 or args.test_episodes < 1 or args.workers < 1:
         parser.error("--test-episodes and --workers must be >= 1 and --val-episodes >= 0")
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     if unknown := skip - {"representation", "speed"}:
         parser.error(f"unknown stages in --skip: {sorted(unknown)}")
+    return args, name, skip
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, size_name, skip = parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     out: Path = args.out
@@ -440,138 +523,47 @@ def main(argv: Sequence[str] | None = None) -> int:
         log_file.write(line + "\n")
         log_file.flush()
 
-    from csr_ros.eval.rearrangement import NO_OP, SETTINGS, summarize
     from csr_ros.pipeline import load_pipeline_configs
 
-    detection, mapping, change = load_pipeline_configs(args.params)
-    t_start = time.perf_counter()
-    size_name = "full" if args.full else "tiny" if args.tiny else "reduced"
-    log(
-        f"[csr_eval] {size_name} size: {val_n} val + {test_n} test episodes, {chosen.steps}-step phases, "
-        f"{args.workers} workers; {machine()}; results in {out}"
-    )
+    _, _, change = load_pipeline_configs(args.params)
+    size = SIZES[size_name]
     val_lo, test_lo = SEED_SPLITS["val"][0], SEED_SPLITS["test"][0]
     # Episodes start past the recorded sample bags' seeds (200000-200001), so the shipped demo is not scored.
-    val_seeds = list(range(val_lo + 1000, val_lo + 1000 + val_n))
-    test_seeds = list(range(test_lo + 1000, test_lo + 1000 + test_n))
-    report: dict[str, Any] = {
-        "machine": machine(),
-        "size": size_name,
-        "val_seeds": val_seeds,
-        "test_seeds": test_seeds,
-        "steps": chosen.steps,
-    }
-    sections: list[str] = [f"# csr_ros evaluation ({size_name} size)", "", f"Machine: {machine()}.", ""]
-
-    # 1. calibration on val
-    thresholds = {
-        s.name: change.moved_distance_m if s.geometric else change.moved_threshold for s in SETTINGS
-    }
-    if val_n:
-        record = out / "calibration_episodes.jsonl"
-        record.unlink(missing_ok=True)
-        val = run_episodes(
-            val_seeds, False, None, args.workers, chosen.steps, args.params, log, "calibration", record
-        )
-        failed_val = [e["room_seed"] for e in val if "error" in e]
-        val = [e for e in val if "error" not in e]
-        report["failed_val_episodes"] = failed_val
-        thresholds, table = choose_thresholds(val, change.moved_threshold, change.moved_distance_m)
-        width = max(len(r) for r in table) - 2
-        text = format_table(["row"] + [f"F1 at value {k + 1}" for k in range(width)] + ["chosen"],
-                            [r[:-1] + [""] * (width + 2 - len(r)) + r[-1:] for r in table])  # fmt: skip
-        log("[calibration] moved-object F1 on val per moved threshold:\n" + text)
-        (out / "calibration.json").write_text(
-            json.dumps({"episodes": val, "thresholds": thresholds}, indent=1)
-        )
-        sections += [
-            f"## Calibration: moved threshold per row ({val_n} val episodes, rooms {val_seeds[0]}-"
-            f"{val_seeds[-1]})",
-            "",
-            "```",
-            text,
-            "```",
-            "",
-        ]
-    report["moved_thresholds"] = thresholds
-
-    # 2 + 3. rearrangement and tracking on test
-    record = out / "rearrangement_episodes.jsonl"
-    record.unlink(missing_ok=True)
-    figure = out / "episode.png"
-    figure.unlink(missing_ok=True)
-    test = run_episodes(
-        test_seeds, True, thresholds, args.workers, chosen.steps, args.params, log, "rearrangement", record,
-        figure_path=figure,
+    run = SuiteRun(
+        out, size_name, size,
+        list(range(val_lo + 1000, val_lo + 1000 + args.val_episodes)),
+        list(range(test_lo + 1000, test_lo + 1000 + args.test_episodes)),
+        args.workers, args.params, log,
     )  # fmt: skip
-    failed = [e["room_seed"] for e in test if "error" in e]
-    report["failed_test_episodes"] = failed
-    test = [e for e in test if "error" not in e]
+    t_start = time.perf_counter()
+    log(
+        f"[csr_eval] {size_name} size: {args.val_episodes} val + {args.test_episodes} test episodes, "
+        f"{size.steps}-step phases, {args.workers} workers; {machine()}; results in {out}"
+    )
+    run.report.update(machine=machine(), size=size_name, val_seeds=run.val_seeds, test_seeds=run.test_seeds,
+                      steps=size.steps)  # fmt: skip
+    run.sections += [f"# csr_ros evaluation ({size_name} size)", "", f"Machine: {machine()}.", ""]
+    thresholds = calibration_stage(run, change.moved_threshold, change.moved_distance_m)
+    test = rearrangement_stage(run, thresholds)
     if not test:
-        log(f"[csr_eval] every test episode failed ({failed}); see {record}")
         return 1
-    if failed:
-        log(f"[csr_eval] {len(failed)} test episodes failed and are left out of every mean: {failed}")
-    rows = summarize(test, SETTINGS)
-    table = rearrangement_table(rows)
-    log("[rearrangement] RoomR metrics (mean over test episodes, %):\n" + table)
-    report["rearrangement"] = rows
-    what = "\n".join(
-        f"- {s.name}: {s.what}; " + (f"moved distance {thresholds[s.name]:g} m" if s.geometric
-                                    else f"moved threshold {thresholds[s.name]:g}")
-        for s in SETTINGS
-    )  # fmt: skip
-    sections += [
-        f"## Rearrangement ({len(test)} test episodes, rooms {test_seeds[0]}-{test_seeds[-1]}, closed loop"
-        + (f"; failed and left out: {failed}" if failed else "")
-        + ")",
-        "",
-        "```",
-        table,
-        "```",
-        "",
-        f"- {NO_OP}: does nothing (the start state)",
-        what,
-        "",
-    ]
-    tracking, table = tracking_summary(test)
-    log("[tracking] within-trajectory ARI, ground-truth boxes, coverage trajectories:\n" + table)
-    report["tracking"] = tracking
-    sections += [
-        "## Tracking (ARI, ground-truth boxes, both phases of every test episode)",
-        "",
-        "```",
-        table,
-        "```",
-        "",
-    ]
-
-    # The picture: the first test episode under its first row, drawn by the worker that ran it.
-    if figure.is_file():
-        sections += ["![episode](episode.png)", ""]
-
-    # 4. representation
+    tracking_stage(run, test)
     if "representation" not in skip:
-        rep = representation(out, chosen, log)
-        report["representation"] = rep
-        sections += [
-            f"## Representation ({chosen.representation_rooms} held-out test rooms)",
-            "",
-            "```",
-            representation_table(rep),
-            "```",
-            "",
-        ]
-    # 5. speed
+        rep = representation(out, size, log)
+        run.report["representation"] = rep
+        run.section(
+            f"Representation ({size.representation_rooms} held-out test rooms)", representation_table(rep)
+        )
     if "speed" not in skip:
-        sp = speed(out, chosen, log)
-        report["speed"] = {k: v for k, v in sp.items()}
-        sections += ["## Speed and scale", "", "```", speed_tables(sp), "```", ""]
-    report["seconds"] = time.perf_counter() - t_start
-    sections += [f"Suite time: {report['seconds'] / 60:.1f} min."]
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
-    (out / "report.md").write_text("\n".join(sections) + "\n")
-    log(f"[csr_eval] done in {report['seconds'] / 60:.1f} min: {out / 'report.md'}, {out / 'report.json'}")
+        run.report["speed"] = speed(out, size, log)
+        run.section("Speed and scale", speed_tables(run.report["speed"]))
+    run.report["seconds"] = time.perf_counter() - t_start
+    run.sections += [f"Suite time: {run.report['seconds'] / 60:.1f} min."]
+    (out / "report.json").write_text(json.dumps(run.report, indent=1, default=float))
+    (out / "report.md").write_text("\n".join(run.sections) + "\n")
+    log(
+        f"[csr_eval] done in {run.report['seconds'] / 60:.1f} min: {out / 'report.md'}, {out / 'report.json'}"
+    )
     log_file.close()
     return 0
 

@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csr_ros.core.local_graph import LocalGraph, edge_pairs
-from csr_ros.core.matching import hungarian_match
-from csr_ros.core.merging import POSITION_WINDOW
+from csr_ros.core.matching import MATCH_THRESHOLD, hungarian_match
+from csr_ros.core.merging import DEFAULT_AVERAGING, POSITION_WINDOW
 from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.scene_graph_arrays import graphs_equal
 from csr_ros.eval import bench_graph_update
@@ -51,7 +51,8 @@ def frame(
 
 
 def graph(**kw: object) -> SceneGraph:
-    return SceneGraph(L, LO, **kw)  # type: ignore[arg-type]
+    """A graph at the paper's match threshold (0.5), which the matching tests' vectors are built around."""
+    return SceneGraph(L, LO, **{"match_threshold": 0.5, **kw})  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------- construction
@@ -76,11 +77,11 @@ def test_constructor_rejects_dims(dims: tuple[object, object]) -> None:
 
 
 def test_new_graph_is_empty() -> None:
-    g = graph()
+    g = SceneGraph(L, LO)
     assert (g.num_nodes, g.num_edges, g.revision) == (0, 0, 0)
     assert g.node_features.shape == (0, L) and g.object_features.shape == (0, LO)
     assert g.edge_keys().shape == (0, 2)
-    assert g.match_threshold == 0.5 and g.averaging == "ema"
+    assert g.match_threshold == MATCH_THRESHOLD and g.averaging == DEFAULT_AVERAGING == "ema"
     assert list(g.edges()) == []
 
 
@@ -563,7 +564,7 @@ def test_benchmark_runs(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> N
     )
     assert rc == 0
     text = capsys.readouterr().out
-    assert "median ms" in text and "p90 ms" in text and "cpu_count" in text
+    assert "median ms" in text and "p90 ms" in text and "cores" in text
     assert "target:" in text
     rows = json.loads(out.read_text())["rows"]
     assert [(r["nodes"], r["detections"]) for r in rows] == [(20, 3), (40, 3)]
