@@ -8,7 +8,7 @@ MSG_BUILD := $(CURDIR)/build/csr_msgs
 CMAKE_GENERATOR := $(if $(shell command -v ninja 2>/dev/null),Ninja,Unix Makefiles)
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv)
-PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(shell find config -name '*.yaml') $(wildcard bags/room*/*/*) \
+PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard launch/*.py) $(shell find config -name '*.yaml') $(wildcard bags/room*/*/*) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
 .PHONY: setup test demo eval eval-full weights lint bench bench-sim bench-pipeline bags clean help

@@ -188,8 +188,8 @@ class ChangeReport:
     matches: list[MatchedPair] = field(default_factory=list)
     unmatched_walkthrough: list[int] = field(default_factory=list)
     unmatched_unshuffle: list[int] = field(default_factory=list)
-    object_match_threshold: float = 0.4
-    moved_threshold: float = 0.8
+    object_match_threshold: float = ChangeConfig.object_match_threshold
+    moved_threshold: float = ChangeConfig.moved_threshold
     method: str = EVIDENCE_SCENE_FEATURE
     gone: list[int] = field(default_factory=list)
     appeared: list[int] = field(default_factory=list)
@@ -220,8 +220,8 @@ def _check_oracle(matching: np.ndarray, n_w: int, n_u: int) -> np.ndarray:
 def detect_changes(
     walkthrough: SceneGraph,
     unshuffle: SceneGraph,
-    object_match_threshold: float = 0.4,
-    moved_threshold: float = 0.8,
+    object_match_threshold: float = ChangeConfig.object_match_threshold,
+    moved_threshold: float = ChangeConfig.moved_threshold,
     object_matching: np.ndarray | None = None,
     geometry: ChangeGeometry | None = None,
 ) -> ChangeReport:

@@ -27,6 +27,9 @@ __all__ = ["GeometricMatching", "check_assignment", "hungarian_match", "match_no
 
 # A pair refused by the gate scores this, far below any threshold, so Hungarian never needs it.
 _REFUSED = -1e3
+# M_CSR's match threshold: the paper's is 0.5; 0.65 is calibrated on val for the shipped encoder
+# (calibrate_thresholds, docs/encoders.md). SceneGraph and MapConfig default to it.
+MATCH_THRESHOLD = 0.65
 
 
 def validate_threshold(value: object, name: str) -> float:

@@ -39,6 +39,7 @@ __all__ = [
 ]
 
 AVERAGING_MODES: tuple[str, ...] = ("ema", "mean", "first")
+DEFAULT_AVERAGING = "ema"  # the official CSR code's merge; SceneGraph and MapConfig default to it
 # Valid position observations per node whose median is the node's position.
 POSITION_WINDOW = 15
 

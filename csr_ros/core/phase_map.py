@@ -15,7 +15,8 @@ import numpy as np
 
 from csr_ros.config import param
 from csr_ros.core.local_graph import LocalGraph
-from csr_ros.core.matching import GeometricMatching
+from csr_ros.core.matching import MATCH_THRESHOLD, GeometricMatching
+from csr_ros.core.merging import DEFAULT_AVERAGING
 from csr_ros.core.persistence import GraphFileError, load_graphs, save_graphs
 from csr_ros.core.scene_graph import SceneGraph, UpdateResult
 from csr_ros.core.state_graph import DEFAULT_POSITION_TOLERANCE_M, DEFAULT_ROTATION_TOLERANCE_DEG, StateGraph
@@ -41,12 +42,12 @@ class MapConfig:
     """
 
     match_threshold: float = param(
-        0.65,
+        MATCH_THRESHOLD,
         "M_CSR: a local node matches a global node when their cosine is strictly above this (the paper's "
         "0.5; 0.65 is calibrated for the shipped encoder)",
     )
     averaging: str = param(
-        "ema",
+        DEFAULT_AVERAGING,
         "how matched features merge: 'ema' (normalise((old + new) / 2), the official code), 'mean' (the "
         "count-weighted mean) or 'first' (never updated: the No-Update baseline)",
     )

@@ -23,9 +23,16 @@ import numpy as np
 
 from csr_ros.core.geometry import CameraView
 from csr_ros.core.local_graph import LocalGraph, normalize_rows
-from csr_ros.core.matching import GeometricMatching, check_assignment, match_nodes, validate_threshold
+from csr_ros.core.matching import (
+    MATCH_THRESHOLD,
+    GeometricMatching,
+    check_assignment,
+    match_nodes,
+    validate_threshold,
+)
 from csr_ros.core.merging import (
     AVERAGING_MODES,
+    DEFAULT_AVERAGING,
     RowStore,
     edge_columns,
     merge_edges,
@@ -122,8 +129,8 @@ class SceneGraph:
         self,
         feature_dim: int,
         object_feature_dim: int,
-        match_threshold: float = 0.5,
-        averaging: str = "ema",
+        match_threshold: float = MATCH_THRESHOLD,
+        averaging: str = DEFAULT_AVERAGING,
         geometry: GeometricMatching | None = None,
     ) -> None:
         if geometry is not None and not isinstance(geometry, GeometricMatching):

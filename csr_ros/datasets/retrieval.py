@@ -40,7 +40,8 @@ from csr_ros.datasets.views import (
     run_builder,
 )
 from csr_ros.sim.boxes import DEFAULT_MIN_FRACTION
-from csr_ros.sim.world import RoomWorld, yaw_quat
+from csr_ros.sim.mjcf import yaw_quat
+from csr_ros.sim.world import RoomWorld
 
 RETRIEVAL_FORMAT = "csr_ros.retrieval_triplets"
 

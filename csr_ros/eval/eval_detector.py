@@ -23,7 +23,8 @@ import torch
 
 from csr_ros.bag.reader import read_episode
 from csr_ros.eval.report import format_table
-from csr_ros.model.detect import LearnedDetector, shipped_detector
+from csr_ros.model.checkpoint import resolve_checkpoint
+from csr_ros.model.detect import LearnedDetector
 from csr_ros.model.detector import box_iou, greedy_assignment
 from csr_ros.model.proposals import propose
 from csr_ros.sim.rooms import SEED_SPLITS
@@ -144,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         frames = load_frames(args.episodes, args.every, args.split)
         learned = LearnedDetector(
-            args.checkpoint or shipped_detector(), score_threshold=0.01, max_detections=100
+            resolve_checkpoint(args.checkpoint, "detector"), score_threshold=0.01, max_detections=100
         )
     except (ValueError, FileNotFoundError) as exc:
         print(f"[eval_detector] error: {exc}", file=sys.stderr)

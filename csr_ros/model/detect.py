@@ -13,10 +13,10 @@ import torch
 
 from csr_ros.atomic_file import atomic_write
 from csr_ros.core.detections import BACKENDS
-from csr_ros.model.checkpoint import CheckpointError, _json_extra, resolve_checkpoint, shipped_checkpoint
+from csr_ros.model.checkpoint import CheckpointError, _json_extra, resolve_checkpoint
 from csr_ros.model.detector import DetectorConfig, ObjectDetector, decode, normalize_images
 
-__all__ = ["BoxSource", "LearnedDetector", "box_source", "load_detector", "save_detector", "shipped_detector"]
+__all__ = ["BoxSource", "LearnedDetector", "box_source", "load_detector", "save_detector"]
 
 FORMAT = "csr_ros.detector"
 VERSION = 1
@@ -55,11 +55,6 @@ def load_detector(path: str | Path, device: str = "cpu") -> tuple[ObjectDetector
     except (TypeError, ValueError, KeyError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: detector weights do not match their config: {exc}") from exc
     return model.to(device).eval(), dict(payload.get("extra", {}))
-
-
-def shipped_detector() -> Path:
-    """The detector checkpoint shipped with the package: `shipped_checkpoint("detector")`."""
-    return shipped_checkpoint("detector")
 
 
 BoxSource = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # RGB frame -> (boxes, scores)

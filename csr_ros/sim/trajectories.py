@@ -7,7 +7,7 @@ replays exactly in the simulator.
   floor and the receptacles' footprints and surface heights. It visits viewpoints that face receptacles, one
   per receptacle first (nearest first), then the other sides, and looks at each support surface (shelf levels
   included) by choosing the horizon, until the step budget (default 150) is spent. A random walk on a 0.25 m
-  grid sees 0.2-1 objects per frame (../shared/PLATFORM.md); this sees several.
+  grid sees 0.2-1 objects per frame; this sees several.
 - `heuristic_trajectory` is the "GT-T" ablation of the paper's appendix: it uses the ground truth to visit the
   grid cells nearest the shuffled objects (their walkthrough and unshuffle places) in greedy nearest-first
   order, and the unshuffle phase visits them in the reverse of the walkthrough order (or in the same order).

@@ -32,7 +32,6 @@ from csr_ros.bag.episode_bag import write_json_atomic
 from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
 from csr_ros.config import default_config_path, default_episode
 from csr_ros.model.checkpoint import shipped_checkpoint
-from csr_ros.model.detect import shipped_detector
 from csr_ros.model.detector import greedy_assignment
 from csr_ros.nodes.conversions import stamp_to_ns
 from csr_ros.pipeline import score_run
@@ -182,7 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         shipped = {
             "scene_checkpoint": shipped_checkpoint("scene"),
             "object_checkpoint": shipped_checkpoint("object"),
-            "detector.checkpoint": shipped_detector(),
+            "detector.checkpoint": shipped_checkpoint("detector"),
         }
         for key, path in shipped.items():
             if not path.is_file() and not any(key in o for o in args.overrides):
@@ -195,7 +194,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matmuls: threads only stall (docs/benchmarks.md)
+    os.environ.setdefault(
+        "OPENBLAS_NUM_THREADS", "1"
+    )  # small matmuls: threads only stall (docs/benchmarks.md)
     recorder = [sys.executable, "-m", "csr_ros.tools.echo", *RECORDED_TOPICS, "--record",
                 str(out / "recording"), "--count", "1", "--until-topic", "/csr/plan", "--quiet"]  # fmt: skip
     launch_args = [

@@ -25,4 +25,4 @@ def test_one_short_episode_gives_every_score_and_a_choice(tmp_path: Path) -> Non
     assert data["seeds"] == [101000] and len(data["change_scores"]) == len(grid_points(CHANGE_GRID))
     assert set(data["chosen"]) == {"graph_builder", "change_detector"}
     assert all(0.0 <= r["f1"] <= 1.0 and r["found"] <= r["moved"] for r in data["change_scores"])
-    assert "chosen (config/csr.yaml)" in result.stdout
+    assert "chosen (graph_builder / change_detector parameters)" in result.stdout
