@@ -61,7 +61,7 @@ def expected(seed: int) -> tuple[LocalGraph, LocalGraphMsg, SceneGraphMsg]:
         pickupable=[True, False, True, True, False],
     )
     local_msg = local_graph_to_msg(local, detections, episode_id="ep-42", phase=Phase.UNSHUFFLE)
-    graph = SceneGraph(FEATURE_DIM, OBJECT_DIM, averaging="mean")
+    graph = SceneGraph(FEATURE_DIM, OBJECT_DIM, 0.5, averaging="mean")  # 0.5: exact in the float32 field
     for step, n in enumerate((4, 3, 6)):
         graph.update(random_local_graph(rng, n=n, step=step))
     graph.update(local)
