@@ -7,7 +7,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -15,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from csr_ros.processes import node_command as processes_node_command
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PARAMS = REPO_ROOT / "config" / "csr.yaml"
@@ -70,12 +71,8 @@ class NodeProcess:
 
 
 def node_command(node: str, *params: str, params_file: Path | None = PARAMS) -> list[str]:
-    command = [sys.executable, "-m", f"csr_ros.nodes.{node}", "--ros-args"]
-    if params_file is not None:
-        command += ["--params-file", str(params_file)]
-    for p in params:
-        command += ["-p", p]
-    return command
+    """csr_launch's command line of one node, with the shipped parameter file by default."""
+    return processes_node_command(node, params_file, params)
 
 
 @contextmanager

@@ -59,7 +59,7 @@ def pack_jpegs(blobs: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
 
 class View(Protocol):
     """A frame to store: anything with an RGB (H, W, 3) uint8 image and the pose it was taken from (a
-    `sim.captures.Capture`, a `datasets.views.Frame`)."""
+    `sim.captures.Capture`, a `datasets.heldout.Frame`)."""
 
     @property
     def pose(self) -> AgentPose: ...
@@ -265,9 +265,9 @@ def run_build(prog: str, build: Callable[..., object], *args: object, **options:
 class NpzSet:
     """Base of the loaded sets: `meta`, `frames` (`JpegFrames`), `load` and `decode`.
 
-    A subclass names its file kind (FORMAT, VERSION and the required MEMBERS) and checks its own arrays in
-    `__init__(meta, arrays, cache_frames)`, which then calls this one to set `meta` and decode-on-demand
-    `frames` (so a file with bad arrays and bad frames reports its arrays first) and `check_frames`.
+    A subclass names its file kind (FORMAT, VERSION and the required MEMBERS, which become attributes) and
+    checks its arrays in `check_arrays`, then the frames they reference in `check_stored_frames` (so a file
+    with bad arrays and bad frames reports its arrays first).
     """
 
     FORMAT: ClassVar[str]
@@ -275,8 +275,18 @@ class NpzSet:
     MEMBERS: ClassVar[tuple[str, ...]]
 
     def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = DEFAULT_CACHE_FRAMES):
+        for name in self.MEMBERS[2:]:  # every member but the JPEG bytes and offsets, as an attribute
+            setattr(self, name, arrays[name])
+        self.check_arrays(arrays)
         self.meta = meta
         self.frames = JpegFrames(arrays["jpeg"], arrays["jpeg_offsets"].astype(np.int64), cache_frames)
+        self.check_stored_frames()
+
+    def check_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """A subclass's checks of its own arrays (DatasetError), before the frames are read."""
+
+    def check_stored_frames(self) -> None:
+        """A subclass's checks that the frames it references are stored (`check_frames`)."""
 
     @classmethod
     def load(cls, path: str | Path, cache_frames: int = DEFAULT_CACHE_FRAMES) -> Self:

@@ -15,29 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from csr_ros.datasets.npz import (
-    DEFAULT_CACHE_FRAMES,
-    DEFAULT_JPEG_QUALITY,
-    DatasetError,
-    FrameStore,
-    NpzSet,
-    Progress,
-    check_split,
-    set_metadata,
-    write_set,
-)
-from csr_ros.datasets.views import (
-    HELDOUT_FRAME_MEMBERS,
-    HELDOUT_SPLITS,
-    HELDOUT_VERSION,
-    Frame,
-    configuration_frames,
-    episode_phase_frames,
-    heldout_parser,
-    parse_seeds,
-    room_progress,
-    run_builder,
-)
+from csr_ros.datasets import heldout, npz
 from csr_ros.sim.boxes import DEFAULT_MIN_FRACTION
 
 OBJECT_MATCHING_FORMAT = "csr_ros.object_matching"
@@ -61,10 +39,10 @@ def build_object_matching_set(
     poses: int = 20,
     views: int = 2,
     min_box_fraction: float = DEFAULT_MIN_FRACTION,
-    jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+    jpeg_quality: int = npz.DEFAULT_JPEG_QUALITY,
     image_size: int = 224,
     seed: int = 0,
-    progress: Progress | None = print,
+    progress: npz.Progress | None = print,
 ) -> dict:
     """Views of every instance seen in both states (0 and 1) of each held-out room; returns the metadata.
 
@@ -75,27 +53,27 @@ def build_object_matching_set(
     every object re-placed, new floor, walls and light, as the object encoder is trained). Up to `views`
     random views per instance and state are kept, drawn with a generator seeded by `seed`.
     """
-    seeds = check_split(room_seeds, HELDOUT_SPLITS, "build_object_matching_set")
+    seeds = npz.check_split(room_seeds, heldout.SPLITS, "build_object_matching_set")
     if poses < 1 or views < 1:
         raise ValueError(f"need poses >= 1 and views >= 1, got {poses}, {views}")
     if across not in OBJECT_MATCHING_ACROSS:
         raise ValueError(f"across must be one of {OBJECT_MATCHING_ACROSS}, got {across!r}")
     say = progress or (lambda _msg: None)
     start = time.monotonic()
-    store = FrameStore(jpeg_quality)
+    store = npz.FrameStore(jpeg_quality)
     rows: dict[str, list] = {k: [] for k in _VIEW_DTYPES}
     for r, room in enumerate(seeds):
         rng = np.random.default_rng([seed, room, 59])
         seen: dict[int, dict[int, list[tuple[int, int]]]] = {}  # state -> instance -> (frame, row)
-        frames_of: dict[int, list[Frame]] = {}
+        frames_of: dict[int, list[heldout.Frame]] = {}
         pick: set[int] = set()
         moved: set[int] = set()
         if across == "unshuffle":
-            states = episode_phase_frames(room, poses, min_box_fraction, image_size)
+            states = heldout.episode_phase_frames(room, poses, min_box_fraction, image_size)
         else:
             states = (
                 (world, conf, frames, set(world.object_ids))
-                for world, conf, frames in configuration_frames(
+                for world, conf, frames in heldout.configuration_frames(
                     room, [0, 1], poses, min_box_fraction, image_size
                 )
             )
@@ -122,9 +100,10 @@ def build_object_matching_set(
                     rows["moved"].append(inst in moved)
                     rows["frame"].append(stored[(conf, f)])
                     rows["box"].append(frames_of[conf][f].boxes[k])
+        progress_line = heldout.room_progress(start, r + 1, len(seeds))
         say(
             f"build_object_matching_set: room {r + 1}/{len(seeds)} (seed {room}): {len(shared)} instances in "
-            f"both states (total views {len(rows['room'])}), {room_progress(start, r + 1, len(seeds))}"
+            f"both states (total views {len(rows['room'])}), {progress_line}"
         )
     if not rows["room"]:
         raise ValueError(f"no instance was seen in both states of rooms {seeds}; use more poses")
@@ -132,9 +111,9 @@ def build_object_matching_set(
     arrays["box"] = arrays["box"].reshape(-1, 4)
     n = int(arrays["room"].size)
     instances = len(set(zip(rows["room"], rows["instance"], strict=True)))
-    meta = set_metadata(
+    meta = npz.set_metadata(
         OBJECT_MATCHING_FORMAT,
-        HELDOUT_VERSION,
+        heldout.VERSION,
         seeds,
         start,
         across=across,
@@ -148,7 +127,7 @@ def build_object_matching_set(
         num_instances=instances,
         num_frames=len(store),
     )
-    size = write_set(out_path, arrays, meta)
+    size = npz.write_set(out_path, arrays, meta)
     say(
         f"build_object_matching_set: wrote {out_path}: {n} views of {instances} instances from {len(seeds)} "
         f"rooms, {len(store)} frames, {size / 1e6:.1f} MB, in {meta['generation_s']:.1f} s"
@@ -156,28 +135,27 @@ def build_object_matching_set(
     return meta
 
 
-class ObjectMatchingSet(NpzSet):
+class ObjectMatchingSet(npz.NpzSet):
     """Loaded object-matching views: per view its room, state (`configuration`, 0 or 1), instance, whether it
     is pickupable and whether it moved between the states, frame (for `decode`) and box (4,) float32 px."""
 
     FORMAT = OBJECT_MATCHING_FORMAT
-    VERSION = HELDOUT_VERSION
-    MEMBERS = (*HELDOUT_FRAME_MEMBERS, *_VIEW_DTYPES)
+    VERSION = heldout.VERSION
+    MEMBERS = (*heldout.MOVED_FRAME_MEMBERS, *_VIEW_DTYPES)
 
-    def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = DEFAULT_CACHE_FRAMES):
-        for name in self.MEMBERS[2:]:
-            setattr(self, name, arrays[name])
+    def check_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         n = self.room.shape[0]
         lengths = {getattr(self, k).shape[0] for k in _VIEW_DTYPES}
         if lengths != {n} or self.box.shape != (n, 4):
-            raise DatasetError("object matching set: per-view arrays have inconsistent shapes")
+            raise npz.DatasetError("object matching set: per-view arrays have inconsistent shapes")
         if (
             self.pickupable.dtype != bool
             or self.moved.dtype != bool
             or not np.isin(self.configuration, (0, 1)).all()
         ):
-            raise DatasetError("object matching set: pickupable/moved must be bool and states 0 or 1")
-        super().__init__(meta, arrays, cache_frames)
+            raise npz.DatasetError("object matching set: pickupable/moved must be bool and states 0 or 1")
+
+    def check_stored_frames(self) -> None:
         self.check_frames(self.frame, "object matching set: a view references a frame that is not stored")
 
     def __len__(self) -> int:
@@ -189,7 +167,7 @@ class ObjectMatchingSet(NpzSet):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """build_object_set --split val|test --rooms N --out PATH [--across unshuffle --views 2 --seed 0]."""
-    p = heldout_parser("build_object_set", "Generate held-out object-matching views (two states per room).")
+    p = heldout.parser("build_object_set", "Generate held-out object-matching views (two states per room).")
     p.add_argument(
         "--across",
         choices=OBJECT_MATCHING_ACROSS,
@@ -198,8 +176,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "configurations: configurations 0 vs 1 (everything re-placed, new materials and light)",
     )
     p.add_argument("--views", type=int, default=2, help="views per instance and state")
-    args, seeds = parse_seeds(p, argv)
-    return run_builder(
+    args, seeds = heldout.parse_seeds(p, argv)
+    return heldout.run_builder(
         "build_object_set", build_object_matching_set, args, seeds, across=args.across, views=args.views
     )
 

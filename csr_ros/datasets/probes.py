@@ -16,29 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from csr_ros.datasets.npz import (
-    DEFAULT_CACHE_FRAMES,
-    DEFAULT_JPEG_QUALITY,
-    FRAME_MEMBERS,
-    DatasetError,
-    FrameStore,
-    NpzSet,
-    Progress,
-    check_split,
-    encode_jpeg,
-    set_metadata,
-    write_set,
-)
-from csr_ros.datasets.views import (
-    HELDOUT_SPLITS,
-    HELDOUT_VERSION,
-    Frame,
-    configuration_frames,
-    heldout_parser,
-    parse_seeds,
-    room_progress,
-    run_builder,
-)
+from csr_ros.datasets import heldout, npz
 from csr_ros.sim.boxes import DEFAULT_MIN_FRACTION
 from csr_ros.sim.world import RoomWorld
 
@@ -95,10 +73,10 @@ def build_probe_sets(
     poses: int = 20,
     max_per_class: int | None = 2000,
     min_box_fraction: float = DEFAULT_MIN_FRACTION,
-    jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+    jpeg_quality: int = npz.DEFAULT_JPEG_QUALITY,
     image_size: int = 224,
     seed: int = 0,
-    progress: Progress | None = print,
+    progress: npz.Progress | None = print,
 ) -> dict:
     """The [support] and [sibling] linear-probe sets from held-out rooms, written to `out_path`; metadata.
 
@@ -106,23 +84,23 @@ def build_probe_sets(
     balanced by subsampling every class to the rarest class's count (capped at `max_per_class`) and split
     80/20 per class into train/test, both with a generator seeded by `seed`.
     """
-    seeds = check_split(room_seeds, HELDOUT_SPLITS, "build_probe_sets")
+    seeds = npz.check_split(room_seeds, heldout.SPLITS, "build_probe_sets")
     if configurations < 1 or poses < 1:
         raise ValueError(f"need configurations >= 1 and poses >= 1, got {configurations}, {poses}")
     say = progress or (lambda _msg: None)
     start = time.monotonic()
     # Frames are encoded as they come (a few kB each) and only those that samples keep are written.
-    blobs: list[tuple[int, int, Frame, bytes]] = []
+    blobs: list[tuple[int, int, heldout.Frame, bytes]] = []
     cand: list[tuple[int, int, int, int, int]] = []  # frame, box row i, box row j, task, label
     inst: list[tuple[int, int]] = []
     for r, room in enumerate(seeds):
-        for world, conf, frames in configuration_frames(
+        for world, conf, frames in heldout.configuration_frames(
             room, range(configurations), poses, min_box_fraction, image_size
         ):
             support, circles = _support_and_footprints(world)
             for fr in frames:
                 f = len(blobs)
-                blobs.append((room, conf, fr, encode_jpeg(fr.rgb, jpeg_quality)))
+                blobs.append((room, conf, fr, npz.encode_jpeg(fr.rgb, jpeg_quality)))
                 fr.rgb = fr.rgb[:0]  # the JPEG is enough; free the pixels
                 ids = [int(x) for x in fr.ids]
                 for a, i in enumerate(ids):
@@ -135,7 +113,7 @@ def build_probe_sets(
                                 inst.append((i, j))
         say(
             f"build_probe_sets: room {r + 1}/{len(seeds)} (seed {room}): {len(blobs)} frames, "
-            f"{len(cand)} candidate pairs, {room_progress(start, r + 1, len(seeds))}"
+            f"{len(cand)} candidate pairs, {heldout.room_progress(start, r + 1, len(seeds))}"
         )
     c = np.asarray(cand, np.int64).reshape(-1, 5)
     rng = np.random.default_rng([seed, 53])
@@ -166,7 +144,7 @@ def build_probe_sets(
     frame_ids = np.unique(c[sel, 0])
     remap = np.full(len(blobs), -1, np.int64)
     remap[frame_ids] = np.arange(frame_ids.size)
-    store = FrameStore(jpeg_quality)
+    store = npz.FrameStore(jpeg_quality)
     for k in frame_ids:
         frame_room, frame_configuration, fr, jpeg = blobs[k]
         store.add_jpeg(frame_room, frame_configuration, fr.pose, jpeg)
@@ -185,9 +163,9 @@ def build_probe_sets(
         "label": rows[:, 4].astype(np.int8),
         "split": split,
     }
-    meta = set_metadata(
+    meta = npz.set_metadata(
         PROBE_FORMAT,
-        HELDOUT_VERSION,
+        heldout.VERSION,
         seeds,
         start,
         tasks={k: list(v) for k, v in PROBE_TASKS.items()},
@@ -203,7 +181,7 @@ def build_probe_sets(
         num_samples=int(sel.size),
         num_frames=int(frame_ids.size),
     )
-    size = write_set(out_path, arrays, meta)
+    size = npz.write_set(out_path, arrays, meta)
     per = ", ".join(f"{k} {v['per_class']}/class" for k, v in counts.items())
     say(
         f"build_probe_sets: wrote {out_path}: {sel.size} samples ({per}), {frame_ids.size} frames, "
@@ -225,21 +203,20 @@ class ProbeSamples:
         return int(self.frames.size)
 
 
-class ProbeSet(NpzSet):
+class ProbeSet(npz.NpzSet):
     """Loaded linear-probe sets; `samples("support" | "sibling", "train" | "test")`."""
 
     FORMAT = PROBE_FORMAT
-    VERSION = HELDOUT_VERSION
+    VERSION = heldout.VERSION
     SAMPLE_MEMBERS = ("frame", "box_i", "box_j", "instance_i", "instance_j", "task", "label", "split")
-    MEMBERS = (*FRAME_MEMBERS, *SAMPLE_MEMBERS)
+    MEMBERS = (*npz.FRAME_MEMBERS, *SAMPLE_MEMBERS)
 
-    def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = DEFAULT_CACHE_FRAMES):
-        for name in self.MEMBERS[2:]:
-            setattr(self, name, arrays[name])
+    def check_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         n = self.frame.shape[0]
         if any(getattr(self, k).shape[0] != n for k in self.SAMPLE_MEMBERS):
-            raise DatasetError("probe set: per-sample arrays have inconsistent lengths")
-        super().__init__(meta, arrays, cache_frames)
+            raise npz.DatasetError("probe set: per-sample arrays have inconsistent lengths")
+
+    def check_stored_frames(self) -> None:
         self.check_frames(self.frame, "probe set: a sample references a frame that is not stored")
 
     def __len__(self) -> int:
@@ -268,11 +245,11 @@ class ProbeSet(NpzSet):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """build_probe_set --split val|test --rooms N --out PATH [--configurations 2 --poses 20 --seed 0]."""
-    p = heldout_parser("build_probe_set", "Generate held-out linear-probe sets.")
+    p = heldout.parser("build_probe_set", "Generate held-out linear-probe sets.")
     p.add_argument("--configurations", type=int, default=2)
     p.add_argument("--max-per-class", type=int, default=2000)
-    args, seeds = parse_seeds(p, argv)
-    return run_builder(
+    args, seeds = heldout.parse_seeds(p, argv)
+    return heldout.run_builder(
         "build_probe_set",
         build_probe_sets,
         args,

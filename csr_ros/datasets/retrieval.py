@@ -16,29 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from csr_ros.core.types import AgentPose
-from csr_ros.datasets.npz import (
-    DEFAULT_CACHE_FRAMES,
-    DEFAULT_JPEG_QUALITY,
-    DatasetError,
-    FrameStore,
-    NpzSet,
-    Progress,
-    check_split,
-    set_metadata,
-    write_set,
-)
-from csr_ros.datasets.views import (
-    HELDOUT_FRAME_MEMBERS,
-    HELDOUT_SPLITS,
-    HELDOUT_VERSION,
-    Frame,
-    configuration_frames,
-    heldout_parser,
-    parse_seeds,
-    render,
-    room_progress,
-    run_builder,
-)
+from csr_ros.datasets import heldout, npz
 from csr_ros.sim.boxes import DEFAULT_MIN_FRACTION
 from csr_ros.sim.mjcf import yaw_quat
 from csr_ros.sim.world import RoomWorld
@@ -79,14 +57,14 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
-def _surfaces_seen(world: RoomWorld, frame: Frame) -> list[tuple[int, int]]:
+def _surfaces_seen(world: RoomWorld, frame: heldout.Frame) -> list[tuple[int, int]]:
     recs = [int(i) for i in frame.ids if int(i) in world.receptacle_ids]
     return [(r, s) for r in recs for s in range(len(world.spec.receptacles[r].surfaces))]
 
 
 def _in_view(world: RoomWorld, pose: AgentPose, point: np.ndarray, height: float) -> bool:
     """Whether an object standing at `point` (base centre) has its middle well inside the image from
-    `pose` (the render decides the rest; this only saves settling spots that cannot be seen)."""
+    `pose` (the heldout.render decides the rest; this only saves settling spots that cannot be seen)."""
     uv, front = world.project(pose, np.asarray(point, float) + (0.0, 0.0, height / 2))
     margin = 0.06 * world.image_size
     return bool(front.all() and (uv >= margin).all() and (uv <= world.image_size - margin).all())
@@ -94,14 +72,14 @@ def _in_view(world: RoomWorld, pose: AgentPose, point: np.ndarray, height: float
 
 def _make_negative(
     world: RoomWorld,
-    frame_b: Frame,
+    frame_b: heldout.Frame,
     i: int,
     j: int,
     moved: int,
     rng: np.random.Generator,
     min_box_fraction: float,
     query_pose: AgentPose | None = None,
-) -> tuple[Frame, float, Frame | None] | None:
+) -> tuple[heldout.Frame, float, heldout.Frame | None] | None:
     """Pose B re-rendered after `moved` (i or j) was moved to a free spot: the frame, the distance moved and,
     with `query_pose`, that pose re-rendered after the move too (None unless both objects show there); or None
     when no move within the budget keeps both visible, moves the box and leaves the rest in place.
@@ -142,7 +120,7 @@ def _make_negative(
                 np.linalg.norm(after[k] - before[k]) <= OTHERS_MAX_SHIFT_M for k in before if k != moved
             )
             if ok and others_still:
-                neg = render(world, frame_b.pose, min_box_fraction)
+                neg = heldout.render(world, frame_b.pose, min_box_fraction)
                 nb_moved, nb_kept = neg.box_of(moved), neg.box_of(kept)
                 if (
                     nb_moved is not None
@@ -150,7 +128,9 @@ def _make_negative(
                     and _iou(nb_moved, frame_b.box_of(moved)) < MOVED_MAX_IOU
                     and (moved == kept or _iou(nb_kept, frame_b.box_of(kept)) >= KEPT_MIN_IOU)
                 ):
-                    query = None if query_pose is None else render(world, query_pose, min_box_fraction)
+                    query = (
+                        None if query_pose is None else heldout.render(world, query_pose, min_box_fraction)
+                    )
                     if query is not None and (query.box_of(i) is None or query.box_of(j) is None):
                         query = None
                     return neg, float(np.linalg.norm(after[moved][:2] - old[:2])), query
@@ -167,12 +147,12 @@ def build_retrieval_triplets(
     node_fraction: float = 0.2,
     poses: int = 20,
     min_box_fraction: float = DEFAULT_MIN_FRACTION,
-    jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+    jpeg_quality: int = npz.DEFAULT_JPEG_QUALITY,
     image_size: int = 224,
     max_per_pair: int = 2,
     seed: int = 0,
-    progress: Progress | None = print,
-    splits: set[str] = HELDOUT_SPLITS,
+    progress: npz.Progress | None = print,
+    splits: set[str] = heldout.SPLITS,
     moved_query: bool = False,
     pose_seed: int | None = None,
 ) -> dict:
@@ -190,18 +170,18 @@ def build_retrieval_triplets(
     the pairs and moves); `pose_seed` draws other poses, e.g. to score an encoder on unseen views of the
     rooms it trained on.
     """
-    seeds = check_split(room_seeds, splits, "build_retrieval_triplets")
+    seeds = npz.check_split(room_seeds, splits, "build_retrieval_triplets")
     if per_room < 1 or not 0.0 <= node_fraction <= 1.0:
         raise ValueError(f"need per_room >= 1 and node_fraction in [0, 1], got {per_room}, {node_fraction}")
     say = progress or (lambda _msg: None)
     start = time.monotonic()
-    store = FrameStore(jpeg_quality)
+    store = npz.FrameStore(jpeg_quality)
     optional = ("moved_query_frame", "moved_query_boxes") if moved_query else ()
     rows: dict[str, list] = {k: [] for k in (*_TRIPLET_MEMBERS, *optional)}
     for r, room in enumerate(seeds):
         rng = np.random.default_rng([seed, room, 31])
         made = 0
-        views = configuration_frames(room, [0], poses, min_box_fraction, image_size, pose_seed)
+        views = heldout.configuration_frames(room, [0], poses, min_box_fraction, image_size, pose_seed)
         for world, conf, frames in views:
             pick = set(world.object_ids)
             node_c: list[tuple[int, int, int, int]] = []
@@ -274,7 +254,7 @@ def build_retrieval_triplets(
                 made += got
         say(
             f"build_retrieval_triplets: room {r + 1}/{len(seeds)} (seed {room}): {made} triplets "
-            f"(total {len(rows['room'])}), {room_progress(start, r + 1, len(seeds))}"
+            f"(total {len(rows['room'])}), {heldout.room_progress(start, r + 1, len(seeds))}"
         )
     if not rows["room"]:
         raise ValueError(f"no retrieval triplet could be made from rooms {seeds}; use more rooms or poses")
@@ -288,9 +268,9 @@ def build_retrieval_triplets(
             arrays[name] = np.asarray(values, np.int64)
     n = len(rows["room"])
     nodes = int(np.sum(arrays["instance_i"] == arrays["instance_j"]))
-    meta = set_metadata(
+    meta = npz.set_metadata(
         RETRIEVAL_FORMAT,
-        HELDOUT_VERSION,
+        heldout.VERSION,
         seeds,
         start,
         per_room=per_room,
@@ -306,7 +286,7 @@ def build_retrieval_triplets(
         num_frames=len(store),
         **({"num_moved_queries": int((arrays["moved_query_frame"] >= 0).sum())} if moved_query else {}),
     )
-    size = write_set(out_path, arrays, meta)
+    size = npz.write_set(out_path, arrays, meta)
     say(
         f"build_retrieval_triplets: wrote {out_path}: {n} triplets ({nodes} nodes, {n - nodes} edges) from "
         f"{len(seeds)} rooms, {len(store)} frames, {size / 1e6:.1f} MB, in {meta['generation_s']:.1f} s"
@@ -314,18 +294,16 @@ def build_retrieval_triplets(
     return meta
 
 
-class RetrievalSet(NpzSet):
+class RetrievalSet(npz.NpzSet):
     """Loaded retrieval triplets. `<role>_frame` (T,) index frames for `decode`; `<role>_boxes` (T, 2, 4) are
     the boxes of i and j in that frame (float32 px, exclusive max); role in query, positive, negative, and
     moved_query in a set built with --moved-query (else None; frame -1 where the pair does not show)."""
 
     FORMAT = RETRIEVAL_FORMAT
-    VERSION = HELDOUT_VERSION
-    MEMBERS = (*HELDOUT_FRAME_MEMBERS, *_TRIPLET_MEMBERS)
+    VERSION = heldout.VERSION
+    MEMBERS = (*heldout.MOVED_FRAME_MEMBERS, *_TRIPLET_MEMBERS)
 
-    def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = DEFAULT_CACHE_FRAMES):
-        for name in self.MEMBERS[2:]:
-            setattr(self, name, arrays[name])
+    def check_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         t = self.room.shape[0]
         for role in ("query", "positive", "negative"):
             if getattr(self, f"{role}_frame").shape != (t,) or getattr(self, f"{role}_boxes").shape != (
@@ -333,7 +311,7 @@ class RetrievalSet(NpzSet):
                 2,
                 4,
             ):
-                raise DatasetError(f"retrieval set: {role} arrays do not match {t} triplets")
+                raise npz.DatasetError(f"retrieval set: {role} arrays do not match {t} triplets")
         # Optional (`moved_query`): the query's pose after the move, -1 where the pair does not show there.
         self.moved_query_frame: np.ndarray | None = arrays.get("moved_query_frame")
         self.moved_query_boxes: np.ndarray | None = arrays.get("moved_query_boxes")
@@ -346,10 +324,11 @@ class RetrievalSet(NpzSet):
                 or (self.moved_query_frame < -1).any()
             )
         ):
-            raise DatasetError(f"retrieval set: moved-query arrays do not match {t} triplets")
+            raise npz.DatasetError(f"retrieval set: moved-query arrays do not match {t} triplets")
         if not ((self.moved_instance == self.instance_i) | (self.moved_instance == self.instance_j)).all():
-            raise DatasetError("retrieval set: a triplet's moved instance is not one of its pair")
-        super().__init__(meta, arrays, cache_frames)
+            raise npz.DatasetError("retrieval set: a triplet's moved instance is not one of its pair")
+
+    def check_stored_frames(self) -> None:
         used = np.concatenate([self.query_frame, self.positive_frame, self.negative_frame])
         if self.moved_query_frame is not None:
             used = np.concatenate([used, self.moved_query_frame[self.has_moved_query]])
@@ -389,13 +368,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     On the train split the triplets are hard negatives for the scene encoder's training (TrainConfig
     hard_negatives_per_batch): the same views, with one object of the pair moved.
     """
-    splits = HELDOUT_SPLITS | {"train"}
-    p = heldout_parser("build_retrieval_set", "Generate retrieval triplets.", splits)
+    splits = heldout.SPLITS | {"train"}
+    p = heldout.parser("build_retrieval_set", "Generate retrieval triplets.", splits)
     p.add_argument("--per-room", type=int, default=20, help="triplets per room")
     p.add_argument(
         "--moved-query",
         action="store_true",
-        help="also render the query's pose after the move, so that training can turn triplets round",
+        help="also heldout.render the query's pose after the move, so that training can turn triplets round",
     )
     p.add_argument(
         "--pose-seed",
@@ -404,8 +383,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="draw the room's poses from this seed too (default: the room seed alone, so every set of a "
         "room shares its views)",
     )
-    args, seeds = parse_seeds(p, argv)
-    return run_builder(
+    args, seeds = heldout.parse_seeds(p, argv)
+    return heldout.run_builder(
         "build_retrieval_set",
         build_retrieval_triplets,
         args,

@@ -33,14 +33,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from csr_ros.bag.encoding import (
-    COMPRESSED_DEPTH_FORMAT,
-    DEPTH_ENCODING,
-    JPEG_FORMAT,
-    depth_to_mm,
-    encode_compressed_depth,
-    encode_jpeg,
-)
+from csr_ros.bag import encoding
 from csr_ros.bag.episode_bag import camera_matrix
 from csr_ros.core.geometry import ROOM_FRAME_ID
 from csr_ros.core.types import Phase
@@ -192,7 +185,7 @@ class SimRobot(Node):
 
     def publish(self, phase: Phase, obs: Observation, stamp_ns: int, end_of_phase: bool) -> None:
         header = make_header(stamp_ns, "camera")
-        jpeg = encode_jpeg(obs.rgb)
+        jpeg = encoding.encode_jpeg(obs.rgb)
         h, w = obs.rgb.shape[:2]
         # CameraInfo, depth and pose before the image, as in a recorded bag: a node that waits for all of a
         # stamp has them by the time the image arrives.
@@ -201,14 +194,14 @@ class SimRobot(Node):
             if self.depth_format == "png":
                 depth_msg = CompressedImage(
                     header=header,
-                    format=COMPRESSED_DEPTH_FORMAT,
-                    data=encode_compressed_depth(obs.depth, LIVE_DEPTH_PNG_COMPRESSION).tobytes(),
+                    format=encoding.COMPRESSED_DEPTH_FORMAT,
+                    data=encoding.encode_compressed_depth(obs.depth, LIVE_DEPTH_PNG_COMPRESSION).tobytes(),
                 )
             else:
-                mm = depth_to_mm(obs.depth)
+                mm = encoding.depth_to_mm(obs.depth)
                 depth_msg = Image(
-                    header=header, height=h, width=w, encoding=DEPTH_ENCODING, is_bigendian=0, step=2 * w,
-                    data=mm.astype("<u2").tobytes(),
+                    header=header, height=h, width=w, encoding=encoding.DEPTH_ENCODING, is_bigendian=0,
+                    step=2 * w, data=mm.astype("<u2").tobytes(),
                 )  # fmt: skip
             self.depth_pub.publish(depth_msg)
         if obs.camera_pose is not None:
@@ -216,7 +209,9 @@ class SimRobot(Node):
                 header=make_header(stamp_ns, ROOM_FRAME_ID), pose=camera_pose_to_msg(obs.camera_pose)
             )
             self.camera_pose_pub.publish(pose_msg)
-        self.image_pub.publish(CompressedImage(header=header, format=JPEG_FORMAT, data=jpeg.tobytes()))
+        self.image_pub.publish(
+            CompressedImage(header=header, format=encoding.JPEG_FORMAT, data=jpeg.tobytes())
+        )
         self.gt_pub.publish(
             detections_to_msg(
                 obs.boxes, header, w, h, instance_ids=obs.instance_ids, pickupable=obs.pickupable

@@ -65,26 +65,9 @@ def draw_episode(
         cv2.rectangle(image, px(x0, y1), px(x1, y0), colour, -1)
         cv2.rectangle(image, px(x0, y1), px(x1, y0), (70, 70, 70), 1)
         cx, cy = px((x0 + x1) / 2, (y0 + y1) / 2)
-        cv2.putText(
-            image,
-            rec.kind,
-            (cx - 4 * len(rec.kind), cy + 4),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.38,
-            (255, 255, 255),
-            2,
-            cv2.LINE_AA,
-        )
-        cv2.putText(
-            image,
-            rec.kind,
-            (cx - 4 * len(rec.kind), cy + 4),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.38,
-            TEXT_COLOUR,
-            1,
-            cv2.LINE_AA,
-        )
+        for colour, thickness in (((255, 255, 255), 2), (TEXT_COLOUR, 1)):  # a white halo, then the text
+            org = (cx - 4 * len(rec.kind), cy + 4)
+            cv2.putText(image, rec.kind, org, cv2.FONT_HERSHEY_SIMPLEX, 0.38, colour, thickness, cv2.LINE_AA)
 
     moved = set(episode.moved)
     for inst, record in sorted(episode.objects.items()):

@@ -36,9 +36,7 @@ class _Tiny(NpzSet):
     VERSION = 3
     MEMBERS = (*FRAME_MEMBERS, "value")
 
-    def __init__(self, meta: dict, arrays: dict[str, np.ndarray], cache_frames: int = 4):
-        super().__init__(meta, arrays, cache_frames)
-        self.value = arrays["value"]
+    def check_stored_frames(self) -> None:
         self.check_frames(self.value, "tiny set: a value is not a stored frame")
 
 

@@ -17,6 +17,7 @@ from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
+from csr_ros.bag import topics
 from csr_ros.bag.episode_bag import (
     DEFAULT_PERIOD_S,
     DEFAULT_START_TIME_NS,
@@ -24,32 +25,20 @@ from csr_ros.bag.episode_bag import (
     write_episode_bags,
 )
 from csr_ros.bag.reader import BagError, decode, iter_messages, open_bag, read_episode, read_episode_metadata
-from csr_ros.bag.topics import (
-    AGENT_STEP_TOPIC,
-    CAMERA_INFO_TOPIC,
-    CAMERA_POSE_TOPIC,
-    COMPRESSED_DEPTH_TOPIC,
-    COMPRESSED_IMAGE_TOPIC,
-    CUSTOM_DATA_KEY,
-    DEPTH_TOPIC,
-    EPISODE_FILE,
-    GT_DETECTIONS_TOPIC,
-    IMAGE_TOPIC,
-)
 from csr_ros.core.types import ACTIONS, AgentPose, Phase
 from csr_ros.sim.types import Observation
 
 WIDTH, HEIGHT = 56, 40  # not square, so that a width/height mix-up shows
 PERIOD_NS = round(DEFAULT_PERIOD_S * 1e9)
 RCLPY_TYPES = {
-    IMAGE_TOPIC: Image,
-    COMPRESSED_IMAGE_TOPIC: CompressedImage,
-    CAMERA_INFO_TOPIC: CameraInfo,
-    AGENT_STEP_TOPIC: AgentStep,
-    GT_DETECTIONS_TOPIC: DetectionArray,
-    DEPTH_TOPIC: Image,
-    COMPRESSED_DEPTH_TOPIC: CompressedImage,
-    CAMERA_POSE_TOPIC: PoseStamped,
+    topics.IMAGE_TOPIC: Image,
+    topics.COMPRESSED_IMAGE_TOPIC: CompressedImage,
+    topics.CAMERA_INFO_TOPIC: CameraInfo,
+    topics.AGENT_STEP_TOPIC: AgentStep,
+    topics.GT_DETECTIONS_TOPIC: DetectionArray,
+    topics.DEPTH_TOPIC: Image,
+    topics.COMPRESSED_DEPTH_TOPIC: CompressedImage,
+    topics.CAMERA_POSE_TOPIC: PoseStamped,
 }
 # The depth form each (storage, image format) case is written with; "none" also leaves out the camera pose.
 DEPTH_OF = {
@@ -101,14 +90,17 @@ def random_pose(rng: np.random.Generator) -> np.ndarray:
 
 def step_topics(image_format: str, depth_format: str) -> list[str]:
     """The topics of one step in receive-time order."""
-    image_topic = IMAGE_TOPIC if image_format == "raw" else COMPRESSED_IMAGE_TOPIC
-    depth = {"png": [COMPRESSED_DEPTH_TOPIC, CAMERA_POSE_TOPIC], "raw": [DEPTH_TOPIC, CAMERA_POSE_TOPIC]}
+    image_topic = topics.IMAGE_TOPIC if image_format == "raw" else topics.COMPRESSED_IMAGE_TOPIC
+    depth = {
+        "png": [topics.COMPRESSED_DEPTH_TOPIC, topics.CAMERA_POSE_TOPIC],
+        "raw": [topics.DEPTH_TOPIC, topics.CAMERA_POSE_TOPIC],
+    }
     return [
-        CAMERA_INFO_TOPIC,
+        topics.CAMERA_INFO_TOPIC,
         *depth.get(depth_format, []),
         image_topic,
-        GT_DETECTIONS_TOPIC,
-        AGENT_STEP_TOPIC,
+        topics.GT_DETECTIONS_TOPIC,
+        topics.AGENT_STEP_TOPIC,
     ]
 
 
@@ -216,7 +208,7 @@ def check_image(msg, expected: np.ndarray, image_format: str) -> None:
 def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase) -> None:
     (walk_path, unshuffle_path), walk, unshuffle = episodes[storage, image_format]
     path, observations = (walk_path, walk) if phase == Phase.WALKTHROUGH else (unshuffle_path, unshuffle)
-    image_topic = IMAGE_TOPIC if image_format == "raw" else COMPRESSED_IMAGE_TOPIC
+    image_topic = topics.IMAGE_TOPIC if image_format == "raw" else topics.COMPRESSED_IMAGE_TOPIC
     depth_format = DEPTH_OF[storage, image_format]
     expected_topics = step_topics(image_format, depth_format)
     per_step = len(expected_topics)
@@ -227,8 +219,7 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
     first_stamp = None
     for index, obs in enumerate(observations):
         group = messages[per_step * index : per_step * index + per_step]
-        topics = [m.topic for m in group]
-        assert topics == expected_topics
+        assert [m.topic for m in group] == expected_topics
         decoded = {m.topic: deserialize_message(m.rawdata, RCLPY_TYPES[m.topic]) for m in group}
         stamps = {stamp_ns(msg.header) for msg in decoded.values()}
         assert len(stamps) == 1, "all messages of a step share one header stamp"
@@ -238,21 +229,21 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
         if phase == Phase.WALKTHROUGH:
             assert first_stamp == DEFAULT_START_TIME_NS
         for topic in (
-            CAMERA_INFO_TOPIC,
+            topics.CAMERA_INFO_TOPIC,
             image_topic,
-            GT_DETECTIONS_TOPIC,
-            DEPTH_TOPIC,
-            COMPRESSED_DEPTH_TOPIC,
+            topics.GT_DETECTIONS_TOPIC,
+            topics.DEPTH_TOPIC,
+            topics.COMPRESSED_DEPTH_TOPIC,
         ):
             if topic in decoded:
                 assert decoded[topic].header.frame_id == "camera"
         if depth_format == "raw":
-            depth_msg = decoded[DEPTH_TOPIC]
+            depth_msg = decoded[topics.DEPTH_TOPIC]
             assert (depth_msg.encoding, depth_msg.step, depth_msg.is_bigendian) == ("16UC1", 2 * WIDTH, 0)
             mm = np.frombuffer(bytes(depth_msg.data), "<u2").reshape(HEIGHT, WIDTH)
             np.testing.assert_array_equal(mm, np.rint(obs.depth * 1000).astype(np.uint16))
         elif depth_format == "png":
-            depth_msg = decoded[COMPRESSED_DEPTH_TOPIC]
+            depth_msg = decoded[topics.COMPRESSED_DEPTH_TOPIC]
             assert depth_msg.format == "16UC1; compressedDepth png"
             data = bytes(depth_msg.data)
             # compressed_depth_image_transport's ConfigHeader (int32 + 2 float32), then the PNG itself.
@@ -260,8 +251,8 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
             mm = cv2.imdecode(np.frombuffer(data[12:], np.uint8), cv2.IMREAD_UNCHANGED)
             assert mm.dtype == np.uint16
             np.testing.assert_array_equal(mm, np.rint(obs.depth * 1000).astype(np.uint16))
-        if CAMERA_POSE_TOPIC in decoded:
-            pose = decoded[CAMERA_POSE_TOPIC]
+        if topics.CAMERA_POSE_TOPIC in decoded:
+            pose = decoded[topics.CAMERA_POSE_TOPIC]
             assert pose.header.frame_id == "room"
             p, q = pose.pose.position, pose.pose.orientation
             np.testing.assert_allclose([p.x, p.y, p.z], obs.camera_pose[:3, 3])
@@ -278,7 +269,7 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
 
         check_image(decoded[image_topic], obs.rgb, image_format)
 
-        info = decoded[CAMERA_INFO_TOPIC]
+        info = decoded[topics.CAMERA_INFO_TOPIC]
         f = (WIDTH / 2) / math.tan(math.radians(90.0) / 2)
         assert (info.width, info.height, info.distortion_model) == (WIDTH, HEIGHT, "plumb_bob")
         np.testing.assert_allclose(info.k, [f, 0, WIDTH / 2, 0, f, HEIGHT / 2, 0, 0, 1])
@@ -286,7 +277,7 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
         np.testing.assert_allclose(info.r, np.eye(3).reshape(-1))
         np.testing.assert_array_equal(info.d, np.zeros(5))
 
-        step = decoded[AGENT_STEP_TOPIC]
+        step = decoded[topics.AGENT_STEP_TOPIC]
         assert step.episode_id == "ep-7"
         assert step.phase == int(phase)
         assert step.step_index == obs.step
@@ -300,7 +291,7 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
         )
         assert step.end_of_phase == (index == len(observations) - 1)
 
-        detections = decoded[GT_DETECTIONS_TOPIC]
+        detections = decoded[topics.GT_DETECTIONS_TOPIC]
         assert (detections.image_width, detections.image_height) == (WIDTH, HEIGHT)
         assert len(detections.detections) == len(obs.boxes)
         for det, box, instance, pick in zip(
@@ -381,20 +372,20 @@ def test_metadata_yaml_has_the_rosbag2_structure(episodes, storage, image_format
             "message_count": len(expected_topics) * n,
         }
     ]
-    image_topic = IMAGE_TOPIC if image_format == "raw" else COMPRESSED_IMAGE_TOPIC
+    image_topic = topics.IMAGE_TOPIC if image_format == "raw" else topics.COMPRESSED_IMAGE_TOPIC
     expected_types = {
-        CAMERA_INFO_TOPIC: "sensor_msgs/msg/CameraInfo",
+        topics.CAMERA_INFO_TOPIC: "sensor_msgs/msg/CameraInfo",
         image_topic: "sensor_msgs/msg/Image" if image_format == "raw" else "sensor_msgs/msg/CompressedImage",
-        GT_DETECTIONS_TOPIC: "csr_msgs/msg/DetectionArray",
-        AGENT_STEP_TOPIC: "csr_msgs/msg/AgentStep",
-        DEPTH_TOPIC: "sensor_msgs/msg/Image",
-        COMPRESSED_DEPTH_TOPIC: "sensor_msgs/msg/CompressedImage",
-        CAMERA_POSE_TOPIC: "geometry_msgs/msg/PoseStamped",
+        topics.GT_DETECTIONS_TOPIC: "csr_msgs/msg/DetectionArray",
+        topics.AGENT_STEP_TOPIC: "csr_msgs/msg/AgentStep",
+        topics.DEPTH_TOPIC: "sensor_msgs/msg/Image",
+        topics.COMPRESSED_DEPTH_TOPIC: "sensor_msgs/msg/CompressedImage",
+        topics.CAMERA_POSE_TOPIC: "geometry_msgs/msg/PoseStamped",
     }
     expected_types = {t: expected_types[t] for t in expected_topics}
-    topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
-    assert set(topics) == set(expected_types)
-    for name, entry in topics.items():
+    recorded = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
+    assert set(recorded) == set(expected_types)
+    for name, entry in recorded.items():
         meta = entry["topic_metadata"]
         assert entry["message_count"] == n
         assert meta["type"] == expected_types[name]
@@ -406,24 +397,26 @@ def test_metadata_yaml_has_the_rosbag2_structure(episodes, storage, image_format
         assert meta["type_description_hash"].startswith("RIHS01_")
         if (expected_hash := rosidl_hash(meta["type"])) is not None:
             assert meta["type_description_hash"] == expected_hash
-    episode = json.loads((walk_path / EPISODE_FILE).read_text())
-    assert json.loads(info["custom_data"][CUSTOM_DATA_KEY]) == episode
+    episode = json.loads((walk_path / topics.EPISODE_FILE).read_text())
+    assert json.loads(info["custom_data"][topics.CUSTOM_DATA_KEY]) == episode
     assert episode["episode_id"] == "ep-7" and episode["complete"] is True
     assert episode["image_width"] == WIDTH and episode["image_height"] == HEIGHT
     depth_format = DEPTH_OF[storage, image_format]
     assert episode["depth_format"] == depth_format
-    assert episode["depth_topic"] == {"png": COMPRESSED_DEPTH_TOPIC, "raw": DEPTH_TOPIC}.get(depth_format)
+    assert episode["depth_topic"] == {"png": topics.COMPRESSED_DEPTH_TOPIC, "raw": topics.DEPTH_TOPIC}.get(
+        depth_format
+    )
 
 
 def test_open_bag_reports_topics_counts_and_custom_data(episodes) -> None:
     (walk_path, _), walk, _ = episodes["sqlite3", "jpeg"]
     with open_bag(walk_path) as bag:
         assert bag.message_count == 6 * len(walk)
-        assert bag.topic_counts[COMPRESSED_IMAGE_TOPIC] == len(walk)
-        assert bag.topics[AGENT_STEP_TOPIC] == "csr_msgs/msg/AgentStep"
+        assert bag.topic_counts[topics.COMPRESSED_IMAGE_TOPIC] == len(walk)
+        assert bag.topics[topics.AGENT_STEP_TOPIC] == "csr_msgs/msg/AgentStep"
         assert bag.unknown_types == ()
-        assert json.loads(bag.custom_data[CUSTOM_DATA_KEY])["episode_id"] == "ep-7"
-        step = decode(next(m for m in bag.messages([AGENT_STEP_TOPIC])))
+        assert json.loads(bag.custom_data[topics.CUSTOM_DATA_KEY])["episode_id"] == "ep-7"
+        step = decode(next(m for m in bag.messages([topics.AGENT_STEP_TOPIC])))
         assert step.step_index == 0
 
 
@@ -433,7 +426,7 @@ def test_metadata_falls_back_to_custom_data(episodes, tmp_path) -> None:
     (walk_path, _), _, _ = episodes["mcap", "raw"]
     copy = tmp_path / "walk"
     shutil.copytree(walk_path, copy)
-    (copy / EPISODE_FILE).unlink()
+    (copy / topics.EPISODE_FILE).unlink()
     assert read_episode_metadata(copy)["episode"] == JSON_METADATA
 
 

@@ -2,8 +2,8 @@
 (random poses per configuration or per episode phase) and the command line of their builders.
 
 Poses are drawn as `sim.captures.capture_room` draws them, so these are the same kind of views the encoders
-are trained on, from rooms they never saw. Each set is one .npz of `datasets.npz`; their version is
-HELDOUT_VERSION.
+are trained on, from rooms they never saw. Each set is one .npz of `datasets.npz`, at format version
+`VERSION`.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from csr_ros.sim.episode import make_episode
 from csr_ros.sim.rooms import SEED_SPLITS, configure_room, generate_room
 from csr_ros.sim.world import RoomWorld
 
-HELDOUT_VERSION = 1
-HELDOUT_SPLITS = {"val", "test"}
-HELDOUT_FRAME_MEMBERS = (*FRAME_MEMBERS, "frame_moved")  # a `FrameStore.arrays()` of retrieval, object sets
+VERSION = 1
+SPLITS = {"val", "test"}
+MOVED_FRAME_MEMBERS = (*FRAME_MEMBERS, "frame_moved")  # a `FrameStore.arrays()` of retrieval, object sets
 
 
 @dataclass
@@ -118,7 +118,7 @@ def room_progress(start: float, done: int, total: int) -> str:
 # --------------------------------------------------------------------------------------------------- CLI
 
 
-def heldout_parser(prog: str, description: str, splits: set[str] = HELDOUT_SPLITS) -> argparse.ArgumentParser:
+def parser(prog: str, description: str, splits: set[str] = SPLITS) -> argparse.ArgumentParser:
     """The options every held-out set command has (split, rooms, first seed, output, poses, sampling seed,
     box cut); the command adds its own and hands the parser to `parse_seeds`."""
     p = argparse.ArgumentParser(prog=prog, description=description)
@@ -169,14 +169,14 @@ def run_builder(
 
 
 __all__ = [
-    "HELDOUT_FRAME_MEMBERS",
-    "HELDOUT_SPLITS",
-    "HELDOUT_VERSION",
+    "MOVED_FRAME_MEMBERS",
+    "SPLITS",
+    "VERSION",
     "Frame",
     "RoomViews",
     "configuration_frames",
     "episode_phase_frames",
-    "heldout_parser",
+    "parser",
     "parse_seeds",
     "render",
     "room_progress",
