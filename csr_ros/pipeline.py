@@ -19,11 +19,12 @@ from typing import Any
 import numpy as np
 
 from csr_ros.bag.reader import RecordedPhase, RecordedStep
-from csr_ros.config import load_node_params, make_config
+from csr_ros.config import load_node_params
 from csr_ros.core.change_detection import ChangeConfig, ChangeReport, detect_changes
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.core.geometry import CameraView, Intrinsics, Lifted, ground_frame
 from csr_ros.core.local_graph import LocalGraph
+from csr_ros.core.params import make_config
 from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs

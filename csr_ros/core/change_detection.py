@@ -34,9 +34,9 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from csr_ros.config import param
 from csr_ros.core.geometry import views_seeing
 from csr_ros.core.matching import hungarian_match, validate_threshold
+from csr_ros.core.params import param
 from csr_ros.core.scene_graph import SceneGraph
 
 __all__ = [

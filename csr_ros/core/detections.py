@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from csr_ros.config import param
 from csr_ros.core.geometry import LiftConfig
+from csr_ros.core.params import param
 
 __all__ = ["BACKENDS", "DetectionConfig", "select_detections"]
 

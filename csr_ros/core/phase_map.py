@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from csr_ros.config import param
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.matching import MATCH_THRESHOLD, GeometricMatching
 from csr_ros.core.merging import DEFAULT_AVERAGING
+from csr_ros.core.params import param
 from csr_ros.core.persistence import GraphFileError, load_graphs, save_graphs
 from csr_ros.core.scene_graph import SceneGraph, UpdateResult
 from csr_ros.core.state_graph import DEFAULT_POSITION_TOLERANCE_M, DEFAULT_ROTATION_TOLERANCE_DEG, StateGraph

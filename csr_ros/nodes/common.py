@@ -24,7 +24,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from csr_ros.config import PARAMETER_TYPES, coerce, config_fields
+from csr_ros.core.params import PARAMETER_TYPES, coerce, config_fields
 from csr_ros.nodes.pacing import InFlightWindow
 
 C = TypeVar("C")

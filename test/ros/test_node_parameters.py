@@ -14,9 +14,10 @@ from typing import Any
 import pytest
 import yaml
 
-from csr_ros.config import config_fields, load_node_params, make_config, param
+from csr_ros.config import load_node_params
 from csr_ros.core.change_detection import ChangeConfig, ChangeGeometry
 from csr_ros.core.detections import DetectionConfig
+from csr_ros.core.params import config_fields, make_config, param
 from csr_ros.core.phase_map import GEOMETRY_FIELDS, MapConfig
 from csr_ros.core.scene_graph import GeometricMatching
 from csr_ros.pipeline import load_pipeline_configs
