@@ -6,7 +6,7 @@ The graph snapshots and updates (SceneGraph, GraphUpdate, StateGraph) are in gra
 change reports and rearrangement plans in report_conversions.py; each message type has its one place in
 these three modules, the only ones that know both sides: the nodes only translate messages. Float arrays
 are copied through ``array.array('f', bytes)`` because assigning numpy arrays to generated ``float32[]``
-fields is ~70x slower (see ../shared/PLATFORM.md).
+fields is ~70x slower.
 """
 
 from __future__ import annotations
