@@ -36,6 +36,7 @@ CONSOLE_SCRIPTS = [
     "csr_launch = csr_ros.tools.launch:main",
     "csr_echo = csr_ros.tools.echo:main",
     "csr_demo = csr_ros.tools.demo:main",
+    "csr_import = csr_ros.tools.csr_import:main",
     "csr_eval = csr_ros.eval.suite:main",
 ]
 

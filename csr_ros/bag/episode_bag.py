@@ -180,6 +180,7 @@ class EpisodeBagWriter:
         start_time_ns: int = DEFAULT_START_TIME_NS,
         period_s: float = DEFAULT_PERIOD_S,
         fov_deg: float = DEFAULT_FOV_DEG,
+        camera_k: np.ndarray | None = None,
         overwrite: bool = False,
     ) -> None:
         if storage not in STORAGES:
@@ -198,6 +199,14 @@ class EpisodeBagWriter:
             raise ValueError(f"period_s must be > {least * 1e-9} s, got {period_s}")
         if not 0.0 < fov_deg < 180.0:
             raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
+        if camera_k is not None:
+            camera_k = np.asarray(camera_k, np.float64)
+            if (
+                camera_k.shape != (3, 3)
+                or not np.isfinite(camera_k).all()
+                or min(camera_k[0, 0], camera_k[1, 1]) <= 0
+            ):
+                raise ValueError("camera_k must be a finite 3x3 pinhole matrix with fx, fy > 0")
         if not isinstance(episode_id, str) or not episode_id:
             raise ValueError(f"episode_id must be a non-empty string, got {episode_id!r}")
         self.path = Path(path)
@@ -213,6 +222,7 @@ class EpisodeBagWriter:
         self.start_time_ns = int(start_time_ns)
         self.period_ns = round(period_s * 1e9)
         self.fov_deg = float(fov_deg)
+        self.camera_k = camera_k  # a real camera's K; None: the ideal pinhole of fov_deg (camera_matrix)
         self.overwrite = overwrite
         # Converted now so that unserialisable metadata fails before anything is written.
         self.metadata = to_jsonable(dict(metadata or {}))
@@ -350,7 +360,7 @@ class EpisodeBagWriter:
         store = csr_typestore()
         t = self._types
         # Built and serialised before writing anything, so that a bad observation leaves the bag unchanged.
-        k = camera_matrix(width, height, self.fov_deg)
+        k = self.camera_k if self.camera_k is not None else camera_matrix(width, height, self.fov_deg)
         messages = [(CAMERA_INFO_TOPIC, camera_info_msg(t, stamp, k, width, height))]
         if self.depth_topic is not None:
             messages.append((self.depth_topic, depth_msg(t, stamp, obs.depth, self.depth_format)))
@@ -404,6 +414,7 @@ class EpisodeBagWriter:
             "start_time_ns": self.start_time_ns,
             "period_ns": self.period_ns,
             "episode": self.metadata,
+            **({"camera_matrix": self.camera_k.tolist()} if self.camera_k is not None else {}),
         }
 
     def close(self) -> Path:
