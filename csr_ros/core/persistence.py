@@ -14,7 +14,7 @@ import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -27,6 +27,12 @@ FORMAT_VERSION = 1
 _META_KEY = "meta.json"
 _SCENE_PREFIX = "scene/"
 _STATE_PREFIX = "state/"
+
+
+# What a graph file may decompress to, all members together, unless the caller says otherwise. A 2,000-node
+# graph is about 8 MB; a zip bomb of a few MB can declare gigabytes.
+DEFAULT_MAX_BYTES = 256 * 1024 * 1024
+_MAX_MEMBERS = 256
 
 
 class GraphFileError(ValueError):
@@ -49,9 +55,22 @@ def save_graphs(
     info: dict[str, Any] | None = None,
 ) -> Path:
     """Atomically write a scene graph and/or a state graph to ``path``; returns the path written."""
+    path = Path(path)
+    # The previous file at `path`, if any, stays untouched unless the whole write succeeds.
+    with atomic_write(path) as handle:
+        write_graphs(handle, scene_graph, state_graph, info)
+    return path
+
+
+def write_graphs(
+    handle: IO[bytes],
+    scene_graph: SceneGraph | None = None,
+    state_graph: StateGraph | None = None,
+    info: dict[str, Any] | None = None,
+) -> None:
+    """Write the graph file of :func:`save_graphs` to an open binary file."""
     if scene_graph is None and state_graph is None:
         raise ValueError("save_graphs needs a scene graph, a state graph or both")
-    path = Path(path)
     meta: dict[str, Any] = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "info": dict(info or {})}
     arrays: dict[str, np.ndarray] = {}
     if scene_graph is not None:
@@ -67,22 +86,47 @@ def save_graphs(
     except (TypeError, ValueError) as exc:
         raise ValueError(f"graph metadata is not plain JSON: {exc}") from exc
     arrays[_META_KEY] = np.frombuffer(meta_bytes, dtype=np.uint8)
-
-    # The previous file at `path`, if any, stays untouched unless the whole write succeeds.
-    with atomic_write(path) as handle:
-        np.savez(handle, **arrays)
-    return path
+    np.savez(handle, **arrays)
 
 
-def load_graphs(path: str | os.PathLike[str]) -> GraphFile:
+def check_archive(path: str | os.PathLike[str], max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+    """GraphFileError unless `path` is a zip archive whose members, as its directory and each member's .npy
+    header declare them, decompress to at most `max_bytes` together: checked before anything is inflated."""
+    total = 0
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+            if len(members) > _MAX_MEMBERS:
+                raise GraphFileError(f"{path} has {len(members)} members, over {_MAX_MEMBERS}")
+            total = sum(m.file_size for m in members)
+            if total > max_bytes:
+                raise GraphFileError(f"{path} decompresses to {total} bytes, over the limit of {max_bytes}")
+            for member in members:
+                with archive.open(member) as handle:
+                    fmt = np.lib.format
+                    version = fmt.read_magic(handle)
+                    read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+                    shape, _, dtype = read(handle)
+                size = float(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                if dtype.hasobject or size > member.file_size:
+                    raise GraphFileError(f"{path}: member {member.filename} declares more data than it holds")
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError) as exc:
+        if isinstance(exc, GraphFileError):
+            raise
+        raise GraphFileError(f"{path} is not a readable graph file (corrupt or truncated?): {exc}") from exc
+
+
+def load_graphs(path: str | os.PathLike[str], max_bytes: int = DEFAULT_MAX_BYTES) -> GraphFile:
     """Read a file written by :func:`save_graphs`.
 
     Raises FileNotFoundError when the file does not exist and GraphFileError (a ValueError) when it is not a
-    valid graph file of a supported version.
+    valid graph file of a supported version, or would decompress to more than `max_bytes` (checked from the
+    zip directory and the array headers before reading).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"graph file not found: {path}")
+    check_archive(path, max_bytes)
     try:
         with np.load(path, allow_pickle=False) as archive:
             # Reading every member checks each one's CRC, so truncation and bit rot are caught here.

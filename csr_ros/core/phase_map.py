@@ -7,7 +7,7 @@ The graph_builder node and the in-process pipeline both use it, so they cannot d
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +17,7 @@ from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.matching import MATCH_THRESHOLD, GeometricMatching
 from csr_ros.core.merging import DEFAULT_AVERAGING
 from csr_ros.core.params import param
-from csr_ros.core.persistence import GraphFileError, load_graphs, save_graphs
+from csr_ros.core.persistence import DEFAULT_MAX_BYTES, GraphFileError, load_graphs, save_graphs
 from csr_ros.core.scene_graph import SceneGraph, UpdateResult
 from csr_ros.core.state_graph import DEFAULT_POSITION_TOLERANCE_M, DEFAULT_ROTATION_TOLERANCE_DEG, StateGraph
 from csr_ros.core.types import AgentPose, Phase
@@ -89,7 +89,9 @@ class PhaseMap:
 
     The scene graph is made by the first local graph (it fixes the feature sizes); a frame whose local graph
     never came (dropped upstream) still moves the agent in the state graph, so the plan stays executable.
-    `last_step` is the step index of the latest frame applied (-1: none).
+    `last_step` is the step index of the latest frame applied (-1: none). The gaps: `steps_without_features`
+    (applied with no local graph) and `steps_never_seen` (skipped over: a later step came first), each as
+    inclusive [first, last] ranges.
     """
 
     phase: Phase
@@ -100,6 +102,8 @@ class PhaseMap:
     last_step: int = -1
     frames: int = 0
     frames_without_features: int = 0
+    steps_without_features: list[list[int]] = field(default_factory=list)
+    steps_never_seen: list[list[int]] = field(default_factory=list)
 
     @classmethod
     def create(cls, phase: Phase | int, config: MapConfig = MapConfig()) -> PhaseMap:
@@ -143,16 +147,38 @@ class PhaseMap:
             action_success=action_success,
             previous_state=previous,
         )
+        step = int(step if step is not None else (local.step if local is not None else self.last_step + 1))
+        if step > self.last_step + 1:
+            _add_range(self.steps_never_seen, self.last_step + 1, step - 1)
+        if local is None:
+            _add_range(self.steps_without_features, step, step)
         self.frames += 1
         self.frames_without_features += local is None
-        self.last_step = int(
-            step if step is not None else (local.step if local is not None else self.last_step + 1)
-        )
+        self.last_step = step
         return result
+
+
+def _add_range(ranges: list[list[int]], first: int, last: int) -> None:
+    if ranges and ranges[-1][1] + 1 == first:
+        ranges[-1][1] = last
+    else:
+        ranges.append([first, last])
+
+
+def count_steps(ranges: list[list[int]]) -> int:
+    """How many step indices inclusive [first, last] ranges hold."""
+    return sum(b - a + 1 for a, b in ranges)
 
 
 def save_phase_map(path: str | Path, phase_map: PhaseMap, info: dict[str, Any] | None = None) -> Path:
     """Write a phase map (both graphs and where the trajectory stands) atomically; see persistence."""
+    return save_graphs(path, *phase_map_graphs(phase_map, info))
+
+
+def phase_map_graphs(
+    phase_map: PhaseMap, info: dict[str, Any] | None = None
+) -> tuple[SceneGraph | None, StateGraph, dict[str, Any]]:
+    """(scene graph, state graph, info) as a graph file stores a phase map."""
     header = dict(info or {})
     header.update(
         phase=int(phase_map.phase),
@@ -160,34 +186,64 @@ def save_phase_map(path: str | Path, phase_map: PhaseMap, info: dict[str, Any] |
         last_step=phase_map.last_step,
         frames=phase_map.frames,
         frames_without_features=phase_map.frames_without_features,
+        steps_without_features=phase_map.steps_without_features,
+        steps_never_seen=phase_map.steps_never_seen,
         map_config=asdict(phase_map.config),
     )
-    return save_graphs(path, phase_map.scene_graph, phase_map.state_graph, header)
+    return phase_map.scene_graph, phase_map.state_graph, header
 
 
-def load_phase_map(path: str | Path) -> tuple[PhaseMap, dict[str, Any]]:
+def load_phase_map(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[PhaseMap, dict[str, Any]]:
     """(phase map, info) from `save_phase_map` (or any graph file with a state graph).
 
-    FileNotFoundError / GraphFileError as for load_graphs; GraphFileError when the file has no state graph.
+    FileNotFoundError / GraphFileError as for load_graphs; GraphFileError when the file has no state graph or
+    its trajectory info is out of range (a file valid when saved may be hostile: it is checked as a message
+    is).
     """
-    content = load_graphs(path)
+    content = load_graphs(path, max_bytes)
     info = content.info
     if content.state_graph is None:
         raise GraphFileError(f"{path} holds no state graph: not a saved trajectory")
     try:
         config = MapConfig(**info.get("map_config", {}))
-        phase = Phase(int(info.get("phase", Phase.WALKTHROUGH)))
+        phase = Phase(_int(info, "phase", 0, 1, int(Phase.WALKTHROUGH)))
+        last_step = _int(info, "last_step", -1, MAX_STEP, -1)
+        last_state = info.get("last_state")
+        if last_state is not None:
+            last_state = _int(info, "last_state", 0, max(content.state_graph.num_states - 1, 0), 0)
+        _int(info, "stamp_ns", 0, MAX_STAMP_NS, 0)
+        if not isinstance(info.get("episode_id", ""), str):
+            raise ValueError("episode_id is not a string")
+        phase_map = PhaseMap(
+            phase, config, content.state_graph, content.scene_graph, last_state=last_state,
+            last_step=last_step,
+            frames=_int(info, "frames", 0, MAX_STEP + 1, 0),
+            frames_without_features=_int(info, "frames_without_features", 0, MAX_STEP + 1, 0),
+            steps_without_features=_ranges(info, "steps_without_features", last_step),
+            steps_never_seen=_ranges(info, "steps_never_seen", last_step),
+        )  # fmt: skip
     except (TypeError, ValueError) as exc:
         raise GraphFileError(f"{path}: invalid trajectory info: {exc}") from exc
-    last_state = info.get("last_state")
-    phase_map = PhaseMap(
-        phase,
-        config,
-        content.state_graph,
-        content.scene_graph,
-        last_state=int(last_state) if last_state is not None else None,
-        last_step=int(info.get("last_step", -1)),
-        frames=int(info.get("frames", 0)),
-        frames_without_features=int(info.get("frames_without_features", 0)),
-    )
     return phase_map, info
+
+
+MAX_STEP = 2**32 - 1  # AgentStep.step_index is a uint32
+MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time: int32 seconds, >= 0 here
+
+
+def _int(info: dict[str, Any], name: str, low: int, high: int, default: int) -> int:
+    value = info.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+    return value
+
+
+def _ranges(info: dict[str, Any], name: str, last_step: int) -> list[list[int]]:
+    ranges = info.get(name, [])
+    ok = isinstance(ranges, list) and all(
+        isinstance(r, list) and len(r) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in r)
+        and 0 <= r[0] <= r[1] <= last_step for r in ranges
+    )  # fmt: skip
+    if not ok:
+        raise ValueError(f"{name} must be [first, last] step ranges up to {last_step}")
+    return [list(r) for r in ranges]
