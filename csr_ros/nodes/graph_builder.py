@@ -223,7 +223,9 @@ class GraphBuilder(Node):
                 local_msg.step_index = int(step.step_index)  # the encoder does not know the step
             local = local_graph_from_msg(local_msg) if local_msg is not None else None
         except ValueError as exc:
-            self.refuse("features", f"step {step.step_index} of {key}: {exc}; rejected, the graph is unchanged")
+            self.refuse(
+                "features", f"step {step.step_index} of {key}: {exc}; rejected, the graph is unchanged"
+            )
             return
         slot = self.slots.get(key)
         if slot is not None and int(step.step_index) <= slot.last_step:
@@ -239,7 +241,9 @@ class GraphBuilder(Node):
                 local, pose, step.action or None, bool(step.action_success), int(step.step_index)
             )
         except ValueError as exc:
-            self.refuse("features", f"step {step.step_index} of {key}: {exc}; rejected, the graph is unchanged")
+            self.refuse(
+                "features", f"step {step.step_index} of {key}: {exc}; rejected, the graph is unchanged"
+            )
             return
         self.latest_episode = step.episode_id
         self.slot_stamp[key] = stamp_to_ns(step.header.stamp)
@@ -413,6 +417,8 @@ class GraphBuilder(Node):
         header = self._header(key)
         response.scene_graph = scene_graph_to_msg(slot.scene_graph, header, key[0], key[1])
         response.state_graph = state_graph_to_msg(slot.state_graph, header, key[0], key[1])
+        response.steps_without_features = [v for r in slot.steps_without_features for v in r]
+        response.steps_never_seen = [v for r in slot.steps_never_seen for v in r]
         response.success = True
         return response
 

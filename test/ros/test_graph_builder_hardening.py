@@ -249,6 +249,9 @@ def test_killed_builder_resumes_from_its_journal_and_records_the_gap(
             step_pub.publish(step)
             assert again.wait_for_log(r"steps 1-4 never seen \(4 missing", timeout=30)
             assert peer.spin_until(lambda: "ended at step 5" in again.log()), again.log()
+            answer = _call(peer, GetSceneGraph, "csr/get_scene_graph", episode_id="a/b", phase=0)
+            assert list(answer.steps_never_seen) == [1, 4] and list(answer.steps_without_features) == [5, 5]
+            assert again.wait_for_log(r"4 steps never seen", timeout=1)
         assert again.stop() == 0
     phase_map, info = load_phase_map(next(autosave.glob("a~2Fb.walkthrough.npz")))
     assert info["episode_id"] == "a/b" and phase_map.last_step == 5
