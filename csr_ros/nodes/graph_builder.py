@@ -17,7 +17,6 @@ Services: csr/get_scene_graph, csr/save_scene_graph, csr/load_scene_graph.
 
 from __future__ import annotations
 
-import struct
 import sys
 import time
 from collections import Counter, deque
@@ -31,7 +30,6 @@ from csr_msgs.msg import SceneGraph as SceneGraphMsg
 from csr_msgs.msg import StateGraph as StateGraphMsg
 from csr_msgs.srv import GetSceneGraph, LoadSceneGraph, SaveSceneGraph
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
 from csr_ros.core.journal import JOURNAL_SUFFIX, SlotAutosave, read_journal
@@ -49,12 +47,17 @@ from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, declare_config, final_log, run_node
 from csr_ros.nodes.conversions import local_graph_from_msg, make_header, pose_from_msg, stamp_to_ns
-from csr_ros.nodes.graph_conversions import graph_update_to_msg, scene_graph_to_msg, state_graph_to_msg
+from csr_ros.nodes.graph_conversions import (
+    graph_update_to_msg,
+    journal_record,
+    read_journal_record,
+    scene_graph_to_msg,
+    state_graph_to_msg,
+)
 
 Slot = tuple[str, int]  # (episode_id, phase)
 MAX_ACTION_CHARS = 64
 LOGGED_PER_CAUSE = 5  # refusals logged one line each per cause; after that only counted (report)
-_LENGTH = struct.Struct("<I")
 
 
 def check_stamp(stamp: Time) -> str | None:
@@ -322,11 +325,8 @@ class GraphBuilder(Node):
     def journal(self, key: Slot, step: AgentStep, local_msg: LocalGraphMsg | None, snapshot: bool) -> None:
         """Append the frame's messages to the slot's journal; rewrite the snapshot when due (or asked)."""
         autosave = self._autosave_of(key)
-        step_bytes = serialize_message(step)
-        payload = _LENGTH.pack(len(step_bytes)) + step_bytes
-        payload += serialize_message(local_msg) if local_msg is not None else b""
         try:
-            due = autosave.record(payload)
+            due = autosave.record(journal_record(step, local_msg))
             if due or snapshot:
                 self.snapshot(key)
         except OSError as exc:
@@ -384,10 +384,7 @@ class GraphBuilder(Node):
         replayed = 0
         for record in records:
             try:
-                (size,) = _LENGTH.unpack_from(record)
-                step = deserialize_message(record[4 : 4 + size], AgentStep)
-                rest = record[4 + size :]
-                local = deserialize_message(rest, LocalGraphMsg) if rest else None
+                step, local = read_journal_record(record)
                 refused = self.check_step(step) or (self.check_local_graph(local) if local else None)
             except Exception as exc:  # noqa: BLE001 - whatever bytes a journal holds, the node goes on
                 refused = ("journal", f"{path}: an unreadable record: {exc}")

@@ -7,14 +7,17 @@ from __future__ import annotations
 
 import array
 import dataclasses
+import struct
 
 import numpy as np
 from csr_msgs.msg import AgentState as AgentStateMsg
-from csr_msgs.msg import GraphUpdate, StateTransition
+from csr_msgs.msg import AgentStep, GraphUpdate, StateTransition
+from csr_msgs.msg import LocalGraph as LocalGraphMsg
 from csr_msgs.msg import SceneEdge as SceneEdgeMsg
 from csr_msgs.msg import SceneGraph as SceneGraphMsg
 from csr_msgs.msg import SceneNode as SceneNodeMsg
 from csr_msgs.msg import StateGraph as StateGraphMsg
+from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
 from csr_ros.core.matching import GeometricMatching
@@ -268,3 +271,21 @@ def state_graph_from_msg(msg: StateGraphMsg) -> StateGraph:
         "num_transitions": len(msg.transitions),
     }
     return StateGraph.from_arrays(meta, arrays)
+
+
+_LENGTH = struct.Struct("<I")
+
+
+def journal_record(step: AgentStep, local: LocalGraphMsg | None) -> bytes:
+    """One autosave journal record (csr_ros.core.journal): the step and its local graph, CDR-serialised."""
+    step_bytes = serialize_message(step)
+    local_bytes = serialize_message(local) if local is not None else b""
+    return _LENGTH.pack(len(step_bytes)) + step_bytes + local_bytes
+
+
+def read_journal_record(record: bytes) -> tuple[AgentStep, LocalGraphMsg | None]:
+    """The messages of `journal_record`; any exception for bytes that are not one (check them after)."""
+    (size,) = _LENGTH.unpack_from(record)
+    step = deserialize_message(record[_LENGTH.size : _LENGTH.size + size], AgentStep)
+    rest = record[_LENGTH.size + size :]
+    return step, deserialize_message(rest, LocalGraphMsg) if rest else None
