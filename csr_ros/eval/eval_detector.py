@@ -1,4 +1,5 @@
-"""eval_detector: the class-agnostic detector against classical proposals on held-out (test-split) episodes.
+"""eval_detector: the class-agnostic detector against classical proposals and the depth segmentation on
+held-out (test-split) episodes.
 
     eval_detector --episodes data/test_episodes [--checkpoint runs/detector/detector.pt] [--json out.json]
 
@@ -17,6 +18,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -24,6 +26,7 @@ import torch
 from csr_ros.bag.reader import read_episode
 from csr_ros.eval.report import format_table
 from csr_ros.model.checkpoint import resolve_checkpoint
+from csr_ros.model.depth_segmentation import depth_proposals
 from csr_ros.model.detect import LearnedDetector
 from csr_ros.model.detector import box_iou, greedy_assignment
 from csr_ros.model.proposals import propose
@@ -52,12 +55,23 @@ def greedy_matches(boxes: np.ndarray, truth: np.ndarray, iou: float = 0.5) -> np
     return greedy_assignment(boxes, truth, np.arange(len(truth)), iou) >= 0
 
 
-def evaluate(frames: list[tuple[np.ndarray, np.ndarray]], detect: Callable) -> dict[str, float]:
+class DetectorFrame(NamedTuple):
+    """One recorded frame: the image, its true boxes, the depth (metres; None without) and K."""
+
+    rgb: np.ndarray
+    boxes: np.ndarray
+    depth: np.ndarray | None
+    k: np.ndarray | None
+
+
+def evaluate(frames: Sequence[DetectorFrame], detect: Callable) -> dict[str, float]:
+    """AP50, recall at RECALL_AT boxes and ms per frame of `detect(frame) -> (boxes, scores)`."""
     scores, hits, recalls = [], [], {k: [] for k in RECALL_AT}
     num_truth, elapsed = 0, 0.0
-    for rgb, truth in frames:
+    for frame in frames:
+        truth = frame.boxes
         t0 = time.perf_counter()
-        boxes, sc = detect(rgb)
+        boxes, sc = detect(frame)
         elapsed += time.perf_counter() - t0
         order = np.argsort(-sc, kind="stable")
         boxes, sc = boxes[order], sc[order]
@@ -77,16 +91,16 @@ def evaluate(frames: list[tuple[np.ndarray, np.ndarray]], detect: Callable) -> d
 
 
 def operating_points(
-    frames: list[tuple[np.ndarray, np.ndarray]],
+    frames: Sequence[DetectorFrame],
     detector: LearnedDetector,
     thresholds: Sequence[float],
     max_detections: int,
 ) -> list[dict[str, float]]:
     """Per score threshold: boxes per frame, the encoder's pairs per frame (n^2), recall and precision."""
     raw = []
-    for rgb, truth in frames:
-        boxes, scores = detector.detect(rgb)
-        raw.append((boxes, scores, truth))
+    for frame in frames:
+        boxes, scores = detector.detect(frame.rgb)
+        raw.append((boxes, scores, frame.boxes))
     out = []
     for t in thresholds:
         n_boxes, pairs, hits, truths = 0, 0, 0, 0
@@ -107,7 +121,7 @@ def operating_points(
     return out
 
 
-def load_frames(folder: Path, every: int, split: str = "test") -> list[tuple[np.ndarray, np.ndarray]]:
+def load_frames(folder: Path, every: int, split: str = "test") -> list[DetectorFrame]:
     lo, hi = SEED_SPLITS[split]
     frames = []
     for episode in sorted(p for p in folder.iterdir() if (p / "walkthrough").is_dir()):
@@ -116,7 +130,9 @@ def load_frames(folder: Path, every: int, split: str = "test") -> list[tuple[np.
             seed = int(phase.metadata["episode"]["room_seed"])
             if not lo <= seed < hi:
                 raise ValueError(f"{episode} is room {seed}, not a {split}-split room")
-            frames += [(s.rgb, s.boxes) for s in phase.steps[::every]]
+            frames += [
+                DetectorFrame(s.rgb, s.boxes, s.depth, phase.camera_matrix) for s in phase.steps[::every]
+            ]
     return frames
 
 
@@ -141,6 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-detections", type=int, default=20, help="cap of --operating-points")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
+    if args.every < 1:
+        parser.error(f"--every must be >= 1, got {args.every}")
     torch.set_num_threads(1)
     try:
         frames = load_frames(args.episodes, args.every, args.split)
@@ -162,9 +180,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.json.write_text(json.dumps(points, indent=1))
         return 0
     results = {
-        "learned (CenterNet)": evaluate(frames, learned.detect),
-        "classical proposals (OpenCV)": evaluate(frames, lambda rgb: propose(rgb)),
+        "learned (CenterNet)": evaluate(frames, lambda f: learned.detect(f.rgb)),
+        "classical proposals (OpenCV)": evaluate(frames, lambda f: propose(f.rgb)),
     }
+    if all(f.depth is not None and f.k is not None for f in frames):
+        results["depth segmentation (planes + clusters)"] = evaluate(
+            frames, lambda f: depth_proposals(f.depth, f.k)
+        )
     rows = []
     for name, r in results.items():
         recall = [f"{r[f'recall@{k}']:.3f}" for k in RECALL_AT]
