@@ -107,6 +107,7 @@ class GraphBuilder(Node):
         self.store = MapStore(map_dir, self.max_map_bytes) if map_dir else None
         self.autosaves: dict[Slot, SlotAutosave] = {}
         self.refused: Counter[str] = Counter()
+        self.jumped: dict[Slot, int] = {}  # the last step refused for its jump, per slot
         self.slots: dict[Slot, PhaseMap] = {}
         self.slot_stamp: dict[Slot, int] = {}
         self.last_snapshot: dict[Slot, float] = {}
@@ -146,9 +147,11 @@ class GraphBuilder(Node):
             more = "; further ones are only counted" if self.refused[cause] == LOGGED_PER_CAUSE else ""
             self.get_logger().error(f"refused ({cause}): {text}{more}")
 
-    def check_step(self, msg: AgentStep) -> tuple[str, str] | None:
+    def check_step(self, msg: AgentStep, replay: bool = False) -> tuple[str, str] | None:
         """(cause, text) when an AgentStep is refused, None when it may be applied: the one check of every
-        step, live or replayed from a journal."""
+        step, live or replayed from a journal. A step more than max_step_jump ahead is refused, unless the
+        step just before it was the one refused (two in a row: the trajectory really is there; the gap is
+        recorded); a replayed step passed that check when it came."""
         what = f"step {msg.step_index} of {msg.episode_id[:60]!r}"
         if reason := check_stamp(msg.header.stamp):
             return "stamp", f"{what}: {reason}"
@@ -161,9 +164,14 @@ class GraphBuilder(Node):
             return "action", f"{what}: action of {len(msg.action)} characters, over {MAX_ACTION_CHARS}"
         slot = self.slots.get((msg.episode_id, int(msg.phase)))
         last = slot.last_step if slot is not None else -1
-        if msg.step_index > last + self.max_step_jump:
-            return "step_jump", f"{what}: more than max_step_jump {self.max_step_jump} after the last " \
-                                f"step {last}"  # fmt: skip
+        if msg.step_index > last + self.max_step_jump and not replay:
+            key = (msg.episode_id, int(msg.phase))
+            confirmed = self.jumped.get(key) == msg.step_index - 1
+            self.jumped[key] = msg.step_index
+            if not confirmed:
+                return "step_jump", f"{what}: more than max_step_jump {self.max_step_jump} after the last " \
+                                    f"step {last} (the next step right after it would be taken)"  # fmt: skip
+            self.get_logger().warning(f"{what}: the second step in a row far after step {last}; taken")
         try:
             pose_from_msg(msg.pose)
         except ValueError as exc:
@@ -385,7 +393,8 @@ class GraphBuilder(Node):
         for record in records:
             try:
                 step, local = read_journal_record(record)
-                refused = self.check_step(step) or (self.check_local_graph(local) if local else None)
+                refused = self.check_step(step, replay=True)
+                refused = refused or (self.check_local_graph(local) if local else None)
             except Exception as exc:  # noqa: BLE001 - whatever bytes a journal holds, the node goes on
                 refused = ("journal", f"{path}: an unreadable record: {exc}")
             if refused:

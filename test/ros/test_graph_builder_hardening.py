@@ -87,24 +87,29 @@ def test_bad_stamps_duplicate_stamps_and_step_jumps_are_refused_and_never_saved(
             answer = _call(peer, GetSceneGraph, "csr/get_scene_graph", episode_id="bad-input", phase=0)
             assert answer.success and answer.scene_graph.header.stamp.sec >= 0
             step_pub.publish(_step(400, 1))
-            _frame(local_pub, step_pub, 500, 2, end=True)
-            assert peer.spin_until(lambda: len(updates) >= 3), builder.log()
-        assert [u.step_index for u in updates] == [0, 1, 2]
+            _frame(local_pub, step_pub, 500, 2)
+            # A far jump twice in a row is the trajectory really being there: the second is taken.
+            _frame(local_pub, step_pub, 600, 2000)
+            _frame(local_pub, step_pub, 700, 2001, end=True)
+            assert peer.spin_until(lambda: len(updates) >= 4), builder.log()
+            answer = _call(peer, GetSceneGraph, "csr/get_scene_graph", episode_id="bad-input", phase=0)
+            assert list(answer.steps_never_seen) == [3, 2000]
+        assert [u.step_index for u in updates] == [0, 1, 2, 2001]
         assert len(updates[1].assignment) == 3  # the first local graph of stamp 400, not the second
         assert builder.stop() == 0
     log = builder.log()
     for cause in ("stamp", "step_jump", "duplicate_stamp"):
         assert re.search(rf"refused \({cause}\)", log), log
     assert log.count("refused (stamp)") == 2, log  # the local graph and the step: one line each
-    assert re.search(r"4 refused \(1 duplicate_stamp, 2 stamp, 1 step_jump\)", log), log
+    assert re.search(r"5 refused \(1 duplicate_stamp, 2 stamp, 2 step_jump\)", log), log
     assert "Traceback" not in log
     # The autosave holds no refused message: a restart resumes at step 2 and answers.
     with processes(ros_env, tmp_path) as start:
         again = start("graph_builder_2", command)
-        again.wait_for_log(r"resumed \('bad-input', 0\): revision 3, up to step 2")
+        again.wait_for_log(r"resumed \('bad-input', 0\): revision 4, up to step 2001")
         with ros_peer(ros_env) as peer:
             answer = _call(peer, GetSceneGraph, "csr/get_scene_graph", episode_id="bad-input", phase=0)
-            assert answer.success and answer.scene_graph.revision == 3
+            assert answer.success and answer.scene_graph.revision == 4
         assert again.stop() == 0
 
 
@@ -119,6 +124,11 @@ def _map_file(path: Path, stamp_ns: int, episode: str = "crafted") -> None:
     phase_map = PhaseMap.create(0)
     phase_map.add_frame(local, AgentPose(1.0, 1.0, 0.0, 0.0), step=0)
     save_phase_map(path, phase_map, {"episode_id": episode, "stamp_ns": stamp_ns})
+
+
+def _peak_rss_bytes(pid: int) -> int:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(re.search(r"VmHWM:\s+(\d+) kB", status).group(1)) * 1024
 
 
 def _zip_bomb(path: Path, megabytes: int) -> None:
@@ -182,6 +192,7 @@ def test_save_and_load_are_confined_to_map_dir(ros_env: dict[str, str], tmp_path
             for name, cause in (("hostile", "stamp_ns must be"), ("bomb", "over the limit")):
                 answer = load(name)
                 assert not answer.success and cause in answer.message, answer.message
+            assert _peak_rss_bytes(builder.proc.pid) < 1.5e9  # the bomb was never inflated
             get = _call(peer, GetSceneGraph, "csr/get_scene_graph", episode_id="loaded", phase=0)
             assert not get.success  # nothing was loaded
             assert load("kept").success
