@@ -60,19 +60,29 @@ class FrameDetector:
         self.lift = config.lift_config()
         self.source = box_source(config.backend, config.checkpoint, config.score_threshold)
 
-    def __call__(self, step: RecordedStep) -> tuple[np.ndarray, np.ndarray]:
-        return self.detect(step.rgb, step.boxes, step.instance_ids, step.scores)
+    def __call__(
+        self, step: RecordedStep, intrinsics: Intrinsics | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        k = None if intrinsics is None else intrinsics.matrix()
+        return self.detect(step.rgb, step.boxes, step.instance_ids, step.scores, step.depth, k)
 
     def detect(
-        self, rgb: np.ndarray, gt_boxes: np.ndarray, gt_ids: np.ndarray, gt_scores: np.ndarray | None = None
+        self,
+        rgb: np.ndarray,
+        gt_boxes: np.ndarray,
+        gt_ids: np.ndarray,
+        gt_scores: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+        k: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes of one frame (image + its ground truth: a recorded step or a live simulator observation)."""
+        """Boxes of one frame (image + its ground truth: a recorded step or a live simulator observation;
+        the depth and K for the depth backend)."""
         c = self.config
         if self.source is None:  # gt
             scores = np.ones(len(gt_boxes), np.float32) if gt_scores is None else gt_scores
             keep = select_detections(gt_boxes, scores, c.min_area, c.max_detections)
             return gt_boxes[keep], gt_ids[keep]
-        boxes, scores = self.source(rgb)
+        boxes, scores = self.source(rgb, depth, k)
         boxes = boxes[select_detections(boxes, scores, c.min_area, c.max_detections)]
         return boxes, greedy_assignment(boxes, gt_boxes, gt_ids)
 
@@ -204,7 +214,7 @@ def run_phase(
     def frames() -> Iterator[MapFrame]:
         for k, step in enumerate(recorded.steps):
             t0 = time.perf_counter()
-            boxes, instance_ids = detector(step)
+            boxes, instance_ids = detector(step, intrinsics)
             lifted, view = detector.ground(boxes, step.depth, step.camera_pose, intrinsics)
             t1 = time.perf_counter()
             features = encoder.encode_frame(step.rgb, boxes)

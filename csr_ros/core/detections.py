@@ -14,7 +14,7 @@ from csr_ros.core.params import param
 
 __all__ = ["BACKENDS", "DetectionConfig", "select_detections"]
 
-BACKENDS = ("learned", "gt", "proposals")
+BACKENDS = ("learned", "gt", "proposals", "depth")
 _LIFT = LiftConfig()  # the depth fields default to the core's lifting
 
 
@@ -29,7 +29,7 @@ class DetectionConfig:
     backend: str = param(
         "learned",
         f"where boxes come from: {', '.join(BACKENDS)} (gt: the bag's ground-truth boxes, the paper's GT-box "
-        "ablation)",
+        "ablation; depth: segmentation of the depth image, no training)",
     )
     min_area: float = param(200.0, "drop boxes smaller than this (pixels)")
     max_detections: int = param(

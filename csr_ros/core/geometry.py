@@ -75,6 +75,10 @@ class Intrinsics:
         k = np.asarray(k, dtype=np.float64).reshape(3, 3)
         return cls(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(width), int(height))
 
+    def matrix(self) -> np.ndarray:
+        """The 3x3 camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
     def as_array(self) -> np.ndarray:
         """(6,) float64 fx, fy, cx, cy, width, height (the persisted form)."""
         return np.array([self.fx, self.fy, self.cx, self.cy, self.width, self.height], np.float64)

@@ -57,22 +57,32 @@ def load_detector(path: str | Path, device: str = "cpu") -> tuple[ObjectDetector
     return model.to(device).eval(), dict(payload.get("extra", {}))
 
 
-BoxSource = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # RGB frame -> (boxes, scores)
+# (RGB frame, its planar depth in metres or None, its 3x3 K or None) -> (boxes, scores)
+BoxSource = Callable[[np.ndarray, "np.ndarray | None", "np.ndarray | None"], tuple[np.ndarray, np.ndarray]]
+NO_BOXES = (np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
 
 
 def box_source(backend: str, checkpoint: str | Path = "", score_threshold: float = 0.3) -> BoxSource | None:
     """What finds the boxes of a frame for a detector backend (`csr_ros.core.detections.BACKENDS`):
     "learned", the class-agnostic detector (checkpoint '' = the shipped one; boxes with an objectness of at
     least score_threshold, all of them: the caller filters with `select_detections`); "proposals", the
-    classical OpenCV proposals; "gt", None: the boxes come with the frame (a bag's ground truth).
+    classical OpenCV proposals; "depth", the depth segmentation (`model.depth_segmentation`: no boxes for a
+    frame without depth or K); "gt", None: the boxes come with the frame (a bag's ground truth).
     ValueError for another name."""
     if backend == "learned":
         path = resolve_checkpoint(checkpoint, "detector")
-        return LearnedDetector(path, score_threshold=score_threshold, max_detections=0).detect
+        learned = LearnedDetector(path, score_threshold=score_threshold, max_detections=0)
+        return lambda rgb, depth=None, k=None: learned.detect(rgb)
     if backend == "proposals":
         from csr_ros.model.proposals import propose
 
-        return propose
+        return lambda rgb, depth=None, k=None: propose(rgb)
+    if backend == "depth":
+        from csr_ros.model.depth_segmentation import depth_proposals
+
+        return lambda rgb, depth=None, k=None: (
+            NO_BOXES if depth is None or k is None else depth_proposals(depth, k)
+        )
     if backend == "gt":
         return None
     raise ValueError(f"detector backend {backend!r} is not available; choose one of {BACKENDS}")

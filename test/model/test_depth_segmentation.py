@@ -73,3 +73,16 @@ def test_eval_detector_refuses_a_bad_stride(every: int) -> None:
     with pytest.raises(SystemExit) as exit_info:
         eval_detector_main(["--episodes", str(REPO_ROOT / "bags"), "--every", str(every)])
     assert exit_info.value.code == 2
+
+
+def test_the_depth_backend_finds_boxes_in_recorded_frames_and_none_without_depth() -> None:
+    from csr_ros.bag.reader import read_episode
+    from csr_ros.core.detections import DetectionConfig
+    from csr_ros.pipeline import FrameDetector, phase_intrinsics
+
+    phase = read_episode(REPO_ROOT / "bags" / "room200000" / "walkthrough")
+    detector = FrameDetector(DetectionConfig(backend="depth"))
+    intrinsics = phase_intrinsics(phase)
+    found = [len(detector(step, intrinsics)[0]) for step in phase.steps[:60:6]]
+    assert sum(n > 0 for n in found) >= 8 and max(found) <= DetectionConfig().max_detections, found
+    assert len(detector(phase.steps[0])[0]) == 0  # no K: the depth backend has nothing to go on
