@@ -244,8 +244,11 @@ def test_killed_builder_resumes_from_its_journal_and_records_the_gap(
         builder.proc.wait()
         assert not list(autosave.rglob("*.npz")) and len(list(autosave.rglob("*.journal"))) == len(episodes)
         (autosave / ".a_b.walkthrough.npz.x1.tmp").write_bytes(b"x" * 1000)
+        _map_file(autosave / "evil.walkthrough.npz", -1, "evil")  # an autosave replaced by a hostile one
+        evil = (autosave / "evil.walkthrough.npz").read_bytes()
         again = _start_builder(start, "graph_builder_2", command)
         assert not list(autosave.rglob("*.tmp"))
+        assert re.search(r"cannot resume from .*evil.walkthrough.npz: .*stamp_ns must be", again.log())
         with ros_peer(ros_env) as peer:
             for k, episode in enumerate(episodes):
                 if episode == "":
@@ -268,6 +271,8 @@ def test_killed_builder_resumes_from_its_journal_and_records_the_gap(
     assert info["episode_id"] == "a/b" and phase_map.last_step == 5
     assert phase_map.steps_never_seen == [[1, 4]] and phase_map.steps_without_features == [[5, 5]]
     assert not list(autosave.rglob("*.journal"))  # a clean stop leaves snapshots only
+    assert (autosave / "evil.walkthrough.npz").read_bytes() == evil  # left as it is, never served
+    (autosave / "evil.walkthrough.npz").unlink()
     saved = {load_phase_map(p)[1]["episode_id"]: load_phase_map(p)[0] for p in autosave.rglob("*.npz")}
     assert sorted(saved) == sorted(episodes)
     assert [saved[e].scene_graph.revision for e in episodes] == [1, 2, 3, 4, 5]
