@@ -24,6 +24,7 @@ from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, declare_config, run_node
 from csr_ros.nodes.conversions import make_header, stamp_to_ns
 from csr_ros.nodes.graph_conversions import scene_graph_from_msg
+from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.report_conversions import change_report_to_msg
 
 WALKTHROUGH, UNSHUFFLE = int(Phase.WALKTHROUGH), int(Phase.UNSHUFFLE)
@@ -40,6 +41,7 @@ class ChangeDetector(Node):
         self.waiting: dict[str, int] = {}  # episode -> end-of-unshuffle stamp not yet reported
         self.latest_episode = ""
         self.file_walkthrough: SceneGraph | None = None
+        self.guard = guard = CallbackGuard(self)
         if path:
             phase_map, _ = load_phase_map(path)
             if phase_map.scene_graph is None or phase_map.phase != Phase.WALKTHROUGH:
@@ -47,9 +49,9 @@ class ChangeDetector(Node):
             self.file_walkthrough = phase_map.scene_graph
             self.get_logger().info(f"walkthrough graph from {path}: {phase_map.scene_graph.num_nodes} nodes")
         self.pub = self.create_publisher(ChangeReportMsg, "csr/changes", SNAPSHOT_QOS)
-        self.create_subscription(SceneGraphMsg, "csr/scene_graph", self.on_graph, SNAPSHOT_QOS)
-        self.create_subscription(AgentStep, "agent/step", self.on_step, RELIABLE_QOS)
-        self.create_service(Trigger, "csr/detect_changes", self.on_trigger)
+        guard.subscribe(SceneGraphMsg, "csr/scene_graph", self.on_graph, SNAPSHOT_QOS)
+        guard.subscribe(AgentStep, "agent/step", self.on_step, RELIABLE_QOS)
+        self.create_service(Trigger, "csr/detect_changes", guard.service("detect_changes", self.on_trigger))
         self.get_logger().info(
             f"csr/scene_graph -> csr/changes (object match > {self.config.object_match_threshold}, "
             f"moved < {self.config.moved_threshold}, geometric rule {'on' if self.geometry else 'off'})"
@@ -113,6 +115,9 @@ class ChangeDetector(Node):
         response.success = problem is None
         response.message = problem or f"published the change report of episode {self.latest_episode!r}"
         return response
+
+    def close(self) -> None:
+        self.guard.report()
 
 
 def main(args: Sequence[str] | None = None) -> int:

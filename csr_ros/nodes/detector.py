@@ -31,12 +31,18 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
-from csr_ros.bag.reader import decode_depth, decode_image
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.core.geometry import Intrinsics, ground_frame
 from csr_ros.model.detect import box_source
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, declare_config, final_log, run_node
 from csr_ros.nodes.conversions import camera_pose_from_msg, detections_to_msg, stamp_to_ns
+from csr_ros.nodes.image_limits import (
+    MIN_DETECT_SIDE,
+    ImageError,
+    declare_max_pixels,
+    decode_bounded,
+    decode_depth_bounded,
+)
 from csr_ros.nodes.stamp_cache import FrameAssembler
 
 
@@ -60,6 +66,9 @@ class Detector(Node):
                              "frame in the room frame, one per image")  # fmt: skip
         info_topic = declare(self, "camera_info_topic", "camera/camera_info", "CameraInfo (intrinsics)")
         wait = float(declare(self, "depth_wait_s", 0.5, "how long an image waits for its depth and pose"))
+        self.max_pixels = declare_max_pixels(self)
+        # The learned detector needs 8 px a side; the other backends take any image of at least a pixel.
+        self.min_side = MIN_DETECT_SIDE if self.backend == "learned" else 1
         if threads > 0 and self.backend == "learned":
             torch.set_num_threads(threads)
         self.source = box_source(c.backend, c.checkpoint, c.score_threshold)
@@ -126,10 +135,9 @@ class Detector(Node):
     def process(self, frame: dict[str, Any]) -> None:
         image = frame["image"]
         try:
-            rgb = decode_image(image)
-        except ValueError as exc:
-            cause = getattr(image, "encoding", None) or getattr(image, "format", "?")
-            self.fail(f"image:{cause}", f"skipping image: {exc}")
+            rgb = decode_bounded(image, self.max_pixels, self.min_side)
+        except ImageError as exc:
+            self.fail(f"image:{exc.cause}", f"skipping image: {exc}")
             return
         h, w = rgb.shape[:2]
         if self.backend == "gt":
@@ -175,7 +183,7 @@ class Detector(Node):
             self.fail("no-camera-info", "no CameraInfo yet: frames are published in 2D until one arrives")
             return None, None
         try:
-            depth = decode_depth(frame["depth"])
+            depth = decode_depth_bounded(frame["depth"], self.max_pixels)
             pose = camera_pose_from_msg(frame["pose"].pose)
             if depth.shape != image_hw or (self.intrinsics.height, self.intrinsics.width) != image_hw:
                 raise ValueError(

@@ -3,6 +3,11 @@
 Node, edge and object features of all n^2 ordered box pairs come from `FrameEncoder.encode_frame`. Pairing
 happens in the subscription callbacks; encoding runs in a worker thread fed by a bounded queue, so a slow
 frame never blocks the subscriptions and an overload drops the oldest frames (counted) instead of growing.
+
+Work per frame is bounded: a DetectionArray of more than max_boxes boxes keeps the max_boxes best by score
+(the detector's max_detections, so the n^2 pairs stay few), and an image larger than max_image_pixels is
+refused from its header before it is decoded. Ctrl-C stops the worker between two forward passes, so the
+process never exits with torch still at work in another thread.
 """
 
 from __future__ import annotations
@@ -19,13 +24,21 @@ from csr_msgs.msg import DetectionArray, LocalGraph
 from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 
-from csr_ros.bag.reader import decode_image
+from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.model.checkpoint import resolve_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 from csr_ros.model.precision import AUTO
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
 from csr_ros.nodes.conversions import boxes_from_msg, local_graph_to_msg, stamp_to_ns
+from csr_ros.nodes.image_limits import ImageError, declare_max_pixels, decode_bounded
 from csr_ros.nodes.stamp_cache import StampPairer
+
+# One definition of the box budget: the detector's max_detections default.
+MAX_BOXES = DetectionConfig().max_detections
+
+
+class _Stopping(Exception):  # noqa: N818 - not an error: raised inside a forward pass to end the worker
+    """Raised by the models' forward pre-hook once the node is stopping."""
 
 
 class Encoder(Node):
@@ -45,6 +58,9 @@ class Encoder(Node):
         self.queue_size = int(declare(self, "queue_size", 8, "frames waiting for the encoder; beyond, "
                                       "the oldest is dropped"))  # fmt: skip
         cache = int(declare(self, "cache_size", 50, "unpaired messages held per stream"))
+        self.max_boxes = int(declare(self, "max_boxes", MAX_BOXES, "keep at most this many boxes of a frame, "
+                                     "best score first (0: all); the encoder sees n^2 pairs"))  # fmt: skip
+        self.max_pixels = declare_max_pixels(self)
         if self.queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {self.queue_size}")
         if threads > 0:
@@ -53,11 +69,14 @@ class Encoder(Node):
         # Emulated bf16 (AVX2-only CPUs) is several times slower than fp32: true means "where it is fast".
         precision = AUTO if bf16 else False
         self.encoder = FrameEncoder(scene_path, object_path, device=device, batch_size=batch, bf16=precision)
+        for model in (self.encoder.scene_model, self.encoder.object_model):
+            model.register_forward_pre_hook(self._stop_check)
         self.pairer = StampPairer(cache, ("image", "detections"))
         self.queue: deque[tuple[Any, DetectionArray]] = deque()
         self.ready = threading.Condition()
         self.stopping = False
         self.dropped_queue_full = 0
+        self.truncated = 0
         self.skipped: Counter[str] = Counter()
         self.published = 0
         self.pub = self.create_publisher(LocalGraph, out_topic, RELIABLE_QOS)
@@ -79,7 +98,29 @@ class Encoder(Node):
         self._paired(self.pairer.add("image", stamp_to_ns(msg.header.stamp), msg))
 
     def on_detections(self, msg: DetectionArray) -> None:
-        self._paired(self.pairer.add("detections", stamp_to_ns(msg.header.stamp), msg))
+        self._paired(self.pairer.add("detections", stamp_to_ns(msg.header.stamp), self.capped(msg)))
+
+    def capped(self, msg: DetectionArray) -> DetectionArray:
+        """`msg`, or a copy with only its max_boxes best-scored detections (in their order), logged once."""
+        n = len(msg.detections)
+        if self.max_boxes <= 0 or n <= self.max_boxes:
+            return msg
+        scores = np.nan_to_num(np.array([d.score for d in msg.detections], np.float64), nan=-np.inf)
+        keep = select_detections(np.zeros((n, 4)), scores, 0.0, self.max_boxes)
+        if self.truncated == 0:
+            self.get_logger().warning(
+                f"a DetectionArray of {n} boxes keeps its max_boxes {self.max_boxes} best by score (further "
+                "truncations are only counted)"
+            )
+        self.truncated += 1
+        return DetectionArray(
+            header=msg.header, image_width=msg.image_width, image_height=msg.image_height,
+            detections=[msg.detections[int(k)] for k in keep], view=msg.view,
+        )  # fmt: skip
+
+    def _stop_check(self, *_: Any) -> None:
+        if self.stopping:
+            raise _Stopping
 
     def _paired(self, pair: tuple[Any, DetectionArray] | None) -> None:
         if pair is None:
@@ -107,15 +148,16 @@ class Encoder(Node):
                 image_msg, detections = self.queue.popleft()
             try:
                 self.encode(image_msg, detections)
+            except _Stopping:
+                return
             except Exception as exc:  # keep the worker alive whatever one frame does
                 self.skip(type(exc).__name__, f"{type(exc).__name__}: {exc}")
 
     def encode(self, image_msg: Any, detections: DetectionArray) -> None:
         try:
-            rgb = decode_image(image_msg)
-        except ValueError as exc:
-            cause = getattr(image_msg, "encoding", None) or getattr(image_msg, "format", "?")
-            self.skip(f"image:{cause}", str(exc))
+            rgb = decode_bounded(image_msg, self.max_pixels)
+        except ImageError as exc:
+            self.skip(f"image:{exc.cause}", str(exc))
             return
         boxes = boxes_from_msg(detections)
         if not np.all(np.isfinite(boxes)):
@@ -136,14 +178,17 @@ class Encoder(Node):
         log = final_log(self) if final else self.get_logger().info
         log(
             f"{self.published} local graphs; dropped: queue full {self.dropped_queue_full}, unpaired "
-            f"{sum(self.pairer.evicted.values())}; skipped: {skipped}"
+            f"{sum(self.pairer.evicted.values())}; truncated to max_boxes {self.truncated}; "
+            f"skipped: {skipped}"
         )
 
     def close(self) -> None:
         with self.ready:
             self.stopping = True
             self.ready.notify_all()
-        self.worker.join(timeout=5.0)
+        # The worker ends at its next forward pass (_stop_check): joined, no thread is left in torch when the
+        # interpreter exits (which printed "terminate called without an active exception").
+        self.worker.join(timeout=60.0)
         self.report(final=True)
 
 

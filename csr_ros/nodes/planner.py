@@ -25,6 +25,7 @@ from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
 from csr_ros.nodes.conversions import make_header, point_from_msg, pose_from_msg, stamp_to_ns
 from csr_ros.nodes.graph_conversions import state_graph_from_msg
+from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.report_conversions import rearrangement_plan_to_msg
 
 # The planner's one parameter has its default in the core: plan_rearrangement's (the simulator's interaction
@@ -42,11 +43,14 @@ class Planner(Node):
         self.planned: dict[str, tuple[int, int]] = {}  # episode -> (fused stamp, changes stamp) planned
         self.latest_episode = ""
         self.agent_pose = None
+        self.guard = guard = CallbackGuard(self)
         self.pub = self.create_publisher(RearrangementPlanMsg, "csr/plan", SNAPSHOT_QOS)
-        self.create_subscription(StateGraphMsg, "csr/state_graph", self.on_state_graph, SNAPSHOT_QOS)
-        self.create_subscription(ChangeReportMsg, "csr/changes", self.on_changes, SNAPSHOT_QOS)
-        self.create_subscription(AgentStep, "agent/step", self.on_step, RELIABLE_QOS)
-        self.create_service(PlanToNode, "csr/plan_to_node", self.on_plan_to_node)
+        guard.subscribe(StateGraphMsg, "csr/state_graph", self.on_state_graph, SNAPSHOT_QOS)
+        guard.subscribe(ChangeReportMsg, "csr/changes", self.on_changes, SNAPSHOT_QOS)
+        guard.subscribe(AgentStep, "agent/step", self.on_step, RELIABLE_QOS)
+        self.create_service(
+            PlanToNode, "csr/plan_to_node", guard.service("plan_to_node", self.on_plan_to_node)
+        )
         self.get_logger().info("csr/state_graph (fused) + csr/changes -> csr/plan")
 
     def on_step(self, msg: AgentStep) -> None:
@@ -127,6 +131,9 @@ class Planner(Node):
         response.success, response.start_state, response.target_state = True, int(start), int(target)
         response.actions = list(actions)
         return response
+
+    def close(self) -> None:
+        self.guard.report()
 
 
 def main(args: Sequence[str] | None = None) -> int:

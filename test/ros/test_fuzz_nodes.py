@@ -1,0 +1,170 @@
+"""Issue 20, part 6: a fuzz test per perception and reasoning node. Hypothesis draws messages of every type
+the node subscribes to (random field values with their edges, NaN and inf, random sizes, image encodings and
+formats, lying PNG/JPEG headers, stamps that collide so streams pair) and service requests; each goes to a
+real node process. After a few hundred, the node must be alive and answer a valid message.
+
+Bounded in count (FUZZ_MESSAGES per node) and not in time: nothing here asserts a duration.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+
+from test.ros.hardening_helpers import (
+    assert_alive,
+    compressed,
+    detections,
+    header,
+    message,
+    node_with_peer,
+    png,
+    raw,
+    scene_rgb,
+)
+from test.ros_helpers import RELIABLE
+
+FUZZ_MESSAGES = 300
+FUZZ_REQUESTS = 40
+VALID = 7_000_000_000  # the valid message's stamp (7 s): the fuzz draws stamps of 0-2 s or random ones
+
+
+def _fuzz(proc: Any, peer: Any, pubs: Sequence[Any], publish: Sequence[tuple[type, str]], count: int) -> None:
+    """Publish `count` hypothesis-drawn messages, each of one of the types of `publish` on its publisher."""
+    drawn = st.one_of([st.tuples(st.just(k), message(kind)) for k, (kind, _) in enumerate(publish)])
+
+    @settings(max_examples=count, deadline=None, database=None, derandomize=True,
+              phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))  # fmt: skip
+    @given(drawn)
+    def publish(item: tuple[int, Any]) -> None:
+        k, msg = item
+        pubs[k].publish(msg)
+        time.sleep(0.002)  # a stream, not one burst that the subscriptions' queues would mostly drop
+        assert_alive(proc)
+
+    publish()
+
+
+def _fuzz_service(proc: Any, peer: Any, kind: type, name: str, count: int) -> Any:
+    """Call service `name` with `count` drawn requests; each must be answered. Returns a client."""
+    client = peer.create_client(kind, name)
+    assert client.wait_for_service(timeout_sec=30.0)
+
+    @settings(max_examples=count, deadline=None, database=None, derandomize=True,
+              phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))  # fmt: skip
+    @given(message(kind.Request))
+    def call(request: Any) -> None:
+        assert _call(peer, client, request) is not None, proc.log()
+
+    call()
+    return client
+
+
+def _call(peer: Any, client: Any, request: Any) -> Any:
+    future = client.call_async(request)
+    peer.spin_until(future.done, timeout=30.0)
+    return future.result()
+
+
+def _alive_after(proc: Any, peer: Any, answered: Callable[[], bool], send: Callable[[], None]) -> None:
+    """The node survived the fuzz and answers a valid message (sent again until answered)."""
+    peer.spin_until(lambda: False, timeout=1.0)
+    assert_alive(proc)
+    for _ in range(5):
+        send()
+        if peer.spin_until(answered, timeout=30.0):
+            break
+    assert answered(), proc.log()
+    assert "Traceback" not in proc.log(), proc.log()
+    assert proc.stop() == 0, proc.log()
+
+
+def _stamped(got: list, stamp_ns: int = VALID) -> Callable[[], bool]:
+    from csr_ros.nodes.conversions import stamp_to_ns
+
+    return lambda: any(stamp_to_ns(m.header.stamp) == stamp_ns for m in got)
+
+
+def test_fuzz_detector(ros_env: dict[str, str], tmp_path: Path) -> None:
+    from csr_msgs.msg import DetectionArray
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+    # Compressed colour images and raw depth images: both image message types in one process.
+    publish = [(CompressedImage, "camera/image_raw/compressed"), (Image, "camera/depth/image_raw"),
+               (PoseStamped, "camera/pose"), (CameraInfo, "camera/camera_info")]  # fmt: skip
+    params = ["compressed_depth:=false", "depth_topic:=camera/depth/image_raw", "depth_wait_s:=0.1"]
+    listen = (DetectionArray, "csr/detections", RELIABLE)
+    with node_with_peer(ros_env, tmp_path, "detector", params, publish, listen) as connected:
+        proc, peer, got, pubs = connected
+        _fuzz(proc, peer, pubs, publish, FUZZ_MESSAGES)
+        valid = compressed(VALID, png(scene_rgb()))
+        _alive_after(proc, peer, _stamped(got), lambda: pubs[0].publish(valid))
+
+
+def test_fuzz_encoder(ros_env: dict[str, str], tmp_path: Path) -> None:
+    from csr_msgs.msg import DetectionArray, LocalGraph
+    from sensor_msgs.msg import Image
+
+    publish = [(Image, "camera/image_raw"), (DetectionArray, "csr/detections")]
+    params = ["compressed_image:=false", "image_topic:=camera/image_raw", "threads:=1"]
+    listen = (LocalGraph, "csr/local_graph", RELIABLE)
+    with node_with_peer(ros_env, tmp_path, "encoder", params, publish, listen) as connected:
+        proc, peer, got, (image_pub, det_pub) = connected
+        _fuzz(proc, peer, [image_pub, det_pub], publish, FUZZ_MESSAGES)
+        det_pub.publish(detections(VALID, 2))
+        valid = raw(VALID, 224, 224, scene_rgb().tobytes())
+        _alive_after(proc, peer, _stamped(got), lambda: image_pub.publish(valid))
+
+
+def test_fuzz_annotator(ros_env: dict[str, str], tmp_path: Path) -> None:
+    from csr_msgs.msg import ChangeReport, DetectionArray, GraphUpdate
+    from sensor_msgs.msg import CompressedImage, Image
+
+    from csr_ros.nodes.common import SENSOR_QOS
+
+    publish = [(CompressedImage, "camera/image_raw/compressed"), (DetectionArray, "csr/detections"),
+               (GraphUpdate, "csr/graph_updates"), (ChangeReport, "csr/changes")]  # fmt: skip
+    listen = (Image, "csr/annotated_image", SENSOR_QOS)
+    # scale 1: a 150 kB output (best effort loses messages of over ~512 kB on these wheels' Fast DDS)
+    with node_with_peer(ros_env, tmp_path, "annotator", ["scale:=1"], publish, listen) as connected:
+        proc, peer, got, pubs = connected
+        _fuzz(proc, peer, pubs, publish, FUZZ_MESSAGES)
+        valid = [detections(VALID, 1), GraphUpdate(header=header(VALID), assignment=[3]),
+                 compressed(VALID, png(scene_rgb()))]  # fmt: skip
+        _alive_after(
+            proc,
+            peer,
+            _stamped(got),
+            lambda: [pubs[k].publish(m) for k, m in ((1, valid[0]), (2, valid[1]), (0, valid[2]))],
+        )
+
+
+@pytest.mark.parametrize("node", ["change_detector", "planner"])
+def test_fuzz_reasoning_node(node: str, ros_env: dict[str, str], tmp_path: Path) -> None:
+    from csr_msgs.msg import AgentStep, ChangeReport, SceneGraph, StateGraph
+    from csr_msgs.srv import PlanToNode
+    from std_srvs.srv import Trigger
+
+    if node == "change_detector":
+        publish = [(SceneGraph, "csr/scene_graph"), (AgentStep, "agent/step")]
+        service, name = Trigger, "csr/detect_changes"
+    else:
+        publish = [(StateGraph, "csr/state_graph"), (ChangeReport, "csr/changes"), (AgentStep, "agent/step")]
+        service, name = PlanToNode, "csr/plan_to_node"
+    with node_with_peer(ros_env, tmp_path, node, [], publish) as (proc, peer, _, pubs):
+        _fuzz(proc, peer, pubs, publish, FUZZ_MESSAGES)
+        client = _fuzz_service(proc, peer, service, name, FUZZ_REQUESTS)
+        answers: list = []
+
+        def ask() -> None:
+            if (answer := _call(peer, client, service.Request())) is not None:
+                answers.append(answer)
+
+        _alive_after(proc, peer, lambda: bool(answers), ask)
