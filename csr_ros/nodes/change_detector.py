@@ -61,7 +61,9 @@ class ChangeDetector(Node):
         try:
             graph = scene_graph_from_msg(msg)
         except ValueError as exc:
-            self.get_logger().error(f"scene graph of {msg.episode_id!r} phase {msg.phase} rejected: {exc}")
+            self.guard.fail(
+                "scene graph rejected", f"scene graph of {msg.episode_id!r} phase {msg.phase} rejected: {exc}"
+            )
             return
         self.graphs[(msg.episode_id, int(msg.phase))] = (stamp_to_ns(msg.header.stamp), graph)
         self.latest_episode = msg.episode_id or self.latest_episode

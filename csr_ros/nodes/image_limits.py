@@ -117,7 +117,7 @@ def image_size(msg: Any) -> tuple[int, int]:
     width, height, step = int(msg.width), int(msg.height), int(msg.step)
     channels = _RAW_CHANNELS.get(msg.encoding)
     if channels is None:
-        raise ImageError(f"encoding:{msg.encoding}", f"unsupported image encoding {msg.encoding!r}")
+        raise ImageError("encoding", f"unsupported image encoding {msg.encoding!r}")
     size = len(_buffer(msg.data))
     if step < width * channels or size < step * height:
         raise ImageError(

@@ -65,7 +65,9 @@ class Planner(Node):
         try:
             graph = state_graph_from_msg(msg)
         except ValueError as exc:
-            self.get_logger().error(f"fused state graph of {msg.episode_id!r} rejected: {exc}")
+            self.guard.fail(
+                "state graph rejected", f"fused state graph of {msg.episode_id!r} rejected: {exc}"
+            )
             return
         self.fused[msg.episode_id] = (stamp_to_ns(msg.header.stamp), graph)
         self.latest_episode = msg.episode_id
@@ -92,7 +94,7 @@ class Planner(Node):
         try:
             plan = plan_rearrangement(fused[1], moved, None, pickup, place, self.reach_m)
         except ValueError as exc:
-            self.get_logger().error(f"episode {episode_id!r}: cannot plan: {exc}")
+            self.guard.fail("cannot plan", f"episode {episode_id!r}: cannot plan: {exc}")
             return
         self.planned[episode_id] = key
         self.pub.publish(rearrangement_plan_to_msg(plan, make_header(key[1]), episode_id))
