@@ -36,6 +36,7 @@ from csr_ros.core.geometry import Intrinsics, ground_frame
 from csr_ros.model.detect import box_source
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, declare_config, final_log, run_node
 from csr_ros.nodes.conversions import camera_pose_from_msg, detections_to_msg, stamp_to_ns
+from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.image_limits import (
     MIN_DETECT_SIDE,
     ImageError,
@@ -82,14 +83,15 @@ class Detector(Node):
         self.announced_no_depth = False
         self.pub = self.create_publisher(DetectionArray, out_topic, RELIABLE_QOS)
         image_type = CompressedImage if compressed else Image
-        self.create_subscription(image_type, image_topic, lambda m: self.on("image", m), SENSOR_QOS)
+        self.guard = guard = CallbackGuard(self)
+        guard.subscribe(image_type, image_topic, lambda m: self.on("image", m), SENSOR_QOS)
         if self.backend == "gt":
-            self.create_subscription(DetectionArray, gt_topic, lambda m: self.on("gt", m), RELIABLE_QOS)
+            guard.subscribe(DetectionArray, gt_topic, lambda m: self.on("gt", m), RELIABLE_QOS)
         if self.use_depth:
             depth_type = CompressedImage if compressed_depth else Image
-            self.create_subscription(depth_type, depth_topic, lambda m: self.on("depth", m), SENSOR_QOS)
-            self.create_subscription(PoseStamped, pose_topic, lambda m: self.on("pose", m), RELIABLE_QOS)
-            self.create_subscription(CameraInfo, info_topic, self.on_camera_info, RELIABLE_QOS)
+            guard.subscribe(depth_type, depth_topic, lambda m: self.on("depth", m), SENSOR_QOS)
+            guard.subscribe(PoseStamped, pose_topic, lambda m: self.on("pose", m), RELIABLE_QOS)
+            guard.subscribe(CameraInfo, info_topic, self.on_camera_info, RELIABLE_QOS)
             self.create_timer(0.05, lambda: self.emit(self.frames.flush(time.monotonic())))
         self.create_timer(10.0, self.report)
         source = f"{image_topic} + {gt_topic}" if self.backend == "gt" else image_topic
@@ -203,6 +205,7 @@ class Detector(Node):
 
     def close(self) -> None:
         self.report(final=True)
+        self.guard.report()
 
 
 def main(args: Sequence[str] | None = None) -> int:

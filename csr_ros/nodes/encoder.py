@@ -30,6 +30,7 @@ from csr_ros.model.inference import FrameEncoder, to_local_graph
 from csr_ros.model.precision import AUTO
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
 from csr_ros.nodes.conversions import boxes_from_msg, local_graph_to_msg, stamp_to_ns
+from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.image_limits import ImageError, declare_max_pixels, decode_bounded
 from csr_ros.nodes.stamp_cache import StampPairer
 
@@ -80,10 +81,9 @@ class Encoder(Node):
         self.skipped: Counter[str] = Counter()
         self.published = 0
         self.pub = self.create_publisher(LocalGraph, out_topic, RELIABLE_QOS)
-        self.create_subscription(
-            CompressedImage if compressed else Image, image_topic, self.on_image, SENSOR_QOS
-        )
-        self.create_subscription(DetectionArray, det_topic, self.on_detections, RELIABLE_QOS)
+        self.guard = guard = CallbackGuard(self)
+        guard.subscribe(CompressedImage if compressed else Image, image_topic, self.on_image, SENSOR_QOS)
+        guard.subscribe(DetectionArray, det_topic, self.on_detections, RELIABLE_QOS)
         self.worker = threading.Thread(target=self.work, name="encoder-worker", daemon=True)
         self.worker.start()
         self.create_timer(10.0, self.report)
@@ -190,6 +190,7 @@ class Encoder(Node):
         # interpreter exits (which printed "terminate called without an active exception").
         self.worker.join(timeout=60.0)
         self.report(final=True)
+        self.guard.report()
 
 
 def main(args: Sequence[str] | None = None) -> int:

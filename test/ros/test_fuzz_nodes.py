@@ -91,21 +91,30 @@ def _stamped(got: list, stamp_ns: int = VALID) -> Callable[[], bool]:
     return lambda: any(stamp_to_ns(m.header.stamp) == stamp_ns for m in got)
 
 
-def test_fuzz_detector(ros_env: dict[str, str], tmp_path: Path) -> None:
+@pytest.mark.parametrize("backend", ["learned", "gt"])
+def test_fuzz_detector(backend: str, ros_env: dict[str, str], tmp_path: Path) -> None:
     from csr_msgs.msg import DetectionArray
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
-    # Compressed colour images and raw depth images: both image message types in one process.
-    publish = [(CompressedImage, "camera/image_raw/compressed"), (Image, "camera/depth/image_raw"),
-               (PoseStamped, "camera/pose"), (CameraInfo, "camera/camera_info")]  # fmt: skip
-    params = ["compressed_depth:=false", "depth_topic:=camera/depth/image_raw", "depth_wait_s:=0.1"]
+    # Both image message types for colour and depth, over the two runs; gt adds its DetectionArray stream.
+    colour, depth = (CompressedImage, Image) if backend == "learned" else (Image, CompressedImage)
+    publish = [(colour, "camera/image"), (depth, "camera/depth"), (PoseStamped, "camera/pose"),
+               (CameraInfo, "camera/camera_info")]  # fmt: skip
+    params = [f"backend:={backend}", f"compressed_image:={colour is CompressedImage}".lower(),
+              f"compressed_depth:={depth is CompressedImage}".lower(), "image_topic:=camera/image",
+              "depth_topic:=camera/depth", "depth_wait_s:=0.1"]  # fmt: skip
+    if backend == "gt":
+        publish.append((DetectionArray, "csr/gt/detections"))
     listen = (DetectionArray, "csr/detections", RELIABLE)
     with node_with_peer(ros_env, tmp_path, "detector", params, publish, listen) as connected:
         proc, peer, got, pubs = connected
         _fuzz(proc, peer, pubs, publish, FUZZ_MESSAGES)
-        valid = compressed(VALID, png(scene_rgb()))
-        _alive_after(proc, peer, _stamped(got), lambda: pubs[0].publish(valid))
+        if backend == "gt":
+            valid = [(pubs[4], detections(VALID, 2)), (pubs[0], raw(VALID, 224, 224, scene_rgb().tobytes()))]
+        else:
+            valid = [(pubs[0], compressed(VALID, png(scene_rgb())))]
+        _alive_after(proc, peer, _stamped(got), lambda: [pub.publish(m) for pub, m in valid])
 
 
 def test_fuzz_encoder(ros_env: dict[str, str], tmp_path: Path) -> None:
