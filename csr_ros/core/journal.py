@@ -8,6 +8,11 @@ journal removed: the cost per frame stays that of one record plus an amortised s
 constant, where rewriting the whole graph every frame grows with the map. A restart loads the snapshot, then
 replays the journal's records after its last step.
 
+The graph_builder copies the graph's arrays on its executor and writes the snapshot in a worker thread
+(`SlotAutosave.rotate`): meanwhile frames go to a new journal segment, and the previous segment is removed
+only once the new snapshot has been renamed into place; a restart replays the previous segment, then the
+journal.
+
 A record is `CSRJ`, its length and its CRC-32 (little-endian uint32s), then the payload. Reading stops at the
 first incomplete or corrupt record (a write cut short by a kill), and `read_journal` says so.
 """
@@ -24,6 +29,7 @@ MAGIC = b"CSRJ"
 _HEAD = struct.Struct("<4sII")
 MIN_JOURNAL_BYTES = 1024 * 1024
 JOURNAL_SUFFIX = ".journal"
+PREVIOUS_SUFFIX = ".previous" + JOURNAL_SUFFIX  # the segment a snapshot being written covers
 
 
 class Journal:
@@ -88,6 +94,7 @@ class SlotAutosave:
     def __init__(self, snapshot: Path, ratio: float = 1.0, fsync: bool = False) -> None:
         self.snapshot = snapshot
         self.journal = Journal(snapshot.with_suffix(JOURNAL_SUFFIX), fsync)
+        self.previous = snapshot.with_suffix(PREVIOUS_SUFFIX)
         self.ratio = ratio
         self.snapshot_bytes = snapshot.stat().st_size if snapshot.is_file() else 0
 
@@ -96,7 +103,24 @@ class SlotAutosave:
         self.journal.append(payload)
         return self.journal.size >= max(self.ratio * self.snapshot_bytes, MIN_JOURNAL_BYTES)
 
-    def snapshotted(self) -> None:
-        """The snapshot was just written (atomically): the journal before it is no longer needed."""
+    def rotate(self) -> None:
+        """Called when the graph is copied for a snapshot that is written later (in another thread): the
+        journal so far becomes the previous segment, which the snapshot covers, and the frames from now on
+        go to a new journal. A previous segment still there (its snapshot failed) stays: the journal then
+        goes on, and the next snapshot covers both. A restart replays the previous segment, then the
+        journal, each record after the snapshot's last step."""
+        if self.previous.exists():
+            return
+        self.journal.close()
+        if self.journal.path.exists():
+            os.replace(self.journal.path, self.previous)
+        self.journal.size = 0
+
+    def snapshotted(self, covers_journal: bool = True) -> None:
+        """The snapshot was just written and renamed into place: the previous segment is no longer needed,
+        and neither is the journal when `covers_journal` (nothing was appended since the graph was copied).
+        Only now is anything of the journal removed."""
         self.snapshot_bytes = self.snapshot.stat().st_size
-        self.journal.remove()
+        self.previous.unlink(missing_ok=True)
+        if covers_journal:
+            self.journal.remove()

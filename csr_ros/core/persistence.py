@@ -69,6 +69,16 @@ def write_graphs(
     info: dict[str, Any] | None = None,
 ) -> None:
     """Write the graph file of :func:`save_graphs` to an open binary file."""
+    np.savez(handle, **graph_file_arrays(scene_graph, state_graph, info))
+
+
+def graph_file_arrays(
+    scene_graph: SceneGraph | None = None,
+    state_graph: StateGraph | None = None,
+    info: dict[str, Any] | None = None,
+) -> dict[str, np.ndarray]:
+    """The members of a graph file, copies that no later change of the graphs touches: what
+    :func:`save_arrays` writes, in another thread if need be."""
     if scene_graph is None and state_graph is None:
         raise ValueError("save_graphs needs a scene graph, a state graph or both")
     meta: dict[str, Any] = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "info": dict(info or {})}
@@ -86,7 +96,15 @@ def write_graphs(
     except (TypeError, ValueError) as exc:
         raise ValueError(f"graph metadata is not plain JSON: {exc}") from exc
     arrays[_META_KEY] = np.frombuffer(meta_bytes, dtype=np.uint8)
-    np.savez(handle, **arrays)
+    return arrays
+
+
+def save_arrays(path: str | os.PathLike[str], arrays: dict[str, np.ndarray]) -> Path:
+    """Atomically write the members of :func:`graph_file_arrays` as a graph file at ``path``."""
+    path = Path(path)
+    with atomic_write(path) as handle:
+        np.savez(handle, **arrays)
+    return path
 
 
 def check_archive(path: str | os.PathLike[str], max_bytes: int = DEFAULT_MAX_BYTES) -> None:

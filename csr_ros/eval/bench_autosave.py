@@ -8,7 +8,11 @@ For each graph size N (nodes), a phase map is grown to N nodes with frames of `d
 - journal: what the graph_builder does now per frame, serialising the frame's AgentStep and LocalGraph and
   appending them to the slot's journal (`SlotAutosave.record`, flushed; `+fsync`: fsync too), median; plus
   the snapshot it rewrites once the journal is as big as the snapshot (or 1 MiB), timed once, and so the
-  amortised cost per frame = append + snapshot / frames per snapshot.
+  amortised cost per frame = append + snapshot / frames per snapshot;
+- of that snapshot, what the graph_builder's executor does itself (`copy ms`: the journal rotated and the
+  graph's arrays copied, `graph_file_arrays`) and what its writer thread does meanwhile (`write ms`:
+  `save_arrays`, the file written, fsynced and renamed): the longest a frame waits is now append + copy,
+  not append + snapshot.
 
 Reports, never asserts:
 
@@ -30,7 +34,8 @@ from csr_msgs.msg import AgentPose, AgentStep
 
 from csr_ros.core.journal import MIN_JOURNAL_BYTES, SlotAutosave
 from csr_ros.core.local_graph import LocalGraph
-from csr_ros.core.phase_map import PhaseMap, save_phase_map
+from csr_ros.core.persistence import graph_file_arrays, save_arrays
+from csr_ros.core.phase_map import PhaseMap, phase_map_graphs, save_phase_map
 from csr_ros.core.types import AgentPose as CorePose
 from csr_ros.eval.report import format_table, machine, positive_int_list, write_json
 from csr_ros.nodes.conversions import detections_to_msg, local_graph_to_msg, make_header
@@ -82,6 +87,17 @@ def measure(size: int, detections: int, dim: int, repeats: int, seed: int, root:
     save_phase_map(autosave.snapshot, phase_map, {"episode_id": "bench", "stamp_ns": 0})
     autosave.snapshotted()
     snapshot_ms = 1000 * (time.perf_counter() - t0)
+    copy, write = [], []
+    for k in range(repeats):  # the same snapshot as the graph_builder writes it now: copy, then write
+        autosave.record(journal_record(frames[0][1], frames[0][2]))
+        t0 = time.perf_counter()
+        autosave.rotate()
+        arrays = graph_file_arrays(*phase_map_graphs(phase_map, {"episode_id": "bench", "stamp_ns": k}))
+        t1 = time.perf_counter()
+        save_arrays(autosave.snapshot, arrays)
+        autosave.snapshotted(covers_journal=False)
+        copy.append(t1 - t0)
+        write.append(time.perf_counter() - t1)
     per_snapshot = max(snapshot_bytes, MIN_JOURNAL_BYTES) / record_bytes  # journal_ratio 1.0, the default
     return {
         "nodes": phase_map.scene_graph.num_nodes, "edges": phase_map.scene_graph.num_edges,
@@ -89,6 +105,9 @@ def measure(size: int, detections: int, dim: int, repeats: int, seed: int, root:
         "rewrite_ms": _median_ms(rewrite), "append_ms": _median_ms(append),
         "append_fsync_ms": _median_ms(append_fsync), "snapshot_ms": snapshot_ms,
         "frames_per_snapshot": per_snapshot, "amortised_ms": _median_ms(append) + snapshot_ms / per_snapshot,
+        "copy_ms": _median_ms(copy), "write_ms": _median_ms(write),
+        "worst_frame_before_ms": _median_ms(append) + snapshot_ms,
+        "worst_frame_ms": _median_ms(append) + _median_ms(copy),
     }  # fmt: skip
 
 
@@ -96,9 +115,11 @@ def benchmark(sizes: list[int], detections: int, dim: int, repeats: int, seed: i
     with tempfile.TemporaryDirectory(prefix="bench_autosave_") as tmp:
         rows = [measure(size, detections, dim, repeats, seed, Path(tmp)) for size in sizes]
     head = ["nodes", "edges", "graph MB", "record kB", "rewrite ms", "journal ms", "+fsync ms",
-            "snapshot ms", "frames/snapshot", "amortised ms"]  # fmt: skip
+            "snapshot ms", "frames/snapshot", "amortised ms", "copy ms", "write ms", "worst frame before ms",
+            "worst frame ms"]  # fmt: skip
     keys = ["nodes", "edges", "graph_mb", "record_kb", "rewrite_ms", "append_ms", "append_fsync_ms",
-            "snapshot_ms", "frames_per_snapshot", "amortised_ms"]  # fmt: skip
+            "snapshot_ms", "frames_per_snapshot", "amortised_ms", "copy_ms", "write_ms",
+            "worst_frame_before_ms", "worst_frame_ms"]  # fmt: skip
     lines = [[f"{r[k]:.0f}" if k in ("nodes", "edges") else f"{r[k]:.1f}" for k in keys] for r in rows]
     print(f"autosave per frame, {detections} detections a frame, L = {dim} ({machine()})")
     print(format_table(head, lines))

@@ -21,6 +21,7 @@ import sys
 import time
 from collections import Counter, deque
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 from builtin_interfaces.msg import Time
@@ -32,7 +33,7 @@ from csr_msgs.srv import GetSceneGraph, LoadSceneGraph, SaveSceneGraph
 from rclpy.node import Node
 from std_msgs.msg import Header
 
-from csr_ros.core.journal import JOURNAL_SUFFIX, SlotAutosave, read_journal
+from csr_ros.core.journal import JOURNAL_SUFFIX, PREVIOUS_SUFFIX, SlotAutosave, read_journal
 from csr_ros.core.map_store import (
     PATH_MAX,
     MapNameError,
@@ -41,8 +42,8 @@ from csr_ros.core.map_store import (
     remove_orphan_temporaries,
     slot_path,
 )
-from csr_ros.core.persistence import GraphFileError
-from csr_ros.core.phase_map import MapConfig, PhaseMap, count_steps, load_phase_map, save_phase_map
+from csr_ros.core.persistence import GraphFileError, graph_file_arrays, save_arrays
+from csr_ros.core.phase_map import MapConfig, PhaseMap, count_steps, load_phase_map, phase_map_graphs
 from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, declare_config, final_log, run_node
@@ -106,6 +107,9 @@ class GraphBuilder(Node):
             )
         self.store = MapStore(map_dir, self.max_map_bytes) if map_dir else None
         self.autosaves: dict[Slot, SlotAutosave] = {}
+        # Snapshots are written off the executor, one at a time, at most one per slot in flight.
+        self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="autosave")
+        self.writing: dict[Slot, Future] = {}
         self.refused: Counter[str] = Counter()
         self.jumped: dict[Slot, int] = {}  # the last step refused for its jump, per slot
         self.slots: dict[Slot, PhaseMap] = {}
@@ -340,12 +344,38 @@ class GraphBuilder(Node):
         except OSError as exc:
             self.get_logger().error(f"autosave to {autosave.journal.path} failed: {exc}")
 
-    def snapshot(self, key: Slot) -> None:
+    def snapshot(self, key: Slot, wait: bool = False) -> None:
+        """Rewrite the slot's snapshot. The graph is copied here, on the executor (copies of its arrays,
+        a few ms at 2,000 nodes); the file is written, renamed into place and the journal segment it covers
+        removed in the writer thread, while frames go on to a new journal segment (SlotAutosave.rotate).
+        `wait`: written before this returns, with the journal too (nothing is appended meanwhile). A
+        snapshot of the slot still being written: this one is left to the next time it is due (not
+        waiting), or waited for first."""
         autosave = self._autosave_of(key)
+        pending = self.writing.pop(key, None)
+        if pending is not None and not pending.done():
+            if not wait:
+                self.writing[key] = pending
+                return
+            pending.result()
         try:
-            save_phase_map(autosave.snapshot, self.slots[key], self._info(key))
-            autosave.snapshotted()
-        except OSError as exc:
+            autosave.rotate()
+            arrays = graph_file_arrays(*phase_map_graphs(self.slots[key], self._info(key)))
+        except (OSError, ValueError) as exc:
+            self.get_logger().error(f"autosave to {autosave.snapshot} failed: {exc}")
+            return
+        if wait:
+            self._write_snapshot(autosave, arrays, covers_journal=True)
+        else:
+            self.writing[key] = self.writer.submit(self._write_snapshot, autosave, arrays, False)
+
+    def _write_snapshot(self, autosave: SlotAutosave, arrays: dict, covers_journal: bool) -> None:
+        """Write the copied graph as the slot's snapshot; only once it is in place is the journal segment
+        it covers removed. A failure leaves the old snapshot and every journal segment as they were."""
+        try:
+            save_arrays(autosave.snapshot, arrays)
+            autosave.snapshotted(covers_journal)
+        except Exception as exc:  # noqa: BLE001 - in the writer thread: said, never lost in a future
             self.get_logger().error(f"autosave to {autosave.snapshot} failed: {exc}")
 
     def _info(self, key: Slot) -> dict:
@@ -371,7 +401,9 @@ class GraphBuilder(Node):
             self.slots[key] = phase_map
             self.slot_stamp[key] = int(info.get("stamp_ns", 0))
             self.latest_episode = key[0]
-        for path in sorted(self.autosave_dir.rglob("*" + JOURNAL_SUFFIX)):
+        # A slot's previous segment (a snapshot was being written) before its journal.
+        journals = self.autosave_dir.rglob("*" + JOURNAL_SUFFIX)
+        for path in sorted(journals, key=lambda p: (not p.name.endswith(PREVIOUS_SUFFIX), str(p))):
             self.replay(path)
         for key, phase_map in sorted(self.slots.items()):
             revision = phase_map.scene_graph.revision if phase_map.scene_graph is not None else 0
@@ -401,7 +433,8 @@ class GraphBuilder(Node):
                 self.refuse(*refused)
                 continue
             key = (step.episode_id, int(step.phase))
-            if slot_path(self.autosave_dir, *key).with_suffix(JOURNAL_SUFFIX) != path:
+            snapshot = slot_path(self.autosave_dir, *key)
+            if path not in (snapshot.with_suffix(JOURNAL_SUFFIX), snapshot.with_suffix(PREVIOUS_SUFFIX)):
                 self.refuse("journal", f"{path}: a record of {key}, whose journal is another file")
                 continue
             self.apply(step, local, replay=True)
@@ -468,7 +501,7 @@ class GraphBuilder(Node):
         self.slot_stamp[key] = int(info.get("stamp_ns", 0))
         self.latest_episode = key[0]
         if self.autosave_dir is not None:
-            self.snapshot(key)
+            self.snapshot(key, wait=True)  # the loaded graph replaces the slot's journal too
         self.publish_snapshots(key, self._header(key), force=True)
         response.success = True
         response.revision = phase_map.scene_graph.revision if phase_map.scene_graph is not None else 0
@@ -491,9 +524,10 @@ class GraphBuilder(Node):
 
     def close(self) -> None:
         for key, autosave in self.autosaves.items():
-            if autosave.journal.size:
-                self.snapshot(key)  # a clean stop leaves snapshots only
+            if autosave.journal.size or autosave.previous.exists() or key in self.writing:
+                self.snapshot(key, wait=True)  # a clean stop leaves snapshots only
             autosave.journal.close()
+        self.writer.shutdown(wait=True)
         self.report(final=True)
 
 
