@@ -56,6 +56,8 @@ class DetectionConfig:
             raise ValueError(f"detector backend {self.backend!r} is not available; choose one of {BACKENDS}")
         if not self.min_area >= 0:
             raise ValueError(f"min_area must be >= 0, got {self.min_area}")
+        if self.backend == "depth" and not self.use_depth:
+            raise ValueError("the depth backend finds boxes in the depth image: it needs use_depth true")
         self.lift_config()  # validates the lifting parameters
 
     def lift_config(self) -> LiftConfig:

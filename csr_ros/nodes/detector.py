@@ -154,7 +154,8 @@ class Detector(Node):
             ids = np.array([d.instance_id for d in dets], np.int64)
             pickupable = np.array([d.pickupable for d in dets], bool)
         else:
-            boxes, scores = self.source(rgb)
+            depth, k = self.depth_for_boxes(frame, (h, w)) if self.backend == "depth" else (None, None)
+            boxes, scores = self.source(rgb, depth, k)
             ids, pickupable = None, None
         keep = select_detections(boxes, scores, self.config.min_area, self.config.max_detections)
         lifted, view = self.ground(frame, boxes[keep], (h, w))
@@ -166,6 +167,27 @@ class Detector(Node):
         self.pub.publish(msg)
         self.published += 1
         self.grounded += view is not None
+
+    def depth_for_boxes(
+        self, frame: dict[str, Any], image_hw: tuple[int, int]
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The frame's depth (metres) and K for the depth backend; (None, None), logged, when it has none."""
+        if "depth" not in frame or self.intrinsics is None:
+            self.fail(
+                "depth-backend", "the depth backend needs each frame's depth and a CameraInfo: no boxes"
+            )
+            return None, None
+        try:
+            depth = decode_depth_bounded(frame["depth"], self.max_pixels)
+        except ValueError as exc:
+            self.fail("bad-depth", f"no boxes from the depth backend: {exc}")
+            return None, None
+        if depth.shape != image_hw:
+            self.fail(
+                "bad-depth", f"depth {depth.shape[1]}x{depth.shape[0]} is not the image's size: no boxes"
+            )
+            return None, None
+        return depth, self.intrinsics.matrix()
 
     def ground(self, frame: dict[str, Any], boxes: np.ndarray, image_hw: tuple[int, int]) -> tuple[Any, Any]:
         """(lifted, view) of the kept boxes, or (None, None) when the frame cannot be grounded (logged)."""

@@ -20,7 +20,13 @@ def _header(stamp_ns: int, frame: str = "camera"):  # noqa: ANN202
     return make_header(stamp_ns, frame)
 
 
-def _messages(stamp_ns: int, depth_m: float = 2.0, corrupt_depth: bool = False, bad_pose: bool = False):  # noqa: ANN202
+def _messages(  # noqa: ANN202
+    stamp_ns: int,
+    depth_m: float = 2.0,
+    corrupt_depth: bool = False,
+    bad_pose: bool = False,
+    object_m: float = 0.0,
+):
     """(image, gt detections, compressedDepth, pose) of one frame: a camera at (0, 0, 1.5) looking along +x at
     a wall depth_m away, one ground-truth box centred on the optical axis."""
     from geometry_msgs.msg import PoseStamped
@@ -35,7 +41,10 @@ def _messages(stamp_ns: int, depth_m: float = 2.0, corrupt_depth: bool = False, 
     )
     gt = detections_to_msg(np.array([[92.0, 92.0, 132.0, 132.0]]), _header(stamp_ns), W, H,
                            instance_ids=np.array([7]), pickupable=np.array([True]))  # fmt: skip
-    payload = encode_compressed_depth(np.full((H, W), depth_m, np.float32))
+    depth_image = np.full((H, W), depth_m, np.float32)
+    if object_m:  # an object in front of the wall, where the ground-truth box is
+        depth_image[92:132, 92:132] = object_m
+    payload = encode_compressed_depth(depth_image)
     if corrupt_depth:
         payload = payload[: len(payload) // 2]
     depth = CompressedImage(header=_header(stamp_ns), format=COMPRESSED_DEPTH_FORMAT, data=payload.tobytes())
@@ -55,21 +64,23 @@ def _camera_info():  # noqa: ANN202
 
 
 @pytest.fixture
-def detector_peer(ros_env: dict[str, str], tmp_path: Path):  # noqa: ANN201
-    """A gt-backend detector process and a peer with publishers for every input and the output subscribed."""
+def detector_peer(ros_env: dict[str, str], tmp_path: Path, request: pytest.FixtureRequest):  # noqa: ANN201
+    """A detector process (the gt backend, or request.param's) and a peer with publishers for every input and
+    the output subscribed."""
+    backend = getattr(request, "param", "gt")
     from csr_msgs.msg import DetectionArray
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
     with processes(ros_env, tmp_path) as start, ros_peer(ros_env) as peer:
         params = (
-            "backend:=gt",
+            f"backend:={backend}",
             "compressed_image:=false",
             "image_topic:=camera/image_raw",
             "depth_wait_s:=2.0",
         )
         node = start("detector", node_command("detector", *params))
-        node.wait_for_log("backend gt")
+        node.wait_for_log(f"backend {backend}")
         got: list = []
         pubs = {
             "image": peer.create_publisher(Image, "camera/image_raw", RELIABLE),
@@ -81,7 +92,7 @@ def detector_peer(ros_env: dict[str, str], tmp_path: Path):  # noqa: ANN201
             "info": peer.create_publisher(CameraInfo, "camera/camera_info", RELIABLE),
         }
         sub = peer.create_subscription(DetectionArray, "csr/detections", got.append, RELIABLE)
-        assert peer.wait_connected(sub, *pubs.values())
+        assert peer.wait_connected(sub, *(p for k, p in pubs.items() if k != "gt" or backend == "gt"))
         yield node, peer, pubs, got
 
 
@@ -125,3 +136,23 @@ def test_without_depth_boxes_go_out_in_2d_after_one_log_line(detector_peer) -> N
     assert peer.spin_until(lambda: len(got) == 3, 30), node.log()
     assert not any(g.detections[0].position_valid or g.view.valid for g in got)
     assert node.log().count("no depth image arrived with the first frame") == 1
+
+
+@pytest.mark.parametrize("detector_peer", ["depth"], indirect=True)
+def test_the_depth_backend_boxes_an_object_in_front_of_a_wall(detector_peer) -> None:  # noqa: ANN001
+    node, peer, pubs, got = detector_peer
+    _send(peer, pubs, _messages(1_000_000_000, depth_m=3.0, object_m=1.5))  # before any CameraInfo
+    assert peer.spin_until(lambda: len(got) == 1, 30), node.log()
+    assert len(got[0].detections) == 0 and "the depth backend needs" in node.log()
+    pubs["info"].publish(_camera_info())
+    peer.spin_until(lambda: "intrinsics 224x224" in node.log(), 20)
+    _send(peer, pubs, _messages(2_000_000_000, depth_m=3.0, object_m=1.5))
+    assert peer.spin_until(lambda: len(got) == 2, 30), node.log()
+    from csr_ros.model.detector import box_iou
+
+    boxes = np.array([(d.x_min, d.y_min, d.x_max, d.y_max) for d in got[1].detections]).reshape(-1, 4)
+    iou = box_iou(np.array([[92.0, 92.0, 132.0, 132.0]]), boxes)[0]
+    assert iou.max(initial=0.0) > 0.9, boxes  # the object (the cut at a depth step may take 1 px off it)
+    found = got[1].detections[int(np.argmax(iou))]
+    assert found.position_valid and found.position.x == pytest.approx(1.5, abs=0.02)
+    assert node.proc.poll() is None
