@@ -19,6 +19,7 @@ from typing import IO, Any
 import numpy as np
 
 from csr_ros.atomic_file import atomic_write
+from csr_ros.core.file_format import check_format
 from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.state_graph import StateGraph
 
@@ -158,13 +159,7 @@ def load_graphs(path: str | os.PathLike[str], max_bytes: int = DEFAULT_MAX_BYTES
         meta = json.loads(arrays.pop(_META_KEY).tobytes().decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise GraphFileError(f"{path}: {_META_KEY} is not valid JSON: {exc}") from exc
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-        raise GraphFileError(f"{path} is not a csr_ros graph file (format {meta.get('format')!r})")
-    if meta.get("version") != FORMAT_VERSION:
-        raise GraphFileError(
-            f"{path} has graph format version {meta.get('version')!r}; "
-            f"this csr_ros reads version {FORMAT_VERSION}"
-        )
+    check_format(meta, FORMAT_NAME, FORMAT_VERSION, "graph file", path, GraphFileError)
 
     result = GraphFile(info=dict(meta.get("info") or {}))
     try:

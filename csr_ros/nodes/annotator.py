@@ -14,9 +14,16 @@ from typing import Any
 import numpy as np
 from csr_msgs.msg import ChangeReport, DetectionArray, GraphUpdate
 from rclpy.node import Node
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import Image
 
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, SNAPSHOT_QOS, declare, run_node
+from csr_ros.nodes.common import (
+    RELIABLE_QOS,
+    SENSOR_QOS,
+    SNAPSHOT_QOS,
+    declare,
+    declare_image_input,
+    run_node,
+)
 from csr_ros.nodes.conversions import boxes_from_msg, stamp_to_ns
 from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.image_limits import ImageError, declare_max_pixels, decode_bounded
@@ -27,8 +34,7 @@ from csr_ros.viz.episode_figure import GREEN, RED, label_boxes
 class Annotator(Node):
     def __init__(self) -> None:
         super().__init__("annotator")
-        compressed = declare(self, "compressed_image", True, "CompressedImage (true) or raw Image (false)")
-        image_topic = declare(self, "image_topic", "camera/image_raw/compressed", "camera image topic")
+        image_type, image_topic = declare_image_input(self)
         out_topic = declare(self, "annotated_topic", "csr/annotated_image", "output image topic")
         self.scale = int(declare(self, "scale", 2, "upscale factor of the output image"))
         cache = int(declare(self, "cache_size", 50, "unpaired messages held per stream"))
@@ -41,7 +47,7 @@ class Annotator(Node):
         self.skipped: Counter[str] = Counter()
         self.pub = self.create_publisher(Image, out_topic, SENSOR_QOS)
         self.guard = guard = CallbackGuard(self)
-        guard.subscribe(CompressedImage if compressed else Image, image_topic, self.on_image, SENSOR_QOS)
+        guard.subscribe(image_type, image_topic, self.on_image, SENSOR_QOS)
         guard.subscribe(DetectionArray, "csr/detections", self.on_detections, RELIABLE_QOS)
         guard.subscribe(GraphUpdate, "csr/graph_updates", self.on_update, RELIABLE_QOS)
         guard.subscribe(ChangeReport, "csr/changes", self.on_changes, SNAPSHOT_QOS)
@@ -94,9 +100,6 @@ class Annotator(Node):
         msg = Image(header=image_msg.header, height=out.shape[0], width=out.shape[1], encoding="rgb8",
                     step=out.shape[1] * 3, data=out.tobytes())  # fmt: skip
         self.pub.publish(msg)
-
-    def close(self) -> None:
-        self.guard.report()
 
 
 def main(args: Sequence[str] | None = None) -> int:

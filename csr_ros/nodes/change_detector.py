@@ -118,9 +118,6 @@ class ChangeDetector(Node):
         response.message = problem or f"published the change report of episode {self.latest_episode!r}"
         return response
 
-    def close(self) -> None:
-        self.guard.report()
-
 
 def main(args: Sequence[str] | None = None) -> int:
     return run_node(ChangeDetector, args)

@@ -23,6 +23,7 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.core.params import PARAMETER_TYPES, coerce, config_fields
 from csr_ros.nodes.pacing import InFlightWindow
@@ -104,6 +105,14 @@ def warn_undeclared_parameters(node: Node) -> None:
             f"ignoring parameters {node.get_name()} does not declare: {', '.join(unknown)} (a typo? "
             "docs/nodes.md lists every parameter)"
         )
+
+
+def declare_image_input(node: Node) -> tuple[type, str]:
+    """The camera-image parameters of every node that reads the camera: (its message type, its topic)."""
+    what = "a sensor_msgs/CompressedImage (true) or a raw sensor_msgs/Image (false) on image_topic"
+    compressed = declare(node, "compressed_image", True, what)
+    topic = declare(node, "image_topic", "camera/image_raw/compressed", "camera image topic")
+    return (CompressedImage if compressed else Image), topic
 
 
 def spin_for(node: Node, seconds: float) -> None:
@@ -208,6 +217,9 @@ def run_node(
                 close = getattr(node, "close", None)
                 if callable(close):
                     close()
+                guard = getattr(node, "guard", None)  # a CallbackGuard: its counts of dropped messages
+                if guard is not None:
+                    guard.report()
                 node.destroy_node()
             rclpy.try_shutdown()
     return code

@@ -34,7 +34,15 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.core.geometry import Intrinsics, ground_frame
 from csr_ros.model.detect import box_source
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, declare_config, final_log, run_node
+from csr_ros.nodes.common import (
+    RELIABLE_QOS,
+    SENSOR_QOS,
+    declare,
+    declare_config,
+    declare_image_input,
+    final_log,
+    run_node,
+)
 from csr_ros.nodes.conversions import camera_pose_from_msg, detections_to_msg, stamp_to_ns
 from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.image_limits import (
@@ -52,9 +60,7 @@ class Detector(Node):
         super().__init__("detector")
         self.config = c = declare_config(self, DetectionConfig)
         self.backend, self.use_depth, self.lift = c.backend, c.use_depth, c.lift_config()
-        compressed = declare(self, "compressed_image", True, "subscribe to a sensor_msgs/CompressedImage "
-                             "(true) or a raw sensor_msgs/Image (false) on image_topic")  # fmt: skip
-        image_topic = declare(self, "image_topic", "camera/image_raw/compressed", "camera image topic")
+        image_type, image_topic = declare_image_input(self)
         gt_topic = declare(self, "gt_topic", "csr/gt/detections", "ground-truth boxes (backend gt)")
         out_topic = declare(self, "detections_topic", "csr/detections", "output DetectionArray topic")
         cache = int(declare(self, "cache_size", 50, "unassembled messages held per stream"))
@@ -82,7 +88,6 @@ class Detector(Node):
         self.grounded = 0
         self.announced_no_depth = False
         self.pub = self.create_publisher(DetectionArray, out_topic, RELIABLE_QOS)
-        image_type = CompressedImage if compressed else Image
         self.guard = guard = CallbackGuard(self)
         guard.subscribe(image_type, image_topic, lambda m: self.on("image", m), SENSOR_QOS)
         if self.backend == "gt":
@@ -227,7 +232,6 @@ class Detector(Node):
 
     def close(self) -> None:
         self.report(final=True)
-        self.guard.report()
 
 
 def main(args: Sequence[str] | None = None) -> int:

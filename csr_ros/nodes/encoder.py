@@ -22,13 +22,12 @@ import numpy as np
 import torch
 from csr_msgs.msg import DetectionArray, LocalGraph
 from rclpy.node import Node
-from sensor_msgs.msg import CompressedImage, Image
 
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.model.checkpoint import resolve_checkpoint
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 from csr_ros.model.precision import AUTO
-from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, final_log, run_node
+from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, declare_image_input, final_log, run_node
 from csr_ros.nodes.conversions import boxes_from_msg, local_graph_to_msg, stamp_to_ns
 from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.image_limits import ImageError, declare_max_pixels, decode_bounded
@@ -45,8 +44,7 @@ class _Stopping(Exception):  # noqa: N818 - not an error: raised inside a forwar
 class Encoder(Node):
     def __init__(self) -> None:
         super().__init__("encoder")
-        compressed = declare(self, "compressed_image", True, "CompressedImage (true) or raw Image (false)")
-        image_topic = declare(self, "image_topic", "camera/image_raw/compressed", "camera image topic")
+        image_type, image_topic = declare_image_input(self)
         det_topic = declare(self, "detections_topic", "csr/detections", "DetectionArray topic")
         out_topic = declare(self, "local_graph_topic", "csr/local_graph", "output LocalGraph topic")
         scene = declare(self, "scene_checkpoint", "", "scene encoder checkpoint ('' = the shipped one)")
@@ -82,7 +80,7 @@ class Encoder(Node):
         self.published = 0
         self.pub = self.create_publisher(LocalGraph, out_topic, RELIABLE_QOS)
         self.guard = guard = CallbackGuard(self)
-        guard.subscribe(CompressedImage if compressed else Image, image_topic, self.on_image, SENSOR_QOS)
+        guard.subscribe(image_type, image_topic, self.on_image, SENSOR_QOS)
         guard.subscribe(DetectionArray, det_topic, self.on_detections, RELIABLE_QOS)
         self.worker = threading.Thread(target=self.work, name="encoder-worker", daemon=True)
         self.worker.start()
@@ -190,7 +188,6 @@ class Encoder(Node):
         # interpreter exits (which printed "terminate called without an active exception").
         self.worker.join(timeout=60.0)
         self.report(final=True)
-        self.guard.report()
 
 
 def main(args: Sequence[str] | None = None) -> int:

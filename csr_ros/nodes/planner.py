@@ -134,9 +134,6 @@ class Planner(Node):
         response.actions = list(actions)
         return response
 
-    def close(self) -> None:
-        self.guard.report()
-
 
 def main(args: Sequence[str] | None = None) -> int:
     return run_node(Planner, args)

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 
 from csr_ros.atomic_file import atomic_write
+from csr_ros.core.file_format import check_format
 from csr_ros.model.encoder import (
     CSREncoder,
     EncoderConfig,
@@ -425,13 +426,7 @@ class MocoTrainer:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises assorted types for corrupt or foreign files
             raise ValueError(f"{path} is not a readable training state: {exc}") from exc
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            raise ValueError(f"{path} is not a csr_ros MoCo training state")
-        if state.get("version") != STATE_VERSION:
-            raise ValueError(
-                f"{path} has training state version {state.get('version')}; "
-                f"this csr_ros reads {STATE_VERSION}"
-            )
+        check_format(state, STATE_FORMAT, STATE_VERSION, "MoCo training state", path, ValueError)
         values = dict(state["train_config"])
         if steps is not None:
             values["steps"] = steps
