@@ -8,6 +8,10 @@ the last bag (never, with `loop`), and 2 with a clear message for a missing or c
 With `pace_topic` set (e.g. csr/graph_updates), the replay also waits for the pipeline: at most
 `max_in_flight` image frames are out before the pipeline's output for them (same header stamp) comes back, so
 a slow CPU processes every frame instead of dropping some. The bag's clock pauses while it waits.
+
+With `from_step` or `steps` it resends only some steps of each bag (the gaps a graph_builder reports in
+GetSceneGraph's steps_never_seen / steps_without_features): every message whose header stamp is that of a
+chosen /agent/step; the time of the steps left out is cut from the bag's clock.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 from csr_ros.bag.reader import Bag, open_bag
+from csr_ros.bag.topics import AGENT_STEP_TOPIC
 from csr_ros.nodes.common import (
     RELIABLE_QOS,
     declare,
@@ -115,6 +120,12 @@ class BagPlayer(Node):
         max_in_flight = int(declare(self, "max_in_flight", 2, in_flight))
         give_up = "with pace_topic: go on without an answer after this long"
         pace_timeout_s = float(declare(self, "pace_timeout_s", 30.0, give_up))
+        from_step = "resend only the steps with step_index >= this of each bag, with all their messages"
+        self.from_step = int(declare(self, "from_step", 0, from_step + " (0: all)"))
+        only = "resend exactly these step indices of each bag, with all their messages (empty: all)"
+        self.steps = [int(k) for k in declare(self, "steps", [], only, int)]
+        if self.from_step < 0 or any(k < 0 for k in self.steps):
+            raise ValueError(f"from_step and steps must be >= 0, got {self.from_step}, {self.steps}")
         if not self.bags:
             raise ValueError(
                 "bag_player: set the 'bags' parameter (e.g. -p bags:=[bags/room200000/walkthrough])"
@@ -132,6 +143,8 @@ class BagPlayer(Node):
                     f"bag {path}: {bag.message_count} messages on {len(bag.topics)} topics, "
                     f"{bag.duration_ns / 1e9:.1f} s"
                 )
+                if self.selects_steps and AGENT_STEP_TOPIC not in bag.topics:
+                    raise ValueError(f"from_step/steps: bag {path} has no {AGENT_STEP_TOPIC} topic")
         self._topic_publishers: dict[str, Any] = {}
         self._skipped: set[str] = set()
         self._clock = self.create_publisher(Clock, "/clock", 10) if self.publish_clock else None
@@ -139,6 +152,36 @@ class BagPlayer(Node):
         self.window = InFlightWindow(max_in_flight, pace_timeout_s) if self.pace_topic else None
         self._pace_subscription: Any = None
         self.paused_s = 0.0  # time spent waiting for pace_topic
+
+    @property
+    def selects_steps(self) -> bool:
+        return self.from_step > 0 or bool(self.steps)
+
+    def _chosen_steps(self, bag: Bag) -> tuple[dict[int, int], list[int]]:
+        """stamp -> step_index of the chosen steps of `bag`, and the stamps of all its steps in order; logs
+        the steps it skips in one line."""
+        cls = message_class(bag.topics[AGENT_STEP_TOPIC])
+        assert cls is not None, "csr_msgs is importable wherever bag_player runs"
+        listed = set(self.steps)
+        chosen: dict[int, int] = {}
+        stamps: list[int] = []
+        left_out: list[int] = []
+        for message in bag.messages([AGENT_STEP_TOPIC]):
+            step = deserialize_message(bytes(message.rawdata), cls)
+            stamp = stamp_to_ns(step.header.stamp)
+            stamps.append(stamp)
+            if step.step_index >= self.from_step and (not listed or step.step_index in listed):
+                chosen[stamp] = int(step.step_index)
+            else:
+                left_out.append(int(step.step_index))
+        missing = sorted(listed - set(chosen.values()) - set(left_out))
+        absent = f"; not in this bag: {_ranges(missing)}" if missing else ""
+        self.get_logger().info(
+            f"{bag.path.name}: resending {len(chosen)} of {len(stamps)} steps "
+            f"({_ranges(sorted(chosen.values()))}), skipping {_ranges(sorted(left_out))} with all "
+            f"their messages{absent}"
+        )
+        return chosen, sorted(stamps)
 
     def _publisher_for(self, topic: str, msgtype: str) -> Any:
         if topic in self._topic_publishers:
@@ -225,6 +268,14 @@ class BagPlayer(Node):
             first = bag.start_time_ns + int(self.start_offset_s * 1e9)
             end = first + int(self.duration_s * 1e9) if self.duration_s else None
             total = sum(bag.topic_counts[t] for t in wanted)
+            chosen: dict[int, int] | None = None
+            if self.selects_steps:
+                chosen, step_stamps = self._chosen_steps(bag)
+                # The bag's clock jumps over the steps left out: each one's slot (to the next step) is cut.
+                slots = [(s, nxt - s) for s, nxt in zip(step_stamps, step_stamps[1:], strict=False)
+                         if s not in chosen and s >= first]  # fmt: skip
+                classes = {t: message_class(bag.topics[t]) for t in wanted}
+                skipped = 0
             wall0 = started = time.monotonic()
             last_log = wall0
             done = 0
@@ -235,9 +286,18 @@ class BagPlayer(Node):
                     continue
                 if end is not None and message.timestamp_ns >= end:
                     break
+                cut = 0
+                if chosen is not None:
+                    cls = classes[message.topic]
+                    msg = deserialize_message(bytes(message.rawdata), cls) if cls is not None else None
+                    header = getattr(msg, "header", None)
+                    if header is None or stamp_to_ns(header.stamp) not in chosen:
+                        skipped += 1
+                        continue
+                    cut = sum(length for s, length in slots if s < message.timestamp_ns)
                 if paced_cls is not None and message.topic == paced:
                     wall0 += self._wait_for_window(room=True)  # the bag's clock stops meanwhile
-                due = wall0 + (message.timestamp_ns - first) / 1e9 / self.rate
+                due = wall0 + (message.timestamp_ns - cut - first) / 1e9 / self.rate
                 while (delay := due - time.monotonic()) > 0:
                     rclpy.spin_once(self, timeout_sec=min(delay, 0.05))
                 pub = self._topic_publishers.get(message.topic)
@@ -271,7 +331,8 @@ class BagPlayer(Node):
                     f"({window.acknowledged} frames answered, {window.given_up} given up so far)"
                 )
             elapsed = time.monotonic() - started
-            self.get_logger().info(f"finished {path}: {done} messages in {elapsed:.1f} s{pacing}")
+            left = f" ({skipped} messages of other steps skipped)" if chosen is not None else ""
+            self.get_logger().info(f"finished {path}: {done} messages{left} in {elapsed:.1f} s{pacing}")
 
     def play(self) -> None:
         while True:
@@ -279,6 +340,17 @@ class BagPlayer(Node):
                 self.play_bag(path)
             if not self.loop:
                 return
+
+
+def _ranges(values: list[int]) -> str:
+    """Sorted step indices as '0-3, 7, 9-10' ('none' when empty)."""
+    runs: list[list[int]] = []
+    for v in values:
+        if runs and v == runs[-1][1] + 1:
+            runs[-1][1] = v
+        else:
+            runs.append([v, v])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs) or "none"
 
 
 def play_to_the_end(node: BagPlayer) -> None:
