@@ -147,6 +147,8 @@ class SimRobot(Node):
         self.detections: dict[int, np.ndarray] = {}  # stamp -> boxes the pipeline used
         self.updates: dict[int, np.ndarray] = {}  # stamp -> global node of each box
         self.fused: StateGraphMsg | None = None
+        self.fused_graph: Any = None  # self.fused, validated
+        self.rejected = 0  # fused state graphs refused
         self.plan: RearrangementPlanMsg | None = None
         self.result: dict[str, Any] = {}
         self.unshuffle_start_ns = 2**63  # nothing is accepted before the unshuffle has started
@@ -175,6 +177,12 @@ class SimRobot(Node):
             and msg.phase == StateGraphMsg.PHASE_FUSED
             and stamp_to_ns(msg.header.stamp) >= self.unshuffle_start_ns
         ):
+            try:
+                self.fused_graph = state_graph_from_msg(msg)
+            except ValueError as exc:  # a hostile or broken peer: keep waiting for a valid one
+                self.rejected += 1
+                self.get_logger().warning(f"refusing a fused state graph ({self.rejected} so far): {exc}")
+                return
             self.fused = msg
 
     def on_plan(self, msg: RearrangementPlanMsg) -> None:
@@ -285,7 +293,7 @@ class SimRobot(Node):
                 raise TimeoutError(f"no plan for {self.episode_id} within {self.plan_timeout_s:.0f} s")
             rclpy.spin_once(self, timeout_sec=0.05)
         spin_for(self, 0.5)  # the last graph updates
-        fused = state_graph_from_msg(self.fused)
+        fused = self.fused_graph
         boxes: dict[Phase, ViewIndex] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)

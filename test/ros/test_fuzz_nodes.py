@@ -1,13 +1,15 @@
-"""Issue 20, part 6: a fuzz test per perception and reasoning node. Hypothesis draws messages of every type
-the node subscribes to (random field values with their edges, NaN and inf, random sizes, image encodings and
-formats, lying PNG/JPEG headers, stamps that collide so streams pair) and service requests; each goes to a
-real node process. After a few hundred, the node must be alive and answer a valid message.
+"""Issue 20, part 6: a fuzz test per node (perception, reasoning, bag_player, sim_robot). Hypothesis draws
+messages of every type the node subscribes to (random field values with their edges, NaN and inf, random
+sizes, image encodings and formats, lying PNG/JPEG headers, stamps that collide so streams pair) and service
+requests; each goes to a real node process. After a few hundred, the node must be alive and answer a valid
+message (bag_player plays on, sim_robot goes on with its episode).
 
 Bounded in count (FUZZ_MESSAGES per node) and not in time: nothing here asserts a duration.
 """
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -28,25 +30,37 @@ from test.ros.hardening_helpers import (
     raw,
     scene_rgb,
 )
-from test.ros_helpers import RELIABLE
+from test.ros_helpers import RELIABLE, REPO_ROOT, node_command, processes, ros_peer
 
 FUZZ_MESSAGES = 300
 FUZZ_REQUESTS = 40
 VALID = 7_000_000_000  # the valid message's stamp (7 s): the fuzz draws stamps of 0-2 s or random ones
 
 
-def _fuzz(proc: Any, peer: Any, pubs: Sequence[Any], publish: Sequence[tuple[type, str]], count: int) -> None:
-    """Publish `count` hypothesis-drawn messages, each of one of the types of `publish` on its publisher."""
-    drawn = st.one_of([st.tuples(st.just(k), message(kind)) for k, (kind, _) in enumerate(publish)])
+def _fuzz(
+    proc: Any,
+    peer: Any,
+    pubs: Sequence[Any],
+    publish: Sequence[tuple[type, str]],
+    count: int,
+    strategy: Callable[[type], st.SearchStrategy] = message,
+    may_finish: bool = False,
+) -> None:
+    """Publish `count` hypothesis-drawn messages (`strategy(type)`), each of one of the types of `publish` on
+    its publisher. With `may_finish`, a node that exits 0 meanwhile (its run is over) ends the fuzz."""
+    drawn = st.one_of([st.tuples(st.just(k), strategy(kind)) for k, (kind, _) in enumerate(publish)])
 
     @settings(max_examples=count, deadline=None, database=None, derandomize=True,
               phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(drawn)
     def publish(item: tuple[int, Any]) -> None:
         k, msg = item
+        if may_finish and proc.proc.poll() == 0:
+            return
         pubs[k].publish(msg)
         time.sleep(0.002)  # a stream, not one burst that the subscriptions' queues would mostly drop
-        assert_alive(proc)
+        if not (may_finish and proc.proc.poll() == 0):
+            assert_alive(proc)
 
     publish()
 
@@ -177,3 +191,83 @@ def test_fuzz_reasoning_node(node: str, ros_env: dict[str, str], tmp_path: Path)
                 answers.append(answer)
 
         _alive_after(proc, peer, lambda: bool(answers), ask)
+
+
+def test_fuzz_bag_player(ros_env: dict[str, str], tmp_path: Path) -> None:
+    """bag_player paced on csr/graph_updates: drawn GraphUpdates while it waits for answers, then it plays on
+    when the frames are answered."""
+    from csr_msgs.msg import GraphUpdate
+    from sensor_msgs.msg import CompressedImage
+
+    images = "/camera/image_raw/compressed"
+    got: list = []
+    answering = [False]
+    with processes(ros_env, tmp_path) as start, ros_peer(ros_env) as peer:
+        pace = peer.create_publisher(GraphUpdate, "csr/graph_updates", RELIABLE)
+
+        def on_image(msg: CompressedImage) -> None:
+            got.append(msg)
+            if answering[0]:
+                pace.publish(GraphUpdate(header=msg.header))
+
+        peer.create_subscription(CompressedImage, images, on_image, RELIABLE)
+        bag = REPO_ROOT / "bags" / "room200000" / "walkthrough"
+        params = [f"bags:=[{bag}]", f"topics:=[{images}]", f"wait_for:=[{images}=1]", "settle_s:=0.5",
+                  "pace_topic:=csr/graph_updates", "max_in_flight:=2", "pace_timeout_s:=120.0"]  # fmt: skip
+        proc = start("bag_player", node_command("bag_player", *params))
+        assert peer.spin_until(lambda: len(got) >= 2, timeout=60), proc.log()  # the window is full
+        _fuzz(proc, peer, [pace], [(GraphUpdate, "csr/graph_updates")], FUZZ_MESSAGES)
+        peer.spin_until(lambda: False, timeout=0.5)
+        assert_alive(proc)
+        answering[0] = True
+        sent = len(got)
+        pace.publish(GraphUpdate(header=got[-1].header))  # answers every frame sent so far
+        assert peer.spin_until(lambda: len(got) >= sent + 3, timeout=30), proc.log()  # it plays on, paced
+        assert_alive(proc)
+        assert "Traceback" not in proc.log(), proc.log()
+        assert proc.stop() == 0, proc.log()
+
+
+def test_fuzz_sim_robot(ros_env: dict[str, str], tmp_path: Path) -> None:
+    """sim_robot's subscriptions (detections, graph updates, the fused state graph, the plan) get drawn
+    messages while it explores, half of them of its own episode and stamped after its unshuffle's start
+    (what it takes). It finishes exploring, then waits for a valid plan and fused state graph, or executes
+    the (drawn) plan it got and exits 0."""
+    from csr_msgs.msg import DetectionArray, GraphUpdate, RearrangementPlan, StateGraph
+
+    from csr_ros.nodes.common import SNAPSHOT_QOS
+    from csr_ros.sim.record import episode_id_of
+
+    seed = 201000
+    ours = episode_id_of(seed)
+
+    def strategy(kind: type) -> st.SearchStrategy:
+        def own(item: tuple[Any, bool]) -> Any:
+            msg, mine = item
+            if mine and hasattr(msg, "episode_id"):
+                msg.episode_id = ours
+                if kind is StateGraph:
+                    msg.phase = StateGraph.PHASE_FUSED
+                msg.header.stamp.sec = 2**31 - 1  # after the unshuffle's start: taken, when valid
+            return msg
+
+        return st.tuples(message(kind), st.booleans()).map(own)
+
+    publish = [(DetectionArray, "csr/detections"), (GraphUpdate, "csr/graph_updates"),
+               (StateGraph, "csr/state_graph"), (RearrangementPlan, "csr/plan")]  # fmt: skip
+    qos = [RELIABLE, RELIABLE, SNAPSHOT_QOS, SNAPSHOT_QOS]
+    params = [f"room_seed:={seed}", "steps:=20", "rate_hz:=10.0", "image_subscribers:=0",
+              "step_subscribers:=0", "settle_s:=0.0", "plan_timeout_s:=600.0"]  # fmt: skip
+    with processes(ros_env, tmp_path) as start, ros_peer(ros_env) as peer:
+        proc = start("sim_robot", node_command("sim_robot", *params))
+        pubs = [peer.create_publisher(kind, topic, q) for (kind, topic), q in zip(publish, qos, strict=True)]
+        assert peer.wait_connected(*pubs, timeout=60), proc.log()
+        _fuzz(proc, peer, pubs, publish, FUZZ_MESSAGES, strategy, may_finish=True)
+        if proc.proc.poll() is None:
+            proc.wait_for_log(r"unshuffle: \d+ frames published", timeout=120)
+            peer.spin_until(lambda: False, timeout=1.0)
+        if proc.proc.poll() is None:
+            assert "executed" not in proc.log(), proc.log()  # still waiting for a plan
+        assert "Traceback" not in proc.log(), proc.log()
+        assert proc.stop() == 0, proc.log()
+        assert re.search(r"unshuffle: 21 frames published", proc.log()), proc.log()
