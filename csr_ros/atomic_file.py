@@ -23,8 +23,12 @@ def _default_mode() -> int:
 
 
 @contextmanager
-def atomic_write(path: str | os.PathLike[str], mode: str = "wb", **open_kwargs: Any) -> Iterator[IO[Any]]:
-    """Context manager yielding a file object for `path` that is renamed into place on success."""
+def atomic_write(
+    path: str | os.PathLike[str], mode: str = "wb", file_mode: int | None = None, **open_kwargs: Any
+) -> Iterator[IO[Any]]:
+    """Context manager yielding a file object for `path` that is renamed into place on success (permissions
+    `file_mode`, default what the umask gives a new file). The rename replaces the name, never follows a
+    link."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -33,7 +37,7 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb", **open_kwargs: 
             yield handle
             handle.flush()
             os.fsync(handle.fileno())
-        os.chmod(tmp, _default_mode())
+        os.chmod(tmp, _default_mode() if file_mode is None else file_mode)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -14,13 +14,13 @@ import json
 import os
 import re
 import stat
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from csr_ros.atomic_file import atomic_write
 from csr_ros.core.persistence import DEFAULT_MAX_BYTES, FORMAT_NAME, GraphFileError, write_graphs
 from csr_ros.core.phase_map import PhaseMap, load_phase_map, phase_map_graphs
 from csr_ros.core.types import Phase
@@ -116,16 +116,8 @@ class MapStore:
             if not is_graph_file(path) or not mode & stat.S_IWUSR:
                 raise MapNameError(f"map {name!r} exists but is not a writable graph file of ours; kept")
         scene, state, header = phase_map_graphs(phase_map, info)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=self.root)  # created 0600
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                write_graphs(handle, scene, state, header)
-                handle.flush()
-                os.fsync(handle.fileno())
-            os.replace(tmp, path)  # replaces a name in root, never follows a link
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_write(path, file_mode=0o600) as handle:
+            write_graphs(handle, scene, state, header)
         return path
 
     def load(self, name: str) -> tuple[PhaseMap, dict[str, Any]]:
