@@ -40,7 +40,6 @@ class DepthSegmentation:
     max_size_m: float = 2.0
     max_image_fraction: float = 0.5  # a piece larger than this share of the frame is background
     nms_iou: float = 0.7
-    colour_edge: float = 0.0  # Lab distance of a colour edge that also cuts clusters (0: depth only)
     seed: int = 0
 
 
@@ -83,35 +82,24 @@ def _best_plane(
     return np.append(normal, offset), inliers
 
 
-def _boxes_of(mask: np.ndarray, config: DepthSegmentation) -> list[tuple[np.ndarray, float, int]]:
-    """(box x0 y0 x1 y1, fill ratio, label pixels) of each 8-connected component of a mask."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+def _boxes_of(mask: np.ndarray, config: DepthSegmentation) -> list[tuple[np.ndarray, float]]:
+    """(box x0 y0 x1 y1, fill ratio) of each 8-connected component of a mask."""
+    count, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     out = []
     for label in range(1, count):
         x, y, w, h, area = stats[label]
         if area >= config.min_area:
-            out.append((np.array([x, y, x + w, y + h], np.float32), area / float(w * h), label))
+            out.append((np.array([x, y, x + w, y + h], np.float32), area / float(w * h)))
     return out
-
-
-def colour_edges(rgb: np.ndarray, threshold: float) -> np.ndarray:
-    """Pixels where the colour changes by more than `threshold` (Lab distance) to the right or below."""
-    lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
-    edges = np.zeros(rgb.shape[:2], bool)
-    edges[:, 1:] |= np.linalg.norm(np.diff(lab, axis=1), axis=-1) > threshold
-    edges[1:] |= np.linalg.norm(np.diff(lab, axis=0), axis=-1) > threshold
-    return edges
 
 
 def depth_proposals(
     depth: np.ndarray,
     k: np.ndarray,
     config: DepthSegmentation = DepthSegmentation(),
-    rgb: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(boxes (n, 4) float32 pixels, scores (n,) float32, best first) of the object-like pieces of a depth
-    image (metres, planar, 0 = no reading) seen through the pinhole K; with the aligned RGB, each cluster is
-    also cut at colour edges (two touching objects at one depth), both versions proposed."""
+    image (metres, planar, 0 = no reading) seen through the pinhole K."""
     depth = np.nan_to_num(np.asarray(depth, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     h, w = depth.shape
     valid = depth > 0
@@ -126,14 +114,9 @@ def depth_proposals(
     edges[:, 1:] |= np.abs(np.diff(depth, axis=1)) > np.minimum(join[:, 1:], join[:, :-1])
     edges[1:] |= np.abs(np.diff(depth, axis=0)) > np.minimum(join[1:], join[:-1])
     remaining = valid & ~edges
-    cuts = colour_edges(rgb, config.colour_edge) if rgb is not None and config.colour_edge > 0 else None
-
-    def pieces(mask: np.ndarray) -> list[tuple[np.ndarray, float, int]]:
-        return _boxes_of(mask, config) + ([] if cuts is None else _boxes_of(mask & ~cuts, config))
-
     # The clusters after each plane removal (a hierarchy: an object and the receptacle under it, then the
     # object alone once the receptacle's top is gone), and each removed plane's own pieces.
-    candidates = pieces(remaining)
+    candidates = _boxes_of(remaining, config)
     for _ in range(config.max_planes):
         idx = np.flatnonzero(remaining)
         if len(idx) < config.min_area:
@@ -146,9 +129,9 @@ def depth_proposals(
         mask[idx[found[1]]] = True
         mask = mask.reshape(h, w)
         remaining &= ~mask
-        candidates += pieces(mask) + pieces(remaining)
+        candidates += _boxes_of(mask, config) + _boxes_of(remaining, config)
     boxes, scores = [], []
-    for box, fill, _ in candidates:
+    for box, fill in candidates:
         x0, y0, x1, y1 = box.astype(int)
         if (x1 - x0) * (y1 - y0) > config.max_image_fraction * h * w:
             continue
