@@ -19,7 +19,7 @@ from __future__ import annotations
 import importlib
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Container, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +76,18 @@ def depth_topics(topics: dict[str, str]) -> list[str]:
         for t, m in topics.items()
         if m.startswith("sensor_msgs/msg/") and "Image" in m and _is_depth_topic(t)
     ]
+
+
+def skipped_slots(step_stamps: list[int], chosen: Container[int], first: int) -> list[tuple[int, int]]:
+    """(stamp, length to the next step) of each step at or after `first` that is left out: the bag's clock
+    jumps over these slots when only the chosen steps are resent."""
+    return [(s, nxt - s) for s, nxt in zip(step_stamps, step_stamps[1:], strict=False)
+            if s not in chosen and s >= first]  # fmt: skip
+
+
+def clock_cut(slots: list[tuple[int, int]], stamp_ns: int) -> int:
+    """The bag-clock time (ns) cut before `stamp_ns`: the skipped slots that start before it."""
+    return sum(length for s, length in slots if s < stamp_ns)
 
 
 class BagPlayer(Node):
@@ -271,9 +283,7 @@ class BagPlayer(Node):
             chosen: dict[int, int] | None = None
             if self.selects_steps:
                 chosen, step_stamps = self._chosen_steps(bag)
-                # The bag's clock jumps over the steps left out: each one's slot (to the next step) is cut.
-                slots = [(s, nxt - s) for s, nxt in zip(step_stamps, step_stamps[1:], strict=False)
-                         if s not in chosen and s >= first]  # fmt: skip
+                slots = skipped_slots(step_stamps, chosen, first)
                 classes = {t: message_class(bag.topics[t]) for t in wanted}
                 skipped = 0
             wall0 = started = time.monotonic()
@@ -294,7 +304,7 @@ class BagPlayer(Node):
                     if header is None or stamp_to_ns(header.stamp) not in chosen:
                         skipped += 1
                         continue
-                    cut = sum(length for s, length in slots if s < message.timestamp_ns)
+                    cut = clock_cut(slots, message.timestamp_ns)
                 if paced_cls is not None and message.topic == paced:
                     wall0 += self._wait_for_window(room=True)  # the bag's clock stops meanwhile
                 due = wall0 + (message.timestamp_ns - cut - first) / 1e9 / self.rate

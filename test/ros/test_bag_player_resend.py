@@ -47,12 +47,28 @@ def test_player_resends_only_the_chosen_steps(
     stamps = [stamp_to_ns(m.header.stamp) for m in got[STEPS]]
     assert [stamp_to_ns(m.header.stamp) for m in got[IMAGES]] == stamps
     assert [stamp_to_ns(m.header.stamp) for m in got[DEPTH]] == stamps
-    # 6 topics, one message each per step. The clock skips the steps left out: played in place, the last
-    # chosen step would come 28 s / 5 = 5.6 s after the first one.
-    finished = re.search(rf"finished {BAG}: (\d+) messages \((\d+) messages .* in ([\d.]+) s", log)
+    # 6 topics, one message each per step.
+    finished = re.search(rf"finished {BAG}: (\d+) messages \((\d+) messages", log)
     assert finished is not None, log
     assert (int(finished[1]), int(finished[2])) == (6 * len(expected), 6 * (151 - len(expected))), log
-    assert float(finished[3]) < 4.0, log
+
+
+def test_the_bag_clock_jumps_over_the_steps_left_out() -> None:
+    """The schedule, not the wall clock (a loaded machine plays late): each chosen step is due one period
+    after the chosen step before it when the steps between were left out, at its own offset otherwise."""
+    from csr_ros.bag.reader import read_episode
+    from csr_ros.nodes.bag_player import clock_cut, skipped_slots
+
+    stamps = [s.stamp_ns for s in read_episode(BAG).steps]
+    period, first = stamps[1] - stamps[0], stamps[0]
+    for chosen_steps in ([146, 147, 148, 149, 150], [3, 7, 8, 140]):
+        chosen = {stamps[k]: k for k in chosen_steps}
+        slots = skipped_slots(stamps, chosen, first)
+        due = [stamps[k] - clock_cut(slots, stamps[k]) - first for k in chosen_steps]
+        assert due[0] == 0  # the first chosen step plays at once
+        assert all(b - a == period for a, b in zip(due, due[1:], strict=False)), due
+    everything = skipped_slots(stamps, dict.fromkeys(stamps), first)
+    assert everything == [] and clock_cut(everything, stamps[-1]) == 0  # nothing left out: nothing cut
 
 
 def test_player_refuses_a_negative_from_step(ros_env: dict[str, str], tmp_path: Path) -> None:
