@@ -40,6 +40,9 @@ class DepthSegmentation:
     max_size_m: float = 2.0
     max_image_fraction: float = 0.5  # a piece larger than this share of the frame is background
     nms_iou: float = 0.7
+    max_depth_m: float = (
+        100.0  # farther readings are holes: no depth camera reaches them (keeps the math finite)
+    )
     seed: int = 0
 
 
@@ -101,6 +104,7 @@ def depth_proposals(
     """(boxes (n, 4) float32 pixels, scores (n,) float32, best first) of the object-like pieces of a depth
     image (metres, planar, 0 = no reading) seen through the pinhole K."""
     depth = np.nan_to_num(np.asarray(depth, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    depth[depth > config.max_depth_m] = 0.0
     h, w = depth.shape
     valid = depth > 0
     if valid.sum() < config.min_area:

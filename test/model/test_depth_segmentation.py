@@ -86,3 +86,22 @@ def test_the_depth_backend_finds_boxes_in_recorded_frames_and_none_without_depth
     found = [len(detector(step, intrinsics)[0]) for step in phase.steps[:60:6]]
     assert sum(n > 0 for n in found) >= 8 and max(found) <= DetectionConfig().max_detections, found
     assert len(detector(phase.steps[0])[0]) == 0  # no K: the depth backend has nothing to go on
+
+
+def test_any_depth_image_a_peer_can_send_gives_boxes_inside_the_frame() -> None:
+    """Hostile or broken depth (NaN, inf, negative, huge, constant, noise) never raises and never boxes
+    outside the image."""
+    rng = np.random.default_rng(3)
+    cases = [
+        rng.uniform(-5, 50, (120, 160)).astype(np.float32),
+        np.full((120, 160), 1e30, np.float32),
+        np.where(rng.random((120, 160)) < 0.5, np.nan, 1.0).astype(np.float32),
+        np.full((120, 160), -1.0, np.float32),
+        rng.choice([0.0, np.inf, 2.0], size=(120, 160)).astype(np.float32),
+        np.zeros((1, 1), np.float32),
+    ]
+    for depth in cases:
+        boxes, scores = depth_proposals(depth, K)
+        h, w = depth.shape
+        assert len(boxes) == len(scores) and np.isfinite(scores).all()
+        assert ((boxes[:, 0] >= 0) & (boxes[:, 1] >= 0) & (boxes[:, 2] <= w) & (boxes[:, 3] <= h)).all()
