@@ -18,6 +18,10 @@ PIPELINE = ("detector", "encoder", "graph_builder", "change_detector", "planner"
 OPTIONAL = ("annotator",)
 PLAYER = "bag_player"
 PACE_TOPIC = "csr/graph_updates"  # the last per-frame output: a frame is done once its graph update is out
+# Paced, the player waits for the pipeline, so the graph builder may too: a step waits this long for its
+# local graph (not the live default, 10 s) before it goes in without features. A loaded 2-core machine
+# took more than 10 s for one encoder frame.
+PACED_PAIR_TIMEOUT_S = 120.0
 
 
 @dataclass
@@ -42,6 +46,14 @@ def node_command(node: str, params_file: Path | None, overrides: Sequence[str] =
 def pace_params(max_in_flight: int) -> list[str]:
     """The bag_player parameters that pace it by the graph updates (none for 0)."""
     return [f"pace_topic:={PACE_TOPIC}", f"max_in_flight:={max_in_flight}"] if max_in_flight else []
+
+
+def paced_builder_params(max_in_flight: int, overrides: Sequence[str] = ()) -> list[str]:
+    """The graph_builder parameters of a paced run (none for 0): the longer pair timeout, unless the
+    overrides set one."""
+    if not max_in_flight or any(o.startswith("pair_timeout_s:=") for o in overrides):
+        return []
+    return [f"pair_timeout_s:={PACED_PAIR_TIMEOUT_S}"]
 
 
 class Launcher:

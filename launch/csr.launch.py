@@ -8,7 +8,8 @@ in the venv, where `launch` is not installed: every node of csr_ros.processes.PI
 one (OPTIONAL: the annotator) set to true, runs with the parameter file (default: the installed
 config/csr.yaml). With bags (a YAML list), the bag_player replays them once the pipeline's image and
 agent-step subscriptions are matched, at `rate`; pace:=N makes it wait for csr/graph_updates as
-`csr_launch --pace N` does (at most N frames without their graph update). For example:
+`csr_launch --pace N` does (at most N frames without their graph update, and the graph_builder waits
+longer for a frame's local graph). For example:
 
     cd install/csr_ros/share/csr_ros && ros2 launch csr_ros csr.launch.py pace:=2 \\
         bags:="[bags/room200000/walkthrough, bags/room200000/unshuffle]"
@@ -16,13 +17,13 @@ agent-step subscriptions are matched, at `rate`; pace:=N makes it wait for csr/g
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.conditions import IfCondition
+from launch.conditions import IfCondition, UnlessCondition
 from launch.substitutions import LaunchConfiguration, PathJoinSubstitution, PythonExpression
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
 from csr_ros.config import DEFAULT_CONFIG_NAME
-from csr_ros.processes import OPTIONAL, PACE_TOPIC, PIPELINE, PLAYER
+from csr_ros.processes import OPTIONAL, PACE_TOPIC, PACED_PAIR_TIMEOUT_S, PIPELINE, PLAYER
 
 PACKAGE = "csr_ros"
 # The pipeline's subscribers the bag_player waits for before it plays (as csr_launch counts them).
@@ -52,10 +53,19 @@ def generate_launch_description() -> LaunchDescription:
         ),
         *[DeclareLaunchArgument(n, default_value="false", description=f"start {n} too") for n in OPTIONAL],
     ]
+    paced = PythonExpression([pace, " > 0"])
     nodes = [
-        Node(package=PACKAGE, executable=name, name=name, parameters=[params], output="screen")
+        Node(package=PACKAGE, executable=name, name=name, parameters=[params], output="screen",
+             condition=UnlessCondition(paced) if name == "graph_builder" else None)
         for name in PIPELINE
-    ]
+    ]  # fmt: skip
+    # Paced, the graph_builder waits as long as csr_launch --pace makes it wait for a frame's local graph.
+    nodes.append(
+        Node(
+            package=PACKAGE, executable="graph_builder", name="graph_builder", output="screen",
+            parameters=[params, {"pair_timeout_s": PACED_PAIR_TIMEOUT_S}], condition=IfCondition(paced),
+        )
+    )  # fmt: skip
     nodes += [
         Node(
             package=PACKAGE, executable=name, name=name, parameters=[params], output="screen",

@@ -68,10 +68,11 @@ def through_ros(
     recorder = [sys.executable, "-m", "csr_ros.tools.echo", *TOPICS, "--record", str(recording), "--quiet"]
     launcher = processes.Launcher()
     params = default_config_path()
+    builder = processes.paced_builder_params(pace)
     specs = [
         processes.ProcessSpec("detector", processes.node_command("detector", params)),
         processes.ProcessSpec("encoder", processes.node_command("encoder", params, [f"threads:={threads}"])),
-        processes.ProcessSpec("graph_builder", processes.node_command("graph_builder", params)),
+        processes.ProcessSpec("graph_builder", processes.node_command("graph_builder", params, builder)),
         processes.ProcessSpec("recorder", recorder),
     ]
     wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1]"

@@ -10,7 +10,8 @@ with its name in front. The bag_player starts last and waits until the pipeline 
 every process cleanly (SIGINT, then SIGKILL after --stop-timeout) on Ctrl-C, when a process dies (exit code:
 that process's), or after the bag ended: once the --until process exits, or --drain-timeout later.
 With --pace N the frame source (bag_player or sim_robot) also waits for the graph builder: at most N frames
-are out without their graph update, so a slow CPU merges every frame instead of dropping some.
+are out without their graph update, so a slow CPU merges every frame instead of dropping some (and the
+graph_builder waits up to 120 s, not 10, for a frame's local graph: its pair_timeout_s, unless --set).
 Exit codes: 0 done, 130 interrupted, else the code of the process that failed.
 """
 
@@ -31,6 +32,7 @@ from csr_ros.processes import (
     ProcessSpec,
     node_command,
     pace_params,
+    paced_builder_params,
     run,
 )
 
@@ -98,6 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"[csr_launch] error: {exc}", file=sys.stderr)
         return 2
+    builder = overrides.get("graph_builder", [])
+    overrides["graph_builder"] = paced_builder_params(args.pace, builder) + builder
     specs = [ProcessSpec(n, node_command(n, params, overrides.get(n, ()))) for n in args.nodes]
     for extra in args.extra:
         name, _, command = extra.partition("=")

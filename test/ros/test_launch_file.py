@@ -15,14 +15,21 @@ from typing import Any
 import pytest
 
 from csr_ros.config import DEFAULT_CONFIG_NAME
-from csr_ros.processes import OPTIONAL, PACE_TOPIC, PIPELINE, PLAYER
+from csr_ros.processes import (
+    OPTIONAL,
+    PACE_TOPIC,
+    PACED_PAIR_TIMEOUT_S,
+    PIPELINE,
+    PLAYER,
+    paced_builder_params,
+)
 from test.ros_helpers import REPO_ROOT
 
 LAUNCH_FILE = REPO_ROOT / "launch" / "csr.launch.py"
 LAUNCH_API = {
     "launch": ["LaunchDescription"],
     "launch.actions": ["DeclareLaunchArgument"],
-    "launch.conditions": ["IfCondition"],
+    "launch.conditions": ["IfCondition", "UnlessCondition"],
     "launch.substitutions": ["LaunchConfiguration", "PathJoinSubstitution", "PythonExpression"],
     "launch_ros.actions": ["Node"],
     "launch_ros.substitutions": ["FindPackageShare"],
@@ -43,6 +50,7 @@ def test_the_launch_file_uses_the_standard_api_and_csr_launchs_node_lists() -> N
     assert imported == {(m, name) for m, names in LAUNCH_API.items() for name in names} | {
         ("csr_ros.config", "DEFAULT_CONFIG_NAME"),
         ("csr_ros.processes", "OPTIONAL"), ("csr_ros.processes", "PACE_TOPIC"),
+        ("csr_ros.processes", "PACED_PAIR_TIMEOUT_S"),
         ("csr_ros.processes", "PIPELINE"), ("csr_ros.processes", "PLAYER"),
     }  # fmt: skip
     functions = [n.name for n in tree.body if isinstance(n, ast.FunctionDef)]
@@ -88,6 +96,11 @@ def test_the_launch_file_starts_csr_launchs_nodes_with_the_shipped_parameter_fil
     assert (type(share).__name__, share.args) == ("FindPackageShare", ("csr_ros",))
     assert rest == ["config", DEFAULT_CONFIG_NAME]  # share/csr_ros/config/csr.yaml, as csr_launch's default
 
+    builders = [n.kwargs for n in of_type(description, "Node") if n.kwargs["executable"] == "graph_builder"]
+    # One graph_builder runs: the live one unless paced, the paced one (longer pair timeout) if paced.
+    assert sorted(type(b["condition"]).__name__ for b in builders) == ["IfCondition", "UnlessCondition"]
+    paced = next(b for b in builders if type(b["condition"]).__name__ == "IfCondition")
+    assert paced["parameters"][1] == {"pair_timeout_s": PACED_PAIR_TIMEOUT_S}
     nodes = {n.kwargs["executable"]: n.kwargs for n in of_type(description, "Node")}
     assert set(nodes) == {*PIPELINE, *OPTIONAL, PLAYER}  # what csr_launch can start (sim_robot aside)
     scripts = console_scripts()
@@ -106,3 +119,9 @@ def test_the_launch_file_starts_csr_launchs_nodes_with_the_shipped_parameter_fil
 def test_the_launch_file_is_installed_to_share_csr_ros_launch() -> None:
     installed = [str(f) for f in distribution("csr_ros").files or []]
     assert any(f.endswith("share/csr_ros/launch/csr.launch.py") for f in installed), "make setup installs it"
+
+
+def test_csr_launch_paces_the_graph_builder_unless_told_otherwise() -> None:
+    assert paced_builder_params(0) == []
+    assert paced_builder_params(2) == [f"pair_timeout_s:={PACED_PAIR_TIMEOUT_S}"]
+    assert paced_builder_params(2, ["pair_timeout_s:=3.0"]) == []  # the user's --set wins
