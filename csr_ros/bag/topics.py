@@ -18,7 +18,7 @@ A bag holds up to six topics, one message of each per step, all sharing one head
   - ``"none"``: no depth topic.
   Both forms hold millimetres (uint16), 0 = no reading; csr_ros.bag.reader.decode_depth reads them (and
   32FC1 metres) back;
-- ``/camera/pose`` (``camera_pose=True``, default): geometry_msgs/msg/PoseStamped, frame_id ``"room"``, the
+- ``/camera/pose`` (``camera_pose=True``, default): geometry_msgs/msg/PoseStamped, frame_id ``"map"``, the
   pose of the camera optical frame (frame_id ``"camera"``: x right, y down, z forward, REP 103) in the room
   frame (csr_ros.sim.world.optical_pose), quaternion x, y, z, w;
 - ``/camera/camera_info``: sensor_msgs/msg/CameraInfo, pinhole from the field of view, plumb_bob with zero

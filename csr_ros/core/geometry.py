@@ -43,8 +43,9 @@ __all__ = [
     "views_seeing",
 ]
 
-# The frame_id of camera poses and of every 3D position (the simulator's room frame, z up).
-ROOM_FRAME_ID = "room"
+# The frame_id of camera poses and of every 3D position: the room (the simulator's room frame, z up; an
+# imported sequence's world frame), called `map` as REP 105 names the world-fixed frame.
+ROOM_FRAME_ID = "map"
 # Rotation blocks further than this from orthonormal are rejected (float32 messages carry ~1e-7).
 _ROTATION_TOL = 1e-3
 

@@ -51,7 +51,7 @@ def _messages(  # noqa: ANN202
     t = np.eye(4)
     t[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     t[:3, 3] = (0.0, 0.0, 1.5)
-    pose = PoseStamped(header=_header(stamp_ns, "room"), pose=camera_pose_to_msg(t))
+    pose = PoseStamped(header=_header(stamp_ns, "map"), pose=camera_pose_to_msg(t))
     if bad_pose:
         pose.pose.orientation.w = float("nan")
     return image, gt, depth, pose
@@ -116,7 +116,7 @@ def test_boxes_are_lifted_with_depth_pose_and_camera_info(detector_peer) -> None
     assert (det.position.x, det.position.y, det.position.z) == pytest.approx((2.0, 0.0, 1.5), abs=0.01)
     assert det.extent == pytest.approx(np.hypot(40 * 2 / F, 40 * 2 / F), rel=1e-3)
     view = got[0].view
-    assert view.valid and view.frame_id == "room" and view.depth_grid_width == 32
+    assert view.valid and view.frame_id == "map" and view.depth_grid_width == 32
     assert set(np.asarray(view.depth_mm).tolist()) == {2000}
     # Bad depth and a bad pose: the frame still goes out, in 2D, with one log line each; the node goes on.
     _send(peer, pubs, _messages(2_000_000_000, corrupt_depth=True))

@@ -110,7 +110,7 @@ def local_graphs(draw: Any, sane: bool = False) -> Any:
                          image_height=draw(st.sampled_from([0, 224, U32])))  # fmt: skip
     if draw(st.booleans()) and not sane:
         view = det.view
-        view.valid, view.frame_id = True, draw(st.sampled_from(["room", ""]))
+        view.valid, view.frame_id = True, draw(st.sampled_from(["map", "room", ""]))
         view.fx, view.fy, view.cx, view.cy = draw(doubles), draw(doubles), draw(doubles), draw(doubles)
         view.width, view.height = draw(st.sampled_from([0, 224, U32])), draw(st.sampled_from([0, 224, U32]))
         view.depth_grid_width, view.depth_grid_height = draw(st.integers(0, 65)), draw(st.integers(0, 65))

@@ -69,7 +69,7 @@ def test_sim_robot_publishes_depth_pose_and_camera_info_with_the_image_stamp(
         assert depth.shape == (224, 224) and depth.dtype == np.float32 and (depth > 0).mean() > 0.5
         assert msg.header.frame_id == "camera"
         pose = got["pose"][stamp]
-        assert pose.header.frame_id == "room"
+        assert pose.header.frame_id == "map"
         t = decode_camera_pose(pose)
         np.testing.assert_allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-9)
         assert t[2, 3] == pytest.approx(1.5)  # the eye height

@@ -248,4 +248,4 @@ def test_independent_mcap_reader_sees_the_new_topics(bags: dict[str, Path]) -> N
     assert len(seen[COMPRESSED_DEPTH_TOPIC]) == 3 and len(seen[CAMERA_POSE_TOPIC]) == 3
     depth = seen[COMPRESSED_DEPTH_TOPIC][0]
     assert depth.format == COMPRESSED_DEPTH_FORMAT and bytes(depth.data)[12:16] == b"\x89PNG"
-    assert seen[CAMERA_POSE_TOPIC][0].header.frame_id == "room"
+    assert seen[CAMERA_POSE_TOPIC][0].header.frame_id == "map"

@@ -253,7 +253,7 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
             np.testing.assert_array_equal(mm, np.rint(obs.depth * 1000).astype(np.uint16))
         if topics.CAMERA_POSE_TOPIC in decoded:
             pose = decoded[topics.CAMERA_POSE_TOPIC]
-            assert pose.header.frame_id == "room"
+            assert pose.header.frame_id == "map"
             p, q = pose.pose.position, pose.pose.orientation
             np.testing.assert_allclose([p.x, p.y, p.z], obs.camera_pose[:3, 3])
             x, y, z, w = q.x, q.y, q.z, q.w
