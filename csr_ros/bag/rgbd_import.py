@@ -11,10 +11,15 @@ Formats:
   within 20 ms, and a frame with neither is left out. The world frame is the motion capture's: z points up.
   TUM folders carry no K: give one, or the ROS default of the TUM site (fx = fy = 525, c = (319.5, 239.5)).
 
+The map frame. Camera poses are written in frame `map`, which is z up as REP 103 asks and as the simulator's
+room is: a world whose up axis is -y (7-Scenes) is turned by MAP_FROM_WORLD (map x = world x, map y = world
+z, map z = -world y); a z-up world is kept as it is. So the floor plane is the map's x-y for every source,
+and the AgentPose, the 3D node positions and the planner's target poses all live in one z-up frame.
+
 What the AgentStep means for real data. There are no ground-truth boxes (the detections topic is empty), no
-grid actions and no simulator pose. The step's pose is the camera's, put on the floor plane of the world
-frame (`up`): x and y are the camera's position along the two floor axes, yaw_deg its heading about the up
-axis and horizon_deg its pitch, positive looking down. The action is "" (no grid action) and always
+grid actions and no simulator pose. The step's pose is the camera's, put on the floor plane of the map: x
+and y are the camera's position, yaw_deg its heading about z and horizon_deg its pitch, positive looking
+down. The action is "" (no grid action) and always
 succeeds, so the state graph records each pose as a state but no transitions between them: a plan over it
 has no grid path, only the camera poses that saw each object.
 """
@@ -45,6 +50,7 @@ __all__ = [
     "detect_format",
     "import_sequence",
     "load_frame",
+    "map_pose",
     "read_7scenes",
     "read_sequence",
     "read_tum",
@@ -53,6 +59,11 @@ __all__ = [
 FORMATS = ("7scenes", "tum")
 DEPTH_SCALE = {"7scenes": 1000.0, "tum": 5000.0}  # depth units per metre
 UP_AXIS = {"7scenes": "-y", "tum": "+z"}
+# The z-up map frame from a world with this up axis (a proper rotation: map z = the world's up).
+MAP_FROM_WORLD = {
+    "-y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
+    "+z": np.eye(3),
+}
 TUM_DEFAULT_K = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
 TUM_MAX_DT_S = 0.02
 INVALID_DEPTH = (0, 65535)  # no reading in 7-Scenes and TUM
@@ -272,6 +283,15 @@ def agent_pose(t_world_camera: np.ndarray, up: str) -> AgentPose:
     return AgentPose(float(p[floor[0]]), float(p[floor[1]]), yaw, horizon)
 
 
+def map_pose(t_world_camera: np.ndarray, up: str) -> np.ndarray:
+    """The camera-to-map pose (z up) of a camera-to-world pose in a world whose up axis is `up`."""
+    if up not in MAP_FROM_WORLD:
+        raise ValueError(f"up must be one of {sorted(MAP_FROM_WORLD)}, got {up!r}")
+    turn = np.eye(4)
+    turn[:3, :3] = MAP_FROM_WORLD[up]
+    return turn @ t_world_camera
+
+
 def import_sequence(
     root: str | Path,
     out: str | Path,
@@ -310,7 +330,8 @@ def import_sequence(
         name = phase.name.lower()
         metadata = {
             "source": sequence.format, "sequence": str(Path(root).resolve()), "real": True, "moved": [],
-            "objects": {}, "frames": [f.name for f in frames], "up": sequence.up,
+            "objects": {}, "frames": [f.name for f in frames], "world_up": sequence.up,
+            "map_from_world": MAP_FROM_WORLD[sequence.up].tolist(),
         }  # fmt: skip
         rgb, depth, source = load_frame(frames[0], sequence.depth_scale, size)
         k = scaled_k(sequence.camera_k, source, (rgb.shape[1], rgb.shape[0]))
@@ -331,10 +352,12 @@ def import_sequence(
 
 
 def _observation(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, up: str, step: int) -> Observation:
-    """A real frame as the bag writer takes a step: no ground-truth boxes, no grid action."""
+    """A real frame as the bag writer takes a step: no ground-truth boxes, no grid action; the pose in the
+    z-up map frame."""
+    pose = map_pose(pose, up)
     return Observation(
         rgb=rgb, boxes=np.zeros((0, 4), np.float32), instance_ids=np.zeros(0, np.int64),
-        pickupable=np.zeros(0, bool), pose=agent_pose(pose, up), step=step, action="", action_success=True,
+        pickupable=np.zeros(0, bool), pose=agent_pose(pose, "+z"), step=step, action="", action_success=True,
         depth=depth, camera_pose=pose,
     )  # fmt: skip
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from csr_ros.bag.rgbd_import import (
     agent_pose,
     frame_range,
     import_sequence,
+    map_pose,
     parse_size,
     read_sequence,
 )
@@ -57,8 +59,12 @@ def test_a_real_7scenes_sequence_imports_with_consistent_depth_poses_and_intrins
     assert walk.metadata["episode"]["real"] is True and walk.metadata["episode"]["moved"] == []
     for k, step in enumerate(walk.steps + unshuffle.steps):
         frame = sequence.frames[k]
-        np.testing.assert_allclose(step.camera_pose, frame.pose, atol=1e-6)
+        # In the z-up map: the same camera, turned so that the world's up (-y) is z.
+        np.testing.assert_allclose(step.camera_pose, map_pose(frame.pose, "-y"), atol=1e-6)
         assert step.pose == pytest.approx(agent_pose(frame.pose, "-y"), abs=1e-5)
+        on_floor = agent_pose(step.camera_pose, "+z")
+        np.testing.assert_allclose(dataclasses.astuple(step.pose), dataclasses.astuple(on_floor), atol=1e-6)
+        assert step.camera_pose[2, 1] < -0.5  # an upright hand-held camera: image down is the map down
         assert step.action in ("", None) and len(step.boxes) == 0
         valid = step.depth[step.depth > 0]
         assert valid.size > 0.5 * step.depth.size and 0.3 < float(np.median(valid)) < 5.0  # metres, not mm
