@@ -8,7 +8,9 @@ reproducible).
 Episode metadata (object poses in both configurations, seeds, ...) goes to ``csr_episode.json`` in the bag
 directory (written atomically after the bag is closed), and the same JSON, compact, is stored in
 metadata.yaml's ``custom_data`` under the key ``csr_episode`` (rosbag2 keeps custom_data as a string map, and
-rosbags also embeds it in the storage file: the mcap metadata record / the sqlite3 metadata table).
+rosbags also embeds it in the storage file: the mcap metadata record / the sqlite3 metadata table). The
+rosbags Writer is rosbag2_writer.Rosbag2Writer, which makes the bag what rosbag2 Jazzy writes (ros_distro
+jazzy, topic_type_hash on every mcap channel).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 from rosbags.interfaces import Connection
-from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.rosbag2 import StoragePlugin, WriterError
 
 from csr_ros.atomic_file import atomic_write
 from csr_ros.bag.encoding import DEFAULT_JPEG_QUALITY, DEPTH_ENCODING
@@ -38,6 +40,7 @@ from csr_ros.bag.messages import (
     detections_msg,
     image_msg,
 )
+from csr_ros.bag.rosbag2_writer import Rosbag2Writer
 from csr_ros.bag.topics import (
     AGENT_STEP_TOPIC,
     AGENT_STEP_TYPE,
@@ -230,7 +233,7 @@ class EpisodeBagWriter:
         self.image_size: tuple[int, int] | None = None  # (width, height)
         self._ended = False
         self._last_step: int | None = None
-        self._writer: Writer | None = None
+        self._writer: Rosbag2Writer | None = None
         self._connections: dict[str, Connection] = {}
         self._closed = False
         self._types = csr_typestore().types
@@ -264,7 +267,7 @@ class EpisodeBagWriter:
             raise RuntimeError(f"bag writer for {self.path} was already opened")
         _prepare_output(self.path, self.overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        writer = Writer(self.path, version=9, storage_plugin=STORAGES[self.storage])
+        writer = Rosbag2Writer(self.path, storage_plugin=STORAGES[self.storage])
         try:
             writer.open()
         except WriterError as exc:

@@ -4,7 +4,11 @@
 
 A stand-in for `ros2 topic echo` and `ros2 bag record`. The message type of each topic is discovered from the
 graph (so the topic must have a publisher) or given as TOPIC:pkg/msg/Type. Recording writes a rosbag2 (mcap)
-directory with the received CDR bytes, readable by rosbags and by `ros2 bag` on a native install.
+directory with the received CDR bytes, readable by rosbags and by `ros2 bag` on a native install, with what
+`ros2 bag record` stores per topic: the type hash, and as offered_qos_profiles the QoS the topic's publishers
+offer as the graph reports them when csr_echo subscribes (a topic given with its type before it had a
+publisher: when its first message arrives; one that got no message and has no publisher: the subscription's
+own profile).
 """
 
 from __future__ import annotations
@@ -18,12 +22,15 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import StoragePlugin
 
+from csr_ros.bag.rosbag2_writer import Rosbag2Writer
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.nodes.bag_player import message_class
 
@@ -39,6 +46,26 @@ def matching_qos(offered: list[QoSProfile]) -> QoSProfile:
         depth=100,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def _bag_time(duration: Duration) -> QosTime:
+    sec, nsec = divmod(duration.nanoseconds, 1_000_000_000)
+    return QosTime(sec, nsec)
+
+
+def bag_qos(profile: QoSProfile) -> Qos:
+    """An rclpy QoS profile as rosbag2 stores it: rmw's values, infinite as sec 9223372036 nsec 854775807."""
+    return Qos(
+        QosHistory(int(profile.history)),
+        int(profile.depth),
+        QosReliability(int(profile.reliability)),
+        QosDurability(int(profile.durability)),
+        _bag_time(profile.deadline),
+        _bag_time(profile.lifespan),
+        QosLiveliness(int(profile.liveliness)),
+        _bag_time(profile.liveliness_lease_duration),
+        bool(profile.avoid_ros_namespace_conventions),
     )
 
 
@@ -106,12 +133,13 @@ class Echo(Node):
         self.topics = [t.split(":", 1)[0] for t in topics]
         self.counts = dict.fromkeys(self.topics, 0)
         self.quiet = quiet
-        self.writer: Writer | None = None
+        self.writer: Rosbag2Writer | None = None
         self.connections: dict[str, Any] = {}
+        self.subscription_qos: dict[str, tuple[str, QoSProfile]] = {}  # topic -> (type, QoS subscribed with)
         if record is not None:
             if record.exists():
                 raise FileExistsError(f"{record} exists; choose a new directory for the recording")
-            self.writer = Writer(record, version=9, storage_plugin=StoragePlugin.MCAP)
+            self.writer = Rosbag2Writer(record, storage_plugin=StoragePlugin.MCAP)
             self.writer.open()
         self.subscribed: set[str] = set()
         self.create_timer(0.2, self.subscribe_known)
@@ -129,7 +157,9 @@ class Echo(Node):
                 self.get_logger().error(f"{topic}: type {msgtype} is not available here")
                 self.subscribed.add(topic)
                 continue
-            qos = matching_qos([i.qos_profile for i in self.get_publishers_info_by_topic(topic)])
+            offered = [i.qos_profile for i in self.get_publishers_info_by_topic(topic)]
+            qos = matching_qos(offered)
+            self.subscription_qos[topic] = (msgtype, qos)
             self.create_subscription(
                 cls,
                 topic,
@@ -137,21 +167,32 @@ class Echo(Node):
                 qos,
                 raw=True,
             )
-            if self.writer is not None:
-                self.connections[topic] = self.writer.add_connection(
-                    topic, msgtype, typestore=csr_typestore()
-                )
+            if offered:
+                self.add_connection(topic)
             self.subscribed.add(topic)
+
+    def add_connection(self, topic: str) -> Any:
+        """The bag connection of a topic, added with the QoS its publishers offer now (see the docstring)."""
+        if self.writer is None or topic in self.connections:
+            return self.connections.get(topic)
+        msgtype, subscribed = self.subscription_qos[topic]
+        offered = [i.qos_profile for i in self.get_publishers_info_by_topic(topic)] or [subscribed]
+        self.connections[topic] = self.writer.add_connection(
+            topic, msgtype, typestore=csr_typestore(), offered_qos_profiles=[bag_qos(q) for q in offered]
+        )
+        return self.connections[topic]
 
     def on_message(self, topic: str, cls: type, msgtype: str, raw: bytes) -> None:
         self.counts[topic] += 1
         if self.writer is not None:
-            self.writer.write(self.connections[topic], time.time_ns(), raw)
+            self.writer.write(self.add_connection(topic), time.time_ns(), raw)
         if not self.quiet:
             print(f"{topic}: {summarize(deserialize_message(raw, cls))}", flush=True)
 
     def close(self) -> None:
         if self.writer is not None:
+            for topic in self.subscription_qos:  # subscribed topics that got no message are in the bag too
+                self.add_connection(topic)
             self.writer.close()
             self.writer = None
 
