@@ -431,9 +431,13 @@ class EpisodeRunner:
             self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions,
             pickup_positions=pickup, place_positions=place,
         )  # fmt: skip
-        metrics = episode_metrics(
-            episode.poses(Phase.WALKTHROUGH), episode.poses(Phase.UNSHUFFLE), self.env.current_object_poses()
-        )
+        end_poses = self.env.current_object_poses()
+        metrics = episode_metrics(episode.poses(Phase.WALKTHROUGH), episode.poses(Phase.UNSHUFFLE), end_poses)
+        # Where every object ended (position, quaternion w x y z): the episode can be scored again later.
+        out["end_poses"] = {
+            str(i): [round(float(v), 6) for v in (*pose.position, *pose.quaternion)]
+            for i, pose in sorted(end_poses.items())
+        }
         out["execution"] = {k: v for k, v in asdict(execution).items() if k not in ("trace", "poses")}
         out["metrics"] = _metrics_dict(metrics)
         if figure:

@@ -1,10 +1,22 @@
 """RoomR rearrangement metrics on our simulator: per-object energy, Success, %FixedStrict, %Misplaced, %E.
 
-The paper (CSR, Gadre et al. 2022) evaluates with the RoomR benchmark, whose metric code is AI2-THOR's
-ai2thor-rearrangement. This module is our own re-statement of those metrics from their description (3D-box
-IoU with a 0.5 threshold, the distance between corresponding box corners bounded by a 2.0 m barrier), written
-for plain ObjectPose data: no AI2-THOR code is used and the energy formula is ours (see object_energy), so
-values are comparable across runs of this project, not digit-for-digit with AI2-THOR's.
+The paper (CSR, Gadre et al. 2022) evaluates with the RoomR benchmark (Weihs et al., "Visual Room
+Rearrangement", CVPR 2021), whose metric code is AI2-THOR's ai2thor-rearrangement. This module adopts the
+benchmark's definitions, written by us for plain ObjectPose data (no AI2-THOR code is used):
+
+- a pose that moved less than 1 cm (body origin) and turned less than 10 "degrees" by the benchmark's rotation
+  measure (rotation_distance_deg) is unchanged: IoU 1, energy 0, before any box is compared;
+- otherwise the energy is ``0.5 * max(1 - IoU / 0.5, 0) + 0.5 * d``, where d is 0 while the boxes overlap
+  (IoU > 0) and ``min(min corner distance / 2.0 m, 1)`` when they do not (object_energy);
+- an object is misplaced when its energy is > 0, i.e. IoU < 0.5 and not unchanged; Success, %FixedStrict,
+  %Misplaced and %E are counted from that (episode_metrics), as the benchmark's unshuffle task does. The
+  benchmark's ``are_poses_equal`` (IoU strictly > 0.5) only ends its episodes early; no metric uses it.
+
+What still differs, and why: the IoU is exact (a convex-polytope intersection, box_iou_3d) where the
+benchmark samples 13^3 points of one box (off by up to ~0.16); our rooms have no openable or breakable
+objects, so the openness and broken cases of the benchmark's energy never arise; and a held object is parked
+far outside the room (csr_ros.sim.env), so an episode that ends with an object in hand scores it as misplaced
+with energy 1, where AI2-THOR would score the pose of the object in the agent's hand.
 
 Pure numpy/scipy; boxes are (8, 3) corner arrays in the room frame (ObjectPose.box_corners).
 """
@@ -17,11 +29,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
+from scipy.spatial.transform import Rotation
 
 from csr_ros.sim.types import ObjectPose
 
 DEFAULT_MIN_IOU = 0.5
 DEFAULT_POSITION_BARRIER_M = 2.0
+# The benchmark's "unchanged pose" rule: moved less than this (m) and turned less than this (its measure).
+UNCHANGED_POSITION_M = 0.01
+UNCHANGED_ROTATION_DEG = 10.0
 # Boxes thinner than this (relative to their size) are degenerate; overlaps thinner than this count as none.
 _RELATIVE_EPS = 1e-9
 
@@ -97,12 +113,60 @@ def box_iou_3d(corners_a: np.ndarray, corners_b: np.ndarray) -> float:
     return float(np.clip(intersection / union, 0.0, 1.0))
 
 
+def rotation_distance_deg(quaternion_a: np.ndarray, quaternion_b: np.ndarray) -> float:
+    """The benchmark's rotation distance between two orientations (quaternions w, x, y, z), in its "degrees".
+
+    As allenact's ``IThorEnvironment.angle_between_rotations``, which RoomR's unchanged-pose rule uses: the L1
+    norm of the rotation vector of ``R_a R_b^-1``, times 180 / (2 pi). For a turn about one coordinate axis
+    (e.g. a yaw) that is HALF the turn angle in degrees, so the rule's "10 degrees" lets a single-axis turn
+    of up to 20 degrees count as unchanged; about an oblique axis it is up to sqrt(3) / 2 of the angle. The
+    L1 norm does not change under a signed permutation of the axes, so AI2-THOR's y-up frame gives the same
+    value.
+    """
+    a = Rotation.from_quat(np.roll(np.asarray(quaternion_a, dtype=np.float64), -1))
+    b = Rotation.from_quat(np.roll(np.asarray(quaternion_b, dtype=np.float64), -1))
+    return float(np.abs((a * b.inv()).as_rotvec()).sum() * 180.0 / (2.0 * np.pi))
+
+
+def _is_unchanged(position_distance_m: float, rotation_distance: float) -> bool:
+    return position_distance_m < UNCHANGED_POSITION_M and rotation_distance < UNCHANGED_ROTATION_DEG
+
+
+def _position_distance(goal: ObjectPose, current: ObjectPose) -> float:
+    return float(
+        np.linalg.norm(np.asarray(goal.position, np.float64) - np.asarray(current.position, np.float64))
+    )
+
+
+def pose_unchanged(goal: ObjectPose, current: ObjectPose) -> bool:
+    """The benchmark's short cut: moved < 1 cm and turned < 10 (rotation_distance_deg) is unchanged."""
+    return _is_unchanged(
+        _position_distance(goal, current), rotation_distance_deg(goal.quaternion, current.quaternion)
+    )
+
+
+def min_corner_distance(corners_a: np.ndarray, corners_b: np.ndarray) -> float:
+    """Smallest distance between any corner of one box and any corner of the other (8 x 8 pairs), in m."""
+    a = np.asarray(corners_a, dtype=np.float64)
+    b = np.asarray(corners_b, dtype=np.float64)
+    return float(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2).min())
+
+
 @dataclass(frozen=True)
 class PoseDifference:
-    """How far an object is from its goal: box IoU, mean corner distance (m) and the resulting energy."""
+    """How far an object is from its goal, as RoomR's energy sees it (see object_energy).
 
+    unchanged: the 1 cm / 10 degree rule held (then iou is 1.0 and no box was compared, as in the benchmark);
+    iou: the exact 3D-box IoU otherwise; position_distance_m: between the body origins;
+    rotation_distance_deg: the benchmark's measure (rotation_distance_deg); min_corner_distance_m: the
+    smallest corner-to-corner distance of the two boxes (used only when iou is 0); energy: in [0, 1].
+    """
+
+    unchanged: bool
     iou: float
-    mean_corner_distance_m: float
+    position_distance_m: float
+    rotation_distance_deg: float
+    min_corner_distance_m: float
     energy: float
 
 
@@ -112,22 +176,21 @@ def pose_difference(
     min_iou: float = DEFAULT_MIN_IOU,
     position_barrier_m: float = DEFAULT_POSITION_BARRIER_M,
 ) -> PoseDifference:
-    """IoU, mean corner distance and energy of ``current`` against ``goal`` (see object_energy)."""
+    """Unchanged flag, IoU, distances and energy of ``current`` against ``goal`` (see object_energy)."""
     if not 0.0 < min_iou <= 1.0:
         raise ValueError(f"min_iou must be in (0, 1], got {min_iou}")
     if not position_barrier_m > 0.0:
         raise ValueError(f"position_barrier_m must be > 0, got {position_barrier_m}")
+    position = _position_distance(goal, current)
+    rotation = rotation_distance_deg(goal.quaternion, current.quaternion)
+    corner = min_corner_distance(goal.box_corners, current.box_corners)
+    if _is_unchanged(position, rotation):
+        return PoseDifference(True, 1.0, position, rotation, corner, 0.0)
     iou = box_iou_3d(goal.box_corners, current.box_corners)
-    goal_corners = np.asarray(goal.box_corners, dtype=np.float64)
-    current_corners = np.asarray(current.box_corners, dtype=np.float64)
-    # Corner i of one box corresponds to corner i of the other (same object, same corner order), so a turned
-    # object is far from its goal even when its box overlaps the goal box.
-    distance = float(np.linalg.norm(goal_corners - current_corners, axis=1).mean())
-    if iou >= min_iou:
-        energy = 0.0
-    else:
-        energy = 0.5 * (1.0 - iou) + 0.5 * min(1.0, distance / position_barrier_m)
-    return PoseDifference(iou=iou, mean_corner_distance_m=distance, energy=float(energy))
+    iou_energy = max(1.0 - iou / min_iou, 0.0)
+    distance_energy = 0.0 if iou > 0.0 else min(corner / position_barrier_m, 1.0)
+    energy = 0.5 * iou_energy + 0.5 * distance_energy
+    return PoseDifference(False, iou, position, rotation, corner, float(energy))
 
 
 def object_energy(
@@ -136,20 +199,29 @@ def object_energy(
     min_iou: float = DEFAULT_MIN_IOU,
     position_barrier_m: float = DEFAULT_POSITION_BARRIER_M,
 ) -> float:
-    """Energy in [0, 1] of an object's current pose against its goal pose; 0 means "in place".
+    """RoomR's energy in [0, 1] of an object's current pose against its goal pose; 0 means "in place".
 
-    RoomR's ingredients (ai2thor-rearrangement), re-stated by us: an object whose 3D box overlaps its goal
-    box with IoU >= min_iou (0.5) has energy 0. Otherwise the energy is
-    ``0.5 * (1 - IoU) + 0.5 * min(1, mean_corner_distance / position_barrier_m)``: half from the missing
-    overlap, half from how far the box corners are from their goal positions, saturating at the 2.0 m
-    barrier. It is therefore > 0.25 for every misplaced object, and 1 for one >= 2 m away with no overlap.
+    The definition of the RoomR benchmark (Weihs et al., CVPR 2021; ai2thor-rearrangement's
+    ``pose_difference_energy`` for a pickupable object), re-stated by us:
+
+    - 0 when the pose is unchanged (pose_unchanged: moved < 1 cm and turned < 10 by the benchmark's measure);
+    - otherwise ``0.5 * max(1 - IoU / min_iou, 0) + 0.5 * d``, with ``d = 0`` when IoU > 0 and
+      ``d = min(c / position_barrier_m, 1)`` when IoU = 0, c being the smallest distance between any corner of
+      the goal box and any corner of the current box (min_iou 0.5, barrier 2.0 m).
+
+    So the energy is 0 from IoU 0.5 up, rises linearly to 0.5 as the IoU falls to 0 (continuous at 0.5), and
+    jumps to ``0.5 + 0.5 * d`` once the boxes no longer overlap, reaching 1 at 2 m corner distance.
+
+    What differs from the benchmark: the IoU is exact (box_iou_3d) where the benchmark samples it; our
+    objects are neither openable nor breakable (the benchmark's openness and broken energies do not arise);
+    and a held object is parked far outside the room, so it has energy 1 (see the module doc).
     """
     return pose_difference(goal, current, min_iou, position_barrier_m).energy
 
 
 @dataclass(frozen=True)
 class ObjectMetrics:
-    """Per-object start and end state of an episode."""
+    """Per-object start and end state of an episode (IoU 1.0 where the pose counted as unchanged)."""
 
     start_energy: float
     end_energy: float
@@ -168,12 +240,15 @@ class ObjectMetrics:
 class RoomRMetrics:
     """RoomR episode metrics. Rates are fractions in [0, 1] (x100 for the paper's percentages).
 
-    success: no object misplaced at the end. fixed_strict: fraction of the start-misplaced objects in place at
-    the end, 0 if any object that was in place at the start is misplaced at the end. misplaced: end-misplaced
-    count / start-misplaced count (can exceed 1). energy_fraction: total end energy / total start energy.
-    When nothing was misplaced at the start, the ratios divide by 1 instead of 0: fixed_strict is 1.0 (0.0 if
-    something became misplaced), misplaced is the end-misplaced count and energy_fraction the end energy,
-    both 0 when the room is still in order.
+    An object is misplaced when its energy is > 0 (object_energy), at the start and at the end, as in the
+    benchmark's unshuffle task. success: no object misplaced at the end (total end energy 0). fixed_strict:
+    fraction of the start-misplaced objects in place at the end, 0 if any object that was in place at the
+    start is misplaced at the end. misplaced: end-misplaced count / start-misplaced count (can exceed 1).
+    energy_fraction: total end energy / total start energy. When nothing was misplaced at the start, the
+    ratios divide by 1 instead of 0: fixed_strict is 1.0 (0.0 if something became misplaced), misplaced is
+    the end-misplaced count and energy_fraction the end energy, both 0 when the room is still in order (the
+    benchmark leaves those two undefined there; every episode of ours shuffles at least one object, so the
+    case does not arise in the evaluation).
     """
 
     success: bool

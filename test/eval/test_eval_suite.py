@@ -50,6 +50,10 @@ def test_ground_truth_matching_with_every_object_flagged_fixes_the_room(runner: 
     assert ex["picked"] >= 1 and ex["placed"] == ex["picked"], ex
     assert m["start_misplaced"] == len(out["moved"]) > 0
     assert m["fixed"] >= 1 and m["energy"] < 1.0, (m, ex)
+    # Every object's end pose is kept (position, unit quaternion), so the episode can be scored again.
+    assert len(r["end_poses"]) >= m["start_misplaced"] > 0  # every pickupable object, moved or not
+    for pose in r["end_poses"].values():
+        assert len(pose) == 7 and abs(sum(v * v for v in pose[3:]) - 1.0) < 1e-4
     assert out[NO_OP]["end_misplaced"] == out[NO_OP]["start_misplaced"] and not out[NO_OP]["success"]
     figure = runner.figure
     assert figure.ndim == 3 and figure.shape[2] == 3 and figure.shape[0] > 200 and figure.std() > 10

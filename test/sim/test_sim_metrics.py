@@ -13,6 +13,8 @@ from csr_ros.sim.metrics import (
     episode_metrics,
     object_energy,
     pose_difference,
+    pose_unchanged,
+    rotation_distance_deg,
 )
 from csr_ros.sim.types import ObjectPose
 
@@ -114,47 +116,161 @@ def test_iou_degenerate_boxes_raise(bad) -> None:
         box_iou_3d(box([0, 0, 0]), bad)
 
 
-# -- energy --------
+# -- energy: RoomR's definition on constructed cases --------
+#
+# Expected values come from closed forms (IoU of shifted or crossed boxes, corner distances), not from the
+# code under test: energy = 0.5 * max(1 - IoU / 0.5, 0) + (IoU == 0) * 0.5 * min(c / 2.0, 1), c the smallest
+# corner-to-corner distance, and 0 for a pose moved < 1 cm and turned < 10 by the benchmark's measure.
+
+CUBE = (0.2, 0.2, 0.2)
+PLATE = (0.25, 0.25, 0.02)
+STICK = (0.4, 0.01, 0.01)
 
 
-def test_energy_zero_in_place_and_above_the_iou_threshold() -> None:
+def official_iou_energy(iou: float) -> float:
+    return 0.5 * max(1.0 - iou / 0.5, 0.0)
+
+
+def rotated_pose(center, size, rotation: Rotation) -> ObjectPose:
+    wxyz = np.roll(rotation.as_quat(), 1)
+    return ObjectPose(np.asarray(center, float), wxyz, box(center, size, rotation))
+
+
+def test_energy_zero_at_the_goal() -> None:
     goal = pose([1, 1, 0.5])
-    assert object_energy(goal, goal) == 0.0
-    # Moved 2 cm of a 20 cm cube: IoU 0.18 / 0.22 = 0.82 >= 0.5.
-    assert object_energy(goal, pose([1.02, 1, 0.5])) == 0.0
+    diff = pose_difference(goal, goal)
+    assert diff.unchanged and diff.iou == 1.0 and diff.energy == 0.0
 
 
-def test_energy_of_a_far_object_is_one() -> None:
-    assert object_energy(pose([0, 0, 0.5]), pose([3, 0, 0.5])) == pytest.approx(1.0)
-
-
-def test_energy_formula_below_threshold() -> None:
-    goal, current = pose([0, 0, 0.5]), pose([0.5, 0, 0.5])
+def test_plate_9_mm_above_its_goal_is_unchanged() -> None:
+    goal, current = pose([1, 1, 0.8], PLATE), pose([1, 1, 0.809], PLATE)
+    # Without the 1 cm rule it would be misplaced: the 2 cm plates overlap 11 of 29 mm, IoU 0.38 < 0.5.
+    assert box_iou_3d(goal.box_corners, current.box_corners) == pytest.approx(11 / 29, abs=1e-9)
+    assert pose_unchanged(goal, current)
     diff = pose_difference(goal, current)
-    assert diff.iou == 0.0
-    assert diff.mean_corner_distance_m == pytest.approx(0.5)
-    assert diff.energy == pytest.approx(0.5 * 1.0 + 0.5 * 0.5 / 2.0)
+    assert diff.unchanged and diff.energy == 0.0
 
 
-def test_energy_of_a_partial_overlap_below_threshold() -> None:
-    goal, current = pose([0, 0, 0.5]), pose([0.1, 0, 0.5])  # IoU 1/3
+@pytest.mark.parametrize(("dz", "unchanged"), [(0.0099, True), (0.0101, False)])
+def test_the_1_cm_rule_is_strict(dz: float, unchanged: bool) -> None:
+    goal, current = pose([0, 0, 0.8], PLATE), pose([0, 0, 0.8 + dz], PLATE)
+    iou = (0.02 - dz) / (0.02 + dz)
     diff = pose_difference(goal, current)
-    assert diff.iou == pytest.approx(1 / 3)
-    assert diff.energy == pytest.approx(0.5 * (2 / 3) + 0.5 * 0.1 / 2.0)
-    assert 0.25 < diff.energy < 1.0
+    assert diff.unchanged is unchanged
+    assert diff.energy == pytest.approx(0.0 if unchanged else official_iou_energy(iou), abs=1e-6)
+    assert unchanged or diff.energy > 0.15
 
 
-def test_energy_grows_with_distance_and_saturates_at_the_barrier() -> None:
+@pytest.mark.parametrize("dz", [0.02, 0.05])
+def test_plate_2_and_5_cm_above_its_goal_is_misplaced(dz: float) -> None:
+    # A 2 cm plate lifted 2 cm sits on its goal box (touching: IoU 0, coinciding corners), 5 cm leaves 3 cm.
+    goal, current = pose([1, 1, 0.8], PLATE), pose([1, 1, 0.8 + dz], PLATE)
+    diff = pose_difference(goal, current)
+    assert not diff.unchanged and diff.iou == 0.0
+    corner = dz - PLATE[2]
+    assert diff.min_corner_distance_m == pytest.approx(corner, abs=1e-9)
+    assert diff.energy == pytest.approx(0.5 + 0.5 * corner / 2.0, abs=1e-6)
+
+
+def test_cube_2_cm_sideways_is_in_place_by_iou() -> None:
+    goal, current = pose([1, 1, 0.5]), pose([1.02, 1, 0.5])
+    diff = pose_difference(goal, current)
+    assert not diff.unchanged  # 2 cm is past the 1 cm rule ...
+    assert diff.iou == pytest.approx(0.18 / 0.22)  # ... but the IoU is >= 0.5
+    assert diff.energy == 0.0
+
+
+@pytest.mark.parametrize(
+    ("yaw_deg", "unchanged"),
+    # The benchmark's rotation measure is half the angle for a turn about one axis: < 10 up to 20 degrees.
+    [(5.0, True), (15.0, True), (19.0, True), (21.0, False), (25.0, False), (60.0, False)],
+)
+def test_a_thin_stick_turned_in_place(yaw_deg: float, unchanged: bool) -> None:
+    goal = pose([1, 1, 0.8], STICK)
+    current = pose([1, 1, 0.8], STICK, yaw_deg=yaw_deg)
+    diff = pose_difference(goal, current)
+    assert diff.rotation_distance_deg == pytest.approx(yaw_deg / 2)
+    assert diff.unchanged is unchanged
+    # Two crossed sticks (width w, length L, same height) overlap in a w x w / sin(a) parallelogram.
+    length, width = STICK[0], STICK[1]
+    cross = width**2 / np.sin(np.radians(yaw_deg))
+    iou = cross / (2 * length * width - cross)
+    assert iou < 0.5  # the rule, not the IoU, is what puts a turned stick in place
+    if not unchanged:
+        assert diff.iou == pytest.approx(iou, rel=1e-6)
+    assert diff.energy == pytest.approx(0.0 if unchanged else official_iou_energy(iou), abs=1e-6)
+
+
+def test_rotation_distance_is_the_benchmark_measure() -> None:
+    identity = np.array([1.0, 0.0, 0.0, 0.0])
+    yaw = np.roll(Rotation.from_euler("z", 30, degrees=True).as_quat(), 1)
+    assert rotation_distance_deg(identity, yaw) == pytest.approx(15.0)
+    assert rotation_distance_deg(yaw, identity) == pytest.approx(15.0)
+    assert rotation_distance_deg(yaw, -yaw) == pytest.approx(0.0, abs=1e-9)  # q and -q: the same rotation
+    # About an oblique axis the L1 norm of the rotation vector counts: sqrt(3) / 2 of the angle here.
+    oblique = Rotation.from_rotvec(np.radians(10.0) * np.ones(3) / np.sqrt(3))
+    assert rotation_distance_deg(identity, np.roll(oblique.as_quat(), 1)) == pytest.approx(5 * np.sqrt(3))
+    # A 2 mm move with that 10 degree oblique turn: 8.66 < 10, unchanged.
+    goal = pose([0, 0, 0.8], STICK)
+    assert pose_unchanged(goal, rotated_pose([0.002, 0, 0.8], STICK, oblique))
+    assert not pose_unchanged(goal, rotated_pose([0.002, 0, 0.8], STICK, oblique * oblique))
+
+
+@pytest.mark.parametrize("gap", [1e-3, 1e-4, 1e-5])
+def test_energy_is_continuous_at_iou_one_half(gap: float) -> None:
+    # Cubes of side a shifted by s along x: IoU (a - s) / (a + s), 0.5 at s = a / 3.
+    goal, side = pose([0, 0, 0.5]), CUBE[0]
+    for s in (side / 3 - gap, side / 3, side / 3 + gap):
+        iou = (side - s) / (side + s)
+        diff = pose_difference(goal, pose([s, 0, 0.5]))
+        assert diff.iou == pytest.approx(iou, abs=1e-9)
+        assert diff.energy == pytest.approx(official_iou_energy(iou), abs=1e-6)
+    below = object_energy(goal, pose([side / 3 + gap, 0, 0.5]))
+    above = object_energy(goal, pose([side / 3 - gap, 0, 0.5]))
+    assert above == 0.0
+    assert 0.0 < below < 10 * gap  # no jump below the threshold
+
+
+@pytest.mark.parametrize("s", [0.02, 0.05, 0.08, 0.1, 0.15, 0.19, 0.199])
+def test_energy_of_partial_overlaps_is_the_iou_term_only(s: float) -> None:
+    goal, side = pose([0, 0, 0.5]), CUBE[0]
+    iou = (side - s) / (side + s)
+    diff = pose_difference(goal, pose([s, 0, 0.5]))
+    assert diff.iou == pytest.approx(iou, abs=1e-9)
+    assert diff.energy == pytest.approx(official_iou_energy(iou), abs=1e-6)
+    assert diff.energy < 0.5  # no distance term while the boxes overlap
+
+
+@pytest.mark.parametrize("centre_distance", [0.2, 0.3, 0.7, 1.2, 2.2, 5.0])
+def test_energy_with_no_overlap_adds_the_corner_distance_term(centre_distance: float) -> None:
+    # Cubes side by side along x: the nearest corners face each other, centre_distance - side apart.
     goal = pose([0, 0, 0.5])
-    energies = [object_energy(goal, pose([d, 0, 0.5])) for d in (0.5, 1.0, 1.5, 2.0, 4.0)]
-    assert energies == sorted(energies)
-    assert energies[-2] == pytest.approx(1.0) and energies[-1] == pytest.approx(1.0)
+    gap = centre_distance - CUBE[0]
+    diff = pose_difference(goal, pose([centre_distance, 0, 0.5]))
+    assert diff.iou == 0.0
+    assert diff.min_corner_distance_m == pytest.approx(gap)
+    assert diff.energy == pytest.approx(0.5 + 0.5 * min(gap / 2.0, 1.0), abs=1e-6)
+
+
+@pytest.mark.parametrize("offset", [0.25, 0.6, 1.0])
+def test_energy_with_no_overlap_on_a_diagonal(offset: float) -> None:
+    # Moved diagonally in x and y: the nearest corners are sqrt(2) (offset - side) apart.
+    goal = pose([0, 0, 0.5])
+    corner = np.sqrt(2) * (offset - CUBE[0])
+    diff = pose_difference(goal, pose([offset, offset, 0.5]))
+    assert diff.iou == 0.0
+    assert diff.min_corner_distance_m == pytest.approx(corner)
+    assert diff.energy == pytest.approx(0.5 + 0.5 * min(corner / 2.0, 1.0), abs=1e-6)
 
 
 def test_energy_parameters() -> None:
     goal, current = pose([0, 0, 0.5]), pose([0.1, 0, 0.5])  # IoU 1/3
+    assert object_energy(goal, current) == pytest.approx(0.5 * (1 - (1 / 3) / 0.5))
     assert object_energy(goal, current, min_iou=0.3) == 0.0
-    assert object_energy(goal, current, position_barrier_m=0.1) == pytest.approx(0.5 * (2 / 3) + 0.5)
+    assert object_energy(goal, current, min_iou=0.4) == pytest.approx(0.5 * (1 - (1 / 3) / 0.4))
+    far = pose([0.5, 0, 0.5])  # no overlap, nearest corners 0.3 m apart
+    assert object_energy(goal, far, position_barrier_m=1.0) == pytest.approx(0.5 + 0.5 * 0.3)
+    assert object_energy(goal, far, position_barrier_m=0.1) == pytest.approx(1.0)
     with pytest.raises(ValueError):
         object_energy(goal, current, min_iou=0.0)
     with pytest.raises(ValueError):
@@ -256,3 +372,50 @@ def test_iou_with_a_box_parked_far_away_is_zero() -> None:
     parked = box([1000.0, 1000.0, -50.0], size=(0.1, 0.07, 0.12))
     assert box_iou_3d(small, parked) == 0.0
     assert object_energy(pose([1.2, 3.4, 0.8]), pose([1000.0, 1000.0, -50.0])) == pytest.approx(1.0)
+
+
+def handmade_episode(knock_object_5: bool) -> tuple[dict, dict, dict]:
+    """Cubes 1, 3, 4, 5 and plate 2 in a row; 1-4 shuffled 1 m along y; 5 optionally knocked 0.5 m."""
+    goal = {i: pose([float(i), 0.0, 0.5], PLATE if i == 2 else CUBE) for i in range(1, 6)}
+    start = dict(goal)
+    for i in range(1, 5):
+        start[i] = pose(goal[i].position + [0.0, 1.0, 0.0], PLATE if i == 2 else CUBE)
+    end = dict(start)
+    end[1] = goal[1]  # put back exactly
+    end[2] = pose(goal[2].position + [0.0, 0.0, 0.009], PLATE)  # 9 mm above: unchanged
+    end[3] = pose(goal[3].position + [0.1, 0.0, 0.0])  # IoU 1/3: still misplaced
+    if knock_object_5:
+        end[5] = pose(goal[5].position + [0.0, 0.5, 0.0])
+    return goal, start, end
+
+
+@pytest.mark.parametrize("knock_object_5", [False, True])
+def test_episode_fractions_on_a_handmade_episode(knock_object_5: bool) -> None:
+    m = episode_metrics(*handmade_episode(knock_object_5))
+    # Start: the cubes 1 m off have nearest corners 0.8 m away, the plate 0.75 m.
+    cube_far, plate_far = 0.5 + 0.5 * 0.8 / 2, 0.5 + 0.5 * 0.75 / 2
+    start_energy = 3 * cube_far + plate_far
+    # End: 1 and 2 in place, 3 at IoU 1/3, 4 where it started, 5 knocked 0.5 m (nearest corners 0.3 m).
+    end_energies = {1: 0.0, 2: 0.0, 3: 0.5 * (1 - (1 / 3) / 0.5), 4: cube_far}
+    end_energies[5] = 0.5 + 0.5 * 0.3 / 2 if knock_object_5 else 0.0
+    for i, energy in end_energies.items():
+        assert m.per_object[i].end_energy == pytest.approx(energy, abs=1e-9)
+    assert m.per_object[2].end_iou == 1.0 and m.per_object[2].fixed  # by the 1 cm rule
+    assert m.num_start_misplaced == 4
+    assert m.energy_fraction == pytest.approx(sum(end_energies.values()) / start_energy, abs=1e-6)
+    assert not m.success
+    if knock_object_5:
+        assert m.newly_misplaced == (5,) and m.fixed_strict == 0.0
+        assert m.misplaced == pytest.approx(3 / 4)
+    else:
+        assert m.newly_misplaced == () and m.fixed_strict == pytest.approx(2 / 4)
+        assert m.misplaced == pytest.approx(2 / 4)
+
+
+def test_episode_all_back_within_the_rules_is_a_success() -> None:
+    goal, start, _ = handmade_episode(False)
+    end = dict(goal)
+    end[2] = pose(goal[2].position + [0.0, 0.0, 0.009], PLATE)  # unchanged by the 1 cm rule
+    end[3] = pose(goal[3].position + [0.05, 0.0, 0.0])  # IoU 0.15 / 0.25 = 0.6 >= 0.5
+    m = episode_metrics(goal, start, end)
+    assert m.success and m.fixed_strict == 1.0 and m.misplaced == 0.0 and m.energy_fraction == 0.0
