@@ -8,6 +8,12 @@ With 3D positions (the object where it is now, and its place in the walkthrough)
 states that saw it from within reach_m (horizontally) of that position: a Pickup or a Place from farther away
 fails on a real robot and in the simulator. When no state that saw it is within reach, every state that saw
 it stays a goal.
+
+Target poses for a navigation stack: every object also gets the floor pose to stand at for the Pickup and
+for the Place (pickup_pose, place_pose, in the map frame): the pose of its pickup and place state when it is
+reachable, else of the goal state nearest the object (the first one when its position is unknown). A
+trajectory that is not on a grid (a real camera: steps without actions, so the state graph has states but
+no transitions) has no grid path: its objects are unreachable by actions, and those poses are the plan.
 """
 
 from __future__ import annotations
@@ -19,9 +25,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from csr_ros.core.state_graph import StateGraph
-from csr_ros.core.types import PICKUP, PLACE, Phase
+from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
 
-__all__ = ["ObjectPlan", "RearrangementPlan", "plan_rearrangement", "plan_to_node"]
+__all__ = ["ObjectPlan", "RearrangementPlan", "nearest_state", "plan_rearrangement", "plan_to_node"]
 
 
 @dataclass
@@ -42,6 +48,8 @@ class ObjectPlan:
     reason: str = ""
     pickup_position: np.ndarray | None = None  # (3,) room frame, where the object is now; None: unknown
     place_position: np.ndarray | None = None  # (3,) room frame, where it belongs; None: unknown
+    pickup_pose: AgentPose | None = None  # where to stand for the Pickup (map floor); None: never seen
+    place_pose: AgentPose | None = None  # where to stand for the Place; None: never seen
 
     @property
     def actions(self) -> list[str]:
@@ -141,6 +149,22 @@ def states_within_reach(
     return near or states
 
 
+def nearest_state(state_graph: StateGraph, states: list[int], position: np.ndarray | None) -> int | None:
+    """The state of `states` horizontally nearest `position` (ties: the earlier one); the first state when
+    the position is unknown; None for no states."""
+    if not states:
+        return None
+    if position is None:
+        return states[0]
+    x, y = float(position[0]), float(position[1])
+
+    def distance(s: int) -> float:
+        pose = state_graph.state(s).pose
+        return math.hypot(pose.x - x, pose.y - y)
+
+    return min(states, key=distance)
+
+
 def plan_rearrangement(
     state_graph: StateGraph,
     moved: Iterable[tuple[int, int]],
@@ -223,6 +247,8 @@ def plan_rearrangement(
                 place_state=place_state,
                 pickup_position=_copy(pickup_positions.get(obj.unshuffle_node)),
                 place_position=_copy(place_positions.get(obj.walkthrough_node)),
+                pickup_pose=state_graph.state(pickup_state).pose,
+                place_pose=state_graph.state(place_state).pose,
             )
         )
         pending.remove(obj)
@@ -246,6 +272,14 @@ def plan_rearrangement(
     for obj in unreachable:
         obj.pickup_position = _copy(pickup_positions.get(obj.unshuffle_node))
         obj.place_position = _copy(place_positions.get(obj.walkthrough_node))
+        seen_u = state_graph.states_seeing(obj.unshuffle_node, Phase.UNSHUFFLE)
+        seen_w = state_graph.states_seeing(obj.walkthrough_node, Phase.WALKTHROUGH)
+        pickup_goals = states_within_reach(state_graph, seen_u, obj.pickup_position, reach_m)
+        place_goals = states_within_reach(state_graph, seen_w, obj.place_position, reach_m)
+        pickup = nearest_state(state_graph, pickup_goals, obj.pickup_position)
+        place = nearest_state(state_graph, place_goals, obj.place_position)
+        obj.pickup_pose = state_graph.state(pickup).pose if pickup is not None else None
+        obj.place_pose = state_graph.state(place).pose if place is not None else None
     unreachable.sort(key=lambda o: (o.walkthrough_node, o.unshuffle_node))
     plan.objects.extend(unreachable)
     return plan

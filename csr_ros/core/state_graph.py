@@ -412,8 +412,14 @@ def _check_single_phase(graph: StateGraph, phase: Phase, role: str) -> None:
                 )
 
 
-def fuse_state_graphs(walkthrough: StateGraph, unshuffle: StateGraph) -> StateGraph:
+def fuse_state_graphs(
+    walkthrough: StateGraph, unshuffle: StateGraph, require_shared_start: bool = True
+) -> StateGraph:
     """Fuse the walkthrough and unshuffle state graphs at their shared start state.
+
+    require_shared_start False: trajectories that begin at different poses of the one map frame (a real
+    camera's sequence cut in two) are fused by pose all the same, and the fused start is the state of the
+    unshuffle start (where the agent is when it plans); with equal start poses nothing changes.
 
     The result keeps every walkthrough state with its id, then merges each unshuffle state into the nearest
     equal-pose state or appends it. Visible sets stay per phase (walkthrough ids under WALKTHROUGH, unshuffle
@@ -434,9 +440,9 @@ def fuse_state_graphs(walkthrough: StateGraph, unshuffle: StateGraph) -> StateGr
     _check_single_phase(unshuffle, Phase.UNSHUFFLE, "unshuffle")
     w_start = walkthrough.state(walkthrough.start_state).pose
     u_start = unshuffle.state(unshuffle.start_state).pose
-    if not poses_equal(
-        w_start, u_start, walkthrough.position_tolerance_m, walkthrough.rotation_tolerance_deg
-    ):
+    tolerances = (walkthrough.position_tolerance_m, walkthrough.rotation_tolerance_deg)
+    shared = poses_equal(w_start, u_start, *tolerances)
+    if not shared and require_shared_start:
         raise ValueError(
             f"walkthrough and unshuffle start poses differ ({w_start} vs {u_start}); the state graphs can "
             "only be fused at a shared start state"
@@ -453,8 +459,9 @@ def fuse_state_graphs(walkthrough: StateGraph, unshuffle: StateGraph) -> StateGr
 
     mapping: dict[int, int] = {}
     for s in unshuffle.states:
-        # The start is pinned to the walkthrough start even if another walkthrough state is nearer.
-        fid = walkthrough.start_state if s.id == unshuffle.start_state else fused._find_or_add(s.pose)
+        # A shared start is pinned to the walkthrough start even if another walkthrough state is nearer.
+        pinned = shared and s.id == unshuffle.start_state
+        fid = walkthrough.start_state if pinned else fused._find_or_add(s.pose)
         mapping[s.id] = fid
         for p, ids in s.visible.items():
             fused._states[fid].visible.setdefault(p, set()).update(ids)
@@ -463,4 +470,6 @@ def fuse_state_graphs(walkthrough: StateGraph, unshuffle: StateGraph) -> StateGr
     for t in unshuffle.transitions():
         fused._put_transition(mapping[t.source], t.action, mapping[t.target], t.inferred)
     fused._conflicts += unshuffle.conflicts
+    if not shared:
+        fused._start_state = mapping[unshuffle.start_state]
     return fused

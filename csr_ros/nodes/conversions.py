@@ -90,6 +90,18 @@ def pose_to_msg(pose: AgentPose) -> AgentPoseMsg:
     return AgentPoseMsg(x=pose.x, y=pose.y, yaw_deg=pose.yaw_deg, horizon_deg=pose.horizon_deg)
 
 
+def floor_pose_to_msg(pose: AgentPose | None) -> Pose:
+    """An agent pose as a navigation goal in the map frame: on the floor (z 0), heading yaw about z (the
+    camera's pitch is not part of it); the identity Pose for None."""
+    if pose is None:
+        return Pose()
+    half = math.radians(pose.yaw_deg) / 2.0
+    return Pose(
+        position=Point(x=float(pose.x), y=float(pose.y), z=0.0),
+        orientation=Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half)),
+    )
+
+
 def pose_from_msg(msg: AgentPoseMsg) -> AgentPose:
     values = (msg.x, msg.y, msg.yaw_deg, msg.horizon_deg)
     if not all(math.isfinite(v) for v in values):

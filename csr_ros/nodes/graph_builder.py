@@ -311,10 +311,20 @@ class GraphBuilder(Node):
             )
             return
         try:
-            fused = fuse_state_graphs(walkthrough.state_graph, unshuffle.state_graph)
+            # Both phases are in the one map frame: trajectories that start apart (a real sequence cut in
+            # two) are fused by pose, and the fused start is the unshuffle's.
+            fused = fuse_state_graphs(
+                walkthrough.state_graph, unshuffle.state_graph, require_shared_start=False
+            )
         except ValueError as exc:
             self.get_logger().error(f"{episode_id}: cannot fuse the state graphs: {exc}")
             return
+        w_start = walkthrough.state_graph.start_state
+        if fused.start_state != w_start:
+            self.get_logger().info(
+                f"{episode_id}: the phases start at different poses; fused by pose in the map frame, "
+                "planning from the unshuffle's start"
+            )
         self.state_pub.publish(state_graph_to_msg(fused, header, episode_id, StateGraphMsg.PHASE_FUSED))
 
     def note_gap(self, key: Slot, slot: PhaseMap, never_seen_before: int) -> None:

@@ -2,7 +2,9 @@
 
 For each moved object: the actions to reach a state where the unshuffle trajectory saw it, Pickup, the
 actions to a state where the walkthrough saw it, Place (core.planner). Where the change report gives the
-object's positions, those states are the ones within reach_m of them. The csr/plan_to_node service plans
+object's positions, those states are the ones within reach_m of them. Every object also gets the floor
+poses to stand at for the Pickup and the Place (map frame, the header's frame_id), also when there is no
+grid path (a real camera's trajectory: see core.planner). The csr/plan_to_node service plans
 from the start (or the agent's latest state) to any node of either phase.
 """
 
@@ -19,6 +21,7 @@ from csr_msgs.msg import StateGraph as StateGraphMsg
 from csr_msgs.srv import PlanToNode
 from rclpy.node import Node
 
+from csr_ros.core.geometry import ROOM_FRAME_ID
 from csr_ros.core.planner import plan_rearrangement
 from csr_ros.core.state_graph import StateGraph
 from csr_ros.core.types import Phase
@@ -97,7 +100,7 @@ class Planner(Node):
             self.guard.fail("cannot plan", f"episode {episode_id!r}: cannot plan: {exc}")
             return
         self.planned[episode_id] = key
-        self.pub.publish(rearrangement_plan_to_msg(plan, make_header(key[1]), episode_id))
+        self.pub.publish(rearrangement_plan_to_msg(plan, make_header(key[1], ROOM_FRAME_ID), episode_id))
         self.get_logger().info(
             f"episode {episode_id}: plan for {len(plan.objects)} moved objects, {len(plan.actions)} actions, "
             f"{len(plan.unreachable)} unreachable"

@@ -12,7 +12,7 @@ from std_msgs.msg import Header
 
 from csr_ros.core.change_detection import ChangeReport
 from csr_ros.core.planner import RearrangementPlan
-from csr_ros.nodes.conversions import point_to_msg
+from csr_ros.nodes.conversions import floor_pose_to_msg, point_to_msg
 
 
 def change_report_to_msg(
@@ -67,6 +67,10 @@ def rearrangement_plan_to_msg(
             pickup_position=point_to_msg(o.pickup_position),
             place_position_valid=o.place_position is not None,
             place_position=point_to_msg(o.place_position),
+            pickup_pose_valid=o.pickup_pose is not None,
+            pickup_pose=floor_pose_to_msg(o.pickup_pose),
+            place_pose_valid=o.place_pose is not None,
+            place_pose=floor_pose_to_msg(o.place_pose),
         )
         for o in plan.objects
     ]

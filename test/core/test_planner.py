@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from csr_ros.core.planner import ObjectPlan, RearrangementPlan, plan_rearrangement, plan_to_node
@@ -98,6 +99,8 @@ def test_single_object_plan() -> None:
     assert 20 in g.state(events[0][1]).visible[U]
     assert 10 in g.state(events[1][1]).visible[W]
     assert plan.end_state == op.place_state
+    # The navigation targets: the floor poses of the pickup and place states.
+    assert op.pickup_pose == cell_pose(obj_now) and op.place_pose == cell_pose(obj_before)
 
 
 def test_object_seen_at_start_needs_no_moves() -> None:
@@ -256,3 +259,37 @@ def sid_after(g: StateGraph, start: int, actions: list[str]) -> int:
     for a in actions:
         s = g.successors(s)[a]
     return s
+
+
+# ---------------------------------------------------------------------------------------------- no grid
+def camera_path_graph(phase: Phase, poses: list[AgentPose], seen: dict[int, list[int]]) -> StateGraph:
+    """A real camera's trajectory: one state per pose, steps without grid actions (no transitions)."""
+    g = StateGraph()
+    for k, pose in enumerate(poses):
+        g.add_observation(pose, seen.get(k, []), phase)
+    return g
+
+
+def test_a_trajectory_off_the_grid_gets_target_poses_but_no_actions() -> None:
+    walk = [AgentPose(0.0, 0.0, 0.0, 10.0), AgentPose(1.3, 0.2, 45.0, 10.0), AgentPose(3.0, 0.0, 90.0, 10.0)]
+    unshuffle = [AgentPose(0.1, 2.0, 180.0, 0.0), AgentPose(2.2, 2.4, 270.0, 0.0)]
+    g = fuse_state_graphs(
+        camera_path_graph(W, walk, {0: [1], 1: [1], 2: [1]}),
+        camera_path_graph(U, unshuffle, {0: [7], 1: [7]}),
+        require_shared_start=False,
+    )
+    assert all(g.successors(s.id) == {} for s in g.states)
+    place = np.array([2.9, 0.3, 0.8])  # where object 1 belongs: nearest the third walkthrough pose
+    plan = plan_rearrangement(g, [(1, 7)], None, {7: np.array([2.0, 2.5, 0.4])}, {1: place})
+    (op,) = plan.objects
+    assert not op.reachable and op.actions == [] and "no path" in op.reason
+    assert op.pickup_pose == unshuffle[1] and op.place_pose == walk[2]
+    # Position unknown: the first state that saw it.
+    (op,) = plan_rearrangement(g, [(1, 7)]).objects
+    assert op.pickup_pose == unshuffle[0] and op.place_pose == walk[0]
+
+
+def test_an_object_never_seen_has_no_target_pose() -> None:
+    g = fused({(1, 1, 0): [1]}, {(2, 0, 0): [101]})
+    (op,) = plan_rearrangement(g, [(1, 999)]).objects
+    assert op.pickup_pose is None and op.place_pose == cell_pose((1, 1, 0))

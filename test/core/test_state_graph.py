@@ -420,9 +420,29 @@ def test_fusion_start_mismatch_and_empty() -> None:
     with pytest.raises(ValueError, match="start poses differ"):
         fuse_state_graphs(w, u)
     with pytest.raises(ValueError, match="unshuffle state graph is empty"):
-        fuse_state_graphs(w, StateGraph())
+        fuse_state_graphs(w, StateGraph(), require_shared_start=False)
     with pytest.raises(ValueError, match="walkthrough state graph is empty"):
         fuse_state_graphs(StateGraph(), u)
+
+
+def test_fusion_by_pose_when_the_trajectories_start_apart() -> None:
+    # A real sequence cut in two: the unshuffle starts elsewhere in the same map and passes a walkthrough pose.
+    w = StateGraph()
+    w0 = w.add_observation(p(), [1], W)
+    w.add_observation(p(0.25), [2], W, action="MoveAhead", previous_state=w0)
+    u = StateGraph()
+    u0 = u.add_observation(p(1.0), [5], U)
+    u.add_observation(p(0.25), [6], U, action="MoveBack", previous_state=u0)
+    f = fuse_state_graphs(w, u, require_shared_start=False)
+    assert f.num_states == 3 and f.start_state == f.find_state(p(1.0))  # planning starts where the agent is
+    met = f.find_state(p(0.25))
+    assert f.state(met).visible == {W: {2}, U: {6}}
+    assert f.transition(f.start_state, "MoveBack").target == met
+    # Equal starts: the same fused graph either way.
+    u2 = StateGraph()
+    u2.add_observation(p(), [7], U)
+    strict, loose = fuse_state_graphs(w, u2), fuse_state_graphs(w, u2, require_shared_start=False)
+    assert (strict.start_state, strict.num_states) == (loose.start_state, loose.num_states) == (w0, 2)
 
 
 def test_fusion_rejects_mixed_phases_and_tolerances() -> None:

@@ -139,6 +139,14 @@ def test_state_graph_change_report_and_plan_messages() -> None:
     plan_msg = rearrangement_plan_to_msg(plan, make_header(), "e")
     assert list(plan_msg.actions) == ["MoveAhead", "Pickup", "MoveBack", "Place"]
     assert plan_msg.objects[0].reachable and list(plan_msg.objects[0].actions_to_goal) == ["MoveBack"]
+    target = plan_msg.objects[0]
+    assert target.pickup_pose_valid and target.place_pose_valid
+    for msg_pose, pose in ((target.pickup_pose, plan.objects[0].pickup_pose),
+                           (target.place_pose, plan.objects[0].place_pose)):  # fmt: skip
+        o = msg_pose.orientation
+        assert (msg_pose.position.x, msg_pose.position.y, msg_pose.position.z) == (pose.x, pose.y, 0.0)
+        yaw = math.degrees(2 * math.atan2(o.z, o.w)) % 360.0
+        assert (o.x, o.y) == (0.0, 0.0) and yaw == pytest.approx(pose.yaw_deg % 360.0, abs=1e-9)
 
 
 def test_pose_round_trip_and_nan() -> None:
