@@ -36,7 +36,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from csr_ros.bag.episode_bag import EpisodeBagWriter
+from csr_ros.bag.episode_bag import DEFAULT_START_TIME_NS, EpisodeBagWriter
 from csr_ros.core.geometry import pose_from_quaternion
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.sim.types import Observation
@@ -326,7 +326,12 @@ def import_sequence(
     episode_id = episode_id or f"{sequence.format}-{Path(root).resolve().name}"
     say = progress or (lambda _: None)
     summary: dict[str, Any] = {"format": sequence.format, "frames": len(chosen), "episode_id": episode_id}
-    for phase, frames in ((Phase.WALKTHROUGH, chosen[:cut]), (Phase.UNSHUFFLE, chosen[cut:])):
+    period_ns = round(1e9 / rate_hz)
+    # The unshuffle's clock continues the walkthrough's (as `record`'s does): stamps identify frames.
+    starts = (DEFAULT_START_TIME_NS, DEFAULT_START_TIME_NS + cut * period_ns + 1_000_000_000)
+    for (phase, frames), start_ns in zip(
+        ((Phase.WALKTHROUGH, chosen[:cut]), (Phase.UNSHUFFLE, chosen[cut:])), starts, strict=True
+    ):
         name = phase.name.lower()
         metadata = {
             "source": sequence.format, "sequence": str(Path(root).resolve()), "real": True, "moved": [],
@@ -337,7 +342,7 @@ def import_sequence(
         k = scaled_k(sequence.camera_k, source, (rgb.shape[1], rgb.shape[0]))
         with EpisodeBagWriter(
             out / name, episode_id, phase, storage, "jpeg", depth_format="png", metadata=metadata,
-            period_s=1.0 / rate_hz, camera_k=k, overwrite=overwrite,
+            period_s=1.0 / rate_hz, start_time_ns=start_ns, camera_k=k, overwrite=overwrite,
         ) as writer:  # fmt: skip
             for step, frame in enumerate(frames):
                 if step:

@@ -36,7 +36,7 @@ from csr_ros.model.detector import greedy_assignment
 from csr_ros.nodes.conversions import stamp_to_ns
 from csr_ros.pipeline import score_run
 from csr_ros.tools import launch
-from csr_ros.viz.episode_figure import FrameView, draw_summary, save_png
+from csr_ros.viz.episode_figure import FrameView, draw_real_summary, draw_summary, save_png
 
 RECORDED_TOPICS = ("/csr/plan", "/csr/changes", "/csr/graph_updates", "/csr/detections")
 
@@ -64,8 +64,11 @@ def read_recording(path: Path) -> dict[str, list[Any]]:
 
 
 def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str, Any], np.ndarray]:
-    """Score the recorded run against the episode's ground truth; returns (summary, picture)."""
+    """Score the recorded run against the episode's ground truth; returns (summary, picture). A real
+    sequence (csr_import: no ground truth, nothing moved) gets summarize_real."""
     phases = {name: read_episode(episode / name) for name in ("walkthrough", "unshuffle")}
+    if phases["walkthrough"].metadata.get("episode", {}).get("real"):
+        return summarize_real(phases, recording)
     detections = {stamp_to_ns(d.header.stamp): d for d in recording["/csr/detections"]}
     updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
     frames: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
@@ -126,7 +129,69 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
     return summary, picture
 
 
+def summarize_real(
+    phases: dict[str, Any], recording: dict[str, list[Any]]
+) -> tuple[dict[str, Any], np.ndarray]:
+    """A run on a real static sequence: the map's size and its growth over the frames (does it stop growing
+    when the camera sees the same things again?), and what was flagged as moved, every flag a false alarm
+    (nothing moved); the picture shows frames with node ids and the growth."""
+    detections = {stamp_to_ns(d.header.stamp): d for d in recording["/csr/detections"]}
+    updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
+    changes = recording["/csr/changes"][-1] if recording["/csr/changes"] else None
+    plan = recording["/csr/plan"][-1] if recording["/csr/plan"] else None
+    moved = [m for m in changes.matches if m.moved] if changes else []
+    flagged = {
+        "walkthrough": {m.walkthrough_node_id for m in moved},
+        "unshuffle": {m.unshuffle_node_id for m in moved},
+    }
+    summary: dict[str, Any] = {"real": True}
+    views: dict[str, list[FrameView]] = {}
+    counts: dict[str, list[int]] = {}
+    boxes = 0
+    for name, phase in phases.items():
+        nodes: set[int] = set()
+        views[name], counts[name] = [], []
+        for step in phase.steps:
+            update = updates.get((phase.episode_id, int(phase.phase), step.step_index))
+            det = detections.get(step.stamp_ns)
+            if update is None or det is None:
+                continue  # a frame the pipeline did not merge (counted by the frames number)
+            found = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in det.detections], np.float32)
+            found = found.reshape(-1, 4)
+            assignment = np.asarray(update.assignment, np.int64)
+            if len(assignment) != len(found):  # not this frame's detections (the stamps collide)
+                continue
+            nodes.update(int(n) for n in assignment.tolist())
+            boxes += len(found)
+            counts[name].append(len(nodes))
+            views[name].append(FrameView(step.rgb, found, np.full(len(found), -1, np.int64), assignment))
+        half = counts[name][len(counts[name]) // 2 - 1] if len(counts[name]) >= 2 else 0
+        summary[name] = {
+            "frames": len(counts[name]), "frames_in_bag": len(phase.steps), "nodes": len(nodes),
+            "nodes_after_half": half, "nodes_over_time": counts[name],
+        }  # fmt: skip
+    matched = len(changes.matches) if changes else 0
+    summary["detection"] = {"boxes": boxes}
+    summary["moved"] = {
+        "ground_truth": [], "matched": matched, "flagged": len(moved),
+        "false_alarm_rate": len(moved) / max(1, matched),
+        "pairs": [{"walkthrough_node": m.walkthrough_node_id, "unshuffle_node": m.unshuffle_node_id,
+                   "evidence": m.evidence} for m in moved],
+    }  # fmt: skip
+    if plan is not None:
+        summary["plan"] = {
+            "objects": len(plan.objects),
+            "reachable": sum(bool(o.reachable) for o in plan.objects),
+            "actions": len(plan.actions),
+            "with_target_poses": sum(bool(o.pickup_pose_valid and o.place_pose_valid) for o in plan.objects),
+        }
+    picture = draw_real_summary(views, flagged, counts, summary_lines(summary))
+    return summary, picture
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
+    if summary.get("real"):
+        return real_summary_lines(summary)
     lines = []
     for name in ("walkthrough", "unshuffle"):
         s = summary[name]
@@ -149,6 +214,30 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         p = summary["plan"]
         lines.append(
             f"plan: {p['objects']} objects, {p['reachable']} reachable, {p['actions']} actions in all"
+        )
+    else:
+        lines.append("plan: none received")
+    return lines
+
+
+def real_summary_lines(summary: dict[str, Any]) -> list[str]:
+    lines = []
+    for name in ("walkthrough", "unshuffle"):
+        s = summary[name]
+        lines.append(
+            f"{name}: {s['nodes']} nodes ({s['nodes_after_half']} after half of its frames; "
+            f"{s['frames']}/{s['frames_in_bag']} frames merged)"
+        )
+    m = summary["moved"]
+    lines.append(
+        f"moved: {m['flagged']} of {m['matched']} matched objects flagged in a static scene (false alarms, "
+        f"{100 * m['false_alarm_rate']:.0f} %)"
+    )
+    if "plan" in summary:
+        p = summary["plan"]
+        lines.append(
+            f"plan: {p['objects']} objects, {p['with_target_poses']} with target poses, "
+            f"{p['actions']} grid actions"
         )
     else:
         lines.append("plan: none received")

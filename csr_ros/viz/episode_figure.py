@@ -1,6 +1,8 @@
 """One picture of a run: for each truly moved object, the walkthrough frame and the unshuffle frame that show
 it best, every box labelled with its global node id, flagged-moved nodes in red, the ground-truth moved
-object outlined in yellow; a text panel with the summary underneath. cv2 only (no plotting library)."""
+object outlined in yellow; a text panel with the summary underneath (draw_summary). On real frames, with no
+ground truth: frames of each phase with node ids and the node count over time (draw_real_summary). cv2 only
+(no plotting library)."""
 
 from __future__ import annotations
 
@@ -134,6 +136,60 @@ def draw_summary(
     for row in rows:
         parts += [row, *spacer]
     return np.vstack([*parts, panel])
+
+
+def draw_node_growth(counts: dict[str, Sequence[int]], width: int, height: int = 160) -> np.ndarray:
+    """Nodes in each phase's map after every frame, as lines over the frame index (walkthrough green,
+    unshuffle yellow): a map that stops growing when the camera revisits goes flat."""
+    plot = np.full((height, width, 3), GREY, np.uint8)
+    top = max([1, *[max(c) for c in counts.values() if len(c)]])
+    longest = max([2, *[len(c) for c in counts.values()]])
+    x0, x1, y0, y1 = 50, width - 12, 12, height - 24
+    cv2.rectangle(plot, (x0, y0), (x1, y1), (90, 90, 90), 1)
+    _text(plot, str(top), (8, y0 + 10), WHITE, 0.45, outline=False)
+    _text(plot, "0", (30, y1), WHITE, 0.45, outline=False)
+    _text(plot, f"nodes after each frame (frames 0-{longest - 1})", (x0, height - 6), WHITE, 0.45, False)
+    for (name, series), color in zip(counts.items(), (GREEN, YELLOW), strict=False):
+        if len(series) == 0:
+            continue
+        xs = x0 + (x1 - x0) * np.arange(len(series)) / (longest - 1)
+        ys = y1 - (y1 - y0) * np.asarray(series, np.float64) / top
+        points = np.stack([xs, ys], 1).round().astype(np.int32)
+        cv2.polylines(plot, [points], False, color, 2, cv2.LINE_AA)
+        _text(plot, f"{name} {series[-1]}", (int(points[-1][0]) - 120, int(points[-1][1]) - 6), color, 0.45)
+    return plot
+
+
+def draw_real_summary(
+    frames: dict[str, Sequence[FrameView]],
+    flagged: dict[str, set[int]],
+    counts: dict[str, Sequence[int]],
+    lines: Sequence[str],
+    per_phase: int = 3,
+) -> np.ndarray:
+    """A run on real frames (no ground truth): per phase a row of evenly spaced frames, every box labelled
+    with its global node id (red: flagged as moved), the node count over time, then the text."""
+    rows = []
+    for name, views in frames.items():
+        if not views:
+            continue
+        picks = sorted({round(k) for k in np.linspace(0, len(views) - 1, per_phase)})
+        tiles = []
+        for k in picks:
+            view = views[k]
+            colors = [RED if int(n) in flagged.get(name, set()) else GREEN for n in view.node_ids]
+            tile = label_boxes(view.rgb, view.boxes, [str(int(n)) for n in view.node_ids], colors, 1)
+            band = np.full((28, tile.shape[1], 3), GREY, np.uint8)
+            _text(band, f"{name}, frame {k}: {len(view.boxes)} boxes", (6, 19), WHITE, outline=False)
+            tiles += [np.vstack([band, tile]), np.full((tile.shape[0] + 28, 6, 3), 255, np.uint8)]
+        rows.append(np.hstack(tiles[:-1]))
+    width = max([640, *[r.shape[1] for r in rows]])
+    rows = [np.pad(r, ((0, 6), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    legend = ["labels are global node ids; red: node flagged as moved (nothing moved: a false alarm)", *lines]
+    panel = np.full((24 * len(legend) + 12, width, 3), GREY, np.uint8)
+    for k, line in enumerate(legend):
+        _text(panel, line, (8, 22 + 24 * k), WHITE, 0.5, outline=False)
+    return np.vstack([*rows, draw_node_growth(counts, width), panel])
 
 
 def save_png(path: str, rgb: np.ndarray) -> None:

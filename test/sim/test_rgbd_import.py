@@ -57,6 +57,8 @@ def test_a_real_7scenes_sequence_imports_with_consistent_depth_poses_and_intrins
     # K scaled with the 640x480 -> 160x120 resize: fx 585 / 4, c = (320, 240) / 4.
     np.testing.assert_allclose(walk.camera_matrix, [[146.25, 0, 80], [0, 146.25, 60], [0, 0, 1]])
     assert walk.metadata["episode"]["real"] is True and walk.metadata["episode"]["moved"] == []
+    stamps = [s.stamp_ns for s in walk.steps + unshuffle.steps]  # one clock: the unshuffle comes later
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
     for k, step in enumerate(walk.steps + unshuffle.steps):
         frame = sequence.frames[k]
         # In the z-up map: the same camera, turned so that the world's up (-y) is z.
