@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 PIPELINE = ("detector", "encoder", "graph_builder", "change_detector", "planner")
-OPTIONAL = ("annotator",)
+OPTIONAL = ("annotator", "map_markers")
 PLAYER = "bag_player"
 PACE_TOPIC = "csr/graph_updates"  # the last per-frame output: a frame is done once its graph update is out
 # Paced, the player waits for the pipeline, so the graph builder may too: a step waits this long for its

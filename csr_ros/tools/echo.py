@@ -158,6 +158,8 @@ class Echo(Node):
                 self.subscribed.add(topic)
                 continue
             offered = [i.qos_profile for i in self.get_publishers_info_by_topic(topic)]
+            if not offered and topic not in self.types:
+                continue  # known from a subscriber only: wait for a publisher, whose QoS (latched?) sets ours
             qos = matching_qos(offered)
             self.subscription_qos[topic] = (msgtype, qos)
             self.create_subscription(
