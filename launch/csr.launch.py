@@ -1,11 +1,11 @@
 """The CSR node graph on a native ROS 2 install (installed to share/csr_ros/launch):
 
     ros2 launch csr_ros csr.launch.py [bags:="[BAG, ...]"] [rate:=1.0] [pace:=N] [params:=FILE] \\
-        [annotator:=true]
+        [annotator:=true] [map_markers:=true]
 
 The same nodes and parameter file as `csr_launch` (csr_ros/tools/launch.py), which stands in for this file
 in the venv, where `launch` is not installed: every node of csr_ros.processes.PIPELINE, plus each optional
-one (OPTIONAL: the annotator) set to true, runs with the parameter file (default: the installed
+one (OPTIONAL: the annotator, map_markers) set to true, runs with the parameter file (default: the installed
 config/csr.yaml). With bags (a YAML list), the bag_player replays them once the pipeline's image and
 agent-step subscriptions are matched, at `rate`; pace:=N makes it wait for csr/graph_updates as
 `csr_launch --pace N` does (at most N frames without their graph update, and the graph_builder waits

@@ -2,7 +2,8 @@
 available here).
 
     csr_launch --bags bags/room200000/walkthrough bags/room200000/unshuffle [--rate 1] [--pace N]
-               [--params FILE] [--nodes detector encoder graph_builder change_detector planner annotator]
+               [--params FILE]
+               [--nodes detector encoder graph_builder change_detector planner annotator map_markers]
                [--set NODE.PARAM=VALUE ...] [--until NAME] [--drain-timeout S]
 
 Every process gets the parameter file (default: the shipped config/csr.yaml) and its log lines are printed
