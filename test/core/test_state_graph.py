@@ -426,7 +426,7 @@ def test_fusion_start_mismatch_and_empty() -> None:
 
 
 def test_fusion_by_pose_when_the_trajectories_start_apart() -> None:
-    # A real sequence cut in two: the unshuffle starts elsewhere in the same map and passes a walkthrough pose.
+    # A real sequence cut in two: the unshuffle starts elsewhere in the one map and passes a walkthrough pose.
     w = StateGraph()
     w0 = w.add_observation(p(), [1], W)
     w.add_observation(p(0.25), [2], W, action="MoveAhead", previous_state=w0)
