@@ -8,15 +8,24 @@ One frame = one `encode_frame` call on a random uint8 image with n random boxes;
 "inputs" = n^2 scene pairs + n object inputs, pairs/s = inputs / median frame time. The variants are measured
 side by side: every repetition times each (n, variant) once, in a rotating order, so a stall of the (noisy)
 machine hits all variants alike; a warm-up round (untimed) comes first. ratio = reference fp32 median ms /
-this median ms (higher = faster). Reports, never asserts:
+this median ms (higher = faster). `--configs` names all the benchmarked configs at once (instead of
+`--config` and `--also`), `--precision fp32` leaves bf16 out, `--reference-sizes` times the (slow) reference
+at fewer sizes (its ratio is then empty elsewhere), `--json -` prints the results as JSON on stdout (a
+"summary" of ms/frame and pairs/s per config and n, and every row). A shared-trunk config
+(`csr_ros.model.shared_trunk`) is timed like any other: its encode_frame runs one trunk pass per frame.
+Reports, never asserts:
 
     python -m csr_ros.eval.bench_encoder [--config shipped] [--also fast] [--sizes 5,10,15] [--repeats 5]
         [--json out.json]
+    python -m csr_ros.eval.bench_encoder --configs shipped,shared32 --precision fp32 --sizes 5,10,20,30 \
+        --reference-sizes 5,10 --threads 1 --json -
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import sys
 import time
@@ -29,7 +38,7 @@ import torch
 
 from csr_ros.eval.report import cpu_name, format_table, positive_int_list, write_json
 from csr_ros.model.checkpoint import CheckpointError, read_checkpoint, shipped_checkpoint
-from csr_ros.model.encoder import CONFIGS, CSREncoder, EncoderConfig, get_config
+from csr_ros.model.encoder import CONFIGS, EncoderConfig, build_encoder, get_config
 from csr_ros.model.inference import FrameEncoder
 from csr_ros.model.precision import cpu_flags
 
@@ -103,7 +112,7 @@ def _table(rows: list[Row]) -> str:
             f"{r.median_ms:.1f}",
             f"{r.min_ms:.1f}",
             f"{r.pairs_per_s:.0f}",
-            f"{r.ratio_to_reference:.2f}x",
+            "-" if math.isnan(r.ratio_to_reference) else f"{r.ratio_to_reference:.2f}x",
         )
         for r in rows
     ]
@@ -119,25 +128,32 @@ def benchmark(
     batch_size: int = 100,
     frame_size: int = 224,
     seed: int = 0,
+    configs: Sequence[str] | None = None,
+    precisions: Sequence[str] = ("fp32", "bf16"),
+    reference_sizes: Sequence[int] | None = None,
 ) -> dict[str, Any]:
-    """Time `reference` in fp32 and `config` (and `also`) in fp32 and bf16, side by side in rounds; prints
-    the machine and a table, returns the results (machine, options, configs, rows). KeyError for an
-    unknown config, FileNotFoundError/CheckpointError when "shipped" has no checkpoints."""
+    """Time `reference` in fp32 and `config` (and `also`; or all of `configs` when given) in each of
+    `precisions`, side by side in rounds; prints the machine and a table, returns the results (machine,
+    options, configs, summary, rows). The reference runs at `reference_sizes` (default: all `sizes`).
+    KeyError for an unknown config, FileNotFoundError/CheckpointError when "shipped" has no checkpoints."""
     if repeats < 1 or batch_size < 1 or frame_size < 16:
         raise ValueError("repeats and batch_size must be positive, frame_size >= 16")
+    if not precisions or any(p not in ("fp32", "bf16") for p in precisions):
+        raise ValueError(f"precisions must be fp32 and/or bf16, got {list(precisions)}")
     options = {k: v for k, v in locals().items()}
     sizes = sorted(set(sizes))
+    reference_sizes = sizes if reference_sizes is None else sorted(set(reference_sizes) & set(sizes))
     reference_config = get_config(reference)
-    pairs = [_pair(name) for name in [config, *also]]
+    pairs = [_pair(name) for name in ([config, *also] if configs is None else configs)]
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     variants = [Variant(reference_config.name, reference_config, reference_config, False)]
     for label, scene, object_ in pairs:
-        for bf16 in (False, True):
+        for bf16 in [p == "bf16" for p in dict.fromkeys(precisions)]:
             if not any((v.scene, v.object, v.bf16) == (scene, object_, bf16) for v in variants):
                 variants.append(Variant(label, scene, object_, bf16))
     encoders = [
-        FrameEncoder(CSREncoder(v.scene), CSREncoder(v.object), batch_size=batch_size, bf16=v.bf16)
+        FrameEncoder(build_encoder(v.scene), build_encoder(v.object), batch_size=batch_size, bf16=v.bf16)
         for v in variants
     ]
     image = rng.integers(0, 256, (frame_size, frame_size, 3), dtype=np.uint8)
@@ -151,7 +167,7 @@ def benchmark(
     )
     print(
         f"load average {os.getloadavg()[0]:.2f}; frame {frame_size}px, batch {batch_size}, "
-        f"sizes {sizes}, repeats {repeats} (+1 warm-up), seed {seed}"
+        f"sizes {sizes} (reference {reference_sizes}), repeats {repeats} (+1 warm-up), seed {seed}"
     )
     t_start = time.perf_counter()
     times: dict[tuple[int, int], list[float]] = {(v, n): [] for v in range(len(variants)) for n in sizes}
@@ -160,6 +176,8 @@ def benchmark(
             # Rotate the order each round so no variant always runs right after a particular other one.
             order = [(rnd + k) % len(variants) for k in range(len(variants))]
             for v in order:
+                if v == 0 and n not in reference_sizes:
+                    continue
                 t0 = time.perf_counter()
                 encoders[v].encode_frame(image, frames[n])
                 dt = time.perf_counter() - t0
@@ -167,9 +185,11 @@ def benchmark(
                     times[(v, n)].append(dt)
 
     rows: list[Row] = []
-    ref_ms = {n: float(np.median(times[(0, n)])) * 1e3 for n in sizes}
+    ref_ms = {n: float(np.median(times[(0, n)])) * 1e3 if times[(0, n)] else math.nan for n in sizes}
     for v, variant in enumerate(variants):
         for n in sizes:
+            if not times[(v, n)]:
+                continue
             ms = np.array(times[(v, n)]) * 1e3
             med = float(np.median(ms))
             rows.append(
@@ -194,6 +214,12 @@ def benchmark(
         "inputs = n^2 scene pairs + n object inputs"
     )
     print(f"total benchmark time {time.perf_counter() - t_start:.1f} s")
+    summary: dict[str, dict[str, dict[str, float]]] = {}
+    for r in rows:
+        summary.setdefault(f"{r.config} {r.precision}", {})[str(r.boxes)] = {
+            "ms_per_frame": r.median_ms,
+            "pairs_per_s": r.pairs_per_s,
+        }
     return {
         "machine": {
             "cpu": cpu_name(),
@@ -203,9 +229,21 @@ def benchmark(
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "amx_bf16": "amx_bf16" in flags,
         },
-        "args": {**options, "also": list(also), "sizes": sizes},
+        "args": {
+            **options,
+            "also": list(also),
+            "sizes": sizes,
+            "configs": None if configs is None else list(configs),
+            "precisions": list(precisions),
+            "reference_sizes": reference_sizes,
+        },
+        "load_average": os.getloadavg()[0],
         "configs": {v.label: {"scene": v.scene.to_dict(), "object": v.object.to_dict()} for v in variants},
-        "rows": [asdict(r) for r in rows],
+        "summary": summary,
+        "rows": [
+            {k: (None if isinstance(x, float) and math.isnan(x) else x) for k, x in asdict(r).items()}
+            for r in rows
+        ],
     }
 
 
@@ -227,7 +265,22 @@ def main(argv: list[str] | None = None) -> int:
         "--also", action="append", default=[], metavar="CONFIG", help="more configs, each in fp32 and bf16"
     )
     parser.add_argument(
+        "--configs",
+        default=None,
+        help="comma-separated configs to benchmark, all at once ('shipped' or registered names; "
+        "replaces --config and --also)",
+    )
+    parser.add_argument(
+        "--precision", choices=("fp32", "bf16", "both"), default="both", help="precisions of the configs"
+    )
+    parser.add_argument(
         "--sizes", type=positive_int_list, default=None, help="boxes per frame (default 5,10,15)"
+    )
+    parser.add_argument(
+        "--reference-sizes",
+        type=positive_int_list,
+        default=None,
+        help="the sizes (of --sizes) at which the reference runs (default: all)",
     )
     parser.add_argument("--repeats", type=int, default=None, help="timed rounds (default 5)")
     parser.add_argument("--batch-size", type=int, default=100, help="pairs per forward pass (official: 100)")
@@ -235,7 +288,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="tiny config, n=2,3, one round (for tests)")
-    parser.add_argument("--json", metavar="PATH", default=None, help="also write the results as JSON")
+    parser.add_argument(
+        "--json", metavar="PATH", default=None, help="also write the results as JSON ('-': print them)"
+    )
     args = parser.parse_args(argv)
     options: dict[str, Any] = {"config": args.config, "reference": args.reference, "also": args.also}
     if args.quick:
@@ -244,6 +299,14 @@ def main(argv: list[str] | None = None) -> int:
         options["sizes"] = args.sizes
     if args.repeats is not None:
         options["repeats"] = args.repeats
+    if args.configs is not None:
+        options["configs"] = [name.strip() for name in args.configs.split(",") if name.strip()]
+        if not options["configs"]:
+            parser.error("--configs needs at least one config")
+    if args.precision != "both":
+        options["precisions"] = (args.precision,)
+    if args.reference_sizes:
+        options["reference_sizes"] = args.reference_sizes
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     try:
@@ -254,7 +317,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc.args[0]))
     except (FileNotFoundError, CheckpointError) as exc:
         parser.error(f"--config shipped needs the shipped checkpoints: {exc}")
-    write_json(args.json, payload)
+    if args.json == "-":
+        print(json.dumps(payload, indent=2, default=list))
+    else:
+        write_json(args.json, payload)
     return 0
 
 

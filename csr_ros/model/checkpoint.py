@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from csr_ros.atomic_file import atomic_write
-from csr_ros.model.encoder import CSREncoder, EncoderConfig
+from csr_ros.model.encoder import CSREncoder, EncoderConfig, build_encoder
 
 __all__ = [
     "FORMAT",
@@ -70,7 +70,7 @@ def _shape_problems(config: EncoderConfig, state: Mapping[str, Any], strict: boo
     """Differences between `state` and the parameters/buffers an encoder of `config` has."""
     with torch.device("meta"):
         # Meta tensors: shapes only, no memory and no init cost even for the paper config.
-        reference = CSREncoder(config).state_dict()
+        reference = build_encoder(config).state_dict()
     problems = []
     missing = [k for k in reference if k not in state]
     unexpected = [k for k in state if k not in reference]
@@ -178,6 +178,9 @@ def load_checkpoint(
 ) -> tuple[CSREncoder, EncoderConfig, dict[str, Any]]:
     """(encoder in eval mode on `device`, its config, extra) from a file written by `save_checkpoint`.
 
+    The encoder is a `CSREncoder`, or the class its architecture registered in `ENCODER_MODELS` (e.g. the
+    shared-trunk encoder), which has the same `features` / `forward_both` / `forward` interface.
+
     FileNotFoundError when the file is missing; CheckpointError for anything unusable. With strict=True (the
     default) the state_dict must have exactly the model's keys; with strict=False missing/extra keys are
     tolerated (missing ones keep their init) but shapes must still match.
@@ -193,7 +196,7 @@ def load_checkpoint(
         raise CheckpointError(
             f"{path}: weights do not match config {config.name!r} ({config}): " + "; ".join(problems)
         )
-    model = CSREncoder(config)
+    model = build_encoder(config)
     try:
         model.load_state_dict(state, strict=strict)
     except RuntimeError as exc:  # dtype or other mismatch the shape check cannot see

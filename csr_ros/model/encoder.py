@@ -29,9 +29,11 @@ __all__ = [
     "CONFIGS",
     "IMAGENET_MEAN",
     "IMAGENET_STD",
+    "ENCODER_MODELS",
     "CSREncoder",
     "EncoderConfig",
     "box_masks",
+    "build_encoder",
     "get_config",
     "make_input",
     "normalize_rgb",
@@ -274,6 +276,19 @@ class CSREncoder(nn.Module):
         return self.forward_both(x)[1]
 
 
+# architecture -> whole-model class, for architectures that are not a backbone in front of the CSREncoder head
+# (the shared-trunk encoder, `csr_ros.model.shared_trunk`, registers itself here); the others are CSREncoders.
+ENCODER_MODELS: dict[str, Callable[[EncoderConfig], nn.Module]] = {}
+
+
+def build_encoder(config: EncoderConfig) -> nn.Module:
+    """A random-init encoder of `config`: its `ENCODER_MODELS` class, else a `CSREncoder`."""
+    if not isinstance(config, EncoderConfig):
+        raise TypeError(f"expected an EncoderConfig, got {type(config).__name__}")
+    model_class = ENCODER_MODELS.get(config.architecture)
+    return CSREncoder(config) if model_class is None else model_class(config)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Inputs
 
@@ -462,3 +477,7 @@ def make_input(
     out[:, 3] = box_masks(bi, hw, image_size)
     out[:, 4] = box_masks(bj, hw, image_size)
     return out
+
+
+# Registers the shared-trunk architecture and its configs (it imports this module, hence at the end).
+from csr_ros.model import shared_trunk as _shared_trunk  # noqa: E402, F401

@@ -5,6 +5,8 @@ The scene encoder sees every ordered pair (i, j) (row-major, k = i * n + j) in b
 `csr_ros.core.local_graph`. The object encoder sees the n (i, i) inputs. The image is resized and normalised
 once per input size and the box masks rasterised once per box; pairs are assembled from them. An encoder
 whose config has a `pair_window` < 1 gets each pair's own zoomed window of the frame instead (`make_input`).
+A shared-trunk encoder (`csr_ros.model.shared_trunk`, loaded from its checkpoint like any other) runs its
+trunk once per frame and gets all pairs from the pooled map in one go (`batch_size` then does not apply).
 """
 
 from __future__ import annotations
@@ -22,11 +24,12 @@ from csr_ros.core.local_graph import LocalGraph, edge_pairs
 from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, make_input, normalize_rgb, resize_rgb
 from csr_ros.model.precision import resolve_bf16
+from csr_ros.model.shared_trunk import SharedTrunkEncoder, frame_inputs
 
 __all__ = ["EncoderSource", "FrameEncoder", "FrameFeatures", "clip_boxes", "to_local_graph"]
 
-# A checkpoint path, a CSREncoder (it carries its config) or (model, config).
-EncoderSource = str | os.PathLike | CSREncoder | tuple[torch.nn.Module, EncoderConfig]
+# A checkpoint path, a CSREncoder or shared-trunk encoder (it carries its config) or (model, config).
+EncoderSource = str | os.PathLike | torch.nn.Module | tuple[torch.nn.Module, EncoderConfig]
 
 
 @dataclass(frozen=True)
@@ -85,7 +88,9 @@ def _check_image(image: object) -> np.ndarray:
     return image
 
 
-def _resolve(source: EncoderSource, device: torch.device, what: str) -> tuple[CSREncoder, EncoderConfig]:
+def _resolve(
+    source: EncoderSource, device: torch.device, what: str
+) -> tuple[CSREncoder | SharedTrunkEncoder, EncoderConfig]:
     if isinstance(source, str | os.PathLike):
         model, config, _ = load_checkpoint(source, device=device)
         return model, config
@@ -96,10 +101,10 @@ def _resolve(source: EncoderSource, device: torch.device, what: str) -> tuple[CS
         own = getattr(model, "config", None)
         if isinstance(own, EncoderConfig) and own != config:
             raise ValueError(f"{what}: model was built with config {own}, not {config}")
-    elif isinstance(source, CSREncoder):
+    elif isinstance(source, CSREncoder | SharedTrunkEncoder):
         model, config = source, source.config
     else:
-        raise TypeError(f"{what}: expected a checkpoint path, a CSREncoder or (model, config)")
+        raise TypeError(f"{what}: expected a checkpoint path, an encoder module or (model, config)")
     if config.in_channels != 5:
         raise ValueError(f"{what}: config {config.name!r} has in_channels={config.in_channels}, need 5")
     return model, config
@@ -180,6 +185,28 @@ class FrameEncoder:
             return FrameFeatures(empty, empty.copy(), np.zeros((0, do), np.float32), clipped)
 
         prepared: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        shared: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+        def run_shared(model: SharedTrunkEncoder, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+            """One trunk pass over the frame, then all pairs (ii[k], jj[k]) from its pooled map."""
+            s = model.config.image_size
+            if s not in shared:
+                shared[s] = frame_inputs(image, clipped, s)
+            rgb, unit_boxes = shared[s]
+            fmt = torch.channels_last if self.channels_last else torch.contiguous_format
+            with self._autocast():
+                z = model.encode_pairs(
+                    rgb.to(self.device, memory_format=fmt),
+                    unit_boxes.to(self.device),
+                    torch.from_numpy(ii).to(self.device),
+                    torch.from_numpy(jj).to(self.device),
+                )
+            return z.float().cpu().numpy()
+
+        def run(model: torch.nn.Module, config: EncoderConfig, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+            if isinstance(model, SharedTrunkEncoder):
+                return run_shared(model, ii, jj)
+            return self._run(model, builder(config), ii, jj)
 
         def builder(config: EncoderConfig) -> Callable[[np.ndarray, np.ndarray], torch.Tensor]:
             s = config.image_size
@@ -203,9 +230,9 @@ class FrameEncoder:
 
         with torch.inference_mode():
             k = np.arange(n * n, dtype=np.int64)
-            scene = self._run(self.scene_model, builder(self.scene_config), k // n, k % n)
+            scene = run(self.scene_model, self.scene_config, k // n, k % n)
             diag = np.arange(n, dtype=np.int64)
-            objects = self._run(self.object_model, builder(self.object_config), diag, diag)
+            objects = run(self.object_model, self.object_config, diag, diag)
         pairs = edge_pairs(n)
         nodes = scene[diag * n + diag]
         edges = scene[pairs[:, 0] * n + pairs[:, 1]]
