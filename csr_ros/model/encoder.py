@@ -208,6 +208,27 @@ def _resnet18(config: EncoderConfig) -> nn.Module:
 ARCHITECTURES: dict[str, Callable[[EncoderConfig], nn.Module]] = {"resnet18": _resnet18}
 
 
+def projection_head(config: EncoderConfig, in_dim: int) -> nn.Sequential:
+    """The MoCo projection head on the features: Linear, BatchNorm, ReLU, Linear to the embedding."""
+    return nn.Sequential(
+        nn.Linear(in_dim, config.head_hidden),
+        nn.BatchNorm1d(config.head_hidden),
+        nn.ReLU(inplace=True),
+        nn.Linear(config.head_hidden, config.embedding_dim),
+    )
+
+
+def init_weights(model: nn.Module) -> None:
+    """The encoders' initialisation: Kaiming-normal convolutions, unit BatchNorm; Linear layers keep torch's
+    default (kaiming-uniform)."""
+    for m in model.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, nn.BatchNorm2d | nn.BatchNorm1d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
 class CSREncoder(nn.Module):
     """Backbone -> fc (features) -> MLP head -> L2-normalised embedding; kaiming init, from scratch."""
 
@@ -224,22 +245,8 @@ class CSREncoder(nn.Module):
         self.config = config
         self.backbone = builder(config)
         self.fc = nn.Linear(int(self.backbone.out_channels), config.feature_dim)
-        self.head = nn.Sequential(
-            nn.Linear(config.feature_dim, config.head_hidden),
-            nn.BatchNorm1d(config.head_hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(config.head_hidden, config.embedding_dim),
-        )
-        self._init_weights()
-
-    def _init_weights(self) -> None:
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d | nn.BatchNorm1d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-        # Linear layers keep torch's default (kaiming-uniform) init.
+        self.head = projection_head(config, config.feature_dim)
+        init_weights(self)
 
     @property
     def feature_dim(self) -> int:

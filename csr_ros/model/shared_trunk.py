@@ -45,7 +45,9 @@ from csr_ros.model.encoder import (
     BasicBlock,
     EncoderConfig,
     _boxes_tensor,
+    init_weights,
     normalize_rgb,
+    projection_head,
     register_config,
     resize_rgb,
 )
@@ -252,18 +254,8 @@ class SharedTrunkEncoder(nn.Module):
         self.object = nn.Linear(box_in, f, bias=False)
         self.pair = nn.Linear(pooled + PAIR_GEOMETRY_DIM, f)
         self.feature_bn = nn.BatchNorm1d(f)
-        self.head = nn.Sequential(
-            nn.Linear(f, config.head_hidden),
-            nn.BatchNorm1d(config.head_hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(config.head_hidden, config.embedding_dim),
-        )
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d | nn.BatchNorm1d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        self.head = projection_head(config, f)
+        init_weights(self)
 
     @property
     def feature_dim(self) -> int:

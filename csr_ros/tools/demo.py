@@ -210,14 +210,13 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         f"moved: {m['true_positives']} of {len(m['ground_truth'])} truly moved objects found "
         f"({m['flagged']} flagged; missed {m['missed']})"
     )
-    if "plan" in summary:
-        p = summary["plan"]
-        lines.append(
-            f"plan: {p['objects']} objects, {p['reachable']} reachable, {p['actions']} actions in all"
-        )
-    else:
-        lines.append("plan: none received")
+    lines.append(plan_line(summary, "{objects} objects, {reachable} reachable, {actions} actions in all"))
     return lines
+
+
+def plan_line(summary: dict[str, Any], template: str) -> str:
+    """The summary's plan line: `template` filled from the plan's numbers, or that none came."""
+    return "plan: " + (template.format(**summary["plan"]) if "plan" in summary else "none received")
 
 
 def real_summary_lines(summary: dict[str, Any]) -> list[str]:
@@ -233,14 +232,9 @@ def real_summary_lines(summary: dict[str, Any]) -> list[str]:
         f"moved: {m['flagged']} of {m['matched']} matched objects flagged in a static scene (false alarms, "
         f"{100 * m['false_alarm_rate']:.0f} %)"
     )
-    if "plan" in summary:
-        p = summary["plan"]
-        lines.append(
-            f"plan: {p['objects']} objects, {p['with_target_poses']} with target poses, "
-            f"{p['actions']} grid actions"
-        )
-    else:
-        lines.append("plan: none received")
+    lines.append(
+        plan_line(summary, "{objects} objects, {with_target_poses} with target poses, {actions} grid actions")
+    )
     return lines
 
 
