@@ -75,6 +75,10 @@ class Bag:
         self.path = path
         self._reader = reader
         self.topics: dict[str, str] = {c.topic: c.msgtype for c in reader.connections}
+        # The recorded definition's RIHS01 type hash per topic, where the bag has one (rosbag2 v9 bags).
+        self.type_hashes: dict[str, str] = {
+            c.topic: c.digest for c in reader.connections if str(c.digest or "").startswith("RIHS01_")
+        }
         self.topic_counts: dict[str, int] = {}
         for connection in reader.connections:
             self.topic_counts[connection.topic] = (

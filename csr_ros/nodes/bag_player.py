@@ -17,6 +17,8 @@ chosen /agent/step; the time of the steps left out is cut from the bag's clock.
 from __future__ import annotations
 
 import importlib
+import json
+import os
 import sys
 import time
 from collections.abc import Container, Sequence
@@ -51,6 +53,29 @@ def message_class(msgtype: str) -> type | None:
         return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
     except (ImportError, AttributeError):
         return None
+
+
+def installed_type_hash(msgtype: str) -> str | None:
+    """The RIHS01 hash rosidl generated for 'pkg/msg/Name' in this install (its share/pkg/msg/Name.json,
+    found above the package's Python module or on AMENT_PREFIX_PATH); None when it cannot be found."""
+    parts = msgtype.split("/")
+    if len(parts) != 3:
+        return None
+    try:
+        module = importlib.import_module(f"{parts[0]}.{parts[1]}")
+    except ImportError:
+        return None
+    relative = Path("share", parts[0], parts[1], f"{parts[2]}.json")
+    prefixes = [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    prefixes += list(Path(module.__file__).resolve().parents)
+    for prefix in prefixes:
+        if (path := prefix / relative).is_file():
+            try:
+                hashes = json.loads(path.read_text(encoding="utf-8"))["type_hashes"]
+                return next(h["hash_string"] for h in hashes if h["type_name"] == msgtype)
+            except (OSError, ValueError, KeyError, TypeError, StopIteration):
+                return None
+    return None
 
 
 def _is_depth_topic(topic: str) -> bool:
@@ -195,14 +220,25 @@ class BagPlayer(Node):
         )
         return chosen, sorted(stamps)
 
-    def _publisher_for(self, topic: str, msgtype: str) -> Any:
+    def _publisher_for(self, topic: str, msgtype: str, recorded_hash: str | None = None) -> Any:
+        """The topic's publisher; None (the topic is skipped, said once) when its type is not available
+        here, or was recorded with another definition of it (its bytes would not decode as this one)."""
         if topic in self._topic_publishers:
             return self._topic_publishers[topic]
+        if topic in self._skipped:
+            return None
         cls = message_class(msgtype)
         if cls is None:
-            if topic not in self._skipped:
-                self._skipped.add(topic)
-                self.get_logger().warning(f"skipping {topic}: message type {msgtype} is not available here")
+            self._skipped.add(topic)
+            self.get_logger().warning(f"skipping {topic}: message type {msgtype} is not available here")
+            return None
+        installed = installed_type_hash(msgtype) if recorded_hash else None
+        if installed is not None and installed != recorded_hash:
+            self._skipped.add(topic)
+            self.get_logger().warning(
+                f"skipping {topic}: it was recorded with another definition of {msgtype} (type hash "
+                f"{recorded_hash[:19]}..., installed {installed[:19]}...); re-record the bag to play it"
+            )
             return None
         # Topic names are recorded absolute; publishing them relative keeps them namespaceable.
         self._topic_publishers[topic] = self.create_publisher(cls, topic.lstrip("/"), RELIABLE_QOS)
@@ -214,7 +250,7 @@ class BagPlayer(Node):
             images = image_topics(bag.topics)
             busiest = images[0] if images else max(bag.topic_counts, key=lambda t: (bag.topic_counts[t], t))
             targets[busiest] = max(targets.get(busiest, 0), self.wait_for_subscribers)
-        pubs = {t: self._publisher_for(t, bag.topics[t]) for t in targets}
+        pubs = {t: self._publisher_for(t, bag.topics[t], bag.type_hashes.get(t)) for t in targets}
         targets = {t: n for t, n in targets.items() if pubs[t] is not None}
         if not targets:
             return
@@ -270,7 +306,7 @@ class BagPlayer(Node):
         with open_bag(path) as bag:
             wanted = [t for t in bag.topics if not self.topics or t in self.topics]
             for topic in wanted:
-                self._publisher_for(topic, bag.topics[topic])
+                self._publisher_for(topic, bag.topics[topic], bag.type_hashes.get(topic))
             if self.window is not None and self._pace_subscription is None:
                 self._subscribe_pace_topic()  # before the settle time, so the subscription matches too
             if self.wait_for_subscribers > 0 or self.wait_for:
