@@ -18,10 +18,10 @@ PIPELINE = ("detector", "encoder", "graph_builder", "change_detector", "planner"
 OPTIONAL = ("annotator", "map_markers")
 PLAYER = "bag_player"
 PACE_TOPIC = "csr/graph_updates"  # the last per-frame output: a frame is done once its graph update is out
-# Paced, the player waits for the pipeline, so the graph builder may too: a step waits this long for its
-# local graph (not the live default, 10 s) before it goes in without features. A loaded 2-core machine
-# took more than 10 s for one encoder frame.
-PACED_PAIR_TIMEOUT_S = 120.0
+# Paced, the player waits for the pipeline, so the nodes may wait longer for a frame's parts than live (a
+# loaded 2-core machine took more than 10 s for one encoder frame, and more than 0.5 s to hand the detector a
+# frame's depth): node -> {parameter: paced value}.
+PACED_PARAMS = {"graph_builder": {"pair_timeout_s": 120.0}, "detector": {"depth_wait_s": 5.0}}
 
 
 @dataclass
@@ -48,12 +48,38 @@ def pace_params(max_in_flight: int) -> list[str]:
     return [f"pace_topic:={PACE_TOPIC}", f"max_in_flight:={max_in_flight}"] if max_in_flight else []
 
 
-def paced_builder_params(max_in_flight: int, overrides: Sequence[str] = ()) -> list[str]:
-    """The graph_builder parameters of a paced run (none for 0): the longer pair timeout, unless the
-    overrides set one."""
-    if not max_in_flight or any(o.startswith("pair_timeout_s:=") for o in overrides):
+# Who subscribes to what a bag plays, per node: the player waits until these are matched, since a
+# subscription matched late loses the first messages (the detector's CameraInfo, depth and pose included: a
+# frame without them goes out in 2D).
+BAG_SUBSCRIPTIONS = {
+    "detector": ("/camera/image_raw/compressed", "/camera/camera_info",
+                 "/camera/depth/image_raw/compressedDepth", "/camera/pose"),
+    "encoder": ("/camera/image_raw/compressed",),
+    "annotator": ("/camera/image_raw/compressed",),
+    "graph_builder": ("/agent/step",),
+    "change_detector": ("/agent/step",),
+    "planner": ("/agent/step",),
+}  # fmt: skip
+
+
+def player_wait_for(nodes: Sequence[str], extra: dict[str, int] | None = None) -> list[str]:
+    """The bag_player's wait_for items (TOPIC=COUNT) for these nodes' subscriptions, plus `extra` ones (a
+    recorder's); topics a bag does not hold are not waited for."""
+    counts: dict[str, int] = {}
+    for node in nodes:
+        for topic in BAG_SUBSCRIPTIONS.get(node, ()):
+            counts[topic] = counts.get(topic, 0) + 1
+    for topic, n in (extra or {}).items():
+        counts[topic] = counts.get(topic, 0) + n
+    return [f"{topic}={n}" for topic, n in counts.items()]
+
+
+def paced_params(node: str, max_in_flight: int, overrides: Sequence[str] = ()) -> list[str]:
+    """The node's PACED_PARAMS as PARAM:=VALUE for a paced run (none for 0), but those the overrides set."""
+    if not max_in_flight:
         return []
-    return [f"pair_timeout_s:={PACED_PAIR_TIMEOUT_S}"]
+    given = {o.partition(":=")[0] for o in overrides}
+    return [f"{k}:={v}" for k, v in PACED_PARAMS.get(node, {}).items() if k not in given]
 
 
 class Launcher:

@@ -8,8 +8,8 @@ in the venv, where `launch` is not installed: every node of csr_ros.processes.PI
 one (OPTIONAL: the annotator, map_markers) set to true, runs with the parameter file (default: the installed
 config/csr.yaml). With bags (a YAML list), the bag_player replays them once the pipeline's image and
 agent-step subscriptions are matched, at `rate`; pace:=N makes it wait for csr/graph_updates as
-`csr_launch --pace N` does (at most N frames without their graph update, and the graph_builder waits
-longer for a frame's local graph). For example:
+`csr_launch --pace N` does (at most N frames without their graph update, and the nodes of PACED_PARAMS
+wait longer for a frame's parts). For example:
 
     cd install/csr_ros/share/csr_ros && ros2 launch csr_ros csr.launch.py pace:=2 \\
         bags:="[bags/room200000/walkthrough, bags/room200000/unshuffle]"
@@ -23,12 +23,9 @@ from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
 from csr_ros.config import DEFAULT_CONFIG_NAME
-from csr_ros.processes import OPTIONAL, PACE_TOPIC, PACED_PAIR_TIMEOUT_S, PIPELINE, PLAYER
+from csr_ros.processes import OPTIONAL, PACE_TOPIC, PACED_PARAMS, PIPELINE, PLAYER, player_wait_for
 
 PACKAGE = "csr_ros"
-# The pipeline's subscribers the bag_player waits for before it plays (as csr_launch counts them).
-IMAGE_SUBSCRIBERS = sum(name in ("detector", "encoder") for name in PIPELINE)
-STEP_SUBSCRIBERS = sum(name in ("graph_builder", "change_detector", "planner") for name in PIPELINE)
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -56,16 +53,17 @@ def generate_launch_description() -> LaunchDescription:
     paced = PythonExpression([pace, " > 0"])
     nodes = [
         Node(package=PACKAGE, executable=name, name=name, parameters=[params], output="screen",
-             condition=UnlessCondition(paced) if name == "graph_builder" else None)
+             condition=UnlessCondition(paced) if name in PACED_PARAMS else None)
         for name in PIPELINE
     ]  # fmt: skip
-    # Paced, the graph_builder waits as long as csr_launch --pace makes it wait for a frame's local graph.
-    nodes.append(
+    # Paced, these nodes wait as long for a frame's parts as csr_launch --pace makes them wait.
+    nodes += [
         Node(
-            package=PACKAGE, executable="graph_builder", name="graph_builder", output="screen",
-            parameters=[params, {"pair_timeout_s": PACED_PAIR_TIMEOUT_S}], condition=IfCondition(paced),
+            package=PACKAGE, executable=name, name=name, output="screen",
+            parameters=[params, dict(PACED_PARAMS[name])], condition=IfCondition(paced),
         )
-    )  # fmt: skip
+        for name in PIPELINE if name in PACED_PARAMS
+    ]  # fmt: skip
     nodes += [
         Node(
             package=PACKAGE, executable=name, name=name, parameters=[params], output="screen",
@@ -73,7 +71,7 @@ def generate_launch_description() -> LaunchDescription:
         )
         for name in OPTIONAL
     ]  # fmt: skip
-    wait_for = [f"/camera/image_raw/compressed={IMAGE_SUBSCRIBERS}", f"/agent/step={STEP_SUBSCRIBERS}"]
+    wait_for = player_wait_for(PIPELINE)  # the pipeline's subscriptions to the bag's topics, as csr_launch
     player = Node(
         package=PACKAGE,
         executable=PLAYER,

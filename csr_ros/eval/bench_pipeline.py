@@ -68,14 +68,21 @@ def through_ros(
     recorder = [sys.executable, "-m", "csr_ros.tools.echo", *TOPICS, "--record", str(recording), "--quiet"]
     launcher = processes.Launcher()
     params = default_config_path()
-    builder = processes.paced_builder_params(pace)
     specs = [
-        processes.ProcessSpec("detector", processes.node_command("detector", params)),
+        processes.ProcessSpec(
+            "detector", processes.node_command("detector", params, processes.paced_params("detector", pace))
+        ),
         processes.ProcessSpec("encoder", processes.node_command("encoder", params, [f"threads:={threads}"])),
-        processes.ProcessSpec("graph_builder", processes.node_command("graph_builder", params, builder)),
+        processes.ProcessSpec(
+            "graph_builder",
+            processes.node_command("graph_builder", params, processes.paced_params("graph_builder", pace)),
+        ),
         processes.ProcessSpec("recorder", recorder),
     ]
-    wait = "wait_for:=[/camera/image_raw/compressed=3, /agent/step=1]"
+    items = processes.player_wait_for(
+        ["detector", "encoder", "graph_builder"], {"/camera/image_raw/compressed": 1}
+    )
+    wait = f"wait_for:=[{', '.join(items)}]"  # the recorder subscribes to the image too
     extra = processes.pace_params(pace) + ([f"duration_s:={seconds}"] if seconds else [])
     player = processes.ProcessSpec(
         "bag_player",

@@ -12,7 +12,8 @@ pipeline uses. Zero boxes give an empty DetectionArray, which downstream turns i
 of the same stamp (and the latest CameraInfo), each box gets a 3D position and extent
 (`csr_ros.core.geometry.ground_frame`) and the array gets the frame's CameraView (pose and coarse depth), so
 the encoder only passes them on and the graph builder gets them inside its LocalGraph. A frame waits at most
-depth_wait_s for its depth and pose. A camera without depth (an old bag) is found out at the first frame: one
+depth_wait_s for its depth and pose, and until the first CameraInfo for that too (at start-up the
+subscriptions deliver in any order). A camera without depth (an old bag) is found out at the first frame: one
 log line, and from then on boxes go out at once without 3D, which makes the graph appearance-only.
 """
 
@@ -84,6 +85,10 @@ class Detector(Node):
         required = ("image", "gt") if self.backend == "gt" else ("image",)
         optional = ("depth", "pose") if self.use_depth else ()
         self.frames = FrameAssembler(cache, required, optional, wait)
+        # Frames that came before any CameraInfo (the subscriptions run in any order at start-up) wait for
+        # one up to depth_wait_s instead of going out in 2D; after one such timeout, no frame waits again.
+        self.before_info: list[tuple[float, dict[str, Any]]] = []
+        self.info_wait_s, self.info_timed_out, self.cache_size = wait, False, cache
         self.published = 0
         self.grounded = 0
         self.announced_no_depth = False
@@ -124,6 +129,7 @@ class Detector(Node):
                 f"fy {intrinsics.fy:.1f}, c ({intrinsics.cx:.1f}, {intrinsics.cy:.1f})"
             )
         self.intrinsics = intrinsics
+        self.emit([])  # the frames that waited for it
 
     def fail(self, cause: str, detail: str) -> None:
         """Count a problem; log it the first time only."""
@@ -132,6 +138,17 @@ class Detector(Node):
         self.failures[cause] += 1
 
     def emit(self, frames: list[dict[str, Any]]) -> None:
+        if self.use_depth and self.intrinsics is None and not self.info_timed_out:
+            now = time.monotonic()
+            self.before_info += [(now, f) for f in frames]
+            if (over := len(self.before_info) - self.cache_size) > 0:
+                del self.before_info[:over]
+                self.failures["evicted-before-camera-info"] += over
+            if not self.before_info or now - self.before_info[0][0] < self.info_wait_s:
+                return
+            self.info_timed_out = True  # no CameraInfo in time: frames go on, in 2D
+        frames = [f for _, f in self.before_info] + frames
+        self.before_info = []
         for frame in frames:
             try:
                 self.process(frame)

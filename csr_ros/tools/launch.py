@@ -11,8 +11,9 @@ with its name in front. The bag_player starts last and waits until the pipeline 
 every process cleanly (SIGINT, then SIGKILL after --stop-timeout) on Ctrl-C, when a process dies (exit code:
 that process's), or after the bag ended: once the --until process exits, or --drain-timeout later.
 With --pace N the frame source (bag_player or sim_robot) also waits for the graph builder: at most N frames
-are out without their graph update, so a slow CPU merges every frame instead of dropping some (and the
-graph_builder waits up to 120 s, not 10, for a frame's local graph: its pair_timeout_s, unless --set).
+are out without their graph update, so a slow CPU merges every frame instead of dropping some (and the nodes
+wait longer for a frame's parts: processes.PACED_PARAMS, e.g. the graph_builder's pair_timeout_s 120 s, not
+10; unless --set).
 Exit codes: 0 done, 130 interrupted, else the code of the process that failed.
 """
 
@@ -33,7 +34,8 @@ from csr_ros.processes import (
     ProcessSpec,
     node_command,
     pace_params,
-    paced_builder_params,
+    paced_params,
+    player_wait_for,
     run,
 )
 
@@ -101,18 +103,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"[csr_launch] error: {exc}", file=sys.stderr)
         return 2
-    builder = overrides.get("graph_builder", [])
-    overrides["graph_builder"] = paced_builder_params(args.pace, builder) + builder
+    for node in args.nodes:
+        given = overrides.get(node, [])
+        overrides[node] = paced_params(node, args.pace, given) + given
     specs = [ProcessSpec(n, node_command(n, params, overrides.get(n, ()))) for n in args.nodes]
     for extra in args.extra:
         name, _, command = extra.partition("=")
         specs.append(ProcessSpec(name, shlex.split(command)))
     player = None
     if args.bags:
-        # Wait until the image and agent-step subscribers of the started nodes are matched.
-        image_subs = sum(n in ("detector", "encoder", "annotator") for n in args.nodes)
-        step_subs = sum(n in ("graph_builder", "change_detector", "planner") for n in args.nodes)
-        wait = [f"/camera/image_raw/compressed={image_subs}", f"/agent/step={step_subs}"]
+        # Wait until the started nodes' subscriptions to the bag's topics are matched.
+        wait = player_wait_for(args.nodes)
         player_overrides = [
             f"bags:=[{', '.join(str(b) for b in args.bags)}]", f"rate:={args.rate}",
             f"wait_for:=[{', '.join(wait)}]", *pace_params(args.pace), *overrides.get(PLAYER, []),

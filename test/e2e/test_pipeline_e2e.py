@@ -84,7 +84,7 @@ def test_demo_writes_the_result_folder(demo_run: tuple[Path, str]) -> None:
         phase_map, _ = load_phase_map(out / "graphs" / f"room200000.{phase}.npz")
         graph = phase_map.scene_graph
         assert phase_map.steps_without_features == [], "frames merged without their local graph"
-        assert len(graph.views) == 151 and graph.geometry is not None
+        assert len(graph.views) == 151 and graph.geometry is not None, "frames in 2D (no depth view)"
         assert graph.position_valid.mean() > 0.9, graph.position_valid
 
 

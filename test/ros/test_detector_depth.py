@@ -129,6 +129,19 @@ def test_boxes_are_lifted_with_depth_pose_and_camera_info(detector_peer) -> None
     assert node.proc.poll() is None
 
 
+def test_a_frame_before_the_first_camera_info_waits_for_it(detector_peer) -> None:  # noqa: ANN001
+    # At start-up the CameraInfo subscription may deliver after a frame's image, depth and pose: that frame
+    # waits for it (up to depth_wait_s) instead of going out in 2D.
+    node, peer, pubs, got = detector_peer
+    _send(peer, pubs, _messages(1_000_000_000, depth_m=2.0))
+    peer.spin_until(lambda: bool(got), 0.5)
+    assert got == [], "a frame went out before any CameraInfo"
+    pubs["info"].publish(_camera_info())
+    assert peer.spin_until(lambda: len(got) == 1, 30), node.log()
+    assert got[0].detections[0].position_valid and got[0].view.valid
+    assert "no CameraInfo yet" not in node.log()
+
+
 def test_without_depth_boxes_go_out_in_2d_after_one_log_line(detector_peer) -> None:  # noqa: ANN001
     node, peer, pubs, got = detector_peer
     for k in range(3):

@@ -266,8 +266,8 @@ def test_fuzz_sim_robot(ros_env: dict[str, str], tmp_path: Path) -> None:
         if proc.proc.poll() is None:
             proc.wait_for_log(r"unshuffle: \d+ frames published", timeout=120)
             peer.spin_until(lambda: False, timeout=1.0)
-        if proc.proc.poll() is None:
-            assert "executed" not in proc.log(), proc.log()  # still waiting for a plan
+        if "executed" in proc.log():  # it executed a drawn plan it took: it exits by itself, 0.5 s later
+            proc.proc.wait(timeout=60)
         assert "Traceback" not in proc.log(), proc.log()
         assert proc.stop() == 0, proc.log()
         assert re.search(r"unshuffle: 21 frames published", proc.log()), proc.log()

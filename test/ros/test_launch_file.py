@@ -18,10 +18,10 @@ from csr_ros.config import DEFAULT_CONFIG_NAME
 from csr_ros.processes import (
     OPTIONAL,
     PACE_TOPIC,
-    PACED_PAIR_TIMEOUT_S,
+    PACED_PARAMS,
     PIPELINE,
     PLAYER,
-    paced_builder_params,
+    paced_params,
 )
 from test.ros_helpers import REPO_ROOT
 
@@ -50,7 +50,7 @@ def test_the_launch_file_uses_the_standard_api_and_csr_launchs_node_lists() -> N
     assert imported == {(m, name) for m, names in LAUNCH_API.items() for name in names} | {
         ("csr_ros.config", "DEFAULT_CONFIG_NAME"),
         ("csr_ros.processes", "OPTIONAL"), ("csr_ros.processes", "PACE_TOPIC"),
-        ("csr_ros.processes", "PACED_PAIR_TIMEOUT_S"),
+        ("csr_ros.processes", "PACED_PARAMS"), ("csr_ros.processes", "player_wait_for"),
         ("csr_ros.processes", "PIPELINE"), ("csr_ros.processes", "PLAYER"),
     }  # fmt: skip
     functions = [n.name for n in tree.body if isinstance(n, ast.FunctionDef)]
@@ -96,11 +96,12 @@ def test_the_launch_file_starts_csr_launchs_nodes_with_the_shipped_parameter_fil
     assert (type(share).__name__, share.args) == ("FindPackageShare", ("csr_ros",))
     assert rest == ["config", DEFAULT_CONFIG_NAME]  # share/csr_ros/config/csr.yaml, as csr_launch's default
 
-    builders = [n.kwargs for n in of_type(description, "Node") if n.kwargs["executable"] == "graph_builder"]
-    # One graph_builder runs: the live one unless paced, the paced one (longer pair timeout) if paced.
-    assert sorted(type(b["condition"]).__name__ for b in builders) == ["IfCondition", "UnlessCondition"]
-    paced = next(b for b in builders if type(b["condition"]).__name__ == "IfCondition")
-    assert paced["parameters"][1] == {"pair_timeout_s": PACED_PAIR_TIMEOUT_S}
+    for name, waits in PACED_PARAMS.items():
+        twins = [n.kwargs for n in of_type(description, "Node") if n.kwargs["executable"] == name]
+        # One of the two runs: the live one unless paced, the paced one (longer waits) if paced.
+        assert sorted(type(b["condition"]).__name__ for b in twins) == ["IfCondition", "UnlessCondition"]
+        paced = next(b for b in twins if type(b["condition"]).__name__ == "IfCondition")
+        assert paced["parameters"][1] == waits
     nodes = {n.kwargs["executable"]: n.kwargs for n in of_type(description, "Node")}
     assert set(nodes) == {*PIPELINE, *OPTIONAL, PLAYER}  # what csr_launch can start (sim_robot aside)
     scripts = console_scripts()
@@ -112,7 +113,10 @@ def test_the_launch_file_starts_csr_launchs_nodes_with_the_shipped_parameter_fil
             assert node["condition"].args[0].args == (name,)
     player = nodes[PLAYER]["parameters"][1]
     assert {"bags", "rate", "wait_for", "pace_topic", "max_in_flight"} == set(player)
-    assert player["wait_for"] == ["/camera/image_raw/compressed=2", "/agent/step=3"]
+    assert player["wait_for"] == [
+        "/camera/image_raw/compressed=2", "/camera/camera_info=1",
+        "/camera/depth/image_raw/compressedDepth=1", "/camera/pose=1", "/agent/step=3",
+    ]  # fmt: skip
     assert PACE_TOPIC in player["pace_topic"].args[0]
 
 
@@ -121,7 +125,11 @@ def test_the_launch_file_is_installed_to_share_csr_ros_launch() -> None:
     assert any(f.endswith("share/csr_ros/launch/csr.launch.py") for f in installed), "make setup installs it"
 
 
-def test_csr_launch_paces_the_graph_builder_unless_told_otherwise() -> None:
-    assert paced_builder_params(0) == []
-    assert paced_builder_params(2) == [f"pair_timeout_s:={PACED_PAIR_TIMEOUT_S}"]
-    assert paced_builder_params(2, ["pair_timeout_s:=3.0"]) == []  # the user's --set wins
+def test_csr_launch_gives_paced_nodes_longer_waits_unless_told_otherwise() -> None:
+    assert paced_params("graph_builder", 0) == [] and paced_params("planner", 2) == []
+    assert paced_params("graph_builder", 2) == ["pair_timeout_s:=120.0"]
+    assert paced_params("detector", 2) == ["depth_wait_s:=5.0"]
+    assert paced_params("graph_builder", 2, ["pair_timeout_s:=3.0"]) == []  # the user's --set wins
+    for node, waits in PACED_PARAMS.items():  # each is a parameter the node declares
+        source = (REPO_ROOT / "csr_ros" / "nodes" / f"{node}.py").read_text(encoding="utf-8")
+        assert all(f'declare(self, "{name}"' in source for name in waits), (node, waits)
