@@ -229,7 +229,21 @@ def init_weights(model: nn.Module) -> None:
             nn.init.zeros_(m.bias)
 
 
-class CSREncoder(nn.Module):
+class ConfigDims:
+    """feature_dim and embedding_dim of an encoder, from its config (both architectures)."""
+
+    config: EncoderConfig
+
+    @property
+    def feature_dim(self) -> int:
+        return self.config.feature_dim
+
+    @property
+    def embedding_dim(self) -> int:
+        return self.config.embedding_dim
+
+
+class CSREncoder(ConfigDims, nn.Module):
     """Backbone -> fc (features) -> MLP head -> L2-normalised embedding; kaiming init, from scratch."""
 
     def __init__(self, config: EncoderConfig) -> None:
@@ -247,14 +261,6 @@ class CSREncoder(nn.Module):
         self.fc = nn.Linear(int(self.backbone.out_channels), config.feature_dim)
         self.head = projection_head(config, config.feature_dim)
         init_weights(self)
-
-    @property
-    def feature_dim(self) -> int:
-        return self.config.feature_dim
-
-    @property
-    def embedding_dim(self) -> int:
-        return self.config.embedding_dim
 
     def _check(self, x: torch.Tensor) -> None:
         c, s = self.config.in_channels, self.config.image_size

@@ -43,6 +43,7 @@ from torch import nn
 from csr_ros.model.encoder import (
     ENCODER_MODELS,
     BasicBlock,
+    ConfigDims,
     EncoderConfig,
     _boxes_tensor,
     init_weights,
@@ -228,7 +229,7 @@ class Trunk(nn.Module):
         return F.relu(self.lateral3(c3) + up)
 
 
-class SharedTrunkEncoder(nn.Module):
+class SharedTrunkEncoder(ConfigDims, nn.Module):
     """One trunk pass per frame; node/edge/object features of box pairs from the pooled map (module doc)."""
 
     shared_trunk = True
@@ -256,14 +257,6 @@ class SharedTrunkEncoder(nn.Module):
         self.feature_bn = nn.BatchNorm1d(f)
         self.head = projection_head(config, f)
         init_weights(self)
-
-    @property
-    def feature_dim(self) -> int:
-        return self.config.feature_dim
-
-    @property
-    def embedding_dim(self) -> int:
-        return self.config.embedding_dim
 
     def feature_map(self, rgb: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) ImageNet-normalised RGB -> (B, C, S / 16, S / 16) trunk map."""
