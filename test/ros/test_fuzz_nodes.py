@@ -96,7 +96,8 @@ def _alive_after(proc: Any, peer: Any, answered: Callable[[], bool], send: Calla
             break
     assert answered(), proc.log()
     assert "Traceback" not in proc.log(), proc.log()
-    assert proc.stop() == 0, proc.log()
+    # A generous stop timeout: on a loaded CI machine the annotator once took more than 15 s to exit.
+    assert proc.stop(timeout=60.0) == 0, "SIGINT, then SIGKILL after 60 s (-9)?\n" + proc.log()
 
 
 def _stamped(got: list, stamp_ns: int = VALID) -> Callable[[], bool]:
