@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -59,11 +60,21 @@ class NodeProcess:
             raise AssertionError(f"{self.name} still running after {timeout} s:\n{self.log()}") from None
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
+        """Send `sig`, wait `timeout` s; a node still up then gets it once more (said as a pytest warning:
+        loaded fresh-clone runs twice saw the annotator miss its first SIGINT, cause not found) and another
+        `timeout`, then SIGKILL (exit -9)."""
         if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
+            for attempt in range(2):
+                self.proc.send_signal(sig)
+                try:
+                    self.proc.wait(timeout=timeout)
+                    break
+                except subprocess.TimeoutExpired:
+                    if attempt == 0:
+                        warnings.warn(
+                            f"{self.name}: no exit {timeout:g} s after signal {sig}; sent again", stacklevel=2
+                        )
+            if self.proc.poll() is None:
                 self.proc.kill()
                 self.proc.wait()
         self._log.close()
