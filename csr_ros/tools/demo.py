@@ -33,7 +33,7 @@ from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
 from csr_ros.config import default_config_path, default_episode
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.detector import greedy_assignment
-from csr_ros.nodes.conversions import stamp_to_ns
+from csr_ros.nodes.conversions import boxes_from_msg, stamp_to_ns
 from csr_ros.pipeline import score_run
 from csr_ros.tools import launch
 from csr_ros.viz.episode_figure import FrameView, draw_real_summary, draw_summary, save_png
@@ -63,14 +63,23 @@ def read_recording(path: Path) -> dict[str, list[Any]]:
     return out
 
 
+def recorded_outputs(recording: dict[str, list[Any]]) -> tuple[dict, dict, Any, Any]:
+    """The run's detections by stamp, graph updates by (episode, phase, step), and its last change report
+    and plan (None when none came)."""
+    detections = {stamp_to_ns(d.header.stamp): d for d in recording["/csr/detections"]}
+    updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
+    changes = recording["/csr/changes"][-1] if recording["/csr/changes"] else None
+    plan = recording["/csr/plan"][-1] if recording["/csr/plan"] else None
+    return detections, updates, changes, plan
+
+
 def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str, Any], np.ndarray]:
     """Score the recorded run against the episode's ground truth; returns (summary, picture). A real
     sequence (csr_import: no ground truth, nothing moved) gets summarize_real."""
     phases = {name: read_episode(episode / name) for name in ("walkthrough", "unshuffle")}
     if phases["walkthrough"].metadata.get("episode", {}).get("real"):
         return summarize_real(phases, recording)
-    detections = {stamp_to_ns(d.header.stamp): d for d in recording["/csr/detections"]}
-    updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
+    detections, updates, changes, plan = recorded_outputs(recording)
     frames: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     views: dict[str, list[FrameView]] = {}
     seen: dict[str, set[int]] = {}
@@ -85,8 +94,7 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
             if update is None or det is None:
                 continue  # a frame the pipeline did not merge (counted by the frames number)
             inst = np.array([d.instance_id for d in det.detections], np.int64)
-            boxes = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in det.detections], np.float32)
-            boxes = boxes.reshape(-1, 4)
+            boxes = boxes_from_msg(det)
             if np.any(inst < 0):  # a learned detector's boxes: their true instance by overlap, for scoring
                 inst = greedy_assignment(boxes, step.boxes, step.instance_ids)
             detected += len(boxes)
@@ -97,8 +105,6 @@ def summarize(episode: Path, recording: dict[str, list[Any]]) -> tuple[dict[str,
             frame_views.append(FrameView(step.rgb, boxes, inst, nodes))
         frames[name] = (ids, assignments)
         views[name] = frame_views
-    changes = recording["/csr/changes"][-1] if recording["/csr/changes"] else None
-    plan = recording["/csr/plan"][-1] if recording["/csr/plan"] else None
     moved_pairs = (
         [(m.walkthrough_node_id, m.unshuffle_node_id) for m in changes.matches if m.moved] if changes else []
     )
@@ -135,10 +141,7 @@ def summarize_real(
     """A run on a real static sequence: the map's size and its growth over the frames (does it stop growing
     when the camera sees the same things again?), and what was flagged as moved, every flag a false alarm
     (nothing moved); the picture shows frames with node ids and the growth."""
-    detections = {stamp_to_ns(d.header.stamp): d for d in recording["/csr/detections"]}
-    updates = {(u.episode_id, int(u.phase), int(u.step_index)): u for u in recording["/csr/graph_updates"]}
-    changes = recording["/csr/changes"][-1] if recording["/csr/changes"] else None
-    plan = recording["/csr/plan"][-1] if recording["/csr/plan"] else None
+    detections, updates, changes, plan = recorded_outputs(recording)
     moved = [m for m in changes.matches if m.moved] if changes else []
     flagged = {
         "walkthrough": {m.walkthrough_node_id for m in moved},
@@ -156,8 +159,7 @@ def summarize_real(
             det = detections.get(step.stamp_ns)
             if update is None or det is None:
                 continue  # a frame the pipeline did not merge (counted by the frames number)
-            found = np.array([[d.x_min, d.y_min, d.x_max, d.y_max] for d in det.detections], np.float32)
-            found = found.reshape(-1, 4)
+            found = boxes_from_msg(det)
             assignment = np.asarray(update.assignment, np.int64)
             if len(assignment) != len(found):  # not this frame's detections (the stamps collide)
                 continue

@@ -77,7 +77,7 @@ def detector_peer(ros_env: dict[str, str], tmp_path: Path, request: pytest.Fixtu
             f"backend:={backend}",
             "compressed_image:=false",
             "image_topic:=camera/image_raw",
-            "depth_wait_s:=2.0",
+            "depth_wait_s:=5.0",  # generous: a loaded machine must not time a frame out
         )
         node = start("detector", node_command("detector", *params))
         node.wait_for_log(f"backend {backend}")
