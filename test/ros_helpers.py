@@ -33,12 +33,23 @@ class NodeProcess:
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
+        # Only run_node's processes print stacks on SIGUSR1; to any other it is fatal.
+        self._dumps_stacks = any(part.startswith("csr_ros.nodes.") for part in command)
         self.proc = subprocess.Popen(
             command, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=REPO_ROOT
         )
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
+
+    def _stacks(self, wait: float = 2.0) -> str:
+        """The thread stacks a csr_ros node prints on SIGUSR1 (run_node), from its log."""
+        if not self._dumps_stacks:
+            return "(not a csr_ros node: no stack dump)"
+        before = len(self.log())
+        self.proc.send_signal(signal.SIGUSR1)
+        time.sleep(wait)
+        return self.log()[before:][-6000:] or "(no stack dump)"
 
     def wait_for_log(self, pattern: str, timeout: float = 60.0) -> re.Match:
         deadline = time.monotonic() + timeout
@@ -60,9 +71,9 @@ class NodeProcess:
             raise AssertionError(f"{self.name} still running after {timeout} s:\n{self.log()}") from None
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
-        """Send `sig`, wait `timeout` s; a node still up then gets it once more (said as a pytest warning:
-        loaded fresh-clone runs twice saw the annotator miss its first SIGINT, cause not found) and another
-        `timeout`, then SIGKILL (exit -9)."""
+        """Send `sig`, wait `timeout` s; a node still up then gets it once more (said as a pytest warning
+        with the node's thread stacks, from its SIGUSR1 dump: loaded fresh-clone runs twice saw the annotator
+        not exit in time) and another `timeout`, then SIGKILL (exit -9)."""
         if self.proc.poll() is None:
             for attempt in range(2):
                 self.proc.send_signal(sig)
@@ -72,7 +83,9 @@ class NodeProcess:
                 except subprocess.TimeoutExpired:
                     if attempt == 0:
                         warnings.warn(
-                            f"{self.name}: no exit {timeout:g} s after signal {sig}; sent again", stacklevel=2
+                            f"{self.name}: no exit {timeout:g} s after signal {sig}; sent again. Where it "
+                            f"was:\n{self._stacks()}",
+                            stacklevel=2,
                         )
             if self.proc.poll() is None:
                 self.proc.kill()

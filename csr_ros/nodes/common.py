@@ -8,6 +8,7 @@ declare, which ROS would otherwise ignore in silence.
 
 from __future__ import annotations
 
+import faulthandler
 import signal
 import sys
 import time
@@ -174,7 +175,8 @@ def print_help(name: str, doc: str | None) -> None:
 def run_node(
     factory: Callable[[], Node], args: Sequence[str] | None = None, run: Callable[[Node], None] | None = None
 ) -> int:
-    """rclpy.init, build, `run` (default: spin); Ctrl-C and SIGTERM end it cleanly. Returns the exit code:
+    """rclpy.init, build, `run` (default: spin); Ctrl-C and SIGTERM end it cleanly, SIGUSR1 prints the
+    stacks of its threads (it goes on). Returns the exit code:
     0, or 2 with a clear message when start-up or `run` fails with ValueError or OSError (FileNotFoundError,
     TimeoutError, ...). A node whose work ends by itself (bag_player) passes its own `run`.
     """
@@ -183,6 +185,8 @@ def run_node(
         module = sys.modules.get(getattr(factory, "__module__", ""), None)
         print_help(Path(argv[0]).stem if argv else "node", getattr(module, "__doc__", ""))
         return 0
+    # `kill -USR1 <pid>` prints every thread's stack to stderr: how to see where a node that does not stop is.
+    faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
     rclpy.init(args=argv)
     node: Node | None = None
     code = 0
