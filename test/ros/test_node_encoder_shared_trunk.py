@@ -6,8 +6,9 @@ from pathlib import Path
 
 from csr_ros.model.encoder import get_config
 from csr_ros.model.shared_trunk import random_checkpoint
+from test.ros.hardening_helpers import node_with_peer
 from test.ros.test_nodes_bad_input import _detections, _image
-from test.ros_helpers import RELIABLE, node_command, processes, ros_peer
+from test.ros_helpers import RELIABLE
 
 
 def test_encoder_node_runs_a_shared_trunk_checkpoint(ros_env: dict[str, str], tmp_path: Path) -> None:
@@ -16,19 +17,14 @@ def test_encoder_node_runs_a_shared_trunk_checkpoint(ros_env: dict[str, str], tm
 
     path = random_checkpoint(tmp_path / "shared.pt")
     dim = get_config("shared_tiny").embedding_dim
-    with processes(ros_env, tmp_path) as start:
-        params = ["compressed_image:=false", "image_topic:=camera/image_raw", "threads:=1"]
-        params += [f"scene_checkpoint:={path}", f"object_checkpoint:={path}"]
-        encoder = start("encoder", node_command("encoder", *params))
-        encoder.wait_for_log(r"-> csr/local_graph")
-        with ros_peer(ros_env) as peer:
-            got: list[LocalGraph] = []
-            sub = peer.create_subscription(LocalGraph, "csr/local_graph", got.append, RELIABLE)
-            image_pub = peer.create_publisher(Image, "camera/image_raw", RELIABLE)
-            det_pub = peer.create_publisher(DetectionArray, "csr/detections", RELIABLE)
-            assert peer.wait_connected(image_pub, det_pub, sub)
-            det_pub.publish(_detections(5_000, [[10, 10, 60, 60], [100, 100, 150, 180], [30, 120, 90, 200]]))
-            assert peer.publish_until(image_pub, _image(5_000), lambda: len(got) >= 1), encoder.log()
+    params = ["compressed_image:=false", "image_topic:=camera/image_raw", "threads:=1",
+              f"scene_checkpoint:={path}", f"object_checkpoint:={path}"]  # fmt: skip
+    publish = [(Image, "camera/image_raw"), (DetectionArray, "csr/detections")]
+    listen = (LocalGraph, "csr/local_graph", RELIABLE)
+    with node_with_peer(ros_env, tmp_path, "encoder", params, publish, listen) as connected:
+        encoder, peer, got, (image_pub, det_pub) = connected
+        det_pub.publish(_detections(5_000, [[10, 10, 60, 60], [100, 100, 150, 180], [30, 120, 90, 200]]))
+        assert peer.publish_until(image_pub, _image(5_000), lambda: len(got) >= 1), encoder.log()
         msg = got[0]
         assert msg.feature_dim == dim and len(msg.detections.detections) == 3
         assert len(msg.node_features) == 3 * dim and len(msg.edge_features) == 6 * dim

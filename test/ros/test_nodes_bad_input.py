@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from test.ros.hardening_helpers import node_with_peer
 from test.ros_helpers import RELIABLE, REPO_ROOT, node_command, processes, ros_peer
 
 BAG = REPO_ROOT / "bags" / "room200000" / "walkthrough"
@@ -94,35 +95,30 @@ def test_encoder_survives_wrong_encoding_lone_detections_and_empty_frames(
     from csr_msgs.msg import DetectionArray, LocalGraph
     from sensor_msgs.msg import Image
 
-    with processes(ros_env, tmp_path) as start:
-        params = ["compressed_image:=false", "image_topic:=camera/image_raw", "cache_size:=5", "threads:=1"]
-        encoder = start("encoder", node_command("encoder", *params))
-        encoder.wait_for_log(r"-> csr/local_graph")
-        with ros_peer(ros_env) as peer:
-            got: list[LocalGraph] = []
-            sub = peer.create_subscription(LocalGraph, "csr/local_graph", got.append, RELIABLE)
-            image_pub = peer.create_publisher(Image, "camera/image_raw", RELIABLE)
-            det_pub = peer.create_publisher(DetectionArray, "csr/detections", RELIABLE)
-            assert peer.wait_connected(image_pub, det_pub, sub)
-            # A wrong encoding: skipped and logged once, with its cause.
-            for k in range(3):
-                det_pub.publish(_detections(1_000 + k, [[10, 10, 60, 60]]))
-                yuv = _image(1_000 + k, "yuv422")
-                if k == 0:  # the first at least arrives (best effort), for the log line below
-                    seen = lambda: "unsupported image encoding" in encoder.log()  # noqa: E731
-                    assert peer.publish_until(image_pub, yuv, seen), encoder.log()
-                else:
-                    image_pub.publish(yuv)
-            # Detections with no image: held in the bounded cache, then evicted (counted), never encoded.
-            for k in range(8):
-                det_pub.publish(_detections(2_000 + k, [[10, 10, 60, 60]]))
-            # An empty frame: an empty local graph.  A good frame: a full one. Images go best effort, so each
-            # is sent again until its graph comes (its detections pair once: a repeat makes no second graph).
-            det_pub.publish(_detections(3_000, []))
-            assert peer.publish_until(image_pub, _image(3_000), lambda: len(got) >= 1), encoder.log()
-            det_pub.publish(_detections(4_000, [[10, 10, 60, 60], [100, 100, 150, 180]]))
-            assert peer.publish_until(image_pub, _image(4_000), lambda: len(got) >= 2), encoder.log()
-            peer.spin_until(lambda: False, timeout=1.0)
+    params = ["compressed_image:=false", "image_topic:=camera/image_raw", "cache_size:=5", "threads:=1"]
+    publish = [(Image, "camera/image_raw"), (DetectionArray, "csr/detections")]
+    listen = (LocalGraph, "csr/local_graph", RELIABLE)
+    with node_with_peer(ros_env, tmp_path, "encoder", params, publish, listen) as connected:
+        encoder, peer, got, (image_pub, det_pub) = connected
+        # A wrong encoding: skipped and logged once, with its cause.
+        for k in range(3):
+            det_pub.publish(_detections(1_000 + k, [[10, 10, 60, 60]]))
+            yuv = _image(1_000 + k, "yuv422")
+            if k == 0:  # the first at least arrives (best effort), for the log line below
+                seen = lambda: "unsupported image encoding" in encoder.log()  # noqa: E731
+                assert peer.publish_until(image_pub, yuv, seen), encoder.log()
+            else:
+                image_pub.publish(yuv)
+        # Detections with no image: held in the bounded cache, then evicted (counted), never encoded.
+        for k in range(8):
+            det_pub.publish(_detections(2_000 + k, [[10, 10, 60, 60]]))
+        # An empty frame: an empty local graph.  A good frame: a full one. Images go best effort, so each
+        # is sent again until its graph comes (its detections pair once: a repeat makes no second graph).
+        det_pub.publish(_detections(3_000, []))
+        assert peer.publish_until(image_pub, _image(3_000), lambda: len(got) >= 1), encoder.log()
+        det_pub.publish(_detections(4_000, [[10, 10, 60, 60], [100, 100, 150, 180]]))
+        assert peer.publish_until(image_pub, _image(4_000), lambda: len(got) >= 2), encoder.log()
+        peer.spin_until(lambda: False, timeout=1.0)
         stamps = [m.header.stamp.nanosec for m in got]
         assert stamps == [3_000, 4_000], stamps
         assert len(got[0].detections.detections) == 0 and len(got[0].node_features) == 0
@@ -137,22 +133,19 @@ def test_encoder_survives_wrong_encoding_lone_detections_and_empty_frames(
 def test_graph_builder_rejects_nan_features_and_keeps_going(ros_env: dict[str, str], tmp_path: Path) -> None:
     from csr_msgs.msg import AgentStep, GraphUpdate, LocalGraph
 
-    with processes(ros_env, tmp_path) as start:
-        builder = start("graph_builder", node_command("graph_builder", "pair_timeout_s:=1.0"))
-        builder.wait_for_log(r"-> csr/graph_updates")
-        with ros_peer(ros_env) as peer:
-            updates: list[GraphUpdate] = []
-            sub = peer.create_subscription(GraphUpdate, "csr/graph_updates", updates.append, RELIABLE)
-            local_pub = peer.create_publisher(LocalGraph, "csr/local_graph", RELIABLE)
-            step_pub = peer.create_publisher(AgentStep, "agent/step", RELIABLE)
-            assert peer.wait_connected(local_pub, step_pub, sub)
-            local_pub.publish(_local_graph(100, 3, nan=True))
-            step_pub.publish(_step(100, 0))
-            local_pub.publish(_local_graph(200, 0))  # an empty frame
-            step_pub.publish(_step(200, 1))
-            local_pub.publish(_local_graph(300, 3))
-            step_pub.publish(_step(300, 2, end=True))
-            assert peer.spin_until(lambda: len(updates) >= 2, timeout=30), builder.log()
+    publish = [(LocalGraph, "csr/local_graph"), (AgentStep, "agent/step")]
+    listen = (GraphUpdate, "csr/graph_updates", RELIABLE)
+    with node_with_peer(
+        ros_env, tmp_path, "graph_builder", ["pair_timeout_s:=1.0"], publish, listen
+    ) as connected:
+        builder, peer, updates, (local_pub, step_pub) = connected
+        local_pub.publish(_local_graph(100, 3, nan=True))
+        step_pub.publish(_step(100, 0))
+        local_pub.publish(_local_graph(200, 0))  # an empty frame
+        step_pub.publish(_step(200, 1))
+        local_pub.publish(_local_graph(300, 3))
+        step_pub.publish(_step(300, 2, end=True))
+        assert peer.spin_until(lambda: len(updates) >= 2, timeout=30), builder.log()
         assert [u.step_index for u in updates] == [1, 2]
         assert (
             list(updates[0].assignment) == [] and updates[0].revision == 0
