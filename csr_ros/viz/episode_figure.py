@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from csr_ros.core.types import Phase
+from csr_ros.viz.image_file import write_image
 
 if TYPE_CHECKING:
     from csr_ros.core.change_detection import ChangeReport
@@ -193,8 +194,7 @@ def draw_real_summary(
 
 
 def save_png(path: str, rgb: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"cannot write {path}")
+    write_image(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
 def rearrangement_figure(

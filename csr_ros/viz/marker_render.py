@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from csr_ros.viz.image_file import write_image
 from csr_ros.viz.markers import (
     ARROW,
     CUBE,
@@ -285,9 +286,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"[csr_markers_png] error: {exc}", file=sys.stderr)
         return 1
     image = render_markers(markers, view_of(markers, args.px_per_m), args.title)
-    jpeg = args.out.suffix.lower() in (".jpg", ".jpeg")
-    if not cv2.imwrite(str(args.out), image, [cv2.IMWRITE_JPEG_QUALITY, 80] if jpeg else []):
-        print(f"[csr_markers_png] error: could not write {args.out}", file=sys.stderr)
+    try:
+        write_image(args.out, image)
+    except OSError as exc:
+        print(f"[csr_markers_png] error: {exc}", file=sys.stderr)
         return 1
     print(f"[csr_markers_png] wrote {args.out} ({image.shape[1]}x{image.shape[0]}, {len(markers)} markers)")
     return 0

@@ -24,6 +24,7 @@ from csr_ros.bag.reader import BagError, read_episode
 from csr_ros.core.types import AgentPose
 from csr_ros.sim.episode import Episode
 from csr_ros.sim.rooms import generate_room
+from csr_ros.viz.image_file import write_image
 
 # BGR colours.
 WALKTHROUGH_COLOUR = (200, 110, 30)
@@ -161,8 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         episode, [s.pose for s in walk.steps], [s.pose for s in unshuffle.steps], px_per_m=args.px_per_m
     )
     out = args.out or args.episode_dir / "topdown.png"
-    if not cv2.imwrite(str(out), image):
-        print(f"[draw_episode] error: could not write {out}", file=sys.stderr)
+    try:
+        write_image(out, image)
+    except OSError as exc:
+        print(f"[draw_episode] error: {exc}", file=sys.stderr)
         return 1
     print(f"[draw_episode] wrote {out} ({image.shape[1]}x{image.shape[0]})")
     return 0
