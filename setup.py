@@ -23,6 +23,7 @@ CONSOLE_SCRIPTS = [
     "eval_detector = csr_ros.eval.eval_detector:main",
     "eval_representation = csr_ros.eval.eval_representation:main",
     "bench_pipeline = csr_ros.eval.bench_pipeline:main",
+    "bench_link = csr_ros.eval.bench_link:main",
     "calibrate_thresholds = csr_ros.eval.calibrate:main",
     "calibrate_geometry = csr_ros.eval.calibrate_geometry:main",
     # The ROS nodes (csr_ros.nodes) and the tools that stand in for ros2cli/launch (csr_ros.tools).

@@ -18,6 +18,7 @@ VENV_BIN = Path(sys.executable).parent
 # start first and the short files fill in around them: a long file that started last would run alone at the
 # end while the other workers idle (on 2 cores the CPU is busy either way; this is for larger machines).
 LONGEST_FILES_FIRST = (
+    "test_two_hosts.py",  # ~370 s: the shipped episode across two network namespaces, its reference
     "test_eval_suite.py",  # ~200 s: the tiny evaluation suite, the episode runner
     "test_pipeline_e2e.py",  # ~185 s: the demo through the node graph, the in-process reference
     "test_package_layout.py",  # ~160 s: colcon build, every executable's --help

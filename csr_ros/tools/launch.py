@@ -4,7 +4,7 @@ available here).
     csr_launch --bags bags/room200000/walkthrough bags/room200000/unshuffle [--rate 1] [--pace N]
                [--params FILE]
                [--nodes detector encoder graph_builder change_detector planner annotator map_markers]
-               [--set NODE.PARAM=VALUE ...] [--until NAME] [--drain-timeout S]
+               [--set NODE.PARAM=VALUE ...] [--until NAME] [--drain-timeout S] [--remote-nodes NODE ...]
 
 Every process gets the parameter file (default: the shipped config/csr.yaml) and its log lines are printed
 with its name in front. The bag_player starts last and waits until the pipeline subscribes. The run stops
@@ -14,6 +14,8 @@ With --pace N the frame source (bag_player or sim_robot) also waits for the grap
 are out without their graph update, so a slow CPU merges every frame instead of dropping some (and the nodes
 wait longer for a frame's parts: processes.PACED_PARAMS, e.g. the graph_builder's pair_timeout_s 120 s, not
 10; unless --set).
+--remote-nodes names nodes another csr_launch runs on another machine (docs/multi_host.md): the bag_player
+waits for their subscriptions as well, and --pace may wait for a remote graph_builder.
 Exit codes: 0 done, 130 interrupted, else the code of the process that failed.
 """
 
@@ -71,6 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--nodes", nargs="*", default=list(PIPELINE), help=f"nodes to start: {PIPELINE + OPTIONAL}"
     )
+    parser.add_argument("--remote-nodes", nargs="*", default=[], metavar="NODE",
+                        help="nodes started elsewhere (another machine): the bag_player waits for their "
+                        "subscriptions too, and --pace accepts a remote graph_builder")  # fmt: skip
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE.PARAM=VALUE",
                         help="override one parameter of one node (repeatable)")  # fmt: skip
     parser.add_argument("--until", default=None, help="after the bag ends, stop once this process exits")
@@ -86,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not params.is_file():
             raise FileNotFoundError(f"parameter file not found: {params}")
         overrides = parse_overrides(args.overrides)
-        unknown = [n for n in args.nodes if n not in PIPELINE + OPTIONAL]
+        unknown = [n for n in args.nodes + args.remote_nodes if n not in PIPELINE + OPTIONAL]
         if unknown:
             raise ValueError(f"unknown nodes {unknown}; choose from {PIPELINE + OPTIONAL}")
         if any("=" not in e or not e.partition("=")[2].strip() for e in args.extra):
@@ -95,8 +100,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("give --bags or --sim-room, not both")
         if args.pace < 0:
             raise ValueError(f"--pace must be >= 0, got {args.pace}")
-        if args.pace and "graph_builder" not in args.nodes:
-            raise ValueError("--pace waits for the graph_builder's updates: start graph_builder too")
+        if args.pace and "graph_builder" not in args.nodes + args.remote_nodes:
+            raise ValueError(
+                "--pace waits for the graph_builder's updates: start graph_builder too (or name it in "
+                "--remote-nodes)"
+            )
+        if both := set(args.nodes) & set(args.remote_nodes):
+            raise ValueError(f"nodes both started here and remote: {sorted(both)}")
         for bag in args.bags:
             if not Path(bag).exists():
                 raise FileNotFoundError(f"bag not found: {bag}")
@@ -112,8 +122,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         specs.append(ProcessSpec(name, shlex.split(command)))
     player = None
     if args.bags:
-        # Wait until the started nodes' subscriptions to the bag's topics are matched.
-        wait = player_wait_for(args.nodes)
+        # Wait until the started (and remote) nodes' subscriptions to the bag's topics are matched.
+        wait = player_wait_for(args.nodes + args.remote_nodes)
         player_overrides = [
             f"bags:=[{', '.join(str(b) for b in args.bags)}]", f"rate:={args.rate}",
             f"wait_for:=[{', '.join(wait)}]", *pace_params(args.pace), *overrides.get(PLAYER, []),
@@ -121,8 +131,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         player = ProcessSpec(PLAYER, node_command(PLAYER, params, player_overrides))
     until = args.until
     if args.sim_room is not None:
-        image_subs = sum(n in ("detector", "encoder", "annotator") for n in args.nodes)
-        step_subs = sum(n in ("graph_builder", "change_detector", "planner") for n in args.nodes)
+        image_subs = sum(n in ("detector", "encoder", "annotator") for n in args.nodes + args.remote_nodes)
+        step_subs = sum(
+            n in ("graph_builder", "change_detector", "planner") for n in args.nodes + args.remote_nodes
+        )
         robot = [f"room_seed:={args.sim_room}", f"image_subscribers:={image_subs}",
                  f"step_subscribers:={step_subs}", f"max_in_flight:={args.pace}",
                  *overrides.get("sim_robot", [])]  # fmt: skip
