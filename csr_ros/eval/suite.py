@@ -19,22 +19,25 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import ExitStack, closing
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from csr_ros.eval.report import format_table, machine, write_json
 from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 from csr_ros.sim.rooms import SEED_SPLITS
+
+if TYPE_CHECKING:
+    from distributed import Client
 
 TRACKING_GRID = (0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97)
 MOVED_GRID = (0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 0.995)
@@ -61,33 +64,36 @@ SIZES = {
     "full": Size(100, 100, 150, 40, 20, 2000, 5),
 }
 
-# ----------------------------------------------------------------------------- worker processes
+# ----------------------------------------------------------------------------- episodes
 
-_RUNNER = None
+Figure = np.ndarray  # RGB, what csr_ros.viz.episode_figure.save_png writes
 
 
-def _init_worker(steps: int, config_path: str | None) -> None:
+def _make_runner(steps: int, configs: tuple[Any, Any, Any]) -> Any:
+    """The episode runner of one worker (or of the serial run), built in the thread that will use it."""
     import torch
 
     from csr_ros.eval.rearrangement import EpisodeRunner
-    from csr_ros.pipeline import load_pipeline_configs
 
-    global _RUNNER
-    torch.set_num_threads(1)
-    detection, mapping, change = load_pipeline_configs(config_path)
-    _RUNNER = EpisodeRunner(mapping, change, detection, steps=steps)
+    torch.set_num_threads(1)  # this thread's torch: one core per episode worker
+    detection, mapping, change = configs
+    return EpisodeRunner(mapping, change, detection, steps=steps)
 
 
 def _run_episode(
-    seed: int, execute: bool, thresholds: dict[str, float] | None, figure_path: str | None = None
-) -> tuple[dict[str, Any], list[str]]:
+    runner: Callable[[], Any], seed: int, execute: bool, thresholds: dict[str, float] | None, draw: bool
+) -> tuple[dict[str, Any], list[str], Figure | None]:
+    """One episode: its result (a failed one: room_seed and error), its log lines and, with `draw`, its
+    picture (returned, not written: the worker may be another machine)."""
     from csr_ros.eval.rearrangement import SETTINGS
-    from csr_ros.viz.episode_figure import save_png
 
     lines: list[str] = []
+    figure = None
     t0 = time.perf_counter()
     try:
-        out = _RUNNER.run(
+        episode_runner = runner()
+        t0 = time.perf_counter()  # a worker builds its runner on its first episode: not that episode's time
+        out = episode_runner.run(
             seed,
             SETTINGS,
             moved_thresholds=thresholds,
@@ -95,14 +101,13 @@ def _run_episode(
             sweep=MOVED_GRID if not execute else (),
             tracking_grid=TRACKING_GRID if execute else (),
             log=lines.append,
-            figure_setting=FIGURE_SETTING if figure_path else None,
+            figure_setting=FIGURE_SETTING if draw else None,
         )
-        if figure_path:
-            save_png(figure_path, _RUNNER.figure)
+        figure = episode_runner.figure if draw else None
     except Exception:  # one broken episode must not lose the others: recorded, reported, left out of means
         out = {"room_seed": seed, "error": traceback.format_exc(limit=8)}
     out["seconds"] = time.perf_counter() - t0
-    return out, lines
+    return out, lines, figure
 
 
 def run_episodes(
@@ -116,32 +121,51 @@ def run_episodes(
     what: str,
     record: Path | None = None,
     figure_path: Path | None = None,
+    client: Client | None = None,
 ) -> list[dict[str, Any]]:
-    """Episodes in `workers` spawned processes (each builds its own simulator and encoders), in seed order.
+    """Episodes on `client`'s cluster, else on a local cluster of `workers` processes (made and closed here),
+    else (workers 0 or 1) one after the other in this process; each worker builds its own simulator and
+    encoders. The results come back in seed order, whatever ran where: the same as the serial run's.
 
-    Each result is appended to `record` (JSON lines) as it arrives; a failed episode is a dict with "error".
-    With `figure_path`, the first seed's episode is also drawn there (PNG, its first setting).
+    Each result is appended to `record` (JSON lines) as it arrives; a failed episode is a dict with "error"
+    (an exception in the episode, or a worker lost more often than dask allows). With `figure_path`, the first
+    seed's episode is also drawn there (PNG, FIGURE_SETTING).
     """
+    from csr_ros.eval import cluster
+    from csr_ros.pipeline import load_pipeline_configs
+    from csr_ros.viz.episode_figure import save_png
+
+    # Read here and shipped with the tasks, so workers on other machines need no copy of the file.
+    make_runner = partial(_make_runner, steps, load_pipeline_configs(config_path))
+    calls = [(s, execute, thresholds, figure_path is not None and k == 0) for k, s in enumerate(seeds)]
     results: dict[int, dict[str, Any]] = {}
     t0 = time.perf_counter()
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, ctx, _init_worker, (steps, config_path)) as pool:
-        drawn = str(figure_path) if figure_path else None
-        futures = {}
-        for k, s in enumerate(seeds):
-            futures[pool.submit(_run_episode, s, execute, thresholds, drawn if k == 0 else None)] = s
-        for future in as_completed(futures):
-            out, lines = future.result()
-            results[futures[future]] = out
+    with ExitStack() as stack:
+        if client is None and workers > 1:
+            client = stack.enter_context(cluster.connect(None, workers))
+        if client is None:
+            episodes = cluster.serial(make_runner, _run_episode, calls)
+        else:
+            episodes = cluster.on_cluster(client, make_runner, _run_episode, calls, name=f"csr-eval-{what}")
+        done = stack.enter_context(closing(episodes))  # an early exit cancels what is left and frees workers
+        for k, value in done:
+            seed = seeds[k]
+            if isinstance(value, BaseException):  # the engine's failure, not the episode's
+                error = f"{type(value).__name__}: {value}"
+                value = ({"room_seed": seed, "error": error, "seconds": 0.0}, [], None)
+            out, lines, figure = value
+            results[seed] = out
+            if figure is not None and figure_path is not None:
+                save_png(str(figure_path), figure)
             if record is not None:
                 with record.open("a") as f:
                     f.write(json.dumps(out) + "\n")
             if "error" in out:
                 log(f"[{what}] room {out['room_seed']} FAILED:\n{out['error']}")
-            done = len(results)
-            eta = (time.perf_counter() - t0) / done * (len(seeds) - done)
+            n = len(results)
+            eta = (time.perf_counter() - t0) / n * (len(seeds) - n)
             log(
-                f"[{what}] episode {done}/{len(seeds)}: room {out['room_seed']} in {out['seconds']:.0f} s "
+                f"[{what}] episode {n}/{len(seeds)}: room {out['room_seed']} in {out['seconds']:.0f} s "
                 f"(ETA {eta / 60:.1f} min)"
             )
             for line in lines:
@@ -376,6 +400,7 @@ class SuiteRun:
     workers: int
     params: str | None
     log: Callable[[str], None]
+    client: Client | None = None  # the cluster every stage's episodes run on; None: serial, in this process
     report: dict[str, Any] = field(default_factory=dict)
     sections: list[str] = field(default_factory=list)
 
@@ -400,6 +425,7 @@ class SuiteRun:
             self.log,
             what,
             record,
+            client=self.client,
             **kw,
         )
         return [e for e in done if "error" not in e], [e["room_seed"] for e in done if "error" in e], record
@@ -491,7 +517,15 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, str, set
         "--workers",
         type=int,
         default=min(2, os.cpu_count() or 1),
-        help="episode worker processes (default: min(2, cores))",
+        help="episode worker processes of a local dask cluster; 0 or 1: one after the other in this process "
+        "(default: min(2, cores))",
+    )
+    parser.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run the episodes on the running dask cluster at ADDRESS (e.g. tcp://host:8786) instead of a "
+        "local one; tasks and results travel as pickle: only a cluster you trust",
     )
     parser.add_argument(
         "--params", default=None, help="node parameter file (default: the shipped config/csr.yaml)"
@@ -502,8 +536,10 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, str, set
     chosen = SIZES[name]
     args.val_episodes = chosen.val_episodes if args.val_episodes is None else args.val_episodes
     args.test_episodes = chosen.test_episodes if args.test_episodes is None else args.test_episodes
-    if args.val_episodes < 0 or args.test_episodes < 1 or args.workers < 1:
-        parser.error("--test-episodes and --workers must be >= 1 and --val-episodes >= 0")
+    if args.val_episodes < 0 or args.test_episodes < 1 or args.workers < 0:
+        parser.error("--test-episodes must be >= 1 and --val-episodes and --workers >= 0")
+    if args.scheduler is not None and "://" not in args.scheduler:
+        parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     if unknown := skip - {"representation", "speed"}:
         parser.error(f"unknown stages in --skip: {sorted(unknown)}")
@@ -536,15 +572,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.workers, args.params, log,
     )  # fmt: skip
     t_start = time.perf_counter()
+    if args.scheduler:
+        engine = f"episodes on the dask cluster at {args.scheduler}"
+    elif args.workers > 1:
+        engine = f"episodes on a local dask cluster of {args.workers} workers"
+    else:
+        engine = "episodes one after the other in this process"
     log(
         f"[csr_eval] {size_name} size: {args.val_episodes} val + {args.test_episodes} test episodes, "
-        f"{size.steps}-step phases, {args.workers} workers; {machine()}; results in {out}"
+        f"{size.steps}-step phases, {engine}; {machine()}; results in {out}"
     )
     run.report.update(machine=machine(), size=size_name, val_seeds=run.val_seeds, test_seeds=run.test_seeds,
                       steps=size.steps)  # fmt: skip
     run.sections += [f"# csr_ros evaluation ({size_name} size)", "", f"Machine: {machine()}.", ""]
-    thresholds = calibration_stage(run, change.moved_threshold, change.moved_distance_m)
-    test = rearrangement_stage(run, thresholds)
+    with ExitStack() as stack:
+        if args.scheduler or args.workers > 1:  # one cluster for both episode stages, closed before the rest
+            from csr_ros.eval.cluster import connect
+
+            run.client = stack.enter_context(connect(args.scheduler, args.workers))
+        thresholds = calibration_stage(run, change.moved_threshold, change.moved_distance_m)
+        test = rearrangement_stage(run, thresholds)
+        run.client = None
     if not test:
         return 1
     tracking_stage(run, test)
