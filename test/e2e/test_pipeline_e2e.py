@@ -4,24 +4,18 @@ work done in-process (parity)."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-import torch
 
-from csr_ros.bag.reader import read_episode
 from csr_ros.core.phase_map import load_phase_map
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import NAVIGATION_ACTIONS, PICKUP, PLACE, Phase
-from csr_ros.model.checkpoint import shipped_checkpoint
-from csr_ros.model.inference import FrameEncoder
-from csr_ros.model.precision import AUTO
-from csr_ros.pipeline import load_pipeline_configs, run_episode
 from csr_ros.tools.demo import read_recording
 from test.ros_helpers import REPO_ROOT
 
@@ -130,47 +124,35 @@ def test_plan_is_non_empty_and_valid_on_the_fused_state_graph(demo_run: tuple[Pa
     assert execute_plan(fused, plan) == []
 
 
-def test_ros_pipeline_matches_the_in_process_run(demo_run: tuple[Path, str]) -> None:
-    out, _ = demo_run
+def test_ros_pipeline_matches_the_in_process_run(
+    demo_run: tuple[Path, str], in_process_reference: dict[str, Any]
+) -> None:
+    assert_matches_in_process(demo_run[0], in_process_reference)
+
+
+def assert_matches_in_process(out: Path, reference: dict[str, Any]) -> None:
+    """The run in `out` (csr_demo's layout) made the in-process run's assignments, matches and plan."""
     recording = read_recording(out / "recording")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the encoder node ran
-    try:
-        # The node's bf16 default: bf16 where the hardware has it, else fp32 (the same choice here).
-        encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=AUTO)
-        detection, mapping, change = load_pipeline_configs()
-        detection = dataclasses.replace(detection, backend="gt")
-        w, u = read_episode(EPISODE / "walkthrough"), read_episode(EPISODE / "unshuffle")
-        reference = run_episode(w, u, encoder, detection, mapping, change)
-    finally:
-        torch.set_num_threads(threads)
     updates = recording["/csr/graph_updates"]
-    for phase, result in ((0, reference.walkthrough), (1, reference.unshuffle)):
-        ros = [np.asarray(x.assignment) for x in updates if x.phase == phase]
-        assert len(ros) == len(result.assignments)
-        for k, (a, b) in enumerate(zip(ros, result.assignments, strict=True)):
-            assert a.tolist() == b.tolist(), (
-                f"phase {phase} frame {k}: ROS {a.tolist()} vs in-process {b.tolist()}"
-            )
+    for phase, assignments in enumerate(reference["assignments"]):
+        ros = [np.asarray(x.assignment).tolist() for x in updates if x.phase == phase]
+        assert len(ros) == len(assignments)
+        for k, (a, b) in enumerate(zip(ros, assignments, strict=True)):
+            assert a == b, f"phase {phase} frame {k}: ROS {a} vs in-process {b}"
     report = recording["/csr/changes"][-1]
     # With depth on (the shipped bags have it), both sides decide by the geometric rule.
-    assert report.method == reference.changes.method == "geometric"
+    assert report.method == reference["method"] == "geometric"
     ros_matches = [
-        (m.walkthrough_node_id, m.unshuffle_node_id, bool(m.moved), m.evidence) for m in report.matches
+        [m.walkthrough_node_id, m.unshuffle_node_id, bool(m.moved), m.evidence] for m in report.matches
     ]
-    ref_matches = [
-        (m.walkthrough_node, m.unshuffle_node, m.moved, m.evidence) for m in reference.changes.matches
-    ]
-    assert ros_matches == ref_matches
+    assert ros_matches == reference["matches"]
     np.testing.assert_allclose(
-        [m.displacement_m for m in report.matches], [m.displacement for m in reference.changes.matches],
-        rtol=1e-6, equal_nan=True,
-    )  # fmt: skip
-    assert list(report.gone_walkthrough_node_ids) == reference.changes.gone
-    assert list(report.appeared_unshuffle_node_ids) == reference.changes.appeared
+        [m.displacement_m for m in report.matches], reference["displacements"], rtol=1e-6, equal_nan=True
+    )
+    assert list(report.gone_walkthrough_node_ids) == reference["gone"]
+    assert list(report.appeared_unshuffle_node_ids) == reference["appeared"]
     np.testing.assert_allclose(
-        [m.scene_similarity for m in report.matches], [m.scene_similarity for m in reference.changes.matches],
-        atol=1e-5,
-    )  # fmt: skip
+        [m.scene_similarity for m in report.matches], reference["scene_similarities"], atol=1e-5
+    )
     plan = recording["/csr/plan"][-1]
-    assert list(plan.actions) == reference.plan.actions
+    assert list(plan.actions) == reference["plan_actions"]

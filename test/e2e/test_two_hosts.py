@@ -15,6 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -175,8 +176,10 @@ def test_every_frame_is_merged_across_the_link(multicast_run: TwoHostRun) -> Non
     parity.test_revisions_are_monotonic_and_every_frame_is_merged((multicast_run.out, ""))
 
 
-def test_two_hosts_give_the_in_process_assignments_matches_and_plan(multicast_run: TwoHostRun) -> None:
-    parity.test_ros_pipeline_matches_the_in_process_run((multicast_run.out, ""))
+def test_two_hosts_give_the_in_process_assignments_matches_and_plan(
+    multicast_run: TwoHostRun, in_process_reference: dict[str, Any]
+) -> None:
+    parity.assert_matches_in_process(multicast_run.out, in_process_reference)
 
 
 def test_the_two_host_plan_is_valid_on_the_fused_state_graph(multicast_run: TwoHostRun) -> None:
