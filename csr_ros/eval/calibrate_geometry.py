@@ -14,7 +14,7 @@ both with the noisy depth sensor. Then, without executing anything:
 It prints both rankings and the chosen values (ties: the configured value), for the shipped defaults or a
 parameter file, and writes
 everything to --out. Only val rooms are used: the test split never chooses anything. Episodes run in
---workers processes.
+--workers processes (a local dask cluster, csr_ros.eval.cluster) or on a running cluster (--scheduler).
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import multiprocessing
 import sys
 import time
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
+from contextlib import ExitStack, closing
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -59,57 +59,71 @@ def f1(found: int, flagged: int, truth: int) -> float:
     return 2.0 * found / (flagged + truth) if flagged + truth else 0.0
 
 
-def score_episode(
-    seed: int, steps: int, params_path: str | None, change_only: bool = False
-) -> dict[str, Any]:
-    """ARIs per MAP_GRID point, (found, flagged, moved) per CHANGE_GRID point: one episode, both settings."""
-    import torch
-
+def score_episode(runner_of: Callable[[], Any], seed: int, change_only: bool = False) -> dict[str, Any]:
+    """ARIs per MAP_GRID point, (found, flagged, moved) per CHANGE_GRID point: one episode, both settings,
+    on the worker's EpisodeRunner (`runner_of()`, csr_ros.eval.cluster)."""
     from csr_ros.core.change_detection import detect_changes
     from csr_ros.core.types import Phase
     from csr_ros.eval.metrics import moved_f1
-    from csr_ros.eval.rearrangement import EpisodeRunner, Setting, build_phase, phase_ari
-    from csr_ros.pipeline import load_pipeline_configs
+    from csr_ros.eval.rearrangement import Setting, build_phase, phase_ari
     from csr_ros.sim.episode import make_episode
 
-    torch.set_num_threads(1)
-    detection, mapping, change = load_pipeline_configs(params_path)
-    runner = EpisodeRunner(mapping, change, detection, steps=steps)
+    runner = runner_of()
+    mapping, change = runner.mapping, runner.change
     truth = {int(i) for i in make_episode(seed).moved}
     phases = (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
     aris: list[list[float]] = [[] for _ in grid_points(MAP_GRID)]
     counts = [[0, 0, 0] for _ in grid_points(CHANGE_GRID)]
-    try:
-        for trajectory, boxes in SETTINGS:
-            runner.run(
-                seed, [Setting("calibration", trajectory, boxes, "learned", depth="noisy")], execute=False
-            )
-            observations, frames = runner.last_frames(trajectory, boxes)
+    for trajectory, boxes in SETTINGS:
+        runner.run(seed, [Setting("calibration", trajectory, boxes, "learned", depth="noisy")], execute=False)
+        observations, frames = runner.last_frames(trajectory, boxes)
 
-            def build(m: Any) -> list[Any]:
-                return [build_phase(p, observations[p], frames[p], m, False, "noisy") for p in phases]  # noqa: B023
+        def build(m: Any) -> list[Any]:
+            return [build_phase(p, observations[p], frames[p], m, False, "noisy") for p in phases]  # noqa: B023
 
-            for k, params in enumerate(grid_points(MAP_GRID)):
-                if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
-                    continue
-                aris[k].extend(phase_ari(b) for b in build(replace(mapping, **params)))
-            w, u = build(mapping)
-            for k, params in enumerate(grid_points(CHANGE_GRID)):
-                counts[k][2] += len(truth)
-                if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
-                    continue
-                geometry = replace(change, use_geometry=True, **params).geometry()
-                report = detect_changes(
-                    w.phase_map.scene_graph, u.phase_map.scene_graph, change.object_match_threshold,
-                    change.moved_threshold, geometry=geometry,
-                )  # fmt: skip
-                pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
-                _, recall, _ = moved_f1(pairs, w.node_instance, u.node_instance, truth)
-                counts[k][0] += round(recall * len(truth))
-                counts[k][1] += len(pairs)
-    finally:
-        runner.close()
+        for k, params in enumerate(grid_points(MAP_GRID)):
+            if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
+                continue
+            aris[k].extend(phase_ari(b) for b in build(replace(mapping, **params)))
+        w, u = build(mapping)
+        for k, params in enumerate(grid_points(CHANGE_GRID)):
+            counts[k][2] += len(truth)
+            if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
+                continue
+            geometry = replace(change, use_geometry=True, **params).geometry()
+            report = detect_changes(
+                w.phase_map.scene_graph, u.phase_map.scene_graph, change.object_match_threshold,
+                change.moved_threshold, geometry=geometry,
+            )  # fmt: skip
+            pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
+            _, recall, _ = moved_f1(pairs, w.node_instance, u.node_instance, truth)
+            counts[k][0] += round(recall * len(truth))
+            counts[k][1] += len(pairs)
     return {"seed": seed, "moved": sorted(truth), "ari": aris, "change": counts}
+
+
+def score_episodes(seeds: list[int], args: argparse.Namespace, t0: float) -> list[dict[str, Any]]:
+    """score_episode of every seed, on a cluster (--scheduler, or --workers > 1 local processes) or here."""
+    from csr_ros.eval import cluster
+    from csr_ros.eval.rearrangement import make_episode_runner
+    from csr_ros.pipeline import load_pipeline_configs
+
+    make_runner = partial(make_episode_runner, args.steps, load_pipeline_configs(args.params))
+    calls = [(s, args.change_only) for s in seeds]
+    scored: dict[int, dict[str, Any]] = {}
+    with ExitStack() as stack:
+        if args.scheduler or args.workers > 1:
+            client = stack.enter_context(cluster.connect(args.scheduler, args.workers))
+            results = cluster.on_cluster(client, make_runner, score_episode, calls, "csr-calibrate-geometry")
+        else:
+            results = cluster.serial(make_runner, score_episode, calls)
+        for k, value in stack.enter_context(closing(results)):
+            if isinstance(value, BaseException):  # a lost worker, too often: no score without every episode
+                raise RuntimeError(f"val episode {seeds[k]} could not be scored: {value}") from value
+            scored[k] = value
+            print(f"[calibrate_geometry] episode {len(scored)}/{len(seeds)} (room {seeds[k]}) scored, "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
+    return [scored[k] for k in range(len(seeds))]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -119,13 +133,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument("--episodes", type=int, default=6, help="val episodes (rooms 101000, 101001, ...)")
     parser.add_argument("--steps", type=int, default=150, help="step budget per phase")
-    parser.add_argument("--workers", type=int, default=2, help="episode processes")
+    parser.add_argument("--workers", type=int, default=2, help="episode processes (1: in this process)")
+    parser.add_argument("--scheduler", default=None, help="a running dask cluster (tcp://host:port) to use")
     parser.add_argument("--params", default=None, help="node parameter file (default: config/csr.yaml)")
     parser.add_argument("--change-only", action="store_true", help="score the configured M_CSR geometry only")
     parser.add_argument("--out", type=Path, required=True, help="JSON file for every score")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.steps < 1 or args.workers < 1:
         parser.error("--episodes, --steps and --workers must be >= 1")
+    if args.scheduler is not None and "://" not in args.scheduler:
+        parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
 
     from csr_ros.pipeline import load_pipeline_configs
     from csr_ros.sim.rooms import SEED_SPLITS
@@ -139,20 +156,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"M_CSR geometries, {len(change_grid)} change rules, {args.workers} workers",
         flush=True,
     )
-    episodes = []
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(args.workers, ctx) as pool:
-        futures = [pool.submit(score_episode, s, args.steps, args.params, args.change_only) for s in seeds]
-        for k, future in enumerate(futures):
-            episodes.append(future.result())
-            print(f"[calibrate_geometry] episode {k + 1}/{len(seeds)} (room {seeds[k]}) scored, "
-                  f"{time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
+    episodes = score_episodes(seeds, args, t0)
 
     configured = {k: getattr(mapping, k) for k in MAP_GRID}
-    mean_ari = [
-        float(np.nanmean([a for e in episodes for a in e["ari"][k]] or [np.nan]))
-        for k in range(len(map_grid))
-    ]
+    per_point = [[a for e in episodes for a in e["ari"][k]] for k in range(len(map_grid))]
+    mean_ari = [float(np.nanmean(v)) if v else float("nan") for v in per_point]  # --change-only: most empty
     ranking = sorted((k for k in range(len(map_grid)) if not np.isnan(mean_ari[k])),
                      key=lambda k: (-mean_ari[k], map_grid[k] != configured))  # fmt: skip
     scores = []

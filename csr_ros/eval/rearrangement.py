@@ -196,6 +196,18 @@ def gt_object_matching(walk: PhaseResult, unshuffle: PhaseResult) -> np.ndarray:
 # ---------------------------------------------------------------------------------------- episodes
 
 
+def make_episode_runner(
+    steps: int, configs: tuple[DetectionConfig, MapConfig, ChangeConfig]
+) -> EpisodeRunner:
+    """The episode runner of one worker (or of a serial run; csr_ros.eval.cluster), built in the thread that
+    will use it: one torch thread, so N workers use N cores."""
+    import torch
+
+    torch.set_num_threads(1)
+    detection, mapping, change = configs
+    return EpisodeRunner(mapping, change, detection, steps=steps)
+
+
 @dataclass
 class EpisodeRunner:
     """Everything one worker needs: the simulator, the detector, the encoders and the thresholds."""

@@ -69,17 +69,6 @@ SIZES = {
 Figure = np.ndarray  # RGB, what csr_ros.viz.episode_figure.save_png writes
 
 
-def _make_runner(steps: int, configs: tuple[Any, Any, Any]) -> Any:
-    """The episode runner of one worker (or of the serial run), built in the thread that will use it."""
-    import torch
-
-    from csr_ros.eval.rearrangement import EpisodeRunner
-
-    torch.set_num_threads(1)  # this thread's torch: one core per episode worker
-    detection, mapping, change = configs
-    return EpisodeRunner(mapping, change, detection, steps=steps)
-
-
 def _run_episode(
     runner: Callable[[], Any], seed: int, execute: bool, thresholds: dict[str, float] | None, draw: bool
 ) -> tuple[dict[str, Any], list[str], Figure | None]:
@@ -132,11 +121,12 @@ def run_episodes(
     seed's episode is also drawn there (PNG, FIGURE_SETTING).
     """
     from csr_ros.eval import cluster
+    from csr_ros.eval.rearrangement import make_episode_runner
     from csr_ros.pipeline import load_pipeline_configs
     from csr_ros.viz.episode_figure import save_png
 
     # Read here and shipped with the tasks, so workers on other machines need no copy of the file.
-    make_runner = partial(_make_runner, steps, load_pipeline_configs(config_path))
+    make_runner = partial(make_episode_runner, steps, load_pipeline_configs(config_path))
     calls = [(s, execute, thresholds, figure_path is not None and k == 0) for k, s in enumerate(seeds)]
     results: dict[int, dict[str, Any]] = {}
     t0 = time.perf_counter()
