@@ -13,6 +13,8 @@ per cause and counted, the node's peak memory stays under 1.5 GB, and a valid me
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -31,7 +33,7 @@ from test.ros.hardening_helpers import (
     scene_rgb,
     send_until_logged,
 )
-from test.ros_helpers import RELIABLE, NodeProcess, node_command, processes, ros_peer
+from test.ros_helpers import RELIABLE, REPO_ROOT, NodeProcess, node_command, processes, ros_peer
 
 MEMORY_CEILING_MB = 1536.0
 IMAGE = "camera/image_raw/compressed"
@@ -197,6 +199,17 @@ def test_annotator_refuses_an_empty_image_then_annotates(ros_env: dict[str, str]
 
 
 def test_image_limits_refuse_bombs_and_lying_headers_before_decoding() -> None:
+    # In a fresh process: a pytest worker's peak memory is that of every test file it ran before this one.
+    code = "from test.ros.test_hardening_perception import decode_checks; decode_checks()"
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True,
+                            timeout=300)  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    peak_mb = int(result.stdout.split("peak_rss_kb")[-1]) / 1024
+    assert peak_mb < MEMORY_CEILING_MB, peak_mb
+
+
+def decode_checks() -> None:
+    """The bombs, a lying header and a good image through decode_bounded; prints this process's peak RSS."""
     import resource
 
     from csr_ros.nodes.image_limits import ImageError, decode_bounded
@@ -211,4 +224,4 @@ def test_image_limits_refuse_bombs_and_lying_headers_before_decoding() -> None:
         decode_bounded(compressed(2, bytes(small)))
     assert refused.value.cause == "undecodable"
     assert decode_bounded(compressed(3, png(scene_rgb()))).shape == (224, 224, 3)
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss < MEMORY_CEILING_MB * 1024
+    print("peak_rss_kb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
