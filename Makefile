@@ -11,7 +11,7 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard launch/*.py) $(shell find config -name '*.yaml') $(wildcard bags/room*/*/*) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
-.PHONY: setup test demo eval eval-full weights lint bench bench-sim bench-pipeline bags clean help
+.PHONY: setup test demo eval eval-full weights weights-shared lint bench bench-sim bench-pipeline bags clean help
 # The suite runs on every core (pytest-xdist), a test file per worker so that a file's module fixtures run once,
 # the longest files first (test/conftest.py); at most 4 workers, since the end-to-end tests start whole node
 # graphs. TEST_WORKERS=0 runs it in one process.
@@ -27,6 +27,7 @@ help:
 	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
 	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 7.5 h on 2 CPU cores)"
+	@echo "make weights-shared  train the shared-trunk scene encoder from scratch (runs/shared/scene; not shipped)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
@@ -111,6 +112,15 @@ weights: setup
 		--out $(WEIGHTS)/scene.pt --half
 	$(BIN)/export_encoder runs/object/encoder.pt --out $(WEIGHTS)/object.pt --half
 	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
+
+# The shared-trunk scene encoder (issue 22; docs/encoders.md#the-shared-trunk-encoder-training): its data, then
+# MoCo from random init on frame-grouped batches, one thread. Not shipped: it leaves runs/shared/scene/.
+weights-shared: setup
+	$(BIN)/build_dataset --rooms 40 --out data/train_small.npz --min-box-fraction 0.004
+	$(BIN)/build_retrieval_set --split train --rooms 60 --per-room 40 --seed 1 --out data/train_triplets_60.npz
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene.yaml \
+		--data data/train_small.npz --out runs/shared/scene --threads 1
+	$(BIN)/export_encoder runs/shared/scene/encoder.pt --out runs/shared/scene/encoder_half.pt --half
 
 lint: setup
 	$(BIN)/ruff check .

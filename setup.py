@@ -18,6 +18,7 @@ CONSOLE_SCRIPTS = [
     "build_probe_set = csr_ros.datasets.probes:main",
     "build_object_set = csr_ros.datasets.object_matching:main",
     "train_encoder = csr_ros.training.train_encoder:main",
+    "compare_encoders = csr_ros.training.compare_encoders:main",
     "export_encoder = csr_ros.model.checkpoint:export_main",
     "train_detector = csr_ros.training.train_detector:main",
     "eval_detector = csr_ros.eval.eval_detector:main",

@@ -154,6 +154,28 @@ class PairIndices:
         return int(self.frames.size)
 
 
+@dataclass(frozen=True)
+class FramePairIndices:
+    """A frame-grouped batch: `query_frames[f]` and `key_frames[f]` are two views (training-set frame
+    indices) of frame pair f, and pair p is the ordered box pair (box_i, box_j) of query frame
+    `query_slot[p]` and its positive, the same instances' boxes in key frame `key_slot[p]`
+    (`query_slot == key_slot`: one slot per frame pair). Every pair of a frame can then come from one
+    backbone pass of that frame. `group` as in `PairIndices` (equal: the same positive, never negatives)."""
+
+    query_frames: np.ndarray
+    key_frames: np.ndarray
+    slot: np.ndarray
+    query_box_i: np.ndarray
+    query_box_j: np.ndarray
+    key_box_i: np.ndarray
+    key_box_j: np.ndarray
+    is_node: np.ndarray
+    group: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.slot.size)
+
+
 def _concat_pairs(a: PairIndices, b: PairIndices) -> PairIndices:
     return PairIndices(
         *(np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(PairIndices))
@@ -467,18 +489,111 @@ class TrainingSet(NpzSet):
         group = self._sample_keys(query, across_configurations)
         return replace(query, group=group), replace(key, group=group)
 
+    def sample_frame_groups(
+        self,
+        rng: np.random.Generator,
+        frame_pairs: int,
+        max_pairs: int,
+        across_configurations: bool = False,
+    ) -> FramePairIndices:
+        """`frame_pairs` frame pairs, each with up to `max_pairs` of the positives the two views share, for
+        encoders that embed every pair of a frame from one backbone pass (`FramePairIndices`).
+
+        Scene (across_configurations=False): two poses of one (room, configuration), i.e. the same objects
+        seen from two points of one trajectory; every shared instance is a node positive (view invariance,
+        what within-trajectory matching needs), then ordered edges of shared instances fill the rest, drawn
+        at random. Object (True): one instance's room in two configurations, nodes only. The other pairs of
+        the same view are the hardest in-batch negatives. Draws whose views share nothing are redrawn."""
+        if frame_pairs < 1 or max_pairs < 1:
+            raise ValueError(f"frame_pairs and max_pairs must be >= 1, got {frame_pairs} and {max_pairs}")
+        if (self._objects.num_groups if across_configurations else self.num_node_groups) == 0:
+            what = "instance seen in two configurations" if across_configurations else "node group"
+            raise ValueError(f"the set has no {what}; frame groups need them")
+        qf, kf, slot, rows = [], [], [], []
+        attempts = 0
+        while len(qf) < frame_pairs:
+            attempts += 1
+            if attempts > 100 * frame_pairs:
+                raise ValueError("could not draw frame pairs that share an object")
+            if across_configurations:
+                og = self._objects
+                g = int(rng.integers(0, og.num_groups))
+                b0 = og.block_offsets[g]
+                x = int(rng.integers(0, og.block_offsets[g + 1] - b0))
+                y = int(rng.integers(0, og.block_offsets[g + 1] - b0 - 1))
+                y += y >= x
+                blocks = [og.rows[og.row_offsets[b0 + c] : og.row_offsets[b0 + c + 1]] for c in (x, y)]
+                fa, fb = (int(self.box_frame[r[rng.integers(0, r.size)]]) for r in blocks)
+            else:
+                entries = self.scene_group(int(rng.integers(0, self.num_node_groups)))
+                x = int(rng.integers(0, len(entries)))
+                y = int(rng.integers(0, len(entries) - 1))
+                y += y >= x
+                fa, fb = int(entries[x, 0]), int(entries[y, 0])
+            ra, rb = self._common_rows(fa, fb)
+            n = ra.size
+            if n == 0:
+                continue
+            nodes = rng.permutation(n)[:max_pairs]
+            ii, jj = nodes, nodes
+            if not across_configurations and n > 1 and nodes.size < max_pairs:
+                edges = rng.permutation(n * n)
+                edges = edges[edges // n != edges % n][: max_pairs - nodes.size]
+                ii = np.concatenate([nodes, edges // n])
+                jj = np.concatenate([nodes, edges % n])
+            rows.append(np.stack([ra[ii], ra[jj], rb[ii], rb[jj]], axis=1))
+            slot.append(np.full(ii.size, len(qf), np.int64))
+            qf.append(fa)
+            kf.append(fb)
+        r = np.concatenate(rows).astype(np.int64)
+        s = np.concatenate(slot)
+        query_frames = np.asarray(qf, np.int64)
+        return FramePairIndices(
+            query_frames=query_frames,
+            key_frames=np.asarray(kf, np.int64),
+            slot=s,
+            query_box_i=r[:, 0],
+            query_box_j=r[:, 1],
+            key_box_i=r[:, 2],
+            key_box_j=r[:, 3],
+            is_node=self.box_instance[r[:, 0]] == self.box_instance[r[:, 1]],
+            group=self._pair_keys(query_frames[s], r[:, 0], r[:, 1], across_configurations),
+        )
+
     def _sample_keys(self, pairs: PairIndices, object_level: bool) -> np.ndarray:
-        frames = pairs.frames
-        room = self.frame_room[frames].astype(np.int64)
-        inst_i = self.box_instance[pairs.box_i].astype(np.int64)
-        inst_j = self.box_instance[pairs.box_j].astype(np.int64)
+        return self._pair_keys(pairs.frames, pairs.box_i, pairs.box_j, object_level)
+
+    def _pair_keys(
+        self, frames: np.ndarray, box_i: np.ndarray, box_j: np.ndarray, object_level: bool
+    ) -> np.ndarray:
+        room = self.frame_room[frames]
+        inst_i, inst_j = self.box_instance[box_i], self.box_instance[box_j]
         if object_level:
-            return room * 4096 + inst_i
-        config = self.frame_configuration[frames].astype(np.int64)
-        return ((room * 64 + config) * 4096 + inst_i) * 4096 + inst_j
+            return room.astype(np.int64) * 4096 + inst_i.astype(np.int64)
+        return pair_keys(room, self.frame_configuration[frames], inst_i, inst_j)
 
 
-__all__ = ["TRAINING_FORMAT", "TRAINING_VERSION", "PairIndices", "TrainingSet", "build_training_set", "main"]
+def pair_keys(
+    room: np.ndarray, configuration: np.ndarray, inst_i: np.ndarray, inst_j: np.ndarray
+) -> np.ndarray:
+    """One int64 key per (room, configuration, instance i, instance j): the `group` of scene samples drawn
+    frame by frame, so that a sample from elsewhere (a training triplet) of that pair gets the same key."""
+    room, configuration, inst_i, inst_j = (
+        np.asarray(a).astype(np.int64) for a in (room, configuration, inst_i, inst_j)
+    )
+    return ((room * 64 + configuration) * 4096 + inst_i) * 4096 + inst_j
+
+
+__all__ = [
+    "TRAINING_FORMAT",
+    "TRAINING_VERSION",
+    "FramePairIndices",
+    "PairIndices",
+    "TrainingSet",
+    "pair_keys",
+    "build_training_set",
+    "main",
+]
 
 
 # --------------------------------------------------------------------------------------------------- CLI

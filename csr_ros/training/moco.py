@@ -11,6 +11,13 @@ With one process there is no cross-GPU "shuffle BN"; keys are encoded in two shu
 query's positive key never shares batch-norm statistics with the same batch composition (MoCo's guard
 against the network cheating through BN statistics).
 
+Any registered architecture trains (`build_encoder`). A shared-trunk encoder (`model.shared_trunk`) is trained
+on frame-grouped batches (`FrameBatch`): a few frame pairs per step, every query pair of a frame embedded from
+one trunk pass of that frame and every key pair from one pass of the key encoder (the momentum copy); the
+key frames' shuffled halves then play the part of the shuffled pair halves. A per-pair encoder given a
+FrameBatch sees it expanded to one input per pair, and a shared trunk given a PairBatch one frame per pair,
+so each sampler works with each architecture.
+
 Training state (both encoders, optimiser, queues, RNG states, losses) is saved as a plain dict of tensors
 and numbers, loadable with torch.load(weights_only=True), so training resumes exactly.
 """
@@ -33,15 +40,16 @@ import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 from csr_ros.atomic_file import atomic_write
 from csr_ros.core.file_format import check_format
 from csr_ros.model.encoder import (
-    CSREncoder,
     EncoderConfig,
     box_masks,
+    build_encoder,
     get_config,
     normalize_rgb,
     pair_crops,
     resize_rgb,
 )
 from csr_ros.model.precision import AUTO, resolve_bf16
+from csr_ros.model.shared_trunk import quantised_boxes
 from csr_ros.training.augment import ColorAugment, crop_around_pair
 
 STATE_FORMAT = "csr_ros.moco_state"
@@ -79,6 +87,11 @@ class TrainConfig:
     # TrainingSet.sample_frame_pairs; and score each query against the batch's other keys as well.
     frame_pairs_per_batch: int = 0
     in_batch_negatives: bool = False
+    # Frame-grouped batches (> 0; TrainingSet.sample_frame_groups): each step is frame_pairs_per_batch frame
+    # pairs with up to this many positive pairs each (every shared object as a node, then edges), plus the
+    # hard-negative triplets; batch_size only has to exceed hard_negatives_per_batch. What a shared-trunk
+    # encoder trains on: one trunk pass per frame.
+    pairs_per_frame: int = 0
     # Start from the weights of an encoder checkpoint of the same network ("" = random init; its input size
     # may differ), e.g. the object encoder from the scene encoder: it begins with features that already tell
     # objects apart.
@@ -106,6 +119,8 @@ class TrainConfig:
         for name in ("lr", "temperature"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.pairs_per_frame < 0 or (self.pairs_per_frame and self.frame_pairs_per_batch < 1):
+            raise ValueError("pairs_per_frame needs frame_pairs_per_batch >= 1 (and must be >= 0)")
         if self.hard_negatives_per_batch < 0 or self.hard_negatives_per_batch > self.batch_size:
             raise ValueError(
                 f"hard_negatives_per_batch must be in [0, batch_size], got {self.hard_negatives_per_batch}"
@@ -153,8 +168,109 @@ class PairBatch:
     negative_boxes_j: np.ndarray | None = None
 
 
+@dataclass
+class FrameBatch:
+    """A frame-grouped batch of positive pairs. query_images (Fq, H, W, 3) and key_images (Fk, H, W, 3) uint8
+    are frames; pair p is boxes (query_boxes_i[p], query_boxes_j[p]) of query frame query_frame[p] with its
+    positive (key_boxes_i[p], key_boxes_j[p]) in key frame key_frame[p]; kind and group as in PairBatch.
+    negative_*, optional: one hard negative for each of the FIRST len(negative_frame) pairs, boxes of frame
+    negative_images[negative_frame[p]]."""
+
+    query_images: np.ndarray
+    key_images: np.ndarray
+    query_frame: np.ndarray
+    key_frame: np.ndarray
+    query_boxes_i: np.ndarray
+    query_boxes_j: np.ndarray
+    key_boxes_i: np.ndarray
+    key_boxes_j: np.ndarray
+    kind: np.ndarray
+    group: np.ndarray | None = None
+    negative_images: np.ndarray | None = None
+    negative_frame: np.ndarray | None = None
+    negative_boxes_i: np.ndarray | None = None
+    negative_boxes_j: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(len(self.kind))
+
+    def to_pairs(self) -> PairBatch:
+        """The same samples with one image per pair (for per-pair encoders)."""
+        neg = self.negative_frame is not None and len(self.negative_frame) > 0
+        return PairBatch(
+            self.query_images[self.query_frame],
+            self.query_boxes_i,
+            self.query_boxes_j,
+            self.key_images[self.key_frame],
+            self.key_boxes_i,
+            self.key_boxes_j,
+            self.kind,
+            self.group,
+            self.negative_images[self.negative_frame] if neg else None,
+            self.negative_boxes_i if neg else None,
+            self.negative_boxes_j if neg else None,
+        )
+
+    @classmethod
+    def from_pairs(cls, batch: PairBatch) -> FrameBatch:
+        """A PairBatch as a FrameBatch: each pair its own frame."""
+        rows = np.arange(len(batch.kind))
+        neg = batch.negative_images is not None and len(batch.negative_images) > 0
+        return cls(
+            batch.query_images,
+            batch.key_images,
+            rows,
+            rows,
+            batch.query_boxes_i,
+            batch.query_boxes_j,
+            batch.key_boxes_i,
+            batch.key_boxes_j,
+            batch.kind,
+            batch.group,
+            batch.negative_images if neg else None,
+            np.arange(len(batch.negative_images)) if neg else None,
+            batch.negative_boxes_i if neg else None,
+            batch.negative_boxes_j if neg else None,
+        )
+
+
+def concat_frame_batches(head: FrameBatch, rest: FrameBatch) -> FrameBatch:
+    """head's samples, then rest's (frame indices shifted); the hard negatives are head's (they belong to the
+    first rows), and rest must have none."""
+    if rest.negative_frame is not None and len(rest.negative_frame):
+        raise ValueError("only the first batch of a concatenation may hold hard negatives")
+    if head.query_images.shape[1:] != rest.query_images.shape[1:]:
+        raise ValueError(
+            f"frames of {head.query_images.shape[1:3]} and {rest.query_images.shape[1:3]}: "
+            "build both sets at one image size"
+        )
+    group = None
+    if head.group is not None or rest.group is not None:
+        # A side without groups gets ids that nothing else uses.
+        hg = head.group if head.group is not None else -1 - np.arange(len(head))
+        rg = rest.group if rest.group is not None else -1 - len(head) - np.arange(len(rest))
+        group = np.concatenate([hg, rg])
+    nq, nk = len(head.query_images), len(head.key_images)
+    return FrameBatch(
+        np.concatenate([head.query_images, rest.query_images]),
+        np.concatenate([head.key_images, rest.key_images]),
+        np.concatenate([head.query_frame, rest.query_frame + nq]),
+        np.concatenate([head.key_frame, rest.key_frame + nk]),
+        *(np.concatenate([getattr(head, n), getattr(rest, n)]) for n in _BOX_FIELDS),
+        np.concatenate([head.kind, rest.kind]),
+        group,
+        head.negative_images,
+        head.negative_frame,
+        head.negative_boxes_i,
+        head.negative_boxes_j,
+    )
+
+
+_BOX_FIELDS = ("query_boxes_i", "query_boxes_j", "key_boxes_i", "key_boxes_j")
+
+
 class PairSampler(Protocol):
-    def __call__(self, rng: np.random.Generator, batch: int) -> PairBatch: ...
+    def __call__(self, rng: np.random.Generator, batch: int) -> PairBatch | FrameBatch: ...
 
 
 def choose_device(name: str) -> torch.device:
@@ -176,7 +292,11 @@ class MocoTrainer:
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
-        self.query = CSREncoder(self.encoder_config).to(self.device)
+        self.query = build_encoder(self.encoder_config).to(self.device)
+        # One trunk pass per frame (model.shared_trunk) instead of one CNN pass per pair.
+        self.shared = bool(getattr(self.query, "shared_trunk", False))
+        if self.shared and config.crop_min_scale < 1.0:
+            raise ValueError("crop_min_scale crops around one pair; a shared-trunk encoder sees whole frames")
         if config.init_from:
             from csr_ros.model.checkpoint import load_checkpoint
 
@@ -202,6 +322,7 @@ class MocoTrainer:
         self.queue_ptr = [0, 0]
         self.step = 0
         self.losses: list[float] = []
+        self.last_batch_pairs = 0
         self.augment = ColorAugment(**config.augment)
 
     # ------------------------------------------------------------------------------------------ inputs
@@ -260,23 +381,134 @@ class MocoTrainer:
         out[perm] = k
         return F.normalize(out, dim=1)
 
+    # ------------------------------------------------------------------------------ shared-trunk inputs
+    def _frame_rgb(self, images: np.ndarray, augment: bool = True) -> torch.Tensor:
+        """(F, 3, S, S) normalised RGB of whole frames, colour-augmented once per frame."""
+        rgb = resize_rgb(images, self.encoder_config.image_size)
+        if augment:
+            rgb = self.augment(rgb, self.generator)
+        x = normalize_rgb(rgb).to(self.device)
+        return x.contiguous(memory_format=torch.channels_last) if self.device.type == "cpu" else x
+
+    def _unit_boxes(self, boxes: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
+        # Quantised as FrameEncoder's frame_inputs does, so training sees inference's boxes.
+        return quantised_boxes(np.asarray(boxes, np.float32), hw, self.encoder_config.image_size).to(
+            self.device
+        )
+
+    def _shared_pre(
+        self,
+        model: torch.nn.Module,
+        rgb: torch.Tensor,
+        frame: np.ndarray,
+        boxes_i: torch.Tensor,
+        boxes_j: torch.Tensor,
+    ) -> torch.Tensor:
+        """(P, feature_dim) first-layer pre-activations of pairs (boxes_i[p], boxes_j[p]) of frame
+        frame[p] of `rgb`, in row order: one trunk pass over the frames, then each frame's pairs from its
+        map."""
+        with self._autocast():
+            fmaps = model.feature_map(rgb)
+        order, parts = [], []
+        for f in np.unique(frame):
+            rows = np.nonzero(frame == f)[0]
+            m = rows.size
+            idx = torch.as_tensor(rows, device=self.device)
+            boxes = torch.cat([boxes_i[idx], boxes_j[idx]])
+            ar = torch.arange(m, device=self.device)
+            parts.append(model.pair_terms(fmaps[int(f)], boxes, ar, ar + m))
+            order.append(rows)
+        inverse = np.argsort(np.concatenate(order), kind="stable")
+        return torch.cat(parts)[torch.as_tensor(inverse, device=self.device)]
+
+    @torch.no_grad()
+    def _shared_keys(
+        self, images: np.ndarray, frame: np.ndarray, boxes_i: np.ndarray, boxes_j: np.ndarray
+    ) -> torch.Tensor:
+        """(P, D) L2-normalised key-encoder embeddings of frame-indexed pairs. The frames are encoded in two
+        shuffled halves (trunk and head batch norms see one half each), MoCo's shuffle-BN with one process;
+        too few frames or pairs for that go through in one batch, a single pair in eval mode."""
+        hw = (int(images.shape[1]), int(images.shape[2]))
+        bi, bj = self._unit_boxes(boxes_i, hw), self._unit_boxes(boxes_j, hw)
+        rgb = self._frame_rgb(images)
+        n = len(images)
+        perm = torch.randperm(n, generator=self.generator).numpy()
+        halves = [perm[: n // 2], perm[n // 2 :]] if n >= 4 else [perm]
+        if any(np.isin(frame, h).sum() < 2 for h in halves):
+            halves = [perm]
+        out = torch.empty((len(frame), self.encoder_config.embedding_dim), device=self.device)
+        single = len(frame) < 2  # batch norm needs two rows in training mode
+        if single:
+            self.key.eval()
+        try:
+            for h in halves:
+                rows = np.nonzero(np.isin(frame, h))[0]
+                local = np.searchsorted(np.sort(h), frame[rows])
+                idx = torch.as_tensor(rows, device=self.device)
+                keep = torch.as_tensor(np.sort(h), device=self.device)
+                pre = self._shared_pre(self.key, rgb[keep], local, bi[idx], bj[idx])
+                with self._autocast():
+                    out[idx] = self.key.embed(pre)[1].float()
+        finally:
+            self.key.train()
+        return out
+
+    def _shared_step(self, batch: FrameBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(q, k, hard-negative column or None) of a frame-grouped batch with the shared trunk."""
+        if len(batch) < 2:
+            raise ValueError("a frame-grouped batch needs at least two pairs (batch norm)")
+        hw = (int(batch.query_images.shape[1]), int(batch.query_images.shape[2]))
+        qi, qj = self._unit_boxes(batch.query_boxes_i, hw), self._unit_boxes(batch.query_boxes_j, hw)
+        pre = self._shared_pre(
+            self.query, self._frame_rgb(batch.query_images), np.asarray(batch.query_frame), qi, qj
+        )
+        with self._autocast():
+            q = self.query.embed(pre)[1].float()
+        self._momentum_update()
+        k = self._shared_keys(
+            batch.key_images, np.asarray(batch.key_frame), batch.key_boxes_i, batch.key_boxes_j
+        )
+        hard = None
+        if batch.negative_frame is not None and len(batch.negative_frame):
+            t = len(batch.negative_frame)
+            n = self._shared_keys(
+                batch.negative_images,
+                np.asarray(batch.negative_frame),
+                batch.negative_boxes_i,
+                batch.negative_boxes_j,
+            )
+            hard = torch.full((len(q), 1), -1e4, device=q.device)
+            hard[:t, 0] = (q[:t] * n).sum(dim=1)
+        return q, k, hard
+
     def train_step(self) -> float:
         """One SGD step on one batch; returns the loss."""
         c = self.config
         batch = self.sampler(self.rng, c.batch_size)
-        x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
-        x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)
+        if isinstance(batch, FrameBatch) and not self.shared:
+            batch = batch.to_pairs()
+        elif isinstance(batch, PairBatch) and self.shared:
+            batch = FrameBatch.from_pairs(batch)
         kind = torch.as_tensor(np.asarray(batch.kind, np.int64), device=self.device)
 
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate(self.step)
         self.query.train()
         self.key.train()
-        with self._autocast():
-            q = self.query(x_q)
-        q = F.normalize(q.float(), dim=1)
-        self._momentum_update()
-        k = self._encode_keys(x_k)
+        hard = None
+        if self.shared:
+            q, k, hard = self._shared_step(batch)
+        else:
+            x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
+            x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)
+            with self._autocast():
+                q = self.query(x_q)
+            q = F.normalize(q.float(), dim=1)
+            self._momentum_update()
+            k = self._encode_keys(x_k)
+            if batch.negative_images is not None and len(batch.negative_images):
+                hard = self._hard_negative_logits(q, batch)
+        self.last_batch_pairs = len(q)
 
         queues = self.queues.to(self.device)
         l_pos = (q * k).sum(dim=1, keepdim=True)
@@ -285,9 +517,7 @@ class MocoTrainer:
         parts = [l_pos]
         if c.in_batch_negatives:
             parts.append(self._in_batch_logits(q, k, kind, batch.group))
-        hard = None
-        if batch.negative_images is not None and len(batch.negative_images):
-            hard = self._hard_negative_logits(q, batch)
+        if hard is not None:
             parts.append(hard)
         logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
         loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
@@ -368,13 +598,14 @@ class MocoTrainer:
         """Train to `config.steps` (or `stop_after` more steps), logging and checkpointing on the way."""
         c = self.config
         end = c.steps if stop_after is None else min(c.steps, self.step + stop_after)
-        t0, start_step = time.perf_counter(), self.step
+        t0, start_step, pairs = time.perf_counter(), self.step, 0
         while self.step < end:
             loss = self.train_step()
+            pairs += self.last_batch_pairs
             if self.step % c.log_every == 0 or self.step == end:
                 done = self.step - start_step
                 elapsed = time.perf_counter() - t0
-                rate = done * c.batch_size / elapsed
+                rate = pairs / elapsed
                 eta = (end - self.step) * elapsed / max(done, 1)
                 recent = float(np.mean(self.losses[-c.log_every :]))
                 self.log(

@@ -23,9 +23,17 @@ import yaml
 
 from csr_ros.datasets.npz import check_split
 from csr_ros.datasets.retrieval import RetrievalSet
-from csr_ros.datasets.training_set import PairIndices, TrainingSet
+from csr_ros.datasets.training_set import FramePairIndices, PairIndices, TrainingSet, pair_keys
 from csr_ros.model.checkpoint import save_checkpoint
-from csr_ros.training.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
+from csr_ros.training.moco import (
+    EDGE,
+    NODE,
+    FrameBatch,
+    MocoTrainer,
+    PairBatch,
+    TrainConfig,
+    concat_frame_batches,
+)
 
 
 def _batch(data: TrainingSet, query: PairIndices, key: PairIndices) -> PairBatch:
@@ -41,10 +49,36 @@ def _batch(data: TrainingSet, query: PairIndices, key: PairIndices) -> PairBatch
     )
 
 
+def _frame_batch(data: TrainingSet, fp: FramePairIndices) -> FrameBatch:
+    return FrameBatch(
+        data.decode(fp.query_frames),
+        data.decode(fp.key_frames),
+        fp.slot,
+        fp.slot,
+        data.box_xyxy[fp.query_box_i],
+        data.box_xyxy[fp.query_box_j],
+        data.box_xyxy[fp.key_box_i],
+        data.box_xyxy[fp.key_box_j],
+        np.where(fp.is_node, NODE, EDGE),
+        fp.group,
+    )
+
+
 def make_sampler(  # noqa: ANN201 - a PairSampler
-    data: TrainingSet, kind: str, rooms_per_batch: int = 0, frame_pairs_per_batch: int = 0
+    data: TrainingSet,
+    kind: str,
+    rooms_per_batch: int = 0,
+    frame_pairs_per_batch: int = 0,
+    pairs_per_frame: int = 0,
 ):
-    """The positive-pair sampler of a training set for the scene or the object encoder."""
+    """The positive-pair sampler of a training set for the scene or the object encoder; with
+    pairs_per_frame > 0 frame-grouped (FrameBatch: frame_pairs_per_batch frame pairs, its batch argument
+    unused)."""
+    if pairs_per_frame > 0:
+        across = kind == "object"
+        return lambda rng, batch: _frame_batch(
+            data, data.sample_frame_groups(rng, frame_pairs_per_batch, pairs_per_frame, across)
+        )
     if frame_pairs_per_batch > 0:
         across = kind == "object"
         return lambda rng, batch: _batch(
@@ -79,9 +113,12 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
     )
     # Pairs the training set has no group for (a box under its cut) get ids no base sample uses.
     groups = np.where(groups >= 0, groups, -1 - np.arange(len(triplets)))
+    # Frame-grouped samples are keyed by (room, configuration, instances) instead (`pair_keys`).
+    frame_groups = pair_keys(triplets.room, 0, triplets.instance_i, triplets.instance_j)
     kind = np.where(triplets.is_node, NODE, EDGE)
 
-    def sample(rng: np.random.Generator, batch: int) -> PairBatch:
+    def sample(rng: np.random.Generator, batch: int) -> PairBatch | FrameBatch:
+        # A frame-grouped base ignores its batch argument and returns its frame pairs.
         rest = base(rng, batch - per_batch) if batch > per_batch else None
         t = draw[rng.integers(len(draw), size=per_batch)]
         q_frame, q_boxes = triplets.query_frame[t], triplets.query_boxes[t]
@@ -100,6 +137,9 @@ def with_hard_negatives(  # noqa: ANN201 - a PairSampler
             n_boxes[:, 0],
             n_boxes[:, 1],
         )
+        if isinstance(rest, FrameBatch):
+            head.group = frame_groups[t]
+            return concat_frame_batches(FrameBatch.from_pairs(head), rest)
         if rest is None:
             return head
         if rest.query_images.shape[1:] != head.query_images.shape[1:]:
@@ -182,7 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"[train_encoder] error: {exc}", file=sys.stderr)
         return 1
-    sampler = make_sampler(data, config.kind, config.rooms_per_batch, config.frame_pairs_per_batch)
+    sampler = make_sampler(
+        data, config.kind, config.rooms_per_batch, config.frame_pairs_per_batch, config.pairs_per_frame
+    )
     if config.hard_negatives_per_batch:
         try:
             triplets = RetrievalSet.load(config.hard_negatives)

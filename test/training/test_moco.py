@@ -12,11 +12,6 @@ from csr_ros.training.augment import ColorAugment, _shift_hue
 from csr_ros.training.moco import EDGE, NODE, MocoTrainer, PairBatch, TrainConfig
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> None:
-    torch.set_num_threads(1)
-
-
 def toy_sampler(rng: np.random.Generator, batch: int) -> PairBatch:
     """Positives: the same random colour-block image and boxes, the key shifted by 2 px, both augmented."""
     grid = rng.integers(0, 256, size=(batch, 4, 4, 3), dtype=np.uint8)

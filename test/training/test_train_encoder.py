@@ -6,32 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import yaml
 
 from csr_ros.datasets.retrieval import RetrievalSet, build_retrieval_triplets
 from csr_ros.datasets.retrieval import main as retrieval_main
-from csr_ros.datasets.training_set import TrainingSet, build_training_set
+from csr_ros.datasets.training_set import TrainingSet
 from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.training.moco import EDGE, NODE
 from csr_ros.training.train_encoder import load_train_config, main, make_sampler, with_hard_negatives
-
-ROOMS, CONFS, POSES = [0, 1], 2, 6
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> None:
-    torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def files(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("hard")
-    train = root / "train.npz"
-    build_training_set(ROOMS, train, configurations=CONFS, poses=POSES, progress=None)
-    triplets = root / "triplets.npz"
-    build_retrieval_triplets([0], triplets, per_room=8, poses=POSES, splits={"train"}, progress=None)
-    return train, triplets
+from test.training.conftest import POSES
 
 
 def test_scene_group_ids_find_the_group_of_a_pair(files: tuple[Path, Path]) -> None:

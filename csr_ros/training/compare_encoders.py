@@ -1,0 +1,177 @@
+"""Compare scene-encoder checkpoints of any registered architecture on held-out retrieval and tracking.
+
+    compare_encoders --checkpoint runs/shared/scene/encoder.pt \\
+        --retrieval data/test_retrieval_20.npz --tracking-seeds 100000 100001 100002 --json out.json
+
+Each checkpoint (the shipped scene.pt by default among them), and a random init of each architecture given, is
+scored on (1) `eval_representation`'s triplet retrieval and (2) appearance-only tracking ARI: the coverage
+trajectory of each val episode's two phases with ground-truth boxes, M_CSR on node features alone (no depth),
+as `csr_eval`'s tracking table, at every match threshold of a grid. A new encoder's threshold is not
+calibrated, so the table gives the ARI at the best single threshold over all the sequences (chosen on them:
+an upper bound, for every encoder alike) and at the shipped 0.65. `eval_representation` builds its
+random-init baseline as a per-pair CSREncoder, so it cannot score a shared-trunk config; this tool builds
+every model with `build_encoder`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+TRACKING_GRID = (0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99)
+
+
+def _models(checkpoints: Sequence[Path], random_configs: Sequence[str], seed: int) -> list[tuple[str, Any]]:
+    """(name, FrameEncoder-ready scene model or checkpoint path, its config) for each checkpoint and each
+    random init."""
+    from csr_ros.model.checkpoint import load_checkpoint
+    from csr_ros.model.encoder import build_encoder, get_config
+
+    out = []
+    for path in checkpoints:
+        model, config, _ = load_checkpoint(path)
+        out.append((str(path), model.eval(), config))
+    for name in random_configs:
+        if name == "none":
+            continue
+        torch.manual_seed(seed)
+        config = get_config(name)
+        out.append((f"random init ({name})", build_encoder(config).eval(), config))
+    return out
+
+
+def _summary(sequences: list[list[float]]) -> dict[str, Any]:
+    a = np.asarray(sequences, np.float64)
+    mean = np.nanmean(a, axis=0)
+    best = int(np.nanargmax(mean))
+    return {
+        "sequences": sequences,
+        "grid": list(TRACKING_GRID),
+        "mean_by_threshold": [float(v) for v in mean],
+        "best_threshold": TRACKING_GRID[best],
+        "ari_best_threshold": float(mean[best]),
+        "ari_at_0_65": float(mean[TRACKING_GRID.index(0.65)]),
+        "ari_per_sequence_oracle": float(np.nanmean(np.nanmax(a, axis=1))),
+    }
+
+
+def tracking_aris(
+    models: Sequence[tuple[str, Any, Any]],
+    seeds: Sequence[int],
+    steps: int,
+    log: Any = print,
+    on_sequence: Any = None,
+) -> dict[str, dict[str, Any]]:
+    """Per model: ARI per threshold of TRACKING_GRID, per (episode, phase) sequence, and its summary;
+    `on_sequence(results so far)` after each sequence (a long run keeps what it has)."""
+    from csr_ros.core.types import Phase
+    from csr_ros.eval.rearrangement import EpisodeRunner, build_phase, phase_ari
+    from csr_ros.model.checkpoint import shipped_checkpoint
+    from csr_ros.model.inference import FrameEncoder
+    from csr_ros.pipeline import load_pipeline_configs
+    from csr_ros.sim.episode import make_episode
+    from csr_ros.sim.record import simulate_phase
+
+    detection, mapping, change = load_pipeline_configs(None)
+    runner = EpisodeRunner(mapping, change, detection, steps=steps)
+    object_path = shipped_checkpoint("object")  # unused by tracking (node features), needed by FrameEncoder
+    for name, model, _ in models:
+        runner.encoders[name] = FrameEncoder(model, object_path, bf16=False)
+    sequences: dict[str, list[list[float]]] = {name: [] for name, _, _ in models}
+    try:
+        for seed in seeds:
+            episode = make_episode(seed)
+            for phase in (Phase.WALKTHROUGH, Phase.UNSHUFFLE):
+                t0 = time.perf_counter()
+                obs = simulate_phase(runner.env, episode, phase, "coverage", steps, False)[0]
+                line = [f"[compare] room {seed} {phase.name.lower()} ({len(obs)} frames)"]
+                for name, _, _ in models:
+                    frames = runner._encode(obs, "gt", name)
+                    aris = [
+                        phase_ari(build_phase(phase, obs, frames, replace(mapping, match_threshold=t), False))
+                        for t in TRACKING_GRID
+                    ]
+                    sequences[name].append(aris)
+                    at = aris[TRACKING_GRID.index(0.65)]
+                    line.append(f"{name}: oracle {np.nanmax(aris):.3f}, at 0.65 {at:.3f}")
+                log(", ".join(line) + f" ({time.perf_counter() - t0:.0f} s)")
+                if on_sequence is not None:
+                    on_sequence({name: _summary(v) for name, v in sequences.items()})
+    finally:
+        runner.close()
+    return {name: _summary(v) for name, v in sequences.items()}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="compare_encoders", description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, action="append", default=[], help="scene checkpoint (repeat)")
+    p.add_argument("--no-shipped", action="store_true", help="leave the shipped scene.pt out")
+    p.add_argument(
+        "--random",
+        action="append",
+        default=None,
+        help="random-init config (default: shared32; none: no random init)",
+    )
+    p.add_argument("--retrieval", type=Path, default=None, help="held-out triplets (build_retrieval_set)")
+    p.add_argument("--tracking-seeds", type=int, nargs="*", default=[], help="val episode seeds")
+    p.add_argument("--steps", type=int, default=150, help="trajectory steps per phase (csr_eval: 150)")
+    p.add_argument("--seed", type=int, default=0, help="random-init seed")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from csr_ros.model.checkpoint import shipped_checkpoint
+
+    paths = list(args.checkpoint) + ([] if args.no_shipped else [shipped_checkpoint("scene")])
+    models = _models(paths, args.random if args.random is not None else ["shared32"], args.seed)
+    report: dict[str, Any] = {name: {"config": config.name} for name, _, config in models}
+    if args.retrieval:
+        from csr_ros.datasets.retrieval import RetrievalSet
+        from csr_ros.eval.eval_representation import retrieval_accuracy
+
+        data = RetrievalSet.load(args.retrieval)
+        for name, model, config in models:
+            t0 = time.perf_counter()
+            r = retrieval_accuracy(model, config, data)
+            report[name]["retrieval"] = r
+            nodes, edges = 100 * r["node_accuracy"], 100 * r["edge_accuracy"]
+            print(
+                f"[compare] retrieval {name}: {100 * r['accuracy']:.1f} % (nodes {nodes:.1f}, "
+                f"edges {edges:.1f}; {r['triplets']} triplets, {time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
+
+    def write() -> None:
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(report, indent=1))
+
+    def keep(partial: dict[str, dict[str, Any]]) -> None:
+        for name, r in partial.items():
+            report[name]["tracking"] = r
+        write()
+
+    if args.tracking_seeds:
+        say = lambda s: print(s, flush=True)  # noqa: E731
+        for name, r in tracking_aris(models, args.tracking_seeds, args.steps, say, keep).items():
+            report[name]["tracking"] = r
+            print(
+                f"[compare] tracking ARI {name}: {r['ari_best_threshold']:.3f} at the best single threshold "
+                f"{r['best_threshold']:g}, {r['ari_at_0_65']:.3f} at 0.65, per-sequence oracle "
+                f"{r['ari_per_sequence_oracle']:.3f} ({len(r['sequences'])} sequences)",
+                flush=True,
+            )
+    write()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
