@@ -558,7 +558,8 @@ def summarize(episodes: Sequence[dict[str, Any]], settings: Sequence[Setting]) -
             row["moved_found"] = sum(c["correct"] for c in ch)
             row["moved_total"] = truth
             row["flagged"] = sum(c["flagged"] for c in ch)
-            row["ari"] = float(np.nanmean([v for e in episodes for v in e["settings"][name]["ari"].values()]))
+            aris = [v for e in episodes for v in e["settings"][name]["ari"].values() if not math.isnan(v)]
+            row["ari"] = float(np.mean(aris)) if aris else math.nan  # tiny phases: no ARI at all
             row["actions"] = float(np.mean([e["settings"][name]["execution"]["actions"] for e in episodes]))
         rows.append(row)
     return rows
