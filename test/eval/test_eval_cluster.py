@@ -150,16 +150,19 @@ def test_a_task_that_kills_every_worker_is_reported_and_a_raising_task_runs_once
     client: Client, tmp_path: Path
 ) -> None:
     calls = tmp_path / "calls"
-    todo = [("a", str(calls)), ("kill", str(calls)), ("raise", str(calls)), ("b", str(calls))]
+    todo = [("a", str(calls)), ("kill", str(calls)), ("b", str(calls))]
     results = dict(cluster.on_cluster(client, dict, _engine_task, todo))
-    assert results[0] == "a dict" and results[3] == "b dict"
+    assert results[0] == "a dict" and results[2] == "b dict"
     assert type(results[1]).__name__ == "KilledWorker"
-    assert isinstance(results[2], ValueError)
-    ran = calls.read_text().splitlines()
-    assert ran.count("raise") == 1  # no retries for a task's own exception
     allowed = int(client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.allowed_failures))
-    assert ran.count("kill") == allowed + 1  # the first run and each allowed rerun, then given up
+    assert calls.read_text().splitlines().count("kill") == allowed + 1  # the first run, each rerun, given up
+    # Apart from the killing: a worker it kills may take a finished task's result (or a late error report)
+    # with it, and dask then runs that task again.
     client.wait_for_workers(2, timeout=WAIT_S)
+    calls.unlink()
+    results = dict(cluster.on_cluster(client, dict, _engine_task, [("raise", str(calls)), ("a", str(calls))]))
+    assert isinstance(results[0], ValueError) and results[1] == "a dict"
+    assert calls.read_text().splitlines().count("raise") == 1  # no retries for a task's own exception
 
 
 def test_a_scheduler_address_without_a_protocol_is_a_usage_error(tmp_path: Path) -> None:

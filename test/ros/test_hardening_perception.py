@@ -210,8 +210,6 @@ def test_image_limits_refuse_bombs_and_lying_headers_before_decoding() -> None:
 
 def decode_checks() -> None:
     """The bombs, a lying header and a good image through decode_bounded; prints this process's peak RSS."""
-    import resource
-
     from csr_ros.nodes.image_limits import ImageError, decode_bounded
 
     for data in (png_bomb(), jpeg_bomb()):
@@ -224,4 +222,6 @@ def decode_checks() -> None:
         decode_bounded(compressed(2, bytes(small)))
     assert refused.value.cause == "undecodable"
     assert decode_bounded(compressed(3, png(scene_rgb()))).shape == (224, 224, 3)
-    print("peak_rss_kb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    # VmHWM, not getrusage's ru_maxrss: that survives fork and exec, so it would be the pytest worker's peak
+    status = Path("/proc/self/status").read_text()
+    print("peak_rss_kb", status.split("VmHWM:")[1].split()[0])
