@@ -100,7 +100,7 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
         ):
             return super().forward(x)
         dims = [0, *range(2, x.dim())]
-        count = torch.tensor([x.numel() / x.shape[1]], dtype=x.dtype)
+        count = torch.tensor([x.numel() / x.shape[1]], dtype=x.dtype, device=x.device)  # nccl: on the GPU
         stats = _all_reduce_sum(torch.cat([x.sum(dims), (x * x).sum(dims), count]))
         c = x.shape[1]
         n = stats[2 * c]

@@ -18,6 +18,16 @@ key frames' shuffled halves then play the part of the shuffled pair halves. A pe
 FrameBatch sees it expanded to one input per pair, and a shared trunk given a PairBatch one frame per pair,
 so each sampler works with each architecture.
 
+On several processes (torchrun; `ranks`, csr_ros.training.distributed) every rank draws the same global
+batch from the shared seed (and the same augmentation), encodes its shard of the queries, and averages the
+gradients over ranks (what DDP does), so a step is the one-process step on that batch up to float summation
+order. Batch norms are global (GlobalBatchNorm). The keys are encoded shard by shard in the same two
+shuffled halves of the global batch and gathered before they are enqueued (MoCo v2), so the queues stay
+equal on every rank and the in-batch negatives are the global batch's. Cross-rank shuffle-BN is not done: with
+global batch statistics a rank's shard never has statistics of its own, so the shuffled halves of the global
+batch are already the guard MoCo's cross-GPU shuffle gives. Hard negatives (a few rows) are encoded on every
+rank alike. Rank 0 alone logs and saves. Shared-trunk encoders train on one process only.
+
 Training state (both encoders, optimiser, queues, RNG states, losses) is saved as a plain dict of tensors
 and numbers, loadable with torch.load(weights_only=True), so training resumes exactly.
 """
@@ -51,6 +61,7 @@ from csr_ros.model.encoder import (
 from csr_ros.model.precision import AUTO, resolve_bf16
 from csr_ros.model.shared_trunk import quantised_boxes
 from csr_ros.training.augment import ColorAugment, crop_around_pair
+from csr_ros.training.distributed import Ranks, gather_rows, globalise_batch_norm, shard
 
 STATE_FORMAT = "csr_ros.moco_state"
 STATE_VERSION = 1
@@ -273,6 +284,20 @@ class PairSampler(Protocol):
     def __call__(self, rng: np.random.Generator, batch: int) -> PairBatch | FrameBatch: ...
 
 
+def _quiet(line: str) -> None:
+    """The log of ranks other than 0."""
+
+
+def check_global_batch(batch: int, ranks: Ranks) -> None:
+    """ValueError unless a global batch of `batch` pairs splits into ranks.world_size equal shards of two
+    equal key halves each (the keys are encoded in two shuffled halves, each sharded over the ranks)."""
+    if batch % (2 * ranks.world_size):
+        raise ValueError(
+            f"the global batch {batch} does not split over {ranks.world_size} ranks: it must be a multiple "
+            f"of 2 x {ranks.world_size} (two key halves, each in equal shards)"
+        )
+
+
 def choose_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -282,12 +307,26 @@ def choose_device(name: str) -> torch.device:
 class MocoTrainer:
     """One MoCo v2 run: build with a sampler, call `train()`; `save`/`load` resume it exactly."""
 
-    def __init__(self, config: TrainConfig, sampler: PairSampler, log: Callable[[str], None] = print) -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        sampler: PairSampler,
+        log: Callable[[str], None] = print,
+        ranks: Ranks | None = None,
+    ) -> None:
         self.config = config
         self.sampler = sampler
-        self.log = log
+        self.ranks = ranks if ranks is not None else Ranks()
+        # Rank 0 alone logs (every rank computes the same numbers).
+        self.log = log if self.ranks.is_main else _quiet
         self.encoder_config: EncoderConfig = get_config(config.encoder)
         self.device = choose_device(config.device)
+        if self.ranks.distributed:
+            if not config.pairs_per_frame:  # frame-grouped batches vary in size: checked each step
+                check_global_batch(config.batch_size, self.ranks)
+            if self.device.type == "cuda":  # one GPU per rank (nccl)
+                self.device = torch.device("cuda", self.ranks.local_rank)
+                torch.cuda.set_device(self.device)
         self.bf16 = resolve_bf16(config.bf16, self.device)
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
@@ -308,6 +347,10 @@ class MocoTrainer:
                     f"init_from {config.init_from}: config {found!r} has other weights than {wanted!r}"
                 )
             self.query.load_state_dict(start.state_dict())
+        # Batch norm over the global batch (identity with one process); the key copy inherits it.
+        self.query = globalise_batch_norm(self.query, self.ranks)
+        if self.shared and self.ranks.distributed:
+            raise ValueError("a shared-trunk encoder trains on one process only (not yet under torchrun)")
         self.key = copy.deepcopy(self.query)
         for p in self.key.parameters():
             p.requires_grad_(False)
@@ -372,6 +415,8 @@ class MocoTrainer:
 
     @torch.no_grad()
     def _encode_keys(self, x: torch.Tensor) -> torch.Tensor:
+        if self.ranks.distributed:
+            return self._encode_keys_sharded(x)
         perm = torch.randperm(x.shape[0], generator=self.generator).to(self.device)
         half = x.shape[0] // 2
         with self._autocast():
@@ -380,6 +425,34 @@ class MocoTrainer:
         out = torch.empty_like(k)
         out[perm] = k
         return F.normalize(out, dim=1)
+
+    @torch.no_grad()
+    def _encode_keys_sharded(self, x: torch.Tensor) -> torch.Tensor:
+        """The keys of the global batch `x` (every rank holds it): the same two shuffled halves as one
+        process, each encoded a shard per rank (global batch norm over the half) and gathered in order."""
+        n = x.shape[0]
+        perm = torch.randperm(n, generator=self.generator).to(self.device)
+        half = n // 2
+        out = torch.empty((n, self.encoder_config.embedding_dim), device=self.device)
+        for rows in (perm[:half], perm[half:]):
+            mine = rows[shard(len(rows), self.ranks)]
+            with self._autocast():
+                k = self.key(x[mine]).float()
+            out[rows] = gather_rows(k, self.ranks)
+        return F.normalize(out, dim=1)
+
+    def _average_gradients(self) -> None:
+        """Each rank's gradient of its shard's mean loss, averaged: the gradient of the global batch's mean
+        (as DDP does; GlobalBatchNorm's backward already carries the cross-rank terms)."""
+        params = [p for p in self.query.parameters() if p.requires_grad]
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        torch.distributed.all_reduce(flat)
+        flat /= self.ranks.world_size
+        start = 0
+        for p, g in zip(params, grads, strict=True):
+            p.grad = flat[start : start + g.numel()].view_as(g).clone()
+            start += g.numel()
 
     # ------------------------------------------------------------------------------ shared-trunk inputs
     def _frame_rgb(self, images: np.ndarray, augment: bool = True) -> torch.Tensor:
@@ -489,7 +562,14 @@ class MocoTrainer:
             batch = batch.to_pairs()
         elif isinstance(batch, PairBatch) and self.shared:
             batch = FrameBatch.from_pairs(batch)
-        kind = torch.as_tensor(np.asarray(batch.kind, np.int64), device=self.device)
+        kind_all = torch.as_tensor(np.asarray(batch.kind, np.int64), device=self.device)
+        n_all = len(kind_all)
+        dist_on = self.ranks.distributed
+        if dist_on:
+            check_global_batch(n_all, self.ranks)
+        # This rank's rows of the global batch (all of them with one process).
+        rows = shard(n_all, self.ranks)
+        kind = kind_all[rows] if dist_on else kind_all
 
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate(self.step)
@@ -501,14 +581,20 @@ class MocoTrainer:
         else:
             x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
             x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)
+            # Every rank augments the whole global batch (the same random draws as one process), then
+            # encodes its shard.
             with self._autocast():
-                q = self.query(x_q)
+                q = self.query(x_q[rows] if dist_on else x_q)
             q = F.normalize(q.float(), dim=1)
             self._momentum_update()
-            k = self._encode_keys(x_k)
+            k_all = self._encode_keys(x_k)
             if batch.negative_images is not None and len(batch.negative_images):
-                hard = self._hard_negative_logits(q, batch)
-        self.last_batch_pairs = len(q)
+                hard = self._hard_negative_logits(q, batch, rows.start if dist_on else 0)
+        if not self.shared:
+            k = k_all[rows] if dist_on else k_all
+        else:
+            k_all = k
+        self.last_batch_pairs = n_all
 
         queues = self.queues.to(self.device)
         l_pos = (q * k).sum(dim=1, keepdim=True)
@@ -516,45 +602,76 @@ class MocoTrainer:
         l_neg = torch.where((kind == NODE).unsqueeze(1), q @ queues[NODE].T, q @ queues[EDGE].T)
         parts = [l_pos]
         if c.in_batch_negatives:
-            parts.append(self._in_batch_logits(q, k, kind, batch.group))
+            group = np.arange(n_all) if batch.group is None else np.asarray(batch.group)
+            parts.append(self._in_batch_logits(q, k_all, kind, group[rows], kind_all, group))
         if hard is not None:
             parts.append(hard)
         logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
         loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        loss = loss.detach()
+        if dist_on:
+            self._average_gradients()
+            torch.distributed.all_reduce(loss)
+            loss = loss / self.ranks.world_size  # the global batch's mean
         self.optimizer.step()
-        self._enqueue(k.detach().cpu(), kind.cpu())
+        # The global batch's keys, in order, on every rank: the queues stay equal.
+        self._enqueue(k_all.detach().cpu(), kind_all.cpu())
         self.step += 1
-        value = float(loss.detach())
+        value = float(loss)
         if not math.isfinite(value):
             raise FloatingPointError(f"loss became {value} at step {self.step}")
         self.losses.append(value)
         return value
 
     def _in_batch_logits(
-        self, q: torch.Tensor, k: torch.Tensor, kind: torch.Tensor, group: np.ndarray | None
+        self,
+        q: torch.Tensor,
+        k: torch.Tensor,
+        kind_q: torch.Tensor,
+        group_q: np.ndarray | None,
+        kind_k: torch.Tensor | None = None,
+        group_k: np.ndarray | None = None,
     ) -> torch.Tensor:
-        """q against every other key of the batch of the same kind; the same positive is masked out."""
+        """q against every other key of the batch of the same kind; the same positive is masked out.
+        kind_q/group_q label the rows of q; kind_k/group_k those of k (default: the same, k the batch's own
+        keys; under torchrun k is the global batch's and q this rank's shard)."""
         sims = q @ k.T
-        if group is None:
-            group = np.arange(len(q))
-        g = torch.as_tensor(np.asarray(group, np.int64), device=q.device)
-        invalid = (g.unsqueeze(0) == g.unsqueeze(1)) | (kind.unsqueeze(0) != kind.unsqueeze(1))
+        if group_q is None:
+            group_q = np.arange(len(q))
+        kind_k = kind_q if kind_k is None else kind_k
+        group_k = group_q if group_k is None else group_k
+        gq = torch.as_tensor(np.asarray(group_q, np.int64), device=q.device)
+        gk = torch.as_tensor(np.asarray(group_k, np.int64), device=q.device)
+        invalid = (gk.unsqueeze(0) == gq.unsqueeze(1)) | (kind_k.unsqueeze(0) != kind_q.unsqueeze(1))
         # -1/tau-scaled masking: a large negative logit, finite so an all-masked row stays finite.
         return sims.masked_fill(invalid, -1e4)
 
-    def _hard_negative_logits(self, q: torch.Tensor, batch: PairBatch) -> torch.Tensor:
-        """(B, 1): each of the first T queries against its own hard negative (a key-encoder key, like the
-        positive); the other rows get a large negative logit (no hard negative)."""
+    def _hard_negative_logits(self, q: torch.Tensor, batch: PairBatch, first: int = 0) -> torch.Tensor:
+        """(len(q), 1): each of the global batch's first T queries against its own hard negative (a
+        key-encoder key, like the positive); the other rows get a large negative logit (no hard negative).
+        q holds the global rows first, first + 1, ...."""
         assert batch.negative_images is not None
         t = len(batch.negative_images)
         x_n = self._inputs(batch.negative_images, batch.negative_boxes_i, batch.negative_boxes_j)
         # Shuffled halves need >= 2 rows each for batch-norm statistics; fewer are encoded in eval mode.
-        n = self._encode_keys(x_n) if t >= 4 else self._encode_few_keys(x_n)
+        # Every rank encodes all T alike (no sharding): a global batch norm over identical inputs on every
+        # rank has the statistics of one of them.
+        n = self._encode_keys_alike(x_n) if t >= 4 else self._encode_few_keys(x_n)
         column = torch.full((len(q), 1), -1e4, device=q.device)
-        column[:t, 0] = (q[:t] * n).sum(dim=1)
+        m = max(0, min(t - first, len(q)))
+        column[:m, 0] = (q[:m] * n[first : first + m]).sum(dim=1)
         return column
+
+    @torch.no_grad()
+    def _encode_keys_alike(self, x: torch.Tensor) -> torch.Tensor:
+        """_encode_keys of one process, whatever the ranks (each rank passes the same x)."""
+        ranks, self.ranks = self.ranks, Ranks()
+        try:
+            return self._encode_keys(x)
+        finally:
+            self.ranks = ranks
 
     @torch.no_grad()
     def _encode_few_keys(self, x: torch.Tensor) -> torch.Tensor:
@@ -613,7 +730,14 @@ class MocoTrainer:
                     f"lr {self.learning_rate(self.step - 1):.4f} {rate:.0f} pairs/s eta {eta / 60:.1f} min"
                 )
             if checkpoint_path is not None and (self.step % c.checkpoint_every == 0 or self.step == end):
-                self.save(checkpoint_path)
+                if self.ranks.is_main:  # every rank holds the same state
+                    self.save(checkpoint_path)
+                self.barrier()
+
+    def barrier(self) -> None:
+        """Wait for every rank (nothing with one process): a saved state is whole before any rank reads it."""
+        if self.ranks.distributed:
+            torch.distributed.barrier()
 
     # -------------------------------------------------------------------------------------- save/load
     def state(self) -> dict[str, Any]:
@@ -648,8 +772,10 @@ class MocoTrainer:
         sampler: PairSampler,
         log: Callable[[str], None] = print,
         steps: int | None = None,
+        ranks: Ranks | None = None,
     ) -> MocoTrainer:
-        """A trainer continuing exactly where the saved state stopped (optionally with a new step total)."""
+        """A trainer continuing exactly where the saved state stopped (optionally with a new step total);
+        every rank loads the same state."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"training state not found: {path}")
@@ -661,7 +787,7 @@ class MocoTrainer:
         values = dict(state["train_config"])
         if steps is not None:
             values["steps"] = steps
-        trainer = cls(TrainConfig.from_dict(values), sampler, log)
+        trainer = cls(TrainConfig.from_dict(values), sampler, log, ranks)
         trainer.query.load_state_dict(state["query"])
         trainer.key.load_state_dict(state["key"])
         trainer.optimizer.load_state_dict(state["optimizer"])

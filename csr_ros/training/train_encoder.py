@@ -6,6 +6,13 @@
 The run keeps its resumable state in ``<out>/state.pt`` (rerunning the same command resumes from it) and at
 the end exports the query encoder as an inference checkpoint ``<out>/encoder.pt`` (csr_ros.model.checkpoint,
 loadable with weights_only) with the training facts in its ``extra``.
+
+On several processes (CPU: gloo; GPUs: nccl, one per process):
+
+    torchrun --nproc-per-node 2 -m csr_ros.training.train_encoder --config ... --data ... --out ...
+
+`batch_size` is the global batch (a multiple of 2 x the number of processes); every rank draws it alike
+and trains on its shard (csr_ros.training.moco), and rank 0 alone logs, writes state.pt and exports.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from csr_ros.datasets.npz import check_split
 from csr_ros.datasets.retrieval import RetrievalSet
 from csr_ros.datasets.training_set import FramePairIndices, PairIndices, TrainingSet, pair_keys
 from csr_ros.model.checkpoint import save_checkpoint
+from csr_ros.training.distributed import Ranks, init_ranks
 from csr_ros.training.moco import (
     EDGE,
     NODE,
@@ -32,6 +40,8 @@ from csr_ros.training.moco import (
     MocoTrainer,
     PairBatch,
     TrainConfig,
+    check_global_batch,
+    choose_device,
     concat_frame_batches,
 )
 
@@ -201,26 +211,60 @@ def load_train_config(path: Path, overrides: dict[str, Any]) -> TrainConfig:
     return TrainConfig.from_dict(values)
 
 
+def _silent(*args: Any, **kwargs: Any) -> None:
+    """print for ranks other than 0."""
+
+
 def _log_line(line: str) -> None:
     # Flushed, so that progress shows in a log file while the run goes on.
     print(line, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line (module docstring); under torchrun one rank of a distributed run."""
+    args = _parse(argv)
+    try:
+        config = load_train_config(args.config, {"steps": args.steps})
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"[train_encoder] error: {exc}", file=sys.stderr)
+        return 1
+    try:
+        ranks = init_ranks(choose_device(config.device))
+    except ValueError as exc:
+        print(f"[train_encoder] error: {exc}", file=sys.stderr)
+        return 1
+    try:
+        if ranks.distributed and not config.pairs_per_frame:
+            try:
+                check_global_batch(config.batch_size, ranks)  # before any rank loads the data
+            except ValueError as exc:
+                print(f"[train_encoder] error: {exc}", file=sys.stderr)
+                return 1
+        return _run(args, config, ranks)
+    finally:
+        if ranks.distributed and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="train_encoder", description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, required=True, help="training options (YAML), see config/")
     parser.add_argument("--data", type=Path, required=True, help="training set from build_dataset")
     parser.add_argument("--out", type=Path, required=True, help="run directory (state.pt, encoder.pt)")
     parser.add_argument("--steps", type=int, default=None, help="override the number of steps")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def _run(args: argparse.Namespace, config: TrainConfig, ranks: Ranks) -> int:
+    # Rank 0 alone prints (the others compute the same numbers).
+    say = print if ranks.is_main else _silent
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        config = load_train_config(args.config, {"steps": args.steps})
         data = TrainingSet.load(args.data)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"[train_encoder] error: {exc}", file=sys.stderr)
+        say(f"[train_encoder] error: {exc}", file=sys.stderr)
         return 1
     sampler = make_sampler(
         data, config.kind, config.rooms_per_batch, config.frame_pairs_per_batch, config.pairs_per_frame
@@ -229,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             triplets = RetrievalSet.load(config.hard_negatives)
         except (FileNotFoundError, ValueError) as exc:
-            print(f"[train_encoder] error: hard negatives: {exc}", file=sys.stderr)
+            say(f"[train_encoder] error: hard negatives: {exc}", file=sys.stderr)
             return 1
         # Hard negatives may come from more training rooms than the MoCo pairs, never from val or test.
         try:
@@ -237,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
                 sorted(set(triplets.room.tolist())), {"train"}, f"hard negatives {config.hard_negatives}"
             )
         except ValueError as exc:
-            print(
+            say(
                 f"[train_encoder] error: {exc}; build them with build_retrieval_set --split train",
                 file=sys.stderr,
             )
@@ -252,34 +296,40 @@ def main(argv: list[str] | None = None) -> int:
                 config.small_shift_px,
             )
         except ValueError as exc:
-            print(f"[train_encoder] error: hard negatives {config.hard_negatives}: {exc}", file=sys.stderr)
+            say(f"[train_encoder] error: hard negatives {config.hard_negatives}: {exc}", file=sys.stderr)
             return 1
-        print(
+        say(
             f"[train_encoder] {config.hard_negatives_per_batch} hard-negative triplets per batch from "
             f"{config.hard_negatives} ({len(triplets)} triplets)",
             flush=True,
         )
     if config.crop_min_scale < 1.0:
-        print(
+        say(
             f"[train_encoder] random crops of side {config.crop_min_scale:.0%}-100 % of each frame, "
             "each holding its pair",
             flush=True,
         )
     state = args.out / "state.pt"
-    if state.is_file():
-        trainer = MocoTrainer.resume(state, sampler, log=_log_line, steps=config.steps)
-        print(f"[train_encoder] resuming {state} at step {trainer.step}/{trainer.config.steps}", flush=True)
+    resume = state.is_file()
+    if ranks.distributed:
+        torch.distributed.barrier()  # every rank has seen whether state.pt is there before rank 0 writes it
+    if resume:
+        trainer = MocoTrainer.resume(state, sampler, log=_log_line, steps=config.steps, ranks=ranks)
+        say(f"[train_encoder] resuming {state} at step {trainer.step}/{trainer.config.steps}", flush=True)
     else:
-        trainer = MocoTrainer(config, sampler, log=_log_line)
-    print(
+        trainer = MocoTrainer(config, sampler, log=_log_line, ranks=ranks)
+    say(
         f"[train_encoder] {config.kind} encoder '{config.encoder}' on {args.data} "
         f"({data.num_frames} frames), device {trainer.device}, bf16 {trainer.bf16} ({config.bf16}), "
-        f"{torch.get_num_threads()} threads",
+        f"{torch.get_num_threads()} threads"
+        + (f", {ranks.world_size} ranks ({ranks.backend})" if ranks.distributed else ""),
         flush=True,
     )
     t0 = time.perf_counter()
     trainer.train(state)
     elapsed = time.perf_counter() - t0
+    if not ranks.is_main:
+        return 0
     extra = {
         "kind": config.kind,
         "train_config": {k: v for k, v in trainer.state()["train_config"].items()},
@@ -291,11 +341,12 @@ def main(argv: list[str] | None = None) -> int:
         "hardware": f"{platform.machine()} {platform.processor() or ''}".strip()
         + (f", {torch.cuda.get_device_name()}" if trainer.device.type == "cuda" else ", CPU"),
         "torch": torch.__version__,
+        "world_size": ranks.world_size,
     }
     out = save_checkpoint(
         args.out / "encoder.pt", trainer.query.float().eval(), trainer.encoder_config, extra
     )
-    print(f"[train_encoder] wrote {out} after {trainer.step} steps ({elapsed / 60:.1f} min this run)")
+    say(f"[train_encoder] wrote {out} after {trainer.step} steps ({elapsed / 60:.1f} min this run)")
     return 0
 
 
