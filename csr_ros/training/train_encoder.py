@@ -240,7 +240,11 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError as exc:
                 print(f"[train_encoder] error: {exc}", file=sys.stderr)
                 return 1
-        return _run(args, config, ranks)
+        code = _run(args, config, ranks)
+        if ranks.distributed:
+            # No rank tears its connections down while another still uses them: gloo aborts the process then.
+            torch.distributed.barrier()
+        return code
     finally:
         if ranks.distributed and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()

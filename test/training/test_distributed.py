@@ -39,6 +39,7 @@ def _rank_main(rank: int, init_file: str, out_dir: str, shape: tuple[int, ...]) 
              "ranks": gather_rows(torch.full((2, 1), float(rank)), ranks)},
             f"{out_dir}/rank{rank}.pt",
         )  # fmt: skip
+        dist.barrier()  # neither rank tears gloo down while the other still talks: that aborts the process
     finally:
         dist.destroy_process_group()
 

@@ -67,6 +67,7 @@ def _rank_main(rank: int, init_file: str, out_dir: str) -> None:
         resumed.train(state)
         out["resumed"] = _result(resumed, lines)
         torch.save(out, f"{out_dir}/rank{rank}.pt")
+        dist.barrier()  # neither rank tears gloo down while the other still talks: that aborts the process
     finally:
         dist.destroy_process_group()
 
