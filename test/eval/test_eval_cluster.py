@@ -150,18 +150,17 @@ def test_a_task_that_kills_every_worker_is_reported_and_a_raising_task_runs_once
     client: Client, tmp_path: Path
 ) -> None:
     calls = tmp_path / "calls"
-    todo = [("a", str(calls)), ("kill", str(calls)), ("b", str(calls))]
-    results = dict(cluster.on_cluster(client, dict, _engine_task, todo))
-    assert results[0] == "a dict" and results[2] == "b dict"
-    assert type(results[1]).__name__ == "KilledWorker"
+    # The killing task alone: a worker it kills takes the tasks queued there, finished results too, with it
+    # (dask re-runs them, and gives up on one that was there too often).
+    results = dict(cluster.on_cluster(client, dict, _engine_task, [("kill", str(calls))]))
+    assert type(results[0]).__name__ == "KilledWorker"
     allowed = int(client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.allowed_failures))
     assert calls.read_text().splitlines().count("kill") == allowed + 1  # the first run, each rerun, given up
-    # Apart from the killing: a worker it kills may take a finished task's result (or a late error report)
-    # with it, and dask then runs that task again.
     client.wait_for_workers(2, timeout=WAIT_S)
     calls.unlink()
-    results = dict(cluster.on_cluster(client, dict, _engine_task, [("raise", str(calls)), ("a", str(calls))]))
-    assert isinstance(results[0], ValueError) and results[1] == "a dict"
+    todo = [("raise", str(calls)), ("a", str(calls)), ("b", str(calls))]
+    results = dict(cluster.on_cluster(client, dict, _engine_task, todo))
+    assert isinstance(results[0], ValueError) and results[1] == "a dict" and results[2] == "b dict"
     assert calls.read_text().splitlines().count("raise") == 1  # no retries for a task's own exception
 
 
