@@ -17,9 +17,9 @@ from csr_ros.model.inference import FrameEncoder
 from csr_ros.model.shared_trunk import ARCHITECTURE, SharedTrunkEncoder, frame_inputs
 from csr_ros.training.moco import EDGE, NODE, FrameBatch, MocoTrainer, TrainConfig
 from csr_ros.training.train_encoder import load_train_config, main, make_sampler
+from test.training.test_moco import config as moco_config
 
 REPO = Path(__file__).resolve().parents[2]
-MILD_AUGMENT = {"brightness": 0.2, "contrast": 0.2, "saturation": 0.2, "hue": 0.05, "grayscale_p": 0.0}
 
 
 # The toy task at 64 px: shared_tiny's 32 px leave a 2 x 2 trunk map, too coarse to tell boxes apart.
@@ -63,22 +63,8 @@ def toy_frames(rng: np.random.Generator, frames: int = 6) -> FrameBatch:
 
 
 def config(**overrides) -> TrainConfig:
-    values = dict(
-        encoder=TOY.name,
-        steps=30,
-        batch_size=32,
-        queue_size=256,
-        warmup_steps=10,
-        bf16=False,
-        log_every=10,
-        checkpoint_every=10,
-        lr=0.03,
-        key_momentum=0.9,
-        augment=MILD_AUGMENT,
-        in_batch_negatives=True,
-    )
-    values.update(overrides)
-    return TrainConfig(**values)
+    """test_moco's toy run, on the shared-trunk toy config with in-batch negatives."""
+    return moco_config(**{"encoder": TOY.name, "lr": 0.03, "in_batch_negatives": True, **overrides})
 
 
 def test_frame_groups_are_two_views_of_the_objects_they_share(files: tuple[Path, Path]) -> None:
