@@ -12,6 +12,8 @@ here is the identity. The backend is gloo on CPU and nccl on CUDA.
   all-reduces the sums (differentiably), so its output, gradients and running statistics are those of
   BatchNorm on the concatenated batch. `globalise_batch_norm` swaps it into a model when world_size > 1.
 - `shard`: this rank's part of a global batch (contiguous, equal sizes).
+- `split_rows` and `gather_varying_rows`: the same for parts whose sizes differ (frame-grouped batches: a
+  rank's frames carry a varying number of pairs).
 """
 
 from __future__ import annotations
@@ -23,7 +25,16 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-__all__ = ["GlobalBatchNorm", "Ranks", "gather_rows", "globalise_batch_norm", "init_ranks", "shard"]
+__all__ = [
+    "GlobalBatchNorm",
+    "Ranks",
+    "gather_rows",
+    "gather_varying_rows",
+    "globalise_batch_norm",
+    "init_ranks",
+    "shard",
+    "split_rows",
+]
 
 
 @dataclass(frozen=True)
@@ -80,6 +91,30 @@ def gather_rows(x: torch.Tensor, ranks: Ranks) -> torch.Tensor:
     return torch.cat(parts, dim=0)
 
 
+def split_rows(n: int, ranks: Ranks) -> slice:
+    """This rank's rows of `n`: contiguous, in rank order, sizes differing by at most one (the first n % world
+    ranks hold one more); a rank may get none when n < world_size."""
+    base, extra = divmod(n, ranks.world_size)
+    start = ranks.rank * base + min(ranks.rank, extra)
+    return slice(start, start + base + (ranks.rank < extra))
+
+
+@torch.no_grad()
+def gather_varying_rows(x: torch.Tensor, ranks: Ranks) -> torch.Tensor:
+    """Every rank's `x` (the same shape but for dim 0, which may differ, 0 included) concatenated along dim 0
+    in rank order, on every rank; no gradient."""
+    if not ranks.distributed:
+        return x.detach()
+    sizes = gather_rows(torch.tensor([x.shape[0]], device=x.device), ranks).tolist()
+    longest = max(sizes)
+    if longest == 0:
+        return x.detach()
+    padded = x.detach().new_zeros((longest, *x.shape[1:]))
+    padded[: x.shape[0]] = x.detach()
+    parts = gather_rows(padded, ranks)
+    return torch.cat([parts[r * longest : r * longest + size] for r, size in enumerate(sizes)])
+
+
 def _all_reduce_sum(x: torch.Tensor) -> torch.Tensor:
     from torch.distributed.nn.functional import all_reduce  # differentiable: the backward all-reduces too
 
@@ -100,8 +135,11 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
         ):
             return super().forward(x)
         dims = [0, *range(2, x.dim())]
-        count = torch.tensor([x.numel() / x.shape[1]], dtype=x.dtype, device=x.device)  # nccl: on the GPU
-        stats = _all_reduce_sum(torch.cat([x.sum(dims), (x * x).sum(dims), count]))
+        # Statistics in float32 for a bf16/fp16 input (autocast), as BatchNorm accumulates: sums of squares
+        # and the count in bf16 would be off by percents.
+        xf = x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+        count = torch.tensor([x.numel() / x.shape[1]], dtype=xf.dtype, device=x.device)  # nccl: on the GPU
+        stats = _all_reduce_sum(torch.cat([xf.sum(dims), (xf * xf).sum(dims), count]))
         c = x.shape[1]
         n = stats[2 * c]
         mean = stats[:c] / n
@@ -113,10 +151,10 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
                 self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
                 self.running_var.mul_(1 - m).add_(var.detach() * (n / (n - 1)), alpha=m)
         shape = [1, c] + [1] * (x.dim() - 2)
-        y = (x - mean.view(shape)) * torch.rsqrt(var.view(shape) + self.eps)
+        y = (xf - mean.view(shape)) * torch.rsqrt(var.view(shape) + self.eps)
         if self.affine:
             y = y * self.weight.view(shape) + self.bias.view(shape)
-        return y
+        return y.to(x.dtype)  # BatchNorm's output dtype: its input's
 
 
 def globalise_batch_norm(model: nn.Module, ranks: Ranks) -> nn.Module:

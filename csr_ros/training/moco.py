@@ -26,7 +26,10 @@ shuffled halves of the global batch and gathered before they are enqueued (MoCo 
 equal on every rank and the in-batch negatives are the global batch's. Cross-rank shuffle-BN is not done: with
 global batch statistics a rank's shard never has statistics of its own, so the shuffled halves of the global
 batch are already the guard MoCo's cross-GPU shuffle gives. Hard negatives (a few rows) are encoded on every
-rank alike. Rank 0 alone logs and saves. Shared-trunk encoders train on one process only.
+rank alike. Rank 0 alone logs and saves. A shared-trunk encoder splits a frame-grouped batch by frames
+instead: each rank runs the trunk on its contiguous part of the query frames (and so owns the pairs in them,
+a number that varies: its loss is its share of the global mean), and on its part of each shuffled key half's
+frames (and of the hard-negative frames); the keys are gathered in pair order before they are enqueued.
 
 Training state (both encoders, optimiser, queues, RNG states, losses) is saved as a plain dict of tensors
 and numbers, loadable with torch.load(weights_only=True), so training resumes exactly.
@@ -61,7 +64,14 @@ from csr_ros.model.encoder import (
 from csr_ros.model.precision import AUTO, resolve_bf16
 from csr_ros.model.shared_trunk import quantised_boxes
 from csr_ros.training.augment import ColorAugment, crop_around_pair
-from csr_ros.training.distributed import Ranks, gather_rows, globalise_batch_norm, shard
+from csr_ros.training.distributed import (
+    Ranks,
+    gather_rows,
+    gather_varying_rows,
+    globalise_batch_norm,
+    shard,
+    split_rows,
+)
 
 STATE_FORMAT = "csr_ros.moco_state"
 STATE_VERSION = 1
@@ -349,8 +359,6 @@ class MocoTrainer:
             self.query.load_state_dict(start.state_dict())
         # Batch norm over the global batch (identity with one process); the key copy inherits it.
         self.query = globalise_batch_norm(self.query, self.ranks)
-        if self.shared and self.ranks.distributed:
-            raise ValueError("a shared-trunk encoder trains on one process only (not yet under torchrun)")
         self.key = copy.deepcopy(self.query)
         for p in self.key.parameters():
             p.requires_grad_(False)
@@ -491,6 +499,8 @@ class MocoTrainer:
             ar = torch.arange(m, device=self.device)
             parts.append(model.pair_terms(fmaps[int(f)], boxes, ar, ar + m))
             order.append(rows)
+        if not parts:  # under torchrun a rank's frames may hold no pairs (its batch norms still take part)
+            return fmaps.new_zeros((0, self.encoder_config.feature_dim), dtype=torch.float32)
         inverse = np.argsort(np.concatenate(order), kind="stable")
         return torch.cat(parts)[torch.as_tensor(inverse, device=self.device)]
 
@@ -511,30 +521,54 @@ class MocoTrainer:
             halves = [perm]
         out = torch.empty((len(frame), self.encoder_config.embedding_dim), device=self.device)
         single = len(frame) < 2  # batch norm needs two rows in training mode
+        # Under torchrun each rank encodes its part of each half's frames (global batch norm over the half)
+        # and the pairs' keys are gathered; a single pair (eval mode) is encoded alike on every rank.
+        sharded = self.ranks.distributed and not single
         if single:
             self.key.eval()
         try:
             for h in halves:
-                rows = np.nonzero(np.isin(frame, h))[0]
-                local = np.searchsorted(np.sort(h), frame[rows])
+                keep = np.sort(h)
+                if sharded:
+                    keep = keep[split_rows(len(keep), self.ranks)]
+                rows = np.nonzero(np.isin(frame, keep))[0]
+                local = np.searchsorted(keep, frame[rows])
                 idx = torch.as_tensor(rows, device=self.device)
-                keep = torch.as_tensor(np.sort(h), device=self.device)
-                pre = self._shared_pre(self.key, rgb[keep], local, bi[idx], bj[idx])
+                pre = self._shared_pre(
+                    self.key, rgb[torch.as_tensor(keep, device=self.device)], local, bi[idx], bj[idx]
+                )
                 with self._autocast():
-                    out[idx] = self.key.embed(pre)[1].float()
+                    k = self.key.embed(pre)[1].float()
+                if sharded:
+                    idx, k = gather_varying_rows(idx, self.ranks), gather_varying_rows(k, self.ranks)
+                out[idx] = k
         finally:
             self.key.train()
         return out
 
-    def _shared_step(self, batch: FrameBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(q, k, hard-negative column or None) of a frame-grouped batch with the shared trunk."""
+    def _shared_step(
+        self, batch: FrameBatch
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, np.ndarray]:
+        """(q, k, hard-negative column or None, rows) of a frame-grouped batch with the shared trunk: k the
+        keys of all pairs; q and the hard column those of `rows`, this rank's pairs (all with one process:
+        under torchrun a rank encodes a contiguous part of the query frames, and so the pairs in them)."""
         if len(batch) < 2:
             raise ValueError("a frame-grouped batch needs at least two pairs (batch norm)")
         hw = (int(batch.query_images.shape[1]), int(batch.query_images.shape[2]))
         qi, qj = self._unit_boxes(batch.query_boxes_i, hw), self._unit_boxes(batch.query_boxes_j, hw)
-        pre = self._shared_pre(
-            self.query, self._frame_rgb(batch.query_images), np.asarray(batch.query_frame), qi, qj
-        )
+        frame = np.asarray(batch.query_frame)
+        rgb = self._frame_rgb(batch.query_images)  # every frame on every rank: one process's random draws
+        rows = np.arange(len(frame))
+        if self.ranks.distributed:
+            nq = len(batch.query_images)
+            if nq < self.ranks.world_size:
+                raise ValueError(f"{nq} query frames do not split over {self.ranks.world_size} ranks")
+            mine = split_rows(nq, self.ranks)
+            rows = np.nonzero((frame >= mine.start) & (frame < mine.stop))[0]
+            idx = torch.as_tensor(rows, device=self.device)
+            pre = self._shared_pre(self.query, rgb[mine], frame[rows] - mine.start, qi[idx], qj[idx])
+        else:
+            pre = self._shared_pre(self.query, rgb, frame, qi, qj)
         with self._autocast():
             q = self.query.embed(pre)[1].float()
         self._momentum_update()
@@ -551,8 +585,13 @@ class MocoTrainer:
                 batch.negative_boxes_j,
             )
             hard = torch.full((len(q), 1), -1e4, device=q.device)
-            hard[:t, 0] = (q[:t] * n).sum(dim=1)
-        return q, k, hard
+            if self.ranks.distributed:
+                sel = np.nonzero(rows < t)[0]
+                at = torch.as_tensor(sel, device=q.device)
+                hard[at, 0] = (q[at] * n[torch.as_tensor(rows[sel], device=q.device)]).sum(dim=1)
+            else:
+                hard[:t, 0] = (q[:t] * n).sum(dim=1)
+        return q, k, hard, rows
 
     def train_step(self) -> float:
         """One SGD step on one batch; returns the loss."""
@@ -565,11 +604,10 @@ class MocoTrainer:
         kind_all = torch.as_tensor(np.asarray(batch.kind, np.int64), device=self.device)
         n_all = len(kind_all)
         dist_on = self.ranks.distributed
-        if dist_on:
+        if dist_on and not self.shared:  # a shared trunk splits the batch by frames (_shared_step)
             check_global_batch(n_all, self.ranks)
         # This rank's rows of the global batch (all of them with one process).
-        rows = shard(n_all, self.ranks)
-        kind = kind_all[rows] if dist_on else kind_all
+        rows: slice | np.ndarray = shard(n_all, self.ranks) if not self.shared else slice(0, n_all)
 
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate(self.step)
@@ -577,7 +615,7 @@ class MocoTrainer:
         self.key.train()
         hard = None
         if self.shared:
-            q, k, hard = self._shared_step(batch)
+            q, k, hard, rows = self._shared_step(batch)
         else:
             x_q = self._inputs(batch.query_images, batch.query_boxes_i, batch.query_boxes_j)
             x_k = self._inputs(batch.key_images, batch.key_boxes_i, batch.key_boxes_j)
@@ -590,10 +628,11 @@ class MocoTrainer:
             k_all = self._encode_keys(x_k)
             if batch.negative_images is not None and len(batch.negative_images):
                 hard = self._hard_negative_logits(q, batch, rows.start if dist_on else 0)
-        if not self.shared:
-            k = k_all[rows] if dist_on else k_all
-        else:
+        if self.shared:
             k_all = k
+        mine = torch.as_tensor(rows, device=self.device) if isinstance(rows, np.ndarray) else rows
+        k = k_all[mine] if dist_on else k_all
+        kind = kind_all[mine] if dist_on else kind_all
         self.last_batch_pairs = n_all
 
         queues = self.queues.to(self.device)
@@ -607,7 +646,13 @@ class MocoTrainer:
         if hard is not None:
             parts.append(hard)
         logits = torch.cat([*parts, l_neg], dim=1) / c.temperature
-        loss = F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=self.device))
+        target = torch.zeros(len(q), dtype=torch.long, device=self.device)
+        if dist_on and self.shared:
+            # A rank's pairs are those of its frames, so their number varies: its share of the global batch's
+            # mean, times world_size for the gradient average.
+            loss = F.cross_entropy(logits, target, reduction="sum") * (self.ranks.world_size / n_all)
+        else:
+            loss = F.cross_entropy(logits, target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         loss = loss.detach()

@@ -12,7 +12,8 @@ On several processes (CPU: gloo; GPUs: nccl, one per process):
     torchrun --nproc-per-node 2 -m csr_ros.training.train_encoder --config ... --data ... --out ...
 
 `batch_size` is the global batch (a multiple of 2 x the number of processes); every rank draws it alike
-and trains on its shard (csr_ros.training.moco), and rank 0 alone logs, writes state.pt and exports.
+and trains on its shard (csr_ros.training.moco), and rank 0 alone logs, writes state.pt and exports. A
+shared-trunk encoder's frame-grouped batches (`pairs_per_frame`) are split by frames instead.
 """
 
 from __future__ import annotations
