@@ -29,6 +29,7 @@ from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import AgentPose, Phase
+from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT
 from csr_ros.model.detector import greedy_assignment
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 
@@ -130,6 +131,15 @@ def load_pipeline_configs(path: str | None = None) -> tuple[DetectionConfig, Map
         pick(MapConfig, "graph_builder"),
         pick(ChangeConfig, "change_detector"),
     )
+
+
+def load_colour_weight(path: str | None = None) -> float:
+    """The encoder node's colour_weight in a params file (default: config/csr.yaml), else its default: what
+    an in-process FrameEncoder takes to give the node's object features."""
+    value = load_node_params("encoder", path).get("colour_weight", DEFAULT_COLOUR_WEIGHT)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < 1:
+        raise ValueError(f"encoder colour_weight must be a number in [0, 1), got {value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)

@@ -10,10 +10,10 @@ Two rules decide what moved:
   1. objects are matched by object features plus position: cos - distance_weight * distance, a pair refused
      when farther apart than the gate max(gate_m, gate_extent_factor * the smaller extent) (an object that
      went far is not the same object "in place"); the assignment maximises that score, and a pair matches
-     when its object cosine is above in_place_threshold (the shipped object encoder puts different objects
-     at a cosine of 0.7 +- 0.2 and one object near 1, so the paper's 0.4 would take any neighbour) and its
-     scene cosine above in_place_scene_threshold (rooms are shuffled by swapping look-alikes between places,
-     and the scene features tell those apart);
+     when its object cosine is above in_place_threshold (the paper's 0.4 would take any neighbour; the
+     defaults were calibrated for object features that carry the colour signature,
+     csr_ros.model.colour_signature) and
+     its scene cosine above in_place_scene_threshold (an object often lands where a look-alike stood);
   2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
@@ -89,8 +89,8 @@ class ChangeGeometry:
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
     in_place_threshold: float = param(
         0.9,
-        "in-place matching: an object pair within the gate matches above this object cosine (the shipped "
-        "object encoder puts different objects at 0.7 +- 0.2)",
+        "in-place matching: an object pair within the gate matches above this object cosine (with the colour "
+        "signature at weight 0.5, different objects 0.45 +- 0.2, one object 0.8-1)",
     )
     in_place_scene_threshold: float = param(
         0.55,
@@ -98,10 +98,10 @@ class ChangeGeometry:
         "is another object: one object 0.8 +- 0.1, two 0.3 +- 0.2)",
     )
     pair_threshold: float = param(
-        0.9, "gone and appeared objects pair into a move above this object-feature cosine"
+        0.6, "gone and appeared objects pair into a move above this object-feature cosine"
     )
     occupied_threshold: float = param(
-        0.95, "a place is still occupied when a look-alike above this object cosine stands there"
+        0.65, "a place is still occupied when a look-alike above this object cosine stands there"
     )
 
     def __post_init__(self) -> None:

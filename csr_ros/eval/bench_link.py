@@ -64,11 +64,16 @@ def frame_sizes(bag_path: Path, boxes: Sequence[int], frames: int, threads: int)
 
     from csr_ros.model.checkpoint import shipped_checkpoint
     from csr_ros.model.inference import FrameEncoder, to_local_graph
-    from csr_ros.pipeline import FrameDetector, load_pipeline_configs, phase_intrinsics
+    from csr_ros.pipeline import FrameDetector, load_colour_weight, load_pipeline_configs, phase_intrinsics
 
     torch.set_num_threads(threads)
     detection, _, _ = load_pipeline_configs()
-    encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16="auto")
+    encoder = FrameEncoder(
+        shipped_checkpoint("scene"),
+        shipped_checkpoint("object"),
+        bf16="auto",
+        colour_weight=load_colour_weight(),
+    )
     phase = read_episode(bag_path)
     intrinsics = phase_intrinsics(phase)
     out: dict[int, dict[str, Any]] = {}

@@ -36,7 +36,7 @@ from csr_ros.eval.report import format_table, machine, write_json
 from csr_ros.model.checkpoint import resolve_checkpoint
 from csr_ros.model.inference import FrameEncoder
 from csr_ros.nodes.conversions import stamp_to_ns
-from csr_ros.pipeline import load_pipeline_configs, run_phase
+from csr_ros.pipeline import load_colour_weight, load_pipeline_configs, run_phase
 
 TOPICS = ("/camera/image_raw/compressed", "/csr/detections", "/csr/local_graph", "/csr/graph_updates")
 
@@ -69,6 +69,7 @@ def in_process(bag: Path, threads: int, seconds: float = 0.0, load: Load = Load(
         resolve_checkpoint(load.scene_checkpoint, "scene"),
         resolve_checkpoint(load.object_checkpoint, "object"),
         bf16="auto",
+        colour_weight=load_colour_weight(),
     )
     phase = read_episode(bag)
     if seconds:

@@ -40,11 +40,11 @@ MAP_GRID = {
     "gate_extent_factor": (0.8, 1.0, 1.3),
 }
 CHANGE_GRID = {
-    "in_place_threshold": (0.8, 0.9),
-    "in_place_scene_threshold": (0.0, 0.4, 0.55, 0.7),
+    "in_place_threshold": (0.5, 0.6, 0.7, 0.9),
+    "in_place_scene_threshold": (0.0, 0.55),
     "min_place_views": (1, 3),
-    "occupied_threshold": (0.9, 0.95),
-    "pair_threshold": (0.75, 0.85, 0.9),
+    "occupied_threshold": (0.65, 0.75, 0.95),
+    "pair_threshold": (0.6, 0.75, 0.9),
     "moved_distance_m": (0.2, 0.3),
 }
 SETTINGS = (("heuristic", "gt"), ("coverage", "learned"))
@@ -59,9 +59,12 @@ def f1(found: int, flagged: int, truth: int) -> float:
     return 2.0 * found / (flagged + truth) if flagged + truth else 0.0
 
 
-def score_episode(runner_of: Callable[[], Any], seed: int, change_only: bool = False) -> dict[str, Any]:
+def score_episode(
+    runner_of: Callable[[], Any], seed: int, change_only: bool = False, colour_weight: float = 0.0
+) -> dict[str, Any]:
     """ARIs per MAP_GRID point, (found, flagged, moved) per CHANGE_GRID point: one episode, both settings,
-    on the worker's EpisodeRunner (`runner_of()`, csr_ros.eval.cluster)."""
+    on the worker's EpisodeRunner (`runner_of()`, csr_ros.eval.cluster), the object features fused with the
+    colour signature at `colour_weight`."""
     from csr_ros.core.change_detection import detect_changes
     from csr_ros.core.types import Phase
     from csr_ros.eval.metrics import moved_f1
@@ -79,7 +82,10 @@ def score_episode(runner_of: Callable[[], Any], seed: int, change_only: bool = F
         observations, frames = runner.last_frames(trajectory, boxes)
 
         def build(m: Any) -> list[Any]:
-            return [build_phase(p, observations[p], frames[p], m, False, "noisy") for p in phases]  # noqa: B023
+            return [
+                build_phase(p, observations[p], frames[p], m, False, "noisy", colour_weight)  # noqa: B023
+                for p in phases
+            ]
 
         for k, params in enumerate(grid_points(MAP_GRID)):
             if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
@@ -109,7 +115,7 @@ def score_episodes(seeds: list[int], args: argparse.Namespace, t0: float) -> lis
     from csr_ros.pipeline import load_pipeline_configs
 
     make_runner = partial(make_episode_runner, args.steps, load_pipeline_configs(args.params))
-    calls = [(s, args.change_only) for s in seeds]
+    calls = [(s, args.change_only, args.colour_weight) for s in seeds]
     scored: dict[int, dict[str, Any]] = {}
     with ExitStack() as stack:
         if args.scheduler or args.workers > 1:
@@ -137,6 +143,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--scheduler", default=None, help="a running dask cluster (tcp://host:port) to use")
     parser.add_argument("--params", default=None, help="node parameter file (default: config/csr.yaml)")
     parser.add_argument("--change-only", action="store_true", help="score the configured M_CSR geometry only")
+    parser.add_argument("--colour-weight", type=float, default=None,
+                        help="colour signature weight in the object features (default: the encoder "
+                        "node's, from --params or config/csr.yaml; 0: none)")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="JSON file for every score")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.steps < 1 or args.workers < 1:
@@ -144,7 +153,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.scheduler is not None and "://" not in args.scheduler:
         parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
 
-    from csr_ros.pipeline import load_pipeline_configs
+    from csr_ros.pipeline import load_colour_weight, load_pipeline_configs
+
+    if args.colour_weight is None:
+        args.colour_weight = load_colour_weight(args.params)
+    if not 0 <= args.colour_weight < 1:
+        parser.error(f"--colour-weight must be in [0, 1), got {args.colour_weight}")
     from csr_ros.sim.rooms import SEED_SPLITS
 
     _, mapping, _ = load_pipeline_configs(args.params)
@@ -153,7 +167,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     print(
         f"[calibrate_geometry] {len(seeds)} val episodes (rooms {seeds[0]}-{seeds[-1]}), {len(map_grid)} "
-        f"M_CSR geometries, {len(change_grid)} change rules, {args.workers} workers",
+        f"M_CSR geometries, {len(change_grid)} change rules, {args.workers} workers, colour weight "
+        f"{args.colour_weight:g}",
         flush=True,
     )
     episodes = score_episodes(seeds, args, t0)
@@ -191,7 +206,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("[calibrate_geometry] the configured M_CSR geometry is not the best: the change scores are for "
               "the configured one; set the chosen geometry and run again")  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"seeds": seeds, "steps": args.steps, "map_grid": map_grid, "ari": mean_ari,
+    result = {"seeds": seeds, "steps": args.steps, "colour_weight": args.colour_weight,
+              "map_grid": map_grid, "ari": mean_ari,
               "change_scores": scores, "chosen": chosen, "episodes": episodes}  # fmt: skip
     args.out.write_text(json.dumps(result, indent=1))
     print(f"[calibrate_geometry] wrote {args.out} ({time.perf_counter() - t0:.0f} s)")

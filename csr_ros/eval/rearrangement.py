@@ -10,6 +10,8 @@ ground truth and what is inferred:
   instance) or "learned" (M_CSR within a phase, object-feature Hungarian across them). With either, which
   matched object moved is decided by the scene features (similarity < moved_threshold);
 - encoder: "shipped" or "random" (a random-init encoder of the same architecture); averaging: ema or mean;
+- colour_weight: the weight of each box's colour signature in its object feature (0: the object encoder's
+  alone, as in the paper; csr_ros.model.colour_signature), and `change`: the row's own change-rule values;
 - depth: "none" (the paper's appearance-only CSR: no positions), "noisy" (the simulator's Kinect-like depth
   sensor) or "perfect" (noise-free depth): with depth, boxes are lifted to 3D, M_CSR is gated by distance,
   and change detection and the plan use positions and visibility (csr_ros.core.change_detection).
@@ -35,6 +37,7 @@ from csr_ros.core.phase_map import MapConfig
 from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
 from csr_ros.eval.metrics import moved_f1, moved_found, tracking_ari
+from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT, colour_signatures, fuse_colour
 from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
 from csr_ros.pipeline import (
     ChangeConfig,
@@ -80,6 +83,8 @@ class Setting:
     averaging: str = "ema"
     depth: str = "none"
     what: str = ""
+    colour_weight: float = 0.0
+    change: tuple[tuple[str, float], ...] = ()  # change-rule values of this row (ChangeGeometry fields)
 
     @property
     def geometric(self) -> bool:
@@ -87,24 +92,50 @@ class Setting:
 
 
 NO_OP = "no-op agent"
+# The change rule's in-place and pairing thresholds for the object encoder's features alone, as calibrated
+# before the colour signature (object cosines of different objects 0.7 +- 0.2 there).
+NO_COLOUR_CHANGE = (("in_place_threshold", 0.9), ("pair_threshold", 0.9), ("occupied_threshold", 0.95))
 SETTINGS: tuple[Setting, ...] = (
     Setting("CSR (GT-MBT)", "heuristic", "gt", "gt", what="ground-truth matching, boxes and trajectories"),
     Setting("CSR (GT-BT)", "heuristic", "gt", "learned", what="inferred matching"),
     Setting("CSR (GT-T)", "heuristic", "learned", "learned", what="inferred boxes as well"),
     Setting("CSR (full)", "coverage", "learned", "learned", what="the coverage explorer as well"),
-    # 3D grounding: the same rows with the depth sensor and the camera pose.
+    # 3D grounding: the same rows with the depth sensor, the camera pose and the colour signature.
     Setting(
         "CSR 3D (GT-MBT)",
         "heuristic",
         "gt",
         "gt",
         depth="noisy",
+        colour_weight=DEFAULT_COLOUR_WEIGHT,
         what="ground-truth matching; moved by 3D displacement",
     ),
-    Setting("CSR 3D (GT-BT)", "heuristic", "gt", "learned", depth="noisy", what="3D-gated inferred matching"),
-    Setting("CSR 3D (GT-T)", "heuristic", "learned", "learned", depth="noisy", what="inferred boxes as well"),
     Setting(
-        "CSR 3D (full)", "coverage", "learned", "learned", depth="noisy", what="the coverage explorer as well"
+        "CSR 3D (GT-BT)",
+        "heuristic",
+        "gt",
+        "learned",
+        depth="noisy",
+        colour_weight=DEFAULT_COLOUR_WEIGHT,
+        what="3D-gated inferred matching",
+    ),
+    Setting(
+        "CSR 3D (GT-T)",
+        "heuristic",
+        "learned",
+        "learned",
+        depth="noisy",
+        colour_weight=DEFAULT_COLOUR_WEIGHT,
+        what="inferred boxes as well",
+    ),
+    Setting(
+        "CSR 3D (full)",
+        "coverage",
+        "learned",
+        "learned",
+        depth="noisy",
+        colour_weight=DEFAULT_COLOUR_WEIGHT,
+        what="the coverage explorer as well",
     ),
     Setting(
         "CSR 3D (full, perfect depth)",
@@ -112,7 +143,28 @@ SETTINGS: tuple[Setting, ...] = (
         "learned",
         "learned",
         depth="perfect",
+        colour_weight=DEFAULT_COLOUR_WEIGHT,
         what="the full 3D row without depth noise",
+    ),
+    # Without the colour signature, with the values calibrate_geometry chose for the learned object features
+    # alone (docs/results.md): what the signature adds.
+    Setting(
+        "CSR 3D, no colour (GT-BT)",
+        "heuristic",
+        "gt",
+        "learned",
+        depth="noisy",
+        change=NO_COLOUR_CHANGE,
+        what="GT-BT 3D with the object encoder's features alone",
+    ),
+    Setting(
+        "CSR 3D, no colour (full)",
+        "coverage",
+        "learned",
+        "learned",
+        depth="noisy",
+        change=NO_COLOUR_CHANGE,
+        what="full 3D with the object encoder's features alone",
     ),
     # The baselines change one thing against GT-BT, where the encoder's matching is what is measured.
     Setting(
@@ -150,6 +202,7 @@ class Frame:
     instance_ids: np.ndarray
     features: FrameFeatures
     grounding: dict[str, tuple[Lifted | None, CameraView | None]] = field(default_factory=dict)
+    colour: np.ndarray | None = None  # the boxes' colour signatures (n, SIGNATURE_DIM)
 
 
 def build_phase(
@@ -159,13 +212,21 @@ def build_phase(
     mapping: MapConfig,
     gt_matching: bool,
     depth: str = "none",
+    colour_weight: float = 0.0,
 ) -> PhaseResult:
     """The phase's CSR and state graph, with M_CSR or with the ground-truth matching; with a depth mode, the
-    frames' 3D grounding of that mode."""
+    frames' 3D grounding of that mode; with a colour weight, the object features fused with the boxes' colour
+    signatures (as FrameEncoder(colour_weight=...) gives them)."""
 
     def local(obs: Observation, frame: Frame) -> LocalGraph:
         lifted, view = frame.grounding.get(depth, (None, None))
-        return to_local_graph(frame.features, obs.step, frame.instance_ids, lifted, view)
+        features = frame.features
+        if colour_weight > 0:
+            if frame.colour is None:
+                raise ValueError("a colour weight needs the frames' colour signatures")
+            fused = fuse_colour(features.object_features, frame.colour, colour_weight)
+            features = replace(features, object_features=fused)
+        return to_local_graph(features, obs.step, frame.instance_ids, lifted, view)
 
     steps = (
         MapFrame(local(obs, frame), obs.pose, obs.action or None, obs.action_success, obs.step)
@@ -383,7 +444,9 @@ class EpisodeRunner:
                 mode: detect.ground(b, depth, obs.camera_pose, self.intrinsics)
                 for mode, depth in (("noisy", obs.depth), ("perfect", obs.depth_true))
             }
-            frames.append(Frame(b, np.asarray(ids, np.int64), enc.encode_frame(obs.rgb, b), grounding))
+            features = enc.encode_frame(obs.rgb, b)
+            colour = colour_signatures(obs.rgb, features.boxes)
+            frames.append(Frame(b, np.asarray(ids, np.int64), features, grounding, colour))
         return frames
 
     def _setting(
@@ -400,7 +463,7 @@ class EpisodeRunner:
         mapping = replace(self.mapping, averaging=setting.averaging)
         gt = setting.matching == "gt"
         built = {
-            p: build_phase(p, observations[p], frames[p], mapping, gt, setting.depth)
+            p: build_phase(p, observations[p], frames[p], mapping, gt, setting.depth, setting.colour_weight)
             for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
         }
         w, u = built[Phase.WALKTHROUGH], built[Phase.UNSHUFFLE]
@@ -420,11 +483,14 @@ class EpisodeRunner:
             report = ChangeReport()
         else:
             geo = setting.geometric
-            report = self._changes(w, u, gt, moved_threshold, geo)
+            report = self._changes(w, u, gt, moved_threshold, geo, setting.change)
             if sweep:
                 grid = MOVED_DISTANCE_GRID if geo else sweep
                 out["sweep"] = {
-                    f"{t:g}": _moved_scores(self._changes(w, u, gt, t, geo), w, u, moved_truth) for t in grid
+                    f"{t:g}": _moved_scores(
+                        self._changes(w, u, gt, t, geo, setting.change), w, u, moved_truth
+                    )
+                    for t in grid
                 }
         out["changes"] = _moved_scores(report, w, u, moved_truth)
         if not execute:
@@ -468,12 +534,18 @@ class EpisodeRunner:
         return out
 
     def _changes(
-        self, w: PhaseResult, u: PhaseResult, gt: bool, moved: float, geometric: bool = False
+        self,
+        w: PhaseResult,
+        u: PhaseResult,
+        gt: bool,
+        moved: float,
+        geometric: bool = False,
+        overrides: Sequence[tuple[str, float]] = (),
     ) -> ChangeReport:
         """The change report; `moved` is the row's calibrated value: the scene-feature threshold, or with
-        geometry the moved distance (metres)."""
+        geometry the moved distance (metres); `overrides`: the row's own change-rule values."""
         matching = gt_object_matching(w, u) if gt else None
-        geometry = self.change_geometry(moved) if geometric else None
+        geometry = self.change_geometry(moved, overrides) if geometric else None
         return detect_changes(
             w.phase_map.scene_graph,
             u.phase_map.scene_graph,
@@ -483,9 +555,13 @@ class EpisodeRunner:
             geometry=geometry,
         )
 
-    def change_geometry(self, moved_distance: float) -> ChangeGeometry:
+    def change_geometry(
+        self, moved_distance: float, overrides: Sequence[tuple[str, float]] = ()
+    ) -> ChangeGeometry:
         """The geometric rule even when the configuration turns it off (the 3D rows always use it)."""
-        return replace(self.change, use_geometry=True, moved_distance_m=moved_distance).geometry()
+        return replace(
+            self.change, use_geometry=True, moved_distance_m=moved_distance, **dict(overrides)
+        ).geometry()
 
 
 def _num_nodes(built: PhaseResult) -> int:

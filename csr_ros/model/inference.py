@@ -22,6 +22,7 @@ import torch
 from csr_ros.core.geometry import CameraView, Lifted
 from csr_ros.core.local_graph import LocalGraph, edge_pairs
 from csr_ros.model.checkpoint import load_checkpoint
+from csr_ros.model.colour_signature import SIGNATURE_DIM, colour_signatures, fuse_colour
 from csr_ros.model.encoder import CSREncoder, EncoderConfig, box_masks, make_input, normalize_rgb, resize_rgb
 from csr_ros.model.precision import resolve_bf16
 from csr_ros.model.shared_trunk import SharedTrunkEncoder, frame_inputs
@@ -118,6 +119,10 @@ class FrameEncoder:
     CPU with AMX or AVX512-BF16: `csr_ros.model.precision`), fp32 elsewhere; outputs stay float32 and
     unit-norm either way. fp32 results are deterministic: the same input gives bitwise the same
     output.
+
+    colour_weight w > 0 appends each box's colour signature to its object feature, weighted
+    (`csr_ros.model.colour_signature`: an object cosine becomes (1 - w) cos(learned) + w cos(colour));
+    0 leaves the object encoder's features as they are (the paper's).
     """
 
     def __init__(
@@ -128,7 +133,10 @@ class FrameEncoder:
         batch_size: int = 100,
         bf16: bool | str = False,
         channels_last: bool | None = None,
+        colour_weight: float = 0.0,
     ) -> None:
+        fuse_colour(np.zeros((0, 1), np.float32), np.zeros((0, SIGNATURE_DIM), np.float32), colour_weight)
+        self.colour_weight = float(colour_weight)
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
         self.device = torch.device(device)
@@ -147,7 +155,7 @@ class FrameEncoder:
 
     @property
     def object_feature_dim(self) -> int:
-        return self.object_config.embedding_dim
+        return self.object_config.embedding_dim + (SIGNATURE_DIM if self.colour_weight > 0 else 0)
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if not self.bf16:
@@ -236,6 +244,8 @@ class FrameEncoder:
         pairs = edge_pairs(n)
         nodes = scene[diag * n + diag]
         edges = scene[pairs[:, 0] * n + pairs[:, 1]]
+        if self.colour_weight > 0:
+            objects = fuse_colour(objects, colour_signatures(image, clipped), self.colour_weight)
         return FrameFeatures(nodes, edges, objects, clipped)
 
 

@@ -25,6 +25,7 @@ from rclpy.node import Node
 
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.model.checkpoint import resolve_checkpoint
+from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 from csr_ros.model.precision import AUTO
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, declare_image_input, final_log, run_node
@@ -53,6 +54,9 @@ class Encoder(Node):
         bf16 = declare(self, "bf16", True, "bf16 autocast where the hardware has it (CUDA, CPUs with AMX or "
                        "AVX512-BF16), fp32 elsewhere; false: always fp32")  # fmt: skip
         batch = int(declare(self, "batch_size", 100, "box pairs per encoder forward pass"))
+        colour = float(declare(self, "colour_weight", DEFAULT_COLOUR_WEIGHT, "weight in [0, 1) of each box's "
+                               "colour signature in its object feature (0: the object encoder's alone, the "
+                               "paper's)"))  # fmt: skip
         threads = int(declare(self, "threads", 0, "torch CPU threads (0: torch's default)"))
         self.queue_size = int(declare(self, "queue_size", 8, "frames waiting for the encoder; beyond, "
                                       "the oldest is dropped"))  # fmt: skip
@@ -67,7 +71,9 @@ class Encoder(Node):
         scene_path, object_path = resolve_checkpoint(scene, "scene"), resolve_checkpoint(objects, "object")
         # Emulated bf16 (AVX2-only CPUs) is several times slower than fp32: true means "where it is fast".
         precision = AUTO if bf16 else False
-        self.encoder = FrameEncoder(scene_path, object_path, device=device, batch_size=batch, bf16=precision)
+        self.encoder = FrameEncoder(
+            scene_path, object_path, device=device, batch_size=batch, bf16=precision, colour_weight=colour
+        )
         for model in (self.encoder.scene_model, self.encoder.object_model):
             model.register_forward_pre_hook(self._stop_check)
         self.pairer = StampPairer(cache, ("image", "detections"))
@@ -89,7 +95,7 @@ class Encoder(Node):
         self.get_logger().info(
             f"{image_topic} + {det_topic} -> {out_topic}; scene {scene_path}, object {object_path}, "
             f"device {device}, {'bf16' if self.encoder.bf16 else 'fp32'}{fallback}, batch {batch}, "
-            f"queue {self.queue_size}"
+            f"queue {self.queue_size}, colour weight {colour:g}"
         )
 
     def on_image(self, msg: Any) -> None:

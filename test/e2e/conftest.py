@@ -17,7 +17,7 @@ from csr_ros.bag.reader import read_episode
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.inference import FrameEncoder
 from csr_ros.model.precision import AUTO
-from csr_ros.pipeline import load_pipeline_configs, run_episode
+from csr_ros.pipeline import load_colour_weight, load_pipeline_configs, run_episode
 from test.ros_helpers import REPO_ROOT
 
 EPISODE = REPO_ROOT / "bags" / "room200000"
@@ -30,7 +30,12 @@ def compute_in_process_reference() -> dict[str, Any]:
     torch.set_num_threads(1)  # as the encoder node ran
     try:
         # The node's bf16 default: bf16 where the hardware has it, else fp32 (the same choice here).
-        encoder = FrameEncoder(shipped_checkpoint("scene"), shipped_checkpoint("object"), bf16=AUTO)
+        encoder = FrameEncoder(
+            shipped_checkpoint("scene"),
+            shipped_checkpoint("object"),
+            bf16=AUTO,
+            colour_weight=load_colour_weight(),
+        )
         detection, mapping, change = load_pipeline_configs()
         detection = dataclasses.replace(detection, backend="gt")
         w, u = read_episode(EPISODE / "walkthrough"), read_episode(EPISODE / "unshuffle")
