@@ -19,6 +19,7 @@ here is the identity. The backend is gloo on CPU and nccl on CUDA.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -171,3 +172,16 @@ def globalise_batch_norm(model: nn.Module, ranks: Ranks) -> nn.Module:
         else:
             globalise_batch_norm(child, ranks)
     return model
+
+
+def finish_ranks(ranks: Ranks, run: Callable[[], int]) -> int:
+    """run()'s exit code; then, distributed, a barrier and the process group destroyed (also when run raises).
+    No rank may tear its connections down while another still uses them: gloo aborts the process then."""
+    try:
+        code = run()
+        if ranks.distributed:
+            dist.barrier()
+        return code
+    finally:
+        if ranks.distributed and dist.is_initialized():
+            dist.destroy_process_group()

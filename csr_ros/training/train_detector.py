@@ -45,7 +45,7 @@ from csr_ros.model.detector import (
     detection_targets,
 )
 from csr_ros.training.augment import ColorAugment
-from csr_ros.training.distributed import Ranks, globalise_batch_norm, init_ranks, shard
+from csr_ros.training.distributed import Ranks, finish_ranks, globalise_batch_norm, init_ranks, shard
 
 
 def choose_device(name: str) -> torch.device:
@@ -257,21 +257,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(f"[train_detector] error: {exc}", file=sys.stderr)
         return 1
-    try:
+
+    def run() -> int:
         if ranks.distributed:
             try:
                 shard(args.batch_size, ranks)  # before any rank loads the data
             except ValueError as exc:
                 print(f"[train_detector] error: --batch-size: {exc}", file=sys.stderr)
                 return 1
-        code = _run(args, config, ranks)
-        if ranks.distributed:
-            # No rank tears its connections down while another still uses them: gloo aborts the process then.
-            torch.distributed.barrier()
-        return code
-    finally:
-        if ranks.distributed and torch.distributed.is_initialized():
-            torch.distributed.destroy_process_group()
+        return _run(args, config, ranks)
+
+    return finish_ranks(ranks, run)
 
 
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:

@@ -33,7 +33,7 @@ from csr_ros.datasets.npz import check_split
 from csr_ros.datasets.retrieval import RetrievalSet
 from csr_ros.datasets.training_set import FramePairIndices, PairIndices, TrainingSet, pair_keys
 from csr_ros.model.checkpoint import save_checkpoint
-from csr_ros.training.distributed import Ranks, init_ranks
+from csr_ros.training.distributed import Ranks, finish_ranks, init_ranks
 from csr_ros.training.moco import (
     EDGE,
     NODE,
@@ -234,21 +234,17 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"[train_encoder] error: {exc}", file=sys.stderr)
         return 1
-    try:
+
+    def run() -> int:
         if ranks.distributed and not config.pairs_per_frame:
             try:
                 check_global_batch(config.batch_size, ranks)  # before any rank loads the data
             except ValueError as exc:
                 print(f"[train_encoder] error: {exc}", file=sys.stderr)
                 return 1
-        code = _run(args, config, ranks)
-        if ranks.distributed:
-            # No rank tears its connections down while another still uses them: gloo aborts the process then.
-            torch.distributed.barrier()
-        return code
-    finally:
-        if ranks.distributed and torch.distributed.is_initialized():
-            torch.distributed.destroy_process_group()
+        return _run(args, config, ranks)
+
+    return finish_ranks(ranks, run)
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:

@@ -9,7 +9,7 @@ uint8 phase                     # AgentStep phase constant, when known
 uint32 step_index               # AgentStep step index, when known
 DetectionArray detections       # the n detections, node i = detections[i]
 uint32 feature_dim              # L, length of one node or edge feature (512 in the paper)
-uint32 object_feature_dim       # Lo, length of one object feature
+uint32 object_feature_dim       # Lo, length of one object feature (embedding + 192 with the encoder's colour_weight > 0)
 float32[] node_features         # n * L values: node i = f(I, r_i, r_i), row i
 float32[] edge_features         # n * (n - 1) * L values: edge (i, j) = f(I, r_i, r_j), ordering above
-float32[] object_features       # n * Lo values: object encoder feature of node i, row i
+float32[] object_features       # n * Lo values: object feature of node i, row i (object encoder, plus colour signature)

@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import torch.distributed as dist
 import torch.multiprocessing as mp
 import yaml
 
@@ -21,10 +20,9 @@ from csr_ros.model.checkpoint import load_checkpoint
 from csr_ros.training.distributed import Ranks, gather_varying_rows, split_rows
 from csr_ros.training.moco import FrameBatch, MocoTrainer, TrainConfig
 from test.training.test_shared_trunk_training import config, toy_frames
-from test.training.test_train_distributed import REPO, TORCHRUN, _torchrun
+from test.training.test_train_distributed import REPO, STOP, TORCHRUN, WORLD, _torchrun, train_on_rank
 
-WORLD = 2
-STEPS, STOP = 6, 3
+STEPS = 6  # STOP (3) and WORLD (2) as in test_train_distributed
 HARD = 4  # the first pairs (all of query frame 0, rank 0's) get a hard negative, all in one negative frame
 # Measured (toy shared trunk at 64 px, 6 frames of 9 pairs, 6 steps at lr 3e-4): 1 vs 2 ranks differ by
 # <= 8.2e-6 relative in the losses (already at step 1: the convolutions of 2 frames and of 1 frame sum in
@@ -56,25 +54,7 @@ def _result(trainer: MocoTrainer, lines: list[str]) -> dict:
 
 
 def _rank_main(rank: int, init_file: str, out_dir: str) -> None:
-    torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=WORLD)
-    try:
-        ranks = Ranks(rank, WORLD, rank, "gloo")
-        lines: list[str] = []
-        straight = MocoTrainer(run_config(), sampler, log=lines.append, ranks=ranks)
-        assert straight.shared
-        straight.train()
-        out = {"straight": _result(straight, lines)}
-        state = Path(out_dir) / "state.pt"
-        MocoTrainer(run_config(), sampler, log=lines.append, ranks=ranks).train(state, stop_after=STOP)
-        resumed = MocoTrainer.resume(state, sampler, log=lines.append, ranks=ranks)
-        out["resumed_at"] = torch.tensor(resumed.step)
-        resumed.train(state)
-        out["resumed"] = _result(resumed, lines)
-        torch.save(out, f"{out_dir}/rank{rank}.pt")
-        dist.barrier()  # neither rank tears gloo down while the other still talks: that aborts the process
-    finally:
-        dist.destroy_process_group()
+    train_on_rank(rank, init_file, out_dir, run_config, sampler, _result)
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +66,7 @@ def two_ranks(tmp_path_factory: pytest.TempPathFactory) -> list[dict]:
 
 def test_two_ranks_train_the_shared_trunk_as_one_process(two_ranks: list[dict]) -> None:
     one = MocoTrainer(run_config(), sampler, log=lambda s: None)
+    assert one.shared
     one.train()
     got = two_ranks[0]["straight"]
     assert len(got["losses"]) == STEPS

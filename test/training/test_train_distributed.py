@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -51,25 +52,38 @@ def _result(trainer: MocoTrainer, lines: list[str]) -> dict:
             "log_lines": torch.tensor(len(lines))}  # fmt: skip
 
 
-def _rank_main(rank: int, init_file: str, out_dir: str) -> None:
+def train_on_rank(
+    rank: int,
+    init_file: str,
+    out_dir: str,
+    run_config: Callable[[], TrainConfig],
+    sampler: Callable,
+    result: Callable[[MocoTrainer, list[str]], dict],
+) -> None:
+    """On one of WORLD spawned gloo ranks: an uninterrupted run, then one stopped at STOP and resumed from its
+    state; `result` of each saved to out_dir/rank<r>.pt."""
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=WORLD)
     try:
         ranks = Ranks(rank, WORLD, rank, "gloo")
         lines: list[str] = []
-        straight = MocoTrainer(run_config(), hard_sampler, log=lines.append, ranks=ranks)
+        straight = MocoTrainer(run_config(), sampler, log=lines.append, ranks=ranks)
         straight.train()
-        out = {"straight": _result(straight, lines)}
+        out = {"straight": result(straight, lines)}
         state = Path(out_dir) / "state.pt"
-        MocoTrainer(run_config(), hard_sampler, log=lines.append, ranks=ranks).train(state, stop_after=STOP)
-        resumed = MocoTrainer.resume(state, hard_sampler, log=lines.append, ranks=ranks)
+        MocoTrainer(run_config(), sampler, log=lines.append, ranks=ranks).train(state, stop_after=STOP)
+        resumed = MocoTrainer.resume(state, sampler, log=lines.append, ranks=ranks)
         out["resumed_at"] = torch.tensor(resumed.step)
         resumed.train(state)
-        out["resumed"] = _result(resumed, lines)
+        out["resumed"] = result(resumed, lines)
         torch.save(out, f"{out_dir}/rank{rank}.pt")
         dist.barrier()  # neither rank tears gloo down while the other still talks: that aborts the process
     finally:
         dist.destroy_process_group()
+
+
+def _rank_main(rank: int, init_file: str, out_dir: str) -> None:
+    train_on_rank(rank, init_file, out_dir, run_config, hard_sampler, _result)
 
 
 @pytest.fixture(scope="module")
