@@ -172,6 +172,22 @@ def print_help(name: str, doc: str | None) -> None:
     print("\nParameters and their defaults, topics, services: docs/nodes.md; overrides: config/csr.yaml.")
 
 
+# The executor returns to Python at least this often even when nothing arrives (rclpy.spin waits forever).
+SPIN_WAKEUP_S = 0.5
+
+
+def spin_until_shutdown(node: Node, executor: SingleThreadedExecutor) -> None:
+    """rclpy.spin, but the wait returns every SPIN_WAKEUP_S: a fresh-clone CI run caught a node idle in
+    rcl_wait 60 s after SIGINT (its stack dump); the signal's wake-up had been lost, and Python runs a
+    pending signal handler (KeyboardInterrupt) only once the main thread is back in Python."""
+    executor.add_node(node)
+    try:
+        while executor.context.ok():
+            executor.spin_once(timeout_sec=SPIN_WAKEUP_S)
+    finally:
+        executor.remove_node(node)
+
+
 def run_node(
     factory: Callable[[], Node], args: Sequence[str] | None = None, run: Callable[[Node], None] | None = None
 ) -> int:
@@ -197,7 +213,7 @@ def run_node(
         node = factory()
         warn_undeclared_parameters(node)
         if executor is not None:
-            rclpy.spin(node, executor)
+            spin_until_shutdown(node, executor)
         else:
             run(node)
     except (KeyboardInterrupt, ExternalShutdownException):
