@@ -197,6 +197,7 @@ def test_csr_launch_refuses_a_node_both_here_and_remote(capsys: pytest.CaptureFi
 
 
 STEPS = [0, 1, 2, 3, 4]
+REPLAYS, REPLAY_WAIT_S = 4, 60.0  # round_trip: plays of the frames, and how long each waits for one back
 PLAYER_PARAMS = (f"bags:=[{EPISODE / 'walkthrough'}]", f"steps:={STEPS}", "settle_s:=1.0",
                  "topics:=[/camera/image_raw/compressed, /csr/gt/detections]")  # fmt: skip
 
@@ -215,9 +216,20 @@ def round_trip(
                     str(log_dir / "rec"), "--count", "1"]  # fmt: skip
         echo = start_robot("echo", robot.command(recorder))
         wait = "wait_for:=[/camera/image_raw/compressed=1, /csr/gt/detections=1]"
-        player = start_robot("player", robot.command(node_command("bag_player", *PLAYER_PARAMS, wait)))
-        assert player.wait(timeout=HANG_S) == 0, player.log()
-        assert echo.wait(timeout=HANG_S) == 0, echo.log()
+        # The player waits for its own subscribers only: the detector's publisher can still be matching the
+        # recorder when the frames' detections go out (volatile: lost; a loaded CI run lost all five), so the
+        # frames are replayed until one comes back.
+        for attempt in range(REPLAYS):
+            player = start_robot(
+                f"player{attempt}", robot.command(node_command("bag_player", *PLAYER_PARAMS, wait))
+            )
+            assert player.wait(timeout=HANG_S) == 0, player.log()
+            try:
+                echo.wait(timeout=REPLAY_WAIT_S if attempt < REPLAYS - 1 else HANG_S)
+                break
+            except AssertionError:
+                continue
+        assert echo.wait(timeout=1.0) == 0, echo.log()
     after = {h.netns: h.counters() for h in (robot, mapping)}
     with open_bag(log_dir / "rec") as bag:
         received = {
