@@ -248,3 +248,12 @@ def test_a_parameter_of_the_wrong_type_stops_the_node_with_its_name(
         proc = start("graph_builder", node_command("graph_builder", "averaging:=3"))
         assert proc.wait(timeout=60) == 2, proc.log()
     assert "parameter averaging must be a str, got 3" in proc.log() and "Traceback" not in proc.log()
+
+
+def test_a_colour_weight_out_of_range_stops_the_encoder_with_its_name(
+    ros_env: dict[str, str], tmp_path: Path
+) -> None:
+    with processes(ros_env, tmp_path) as start:
+        proc = start("encoder", node_command("encoder", "colour_weight:=1.5"))
+        assert proc.wait(timeout=120) == 2, proc.log()
+    assert "colour weight must be in [0, 1), got 1.5" in proc.log() and "Traceback" not in proc.log()
