@@ -148,7 +148,7 @@ def _prepare_output(path: Path, overwrite: bool) -> None:
     if not path.exists():
         return
     if not overwrite:
-        raise FileExistsError(f"bag output {path} already exists (pass overwrite=True to replace it)")
+        raise FileExistsError(f"bag output {path} already exists")
     if not path.is_dir():
         raise FileExistsError(f"bag output {path} exists and is not a directory; not removing it")
     foreign = [p.name for p in path.iterdir() if p.is_dir() or not p.name.endswith(_BAG_FILE_SUFFIXES)]
@@ -482,7 +482,7 @@ def write_episode_bags(
     if not writer_options.get("overwrite", False):
         for path in (walk_path, unshuffle_path):
             if path.exists():  # checked up front so that no half-written episode is left behind
-                raise FileExistsError(f"bag output {path} already exists (pass overwrite=True to replace it)")
+                raise FileExistsError(f"bag output {path} already exists")
     phases = ((walk_path, Phase.WALKTHROUGH, walkthrough_obs, start),)
     last_walk_step = int(walkthrough_obs[-1].step)
     unshuffle_start = start + (last_walk_step + 1) * period_ns + 1_000_000_000

@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
                 depth_format=args.depth_format,
             )
     except (FileExistsError, ValueError) as exc:
-        print(f"[record] error: {exc}", file=sys.stderr)
+        hint = "; --overwrite replaces it" if isinstance(exc, FileExistsError) and not args.overwrite else ""
+        print(f"[record] error: {exc}{hint}", file=sys.stderr)
         return 1
     finally:
         env.close()

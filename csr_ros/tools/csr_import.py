@@ -54,7 +54,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.rate, args.resize, args.episode_id, args.storage, args.overwrite,
         )  # fmt: skip
     except (SequenceError, FileExistsError) as exc:
-        print(f"[csr_import] error: {exc}", file=sys.stderr)
+        hint = "; --overwrite replaces it" if isinstance(exc, FileExistsError) and not args.overwrite else ""
+        print(f"[csr_import] error: {exc}{hint}", file=sys.stderr)
         return 1
     what = f"{summary['frames']} {summary['format']} frames"
     print(f"[csr_import] {what} as episode {summary['episode_id']!r} in {args.out}")

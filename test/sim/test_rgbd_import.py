@@ -155,6 +155,9 @@ def test_the_command_line_imports_and_reports_errors(
     assert (len(read_episode(tmp_path / "ep" / "walkthrough").steps), 3) == (3, 3)
     assert read_episode(tmp_path / "ep" / "unshuffle").camera_matrix[0, 0] == pytest.approx(25.0)
     assert main([str(root), "--out", str(tmp_path / "ep")]) == 1  # exists: not replaced without --overwrite
+    assert "already exists; --overwrite replaces it" in capsys.readouterr().err
+    assert main([str(root), "--out", str(tmp_path / "ep"), "--overwrite", "--split", "0.5"]) == 0
+    assert len(read_episode(tmp_path / "ep" / "walkthrough").steps) == 2
     assert main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 1
     assert "sequence folder not found" in capsys.readouterr().err
     assert main([str(root), "--out", str(tmp_path / "y"), "--frames", "2:2"]) == 1

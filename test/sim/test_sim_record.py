@@ -37,7 +37,8 @@ def test_record_writes_both_phases_with_ground_truth(recorded: Path, capsys: pyt
 
 def test_record_refuses_to_overwrite_and_bad_seeds(recorded: Path, capsys: pytest.CaptureFixture) -> None:
     assert record.main(["--seed", "200002", "--out", str(recorded.parent), "--steps", "2"]) == 1
-    assert "already exists" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "already exists; --overwrite replaces it" in err and "overwrite=True" not in err
     with pytest.raises(SystemExit) as exit_info:
         record.main(["--seed", "150000", "--out", str(recorded.parent)])
     assert exit_info.value.code == 2
