@@ -22,8 +22,9 @@ Two rules decide what moved:
      unshuffle objects "appeared" by the same test against the walkthrough views;
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves.
   Objects larger than max_movable_extent_m (furniture) and nodes seen fewer than min_observations times are
-  never called gone or appeared. A matched pair where either position is missing falls back to the scene-
-  feature rule for its moved flag.
+  never called gone or appeared; nodes seen fewer than min_occupier_observations times keep no place
+  occupied. A matched pair where either position is missing falls back to the scene-feature rule for its
+  moved flag.
 """
 
 from __future__ import annotations
@@ -87,6 +88,11 @@ class ChangeGeometry:
         1.2, "objects larger than this (furniture) are never called moved (m)"
     )
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
+    min_occupier_observations: int = param(
+        1,
+        "nodes seen fewer times do not keep a look-alike's place occupied (a spurious one-view detection "
+        "near an object's old place would hide that it left)",
+    )
     in_place_threshold: float = param(
         0.9,
         "in-place matching: an object pair within the gate matches above this object cosine (with the colour "
@@ -112,7 +118,7 @@ class ChangeGeometry:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"change geometry {name} must be a finite number >= 0, got {v!r}")
-        for name in ("min_place_views", "min_observations"):
+        for name in ("min_place_views", "min_observations", "min_occupier_observations"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"change geometry {name} must be an integer >= 0, got {v!r}")
@@ -373,8 +379,10 @@ def _geometric(
     own_gate_u = np.maximum(g.gate_m, g.gate_extent_factor * ue)[None, :]
     look_alike = similarity > g.occupied_threshold
     look_alike &= scene_all > g.in_place_scene_threshold
-    occupies_w = both & (distance <= own_gate_w) & look_alike & (ue <= g.max_movable_extent_m)[None, :]
-    occupies_u = both & (distance <= own_gate_u) & look_alike & (we <= g.max_movable_extent_m)[:, None]
+    u_holds = (ue <= g.max_movable_extent_m) & (unshuffle.observation_counts >= g.min_occupier_observations)
+    w_holds = (we <= g.max_movable_extent_m) & (walkthrough.observation_counts >= g.min_occupier_observations)
+    occupies_w = both & (distance <= own_gate_w) & look_alike & u_holds[None, :]
+    occupies_u = both & (distance <= own_gate_u) & look_alike & w_holds[:, None]
     w_unmatched = assignment < 0
     w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched, occupies_w.any(axis=1))
     u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, occupies_u.any(axis=0))

@@ -40,11 +40,12 @@ MAP_GRID = {
     "gate_extent_factor": (0.8, 1.0, 1.3),
 }
 CHANGE_GRID = {
-    "in_place_threshold": (0.5, 0.6, 0.7, 0.9),
+    "in_place_threshold": (0.7, 0.9),
     "in_place_scene_threshold": (0.0, 0.55),
     "min_place_views": (1, 3),
-    "occupied_threshold": (0.65, 0.75, 0.95),
-    "pair_threshold": (0.6, 0.75, 0.9),
+    "occupied_threshold": (0.65, 0.75, 0.8, 0.95),
+    "min_occupier_observations": (1, 2, 3),
+    "pair_threshold": (0.6, 0.7, 0.9),
     "moved_distance_m": (0.2, 0.3),
 }
 SETTINGS = (("heuristic", "gt"), ("coverage", "learned"))

@@ -177,6 +177,8 @@ def summarize_real(
     summary["moved"] = {
         "ground_truth": [], "matched": matched, "flagged": len(moved),
         "false_alarm_rate": len(moved) / max(1, matched),
+        # per object of the walkthrough map: the "1 object in 20" reading
+        "false_alarms_per_node": len(moved) / max(1, summary["walkthrough"]["nodes"]),
         "pairs": [{"walkthrough_node": m.walkthrough_node_id, "unshuffle_node": m.unshuffle_node_id,
                    "evidence": m.evidence} for m in moved],
     }  # fmt: skip
@@ -231,8 +233,10 @@ def real_summary_lines(summary: dict[str, Any]) -> list[str]:
         )
     m = summary["moved"]
     lines.append(
-        f"moved: {m['flagged']} of {m['matched']} matched objects flagged in a static scene (false alarms, "
-        f"{100 * m['false_alarm_rate']:.0f} %)"
+        f"moved: {m['flagged']} objects flagged in a static scene (false alarms): "
+        f"{100 * m['false_alarms_per_node']:.1f} % of the walkthrough map's "
+        f"{summary['walkthrough']['nodes']} nodes, {100 * m['false_alarm_rate']:.0f} % of the "
+        f"{m['matched']} matched across the phases"
     )
     lines.append(
         plan_line(summary, "{objects} objects, {with_target_poses} with target poses, {actions} grid actions")

@@ -206,6 +206,22 @@ def test_an_occluded_old_place_is_not_evidence_that_the_object_went() -> None:
     assert report.unmatched_walkthrough == [0] and report.unmatched_unshuffle == [0]
 
 
+def test_a_one_view_look_alike_at_the_old_place_does_not_hide_that_the_object_left() -> None:
+    old, new = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9])
+    ghost = unit(1, 0.75, 0)  # a spurious detection near the old place: object cosine 0.8 with the cup
+    w = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5)])
+    near_old = tuple(old + [0.0, 0.3, 0.0])
+    u = graph_of([(CUP, tuple(new), 0.1), (ghost, near_old, 0.1)], [view_towards(old, 2.5)])
+    held = detect_changes(w, u, 0.4, 0.8, geometry=GEO)
+    assert held.moved == [] and held.gone == []  # seen once, the look-alike keeps the place occupied
+    report = detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, min_occupier_observations=2))
+    assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved] == [
+        (0, 0, EVIDENCE_GONE_APPEARED)
+    ]
+    with pytest.raises(ValueError, match="min_occupier_observations"):
+        ChangeGeometry(min_occupier_observations=-1)
+
+
 def test_furniture_and_unseen_places_are_never_called_moved() -> None:
     w = graph_of([(TABLE, (1.0, 1.0, 0.4), 2.0)], [view_towards(np.array([5.0, 5.0, 0.4]), 2.5)])
     u = graph_of([(TABLE, (5.0, 5.0, 0.4), 2.0)], [view_towards(np.array([1.0, 1.0, 0.4]), 2.5)])

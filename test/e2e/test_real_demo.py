@@ -47,6 +47,7 @@ def test_a_real_sequence_runs_through_the_node_graph(tmp_path: Path, worker_doma
     assert summary["detection"]["boxes"] > 0  # the depth backend found objects on real frames
     moved = summary["moved"]
     assert moved["flagged"] == len(moved["pairs"]) <= moved["matched"]
+    assert moved["false_alarms_per_node"] == moved["flagged"] / summary["walkthrough"]["nodes"]
     plan = json.loads((out / "plan.json").read_text())
     assert summary["plan"]["objects"] == len(plan["objects"]) == moved["flagged"]
     for obj in plan["objects"]:  # off the grid: no actions, but poses to stand at, in the map frame
