@@ -286,12 +286,22 @@ def run_episode(
 
 
 def node_instances(instance_ids: list[np.ndarray], assignments: list[np.ndarray]) -> dict[int, int]:
-    """Ground-truth instance of each global node: the majority id of the boxes assigned to it."""
+    """Ground-truth instance of each global node: the majority id of its labelled boxes (most votes, then the
+    lower id), -1 when none of its boxes is labelled.
+
+    A box labelled -1 covers no true box at IoU 0.5: a loose or partial box of an object as often as a false
+    detection, so it votes for nothing, as tracking ARI leaves it out too (a node of 4 tight and 4 loose
+    boxes of one cup is that cup's node)."""
     votes: dict[int, Counter[int]] = {}
     for ids, assignment in zip(instance_ids, assignments, strict=True):
         for inst, node in zip(np.asarray(ids).tolist(), np.asarray(assignment).tolist(), strict=True):
-            votes.setdefault(int(node), Counter())[int(inst)] += 1
-    return {node: counter.most_common(1)[0][0] for node, counter in votes.items()}
+            counter = votes.setdefault(int(node), Counter())
+            if inst >= 0:
+                counter[int(inst)] += 1
+    return {
+        node: min(counter, key=lambda i: (-counter[i], i)) if counter else -1
+        for node, counter in votes.items()
+    }
 
 
 def score_run(

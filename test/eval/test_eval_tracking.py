@@ -45,3 +45,15 @@ def test_opt_is_never_below_csr_when_the_configured_threshold_is_off_the_grid() 
     runner.mapping = MapConfig(match_threshold=0.9)
     frozen = EpisodeRunner.tracking(runner, Phase.WALKTHROUGH, observations, frames, (0.5,))
     assert frozen["csr"] < 1.0 and frozen["opt"] == 1.0 and frozen["opt_threshold"] == 0.5
+
+
+def test_a_node_is_labelled_by_its_labelled_boxes_and_unlabelled_boxes_vote_for_nothing() -> None:
+    from csr_ros.pipeline import node_instances
+
+    # frame by frame: the boxes' instance ids (-1: covers no true box at IoU 0.5) and their global nodes
+    ids = [np.array([-1, 8, -1, 5]), np.array([-1, 8, -1, 3]), np.array([8, -1, 5, 3])]
+    nodes = [np.array([0, 0, 1, 2]), np.array([0, 0, 1, 2]), np.array([0, 0, 2, 2])]
+    labels = node_instances(ids, nodes)
+    assert labels[0] == 8  # 3 boxes of the cup, 3 loose ones: the cup's node, not "no object"
+    assert labels[1] == -1  # only unlabelled boxes
+    assert labels[2] == 3  # a tie of 3 and 5 (two each): the lower id, not the first seen
