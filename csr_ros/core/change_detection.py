@@ -89,7 +89,7 @@ class ChangeGeometry:
     )
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
     min_occupier_observations: int = param(
-        1,
+        2,
         "nodes seen fewer times do not keep a look-alike's place occupied (a spurious one-view detection "
         "near an object's old place would hide that it left)",
     )
