@@ -64,7 +64,7 @@ class ChangeGeometry:
 
     distance_weight: float = param(0.5, "in-place matching: score lost per metre between the two positions")
     gate_m: float = param(
-        0.5,
+        0.15,
         "in-place matching: objects farther apart than max(gate_m, gate_extent_factor * extent) are not one "
         "object in place (m)",
     )
@@ -89,7 +89,7 @@ class ChangeGeometry:
     )
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
     min_occupier_observations: int = param(
-        2,
+        1,
         "nodes seen fewer times do not keep a look-alike's place occupied (a spurious one-view detection "
         "near an object's old place would hide that it left)",
     )
@@ -99,7 +99,7 @@ class ChangeGeometry:
         "signature at weight 0.5, different objects 0.45 +- 0.2, one object 0.8-1)",
     )
     in_place_scene_threshold: float = param(
-        0.55,
+        0.0,
         "in-place matching: the pair's scene cosine must exceed this too (a look-alike that took the place "
         "is another object: one object 0.8 +- 0.1, two 0.3 +- 0.2)",
     )

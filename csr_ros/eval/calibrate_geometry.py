@@ -43,10 +43,11 @@ CHANGE_GRID = {
     "in_place_threshold": (0.7, 0.9),
     "in_place_scene_threshold": (0.0, 0.55),
     "min_place_views": (1, 3),
-    "occupied_threshold": (0.65, 0.75, 0.8, 0.95),
-    "min_occupier_observations": (1, 2, 3),
-    "pair_threshold": (0.6, 0.7, 0.9),
+    "occupied_threshold": (0.65, 0.75, 0.95),
+    "min_occupier_observations": (1, 2),
+    "pair_threshold": (0.6, 0.9),
     "moved_distance_m": (0.2, 0.3),
+    "gate_m": (0.15, 0.25, 0.5),
 }
 SETTINGS = (("heuristic", "gt"), ("coverage", "learned"))
 
@@ -162,7 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--colour-weight must be in [0, 1), got {args.colour_weight}")
     from csr_ros.sim.rooms import SEED_SPLITS
 
-    _, mapping, _ = load_pipeline_configs(args.params)
+    _, mapping, change = load_pipeline_configs(args.params)
     seeds = [SEED_SPLITS["val"][0] + 1000 + k for k in range(args.episodes)]
     map_grid, change_grid = grid_points(MAP_GRID), grid_points(CHANGE_GRID)
     t0 = time.perf_counter()
@@ -185,7 +186,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         scores.append(
             {**params, "found": found, "flagged": flagged, "moved": moved, "f1": f1(found, flagged, moved)}
         )
-    scores.sort(key=lambda r: (-r["f1"], r["flagged"]))
+    # ties: fewer flags, then the fewest values away from the configured rule
+    scores.sort(key=lambda r: (-r["f1"], r["flagged"], sum(r[k] != getattr(change, k) for k in CHANGE_GRID)))
     print("[calibrate_geometry] M_CSR geometry by tracking ARI (both phases, GT-BT and full settings):")
     for k in ranking[:10]:
         print(

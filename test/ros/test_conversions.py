@@ -246,7 +246,7 @@ def test_change_report_and_plan_carry_positions() -> None:
     moved = LocalGraph([[0.0, 0.0, 10.0, 10.0]], w.node_features, np.zeros((0, 6)), w.object_features, 0,
                        positions=there, extents=[0.1], position_valid=[True])  # fmt: skip
     u.update(moved)
-    report = detect_changes(w, u, 0.4, 0.8, geometry=ChangeGeometry())
+    report = detect_changes(w, u, 0.4, 0.8, geometry=ChangeGeometry(gate_m=0.6))  # 0.5 m: still in place
     msg = change_report_to_msg(report, make_header(0), "e", 1, 1)
     assert msg.method == "geometric" and len(msg.matches) == 1
     m = msg.matches[0]
