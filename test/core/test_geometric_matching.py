@@ -168,7 +168,9 @@ def view_towards(target: np.ndarray, depth_m: float, occluded: bool = False) -> 
 
 CUP, BOOK, TABLE = unit(1, 0, 0), unit(0, 1, 0), unit(0, 0, 1)
 # The rule's mechanics at a wide gate (the shipped one is calibrated on val: docs/results.md)
-GEO = ChangeGeometry(min_place_views=1, gate_m=0.5, in_place_scene_threshold=0.55, min_occupier_observations=2)
+GEO = ChangeGeometry(
+    min_place_views=1, gate_m=0.5, in_place_scene_threshold=0.55, min_occupier_observations=2
+)
 
 
 def test_a_small_move_on_the_same_receptacle_is_displaced() -> None:
