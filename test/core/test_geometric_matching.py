@@ -217,7 +217,7 @@ def test_a_one_view_look_alike_at_the_old_place_does_not_hide_that_the_object_le
     u = graph_of([(CUP, tuple(new), 0.1), (ghost, near_old, 0.1)], [view_towards(old, 2.5)])
     held = detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, min_occupier_observations=1))
     assert held.moved == [] and held.gone == []  # any look-alike, even seen once, keeps the place occupied
-    report = detect_changes(w, u, 0.4, 0.8, geometry=GEO)  # the default: seen twice or more
+    report = detect_changes(w, u, 0.4, 0.8, geometry=GEO)  # GEO: occupiers must be seen twice or more
     assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved] == [
         (0, 0, EVIDENCE_GONE_APPEARED)
     ]
