@@ -17,9 +17,11 @@ Two rules decide what moved:
   2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
-     `geometry.views_seeing`) and no movable unshuffle object like it (object cosine above
-     occupied_threshold) stands within its gate; an occluded or unvisited place is no evidence. Unmatched
-     unshuffle objects "appeared" by the same test against the walkthrough views;
+     `geometry.place_views`), at least min_free_fraction of those views saw free space there (the depth read
+     beyond the place by free_margin_m: the object no longer stands in the way; an object still there reads
+     at its surface, whatever the detector and encoder made of it) and no movable unshuffle object like it
+     (object cosine above occupied_threshold) stands within its gate; an occluded or unvisited place is no
+     evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views;
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves.
   Objects larger than max_movable_extent_m (furniture) and nodes seen fewer than min_observations times are
   never called gone or appeared; nodes seen fewer than min_occupier_observations times keep no place
@@ -35,7 +37,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from csr_ros.core.geometry import views_seeing
+from csr_ros.core.geometry import place_views
 from csr_ros.core.matching import hungarian_match, validate_threshold
 from csr_ros.core.params import param
 from csr_ros.core.scene_graph import SceneGraph
@@ -84,6 +86,14 @@ class ChangeGeometry:
         "* extent (m)",
     )
     visibility_extent_factor: float = param(0.5, "the visibility tolerance grows with the object's extent")
+    free_margin_m: float = param(
+        0.05, "a view saw a place free when its depth there reads farther than the place by this (m)"
+    )
+    min_free_fraction: float = param(
+        0.15,
+        "gone/appeared needs at least this fraction of the views that saw the place to have seen it free (0: "
+        "seen is enough)",
+    )
     max_movable_extent_m: float = param(
         1.2, "objects larger than this (furniture) are never called moved (m)"
     )
@@ -113,7 +123,7 @@ class ChangeGeometry:
     def __post_init__(self) -> None:
         for name in (
             "distance_weight", "gate_m", "gate_extent_factor", "moved_distance_m", "moved_extent_factor",
-            "visibility_tolerance_m", "visibility_extent_factor", "max_movable_extent_m",
+            "visibility_tolerance_m", "visibility_extent_factor", "free_margin_m", "max_movable_extent_m",
         ):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
@@ -126,6 +136,9 @@ class ChangeGeometry:
         validate_threshold(self.in_place_threshold, "in_place_threshold")
         validate_threshold(self.in_place_scene_threshold, "in_place_scene_threshold")
         validate_threshold(self.occupied_threshold, "occupied_threshold")
+        f = self.min_free_fraction
+        if isinstance(f, bool) or not isinstance(f, int | float) or not 0 <= f <= 1:
+            raise ValueError(f"change geometry min_free_fraction must be a number in [0, 1], got {f!r}")
 
 
 @dataclass(frozen=True)
@@ -167,7 +180,8 @@ class MatchedPair:
 
     Positions are room-frame (3,) arrays, None without depth; displacement is NaN then. place views:
     walkthrough_place_views = unshuffle views that saw the walkthrough place, unshuffle_place_views =
-    walkthrough views that saw the unshuffle place (counted for gone/appeared pairs; -1 = not counted).
+    walkthrough views that saw the unshuffle place; the free views are those of them that saw free space
+    there (all counted for gone/appeared pairs; -1 = not counted).
     """
 
     walkthrough_node: int
@@ -181,6 +195,8 @@ class MatchedPair:
     displacement: float = math.nan
     walkthrough_place_views: int = -1
     unshuffle_place_views: int = -1
+    walkthrough_free_views: int = -1
+    unshuffle_free_views: int = -1
 
 
 @dataclass
@@ -386,12 +402,19 @@ def _geometric(
     w_unmatched = assignment < 0
     w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched, occupies_w.any(axis=1))
     u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, occupies_u.any(axis=0))
-    w_views = views_seeing(wp[w_cand], unshuffle.views,
-                           g.visibility_tolerance_m + g.visibility_extent_factor * we[w_cand])  # fmt: skip
-    u_views = views_seeing(up[u_cand], walkthrough.views,
-                           g.visibility_tolerance_m + g.visibility_extent_factor * ue[u_cand])  # fmt: skip
-    gone, gone_views = w_cand[w_views >= g.min_place_views], w_views[w_views >= g.min_place_views]
-    appeared, app_views = u_cand[u_views >= g.min_place_views], u_views[u_views >= g.min_place_views]
+    w_views, w_free = place_views(wp[w_cand], unshuffle.views,
+                                  g.visibility_tolerance_m + g.visibility_extent_factor * we[w_cand],
+                                  g.free_margin_m)  # fmt: skip
+    u_views, u_free = place_views(up[u_cand], walkthrough.views,
+                                  g.visibility_tolerance_m + g.visibility_extent_factor * ue[u_cand],
+                                  g.free_margin_m)  # fmt: skip
+
+    def evident(views: np.ndarray, free: np.ndarray) -> np.ndarray:
+        return (views >= g.min_place_views) & (free >= g.min_free_fraction * views)
+
+    w_ok, u_ok = evident(w_views, w_free), evident(u_views, u_free)
+    gone, gone_views, gone_free = w_cand[w_ok], w_views[w_ok], w_free[w_ok]
+    appeared, app_views, app_free = u_cand[u_ok], u_views[u_ok], u_free[u_ok]
 
     # 3. pair the gone with the appeared by object features
     paired_w, paired_u = set(), set()
@@ -405,7 +428,8 @@ def _geometric(
             s = float(np.dot(walkthrough.node(w).feature, unshuffle.node(u).feature))
             matches.append(MatchedPair(
                 w, u, float(sub[r, c]), s, True, EVIDENCE_GONE_APPEARED, wp[w].copy(), up[u].copy(),
-                float(distance[w, u]), int(gone_views[r]), int(app_views[c]),
+                float(distance[w, u]), int(gone_views[r]), int(app_views[c]), int(gone_free[r]),
+                int(app_free[c]),
             ))  # fmt: skip
             paired_w.add(w)
             paired_u.add(u)

@@ -17,7 +17,9 @@ central pixels have a reading, never with NaN further down.
 
 Visibility ("was this place seen from that view?"): the place projects inside the image in front of the
 camera, within range, and the depth there is not nearer than the place (minus a tolerance): a nearer reading
-means something stood in front of it, so the view is no evidence about the place.
+means something stood in front of it, so the view is no evidence about the place. A view that saw a place
+saw it FREE when the depth there reads beyond the place by a margin: the ray passed through where an object
+stood, as Khronos's free-space check has it. An object still standing there reads at its own surface.
 """
 
 from __future__ import annotations
@@ -38,9 +40,9 @@ __all__ = [
     "check_pose",
     "coarse_depth",
     "lift_boxes",
+    "place_views",
     "pose_from_quaternion",
     "quaternion_from_pose",
-    "views_seeing",
 ]
 
 # The frame_id of camera poses and of every 3D position: the room (the simulator's room frame, z up; an
@@ -326,24 +328,28 @@ def coarse_depth(depth: np.ndarray, grid: tuple[int, int], min_valid_fraction: f
     return out
 
 
-def views_seeing(
+def place_views(
     points: np.ndarray,
     views: list[CameraView],
     tolerance_m: np.ndarray | float = 0.1,
+    free_margin_m: float = 0.05,
     min_depth_m: float = 0.1,
     max_depth_m: float = 10.0,
     margin_px: float = 2.0,
-) -> np.ndarray:
-    """(m,) int64: for each room-frame point, the number of views that saw its place (module docstring).
+) -> tuple[np.ndarray, np.ndarray]:
+    """Two (m,) int64 counts for each room-frame point: the views that saw its place, and of those the views
+    that saw it free (module docstring).
 
     tolerance_m: per point (or one value), how much nearer than the point the depth may read and still count
-    (an object standing at the place reads nearer than its centre by about its radius).
+    (an object standing at the place reads nearer than its centre by about its radius). free_margin_m: how
+    much farther than the point the depth must read for free space.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     m = p.shape[0]
-    counts = np.zeros(m, np.int64)
+    seen_counts = np.zeros(m, np.int64)
+    free_counts = np.zeros(m, np.int64)
     if m == 0 or not views:
-        return counts
+        return seen_counts, free_counts
     tol = np.broadcast_to(np.asarray(tolerance_m, dtype=np.float64), (m,))
     for view in views:
         t = view.pose
@@ -368,8 +374,11 @@ def views_seeing(
         cols = np.clip((u[inside] * gw / k.width).astype(np.int64), 0, gw - 1)
         reading = view.depth[rows, cols].astype(np.float64)
         seen = (reading > 0) & (reading >= z[inside] - tol[inside])
-        counts[np.flatnonzero(inside)[seen]] += 1
-    return counts
+        free = seen & (reading > z[inside] + free_margin_m)
+        idx = np.flatnonzero(inside)
+        seen_counts[idx[seen]] += 1
+        free_counts[idx[free]] += 1
+    return seen_counts, free_counts
 
 
 def ground_frame(

@@ -48,6 +48,8 @@ CHANGE_GRID = {
     "pair_threshold": (0.6, 0.9),
     "moved_distance_m": (0.2, 0.3),
     "gate_m": (0.15, 0.25, 0.5),
+    "free_margin_m": (0.03, 0.05, 0.08),
+    "min_free_fraction": (0.0, 0.15, 0.25),
 }
 SETTINGS = (("heuristic", "gt"), ("coverage", "learned"))
 

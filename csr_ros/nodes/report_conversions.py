@@ -40,6 +40,8 @@ def change_report_to_msg(
                 displacement_m=float(m.displacement),
                 walkthrough_place_views=int(m.walkthrough_place_views),
                 unshuffle_place_views=int(m.unshuffle_place_views),
+                walkthrough_free_views=int(m.walkthrough_free_views),
+                unshuffle_free_views=int(m.unshuffle_free_views),
             )
             for m in report.matches
         ],

@@ -14,3 +14,5 @@ geometry_msgs/Point unshuffle_position    # where it is in the unshuffle
 float32 displacement_m          # distance between the two (NaN when not positions_valid)
 int32 walkthrough_place_views   # unshuffle views that saw the walkthrough place (-1: not counted)
 int32 unshuffle_place_views     # walkthrough views that saw the unshuffle place (-1: not counted)
+int32 walkthrough_free_views    # of those, views that saw free space there (-1: not counted)
+int32 unshuffle_free_views      # the same for the unshuffle place (-1: not counted)

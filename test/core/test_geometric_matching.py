@@ -194,6 +194,7 @@ def test_an_object_that_went_far_is_gone_and_appeared_when_both_places_were_seen
         (0, 0, EVIDENCE_GONE_APPEARED)
     ]
     assert moved[0].walkthrough_place_views == 1 and moved[0].unshuffle_place_views == 1
+    assert moved[0].walkthrough_free_views == 1 and moved[0].unshuffle_free_views == 1  # the wall behind
     np.testing.assert_allclose(moved[0].walkthrough_position, old)
     np.testing.assert_allclose(moved[0].unshuffle_position, new)
     assert report.gone == [] and report.appeared == []
@@ -207,6 +208,23 @@ def test_an_occluded_old_place_is_not_evidence_that_the_object_went() -> None:
     # The cup's new place was seen empty in the walkthrough, so it appeared; nothing says it left the old one.
     assert report.moved == [] and report.gone == [] and report.appeared == [0]
     assert report.unmatched_walkthrough == [0] and report.unmatched_unshuffle == [0]
+
+
+def test_an_object_the_other_phase_missed_is_not_gone_while_its_place_reads_at_its_surface() -> None:
+    # The unshuffle's detector missed the cup, but its views read depth at the cup's surface (2 m from the
+    # camera, where the cup stands), not beyond it: the place is occupied, whatever the detector saw.
+    here = np.array([1.0, 1.0, 0.8])
+    w = graph_of([(CUP, tuple(here), 0.1)])
+    u = graph_of([(BOOK, (4.0, 3.0, 0.9), 0.2)], [view_towards(here, 1.98), view_towards(here, 2.01)])
+    assert detect_changes(w, u, 0.4, 0.8, geometry=GEO).gone == []
+    seen_is_enough = detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, min_free_fraction=0.0))
+    assert seen_is_enough.gone == [0]
+    # one view of three through the place: a third of them free, gone at min_free_fraction 0.3, not 0.4
+    u.add_view(view_towards(here, 2.5))
+    assert detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, min_free_fraction=0.3)).gone == [0]
+    assert detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, min_free_fraction=0.4)).gone == []
+    with pytest.raises(ValueError, match="min_free_fraction"):
+        ChangeGeometry(min_free_fraction=1.5)
 
 
 def test_a_one_view_look_alike_at_the_old_place_does_not_hide_that_the_object_left() -> None:

@@ -15,9 +15,9 @@ from csr_ros.core.geometry import (
     coarse_depth,
     ground_frame,
     lift_boxes,
+    place_views,
     pose_from_quaternion,
     quaternion_from_pose,
-    views_seeing,
 )
 
 W = H = 224
@@ -142,6 +142,10 @@ def test_coarse_depth_is_a_median_per_cell_and_zero_for_holes() -> None:
 
 
 # ---------------------------------------------------------------------------------------- visibility
+def seen_views(points: np.ndarray, views: list[CameraView], tolerance_m: float = 0.1) -> np.ndarray:
+    return place_views(points, views, tolerance_m)[0]
+
+
 def view_at(depth: np.ndarray, pose: np.ndarray | None = None) -> CameraView:
     _, view = ground_frame(np.zeros((0, 4)), depth, K, looking_along_x() if pose is None else pose)
     return view
@@ -149,23 +153,36 @@ def view_at(depth: np.ndarray, pose: np.ndarray | None = None) -> CameraView:
 
 def test_a_place_in_view_with_depth_behind_it_is_seen() -> None:
     place = np.array([[2.0, 0.0, 1.5]])  # on the optical axis, 2 m ahead
-    assert views_seeing(place, [view_at(flat(2.05))]).tolist() == [1]  # the wall behind the place
-    assert views_seeing(place, [view_at(flat(3.0)), view_at(flat(2.5))]).tolist() == [2]
+    assert seen_views(place, [view_at(flat(2.05))]).tolist() == [1]  # the wall behind the place
+    assert seen_views(place, [view_at(flat(3.0)), view_at(flat(2.5))]).tolist() == [2]
+
+
+def test_a_place_is_seen_free_only_when_the_depth_reads_beyond_it() -> None:
+    place = np.array([[2.0, 0.0, 1.5]])  # 2 m ahead on the optical axis
+    views = [view_at(flat(2.0)), view_at(flat(1.97)), view_at(flat(2.3)), view_at(flat(2.04))]
+    # an object still at the place reads at its surface (2.0, 1.97): seen, not free; the wall 0.3 m behind
+    # is free space; 4 cm behind is within the 5 cm margin
+    seen, free = place_views(place, views, 0.1, free_margin_m=0.05)
+    assert seen.tolist() == [4] and free.tolist() == [1]
+    assert place_views(place, views, 0.1, free_margin_m=0.02)[1].tolist() == [2]
+    occluded = flat(3.0)
+    occluded[80:144, 80:144] = 1.0
+    assert place_views(place, [view_at(occluded)], 0.1)[1].tolist() == [0]  # free needs seen
 
 
 def test_an_occluded_place_is_not_evidence() -> None:
     place = np.array([[2.0, 0.0, 1.5]])
     occluder = flat(3.0)
     occluder[80:144, 80:144] = 1.0  # something stands 1 m in front of the place
-    assert views_seeing(place, [view_at(occluder)], tolerance_m=0.1).tolist() == [0]
+    assert seen_views(place, [view_at(occluder)], tolerance_m=0.1).tolist() == [0]
 
 
 def test_places_out_of_view_behind_or_without_depth_are_not_seen() -> None:
     places = np.array([[-2.0, 0.0, 1.5], [2.0, 5.0, 1.5], [20.0, 0.0, 1.5], [2.0, 0.0, 1.5]])
     holes = flat(2.0)
     holes[100:124, 100:124] = 0.0  # the depth at the last place is a hole
-    assert views_seeing(places, [view_at(holes)]).tolist() == [0, 0, 0, 0]
-    assert views_seeing(places, []).tolist() == [0, 0, 0, 0]
+    assert seen_views(places, [view_at(holes)]).tolist() == [0, 0, 0, 0]
+    assert seen_views(places, []).tolist() == [0, 0, 0, 0]
 
 
 def test_views_are_whole_millimetres_and_validated() -> None:
