@@ -8,8 +8,11 @@ global node j, both with positions, as cos(i, j) - distance_weight * |p_i - p_j|
 outright when the distance exceeds the gate max(gate_m, gate_extent_factor * min(extent_i, extent_j)) (large
 objects are seen in parts, so their lifted positions spread by about their size; the smaller extent keeps a
 small object off a large one's node); such a pair matches when the score is above
-geometry.match_threshold. A pair where either position is missing is scored by appearance alone against
-match_threshold, exactly as without geometry.
+geometry.match_threshold. Beyond that gate a pair is still allowed within wide_gate_extent_factor * the
+LARGER extent, if that extent is at least wide_min_extent_m, when its cosine is above wide_match_threshold:
+two partial views of a bed or a counter lift to places up to its size apart, and only a near-identical
+appearance lets the wider gate in (a cup on a table does not look like the table). A pair where either
+position is missing is scored by appearance alone against match_threshold, exactly as without geometry.
 """
 
 from __future__ import annotations
@@ -50,10 +53,15 @@ class GeometricMatching:
     distance_weight: float = 0.0  # score lost per metre of distance
     gate_m: float = 0.1
     gate_extent_factor: float = 1.0
+    wide_gate_extent_factor: float = 0.75  # 0: no wide gate
+    wide_match_threshold: float = 0.7
+    wide_min_extent_m: float = 0.6
 
     def __post_init__(self) -> None:
         validate_threshold(self.match_threshold, "geometry match_threshold")
-        for name in ("distance_weight", "gate_m", "gate_extent_factor"):
+        validate_threshold(self.wide_match_threshold, "geometry wide_match_threshold")
+        for name in ("distance_weight", "gate_m", "gate_extent_factor", "wide_gate_extent_factor",
+                     "wide_min_extent_m"):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"geometry {name} must be a finite number >= 0, got {v!r}")
@@ -65,6 +73,14 @@ class GeometricMatching:
             np.asarray(extents_a, np.float64)[:, None], np.asarray(extents_b, np.float64)[None]
         )
         return np.maximum(self.gate_m, self.gate_extent_factor * smaller)
+
+    def wide_gates(self, extents_a: np.ndarray, extents_b: np.ndarray) -> np.ndarray:
+        """(n, m) wide gate distances: from the LARGER extent, for near-identical pairs only; -1 (none) where
+        the larger extent is under wide_min_extent_m."""
+        larger = np.maximum(
+            np.asarray(extents_a, np.float64)[:, None], np.asarray(extents_b, np.float64)[None]
+        )
+        return np.where(larger >= self.wide_min_extent_m, self.wide_gate_extent_factor * larger, -1.0)
 
 
 def hungarian_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +126,8 @@ def match_nodes(
     if not both.any():
         return hungarian_match(similarity, match_threshold)
     distance = np.linalg.norm(local.positions[:, None, :] - nodes["position"][None], axis=2)
-    gated = both & (distance > g.gates(local.extents, nodes["extent"]))
+    wide = (distance <= g.wide_gates(local.extents, nodes["extent"])) & (similarity > g.wide_match_threshold)
+    gated = both & (distance > g.gates(local.extents, nodes["extent"])) & ~wide
     score = np.where(both, similarity - g.distance_weight * distance, similarity)
     score = np.where(gated, _REFUSED, score)
     threshold = np.where(both, g.match_threshold, match_threshold)

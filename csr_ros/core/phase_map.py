@@ -70,6 +70,18 @@ class MapConfig:
     gate_extent_factor: float = param(
         _GEOMETRY.gate_extent_factor, "the gate grows with the smaller object's extent"
     )
+    wide_gate_extent_factor: float = param(
+        _GEOMETRY.wide_gate_extent_factor,
+        "beyond the gate, a pair within this times the LARGER extent still matches when its cosine is above "
+        "wide_match_threshold (partial views of a large object; 0: off)",
+    )
+    wide_match_threshold: float = param(
+        _GEOMETRY.wide_match_threshold, "the cosine a pair in the wide gate must strictly exceed"
+    )
+    wide_min_extent_m: float = param(
+        _GEOMETRY.wide_min_extent_m,
+        "the wide gate applies to pairs whose larger extent is at least this (large objects only) (m)",
+    )
 
     def __post_init__(self) -> None:
         # What the graphs would refuse at the first frame, refused now.

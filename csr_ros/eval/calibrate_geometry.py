@@ -33,11 +33,16 @@ from typing import Any
 
 import numpy as np
 
+# Around the values an earlier, wider grid chose (docs/results.md: threshold 0.2 / 0.4, gate 0.1-0.25 m,
+# distance weight 0-0.5, extent factor 0.8-1.3), with the wide gate for large objects' partial views. Its
+# wide_min_extent_m is not here: it ties on ARI and was chosen by the change rule's F1 (docs/results.md).
 MAP_GRID = {
-    "geometric_match_threshold": (0.2, 0.4),
-    "gate_m": (0.1, 0.15, 0.25),
-    "distance_weight": (0.0, 0.25, 0.5),
-    "gate_extent_factor": (0.8, 1.0, 1.3),
+    "geometric_match_threshold": (0.2,),
+    "gate_m": (0.1,),
+    "distance_weight": (0.0,),
+    "gate_extent_factor": (0.8, 1.0),
+    "wide_gate_extent_factor": (0.0, 0.5, 0.75, 1.0),
+    "wide_match_threshold": (0.6, 0.7, 0.8),
 }
 CHANGE_GRID = {
     "in_place_threshold": (0.7, 0.9),

@@ -90,6 +90,9 @@ def scene_graph_to_msg(graph: SceneGraph, header: Header, episode_id: str, phase
         distance_weight=float(g.distance_weight) if g else 0.0,
         gate_m=float(g.gate_m) if g else 0.0,
         gate_extent_factor=float(g.gate_extent_factor) if g else 0.0,
+        wide_gate_extent_factor=float(g.wide_gate_extent_factor) if g else 0.0,
+        wide_match_threshold=float(g.wide_match_threshold) if g else 0.0,
+        wide_min_extent_m=float(g.wide_min_extent_m) if g else 0.0,
         views=[camera_view_to_msg(v) for v in graph.views],
     )
 
@@ -176,7 +179,8 @@ def scene_graph_from_msg(msg: SceneGraphMsg) -> SceneGraph:
     if msg.geometric_matching:
         geometry = GeometricMatching(
             float(msg.geometric_match_threshold), float(msg.distance_weight), float(msg.gate_m),
-            float(msg.gate_extent_factor),
+            float(msg.gate_extent_factor), float(msg.wide_gate_extent_factor),
+            float(msg.wide_match_threshold), float(msg.wide_min_extent_m),
         )  # fmt: skip
     if averaging == "mean":
         for name, counts, out in (

@@ -21,4 +21,7 @@ float32 geometric_match_threshold  # within the gate, a match above this score (
 float32 distance_weight         # per metre
 float32 gate_m                  # metres
 float32 gate_extent_factor      # the gate grows with the smaller object's extent times this
+float32 wide_gate_extent_factor # beyond the gate, within this times the larger extent (0: off) ...
+float32 wide_match_threshold    # ... a pair still matches above this cosine ...
+float32 wide_min_extent_m       # ... when the larger extent is at least this (metres)
 CameraView[] views              # the camera views of the frames merged (with depth), oldest first

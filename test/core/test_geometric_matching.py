@@ -84,6 +84,25 @@ def test_the_gate_grows_with_the_extent_of_large_objects() -> None:
     assert g.update(frame(1, [A], [(0.8, 0.0, 0.5)], extents=[2.0])).assignment.tolist() == [0]
 
 
+def test_a_partial_view_of_a_large_object_matches_in_the_wide_gate_only_when_it_looks_the_same() -> None:
+    def second_view(feature: np.ndarray, geometry: GeometricMatching) -> list[int]:
+        g = SceneGraph(L, LO, 0.5, "ema", geometry)
+        g.update(frame(0, [A], [(0.0, 0.0, 0.5)], extents=[2.0]))  # a counter, seen whole
+        # part of it, 0.8 m from the whole's centre: beyond the gate of the smaller extent, max(0.25, 0.25)
+        return g.update(frame(1, [feature], [(0.8, 0.0, 0.5)], extents=[0.5])).assignment.tolist()
+
+    assert GEOMETRY.wide_gate_extent_factor == 0.75 and GEOMETRY.wide_match_threshold == 0.7
+    assert second_view(A2, GEOMETRY) == [0]  # within 0.75 * 2 m of the larger extent, cosine 0.999
+    cup = unit(1, 1.5, 0, 0)  # cosine 0.55 with the counter: something else standing on it
+    assert second_view(cup, GEOMETRY) == [1]
+    assert second_view(A2, replace(GEOMETRY, wide_gate_extent_factor=0.0)) == [1]  # off
+    assert second_view(A2, replace(GEOMETRY, wide_min_extent_m=2.5)) == [1]  # for larger objects only
+    with pytest.raises(ValueError, match="wide_match_threshold"):
+        GeometricMatching(wide_match_threshold=2.0)
+    with pytest.raises(ValueError, match="wide_gate_extent_factor"):
+        GeometricMatching(wide_gate_extent_factor=-1.0)
+
+
 def test_nodes_without_positions_fall_back_to_appearance() -> None:
     g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
     g.update(frame(0, [A], [None]))
