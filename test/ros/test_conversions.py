@@ -196,6 +196,9 @@ def test_grounded_local_graph_and_scene_graph_round_trip() -> None:
     assert len(rebuilt.views) == 1 and np.array_equal(rebuilt.views[0].depth, graph.views[0].depth)
     assert rebuilt.geometry is not None and graphs_equal(rebuilt, scene_graph_from_msg(scene_graph_to_msg(
         rebuilt, make_header(0), "e", 0)))  # fmt: skip
+    for name in ("gate_m", "gate_extent_factor", "wide_gate_extent_factor", "wide_match_threshold",
+                 "wide_min_extent_m"):  # fmt: skip
+        assert getattr(rebuilt.geometry, name) == pytest.approx(getattr(graph.geometry, name)), name
 
 
 def _lifted(local: LocalGraph):  # noqa: ANN202
