@@ -222,7 +222,9 @@ def test_fuzz_graph_builder(ros_env: dict[str, str], tmp_path: Path) -> None:
             step_pub.publish(step)
             assert peer.spin_until(lambda: any(u.episode_id == "after-fuzz" for u in updates[received:])), \
                 builder.log()  # fmt: skip
-            answer = _call(peer, GetSceneGraph, "csr/get_scene_graph", episode_id="after-fuzz", phase=0)
+            answer = _call(
+                peer, GetSceneGraph, "csr/get_scene_graph", resend=True, episode_id="after-fuzz", phase=0
+            )
             assert answer.success and answer.scene_graph.revision == 1 and len(answer.scene_graph.nodes) == 3
         log = builder.log()
         assert "Traceback" not in log and "refused (" in log, log
@@ -238,7 +240,9 @@ def test_fuzz_graph_builder(ros_env: dict[str, str], tmp_path: Path) -> None:
         # refused on replay, and the frame applied after the fuzz is there.
         again = _start_builder(start, "graph_builder_2", command)
         with ros_peer(ros_env) as peer:
-            answer = _call(peer, GetSceneGraph, "csr/get_scene_graph", episode_id="after-fuzz", phase=0)
+            answer = _call(
+                peer, GetSceneGraph, "csr/get_scene_graph", resend=True, episode_id="after-fuzz", phase=0
+            )
             assert answer.success and answer.scene_graph.revision == 1, again.log()
         assert again.stop() == 0, again.log()
     log = again.log()

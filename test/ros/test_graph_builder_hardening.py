@@ -18,12 +18,19 @@ from test.ros.test_nodes_bad_input import _local_graph, _step
 from test.ros_helpers import RELIABLE, node_command, processes, ros_peer
 
 
-def _call(peer: Any, srv_type: Any, name: str, **fields: Any) -> Any:
+def _call(peer: Any, srv_type: Any, name: str, resend: bool = False, **fields: Any) -> Any:
+    """One service call, answered within 60 s. With resend (read-only services only), the request goes out
+    again every 15 s until one is answered: a server that has just started can be ready to take requests
+    before it has matched the client's response reader, and DDS drops that first response."""
     client = peer.create_client(srv_type, name)
     assert peer.spin_until(client.service_is_ready, timeout=30), f"{name} not offered"
-    future = client.call_async(srv_type.Request(**fields))
-    assert peer.spin_until(future.done, timeout=60), f"{name}: no answer"
-    return future.result()
+    futures = [client.call_async(srv_type.Request(**fields))]
+    for _ in range(4 if resend else 1):
+        if peer.spin_until(lambda: any(f.done() for f in futures), timeout=15 if resend else 60):
+            return next(f for f in futures if f.done()).result()
+        if resend:
+            futures.append(client.call_async(srv_type.Request(**fields)))
+    raise AssertionError(f"{name}: no answer")
 
 
 def _peer_topics(peer: Any) -> tuple[Any, Any, list]:
