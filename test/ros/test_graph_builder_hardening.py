@@ -24,12 +24,12 @@ def _call(peer: Any, srv_type: Any, name: str, resend: bool = False, **fields: A
     before it has matched the client's response reader, and DDS drops that first response."""
     client = peer.create_client(srv_type, name)
     assert peer.spin_until(client.service_is_ready, timeout=30), f"{name} not offered"
-    futures = [client.call_async(srv_type.Request(**fields))]
-    for _ in range(4 if resend else 1):
-        if peer.spin_until(lambda: any(f.done() for f in futures), timeout=15 if resend else 60):
+    sends = 4 if resend else 1
+    futures: list[Any] = []
+    for _ in range(sends):
+        futures.append(client.call_async(srv_type.Request(**fields)))
+        if peer.spin_until(lambda: any(f.done() for f in futures), timeout=60 / sends):
             return next(f for f in futures if f.done()).result()
-        if resend:
-            futures.append(client.call_async(srv_type.Request(**fields)))
     raise AssertionError(f"{name}: no answer")
 
 
