@@ -150,6 +150,21 @@ def test_version_1_graph_files_still_load_without_positions() -> None:
     assert back.num_nodes == 1 and not back.position_valid.any() and back.views == []
 
 
+def test_graph_files_before_the_wide_gate_load_with_its_defaults_and_crafted_gates_are_refused() -> None:
+    g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
+    g.update(frame(0, [A], [(1.0, 2.0, 3.0)]))
+    meta, arrays = g.to_arrays()
+    old = {k: v for k, v in meta["geometry"].items() if not k.startswith("wide_")}
+    back = SceneGraph.from_arrays(dict(meta, geometry=old), arrays)
+    assert back.geometry == replace(GEOMETRY, **{k: getattr(GeometricMatching(), k) for k in
+                                                 ("wide_gate_extent_factor", "wide_match_threshold",
+                                                  "wide_min_extent_m")})  # fmt: skip
+    for crafted in ({"wide_match_threshold": 5.0}, {"wide_min_extent_m": float("nan")},
+                    {"wide_gate_extent_factor": -1.0}):  # fmt: skip
+        with pytest.raises(ValueError, match="wide_"):
+            SceneGraph.from_arrays(dict(meta, geometry={**meta["geometry"], **crafted}), arrays)
+
+
 def test_crafted_grounding_arrays_are_refused() -> None:
     g = SceneGraph(L, LO)
     g.update(frame(0, [A], [(1.0, 2.0, 3.0)]))
