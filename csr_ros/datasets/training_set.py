@@ -495,6 +495,7 @@ class TrainingSet(NpzSet):
         frame_pairs: int,
         max_pairs: int,
         across_configurations: bool = False,
+        per_scene: int = 1,
     ) -> FramePairIndices:
         """`frame_pairs` frame pairs, each with up to `max_pairs` of the positives the two views share, for
         encoders that embed every pair of a frame from one backbone pass (`FramePairIndices`).
@@ -503,14 +504,23 @@ class TrainingSet(NpzSet):
         seen from two points of one trajectory; every shared instance is a node positive (view invariance,
         what within-trajectory matching needs), then ordered edges of shared instances fill the rest, drawn
         at random. Object (True): one instance's room in two configurations, nodes only. The other pairs of
-        the same view are the hardest in-batch negatives. Draws whose views share nothing are redrawn."""
+        the same view are the hardest in-batch negatives. Draws whose views share nothing are redrawn.
+
+        Scene only: `per_scene` > 1 draws that many consecutive frame pairs from one (room, configuration),
+        so the in-batch negatives of a node are mostly the other objects of its room seen from other poses,
+        the look-alikes within-trajectory matching must tell apart (the queue's keys, from other rooms, are
+        told apart by the floor and walls alone); the same object in another frame pair shares its group and
+        is masked, never a negative."""
         if frame_pairs < 1 or max_pairs < 1:
             raise ValueError(f"frame_pairs and max_pairs must be >= 1, got {frame_pairs} and {max_pairs}")
+        if per_scene < 1 or (per_scene > 1 and across_configurations):
+            raise ValueError(f"per_scene must be >= 1, and 1 across configurations; got {per_scene}")
         if (self._objects.num_groups if across_configurations else self.num_node_groups) == 0:
             what = "instance seen in two configurations" if across_configurations else "node group"
             raise ValueError(f"the set has no {what}; frame groups need them")
         qf, kf, slot, rows = [], [], [], []
         attempts = 0
+        scene: int | None = None
         while len(qf) < frame_pairs:
             attempts += 1
             if attempts > 100 * frame_pairs:
@@ -525,7 +535,9 @@ class TrainingSet(NpzSet):
                 blocks = [og.rows[og.row_offsets[b0 + c] : og.row_offsets[b0 + c + 1]] for c in (x, y)]
                 fa, fb = (int(self.box_frame[r[rng.integers(0, r.size)]]) for r in blocks)
             else:
-                entries = self.scene_group(int(rng.integers(0, self.num_node_groups)))
+                if len(qf) % per_scene == 0 or scene is None:
+                    scene = int(rng.integers(0, self.num_node_groups))
+                entries = self.scene_group(scene)
                 x = int(rng.integers(0, len(entries)))
                 y = int(rng.integers(0, len(entries) - 1))
                 y += y >= x

@@ -40,8 +40,11 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import nn
 
+from csr_ros.model.colour_signature import COLOUR_BINS, SIGNATURE_DIM
 from csr_ros.model.encoder import (
     ENCODER_MODELS,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
     BasicBlock,
     ConfigDims,
     EncoderConfig,
@@ -55,6 +58,10 @@ from csr_ros.model.encoder import (
 
 __all__ = [
     "ARCHITECTURE",
+    "COLOUR_ARCHITECTURE",
+    "SharedTrunkColourEncoder",
+    "central_boxes",
+    "colour_bin_map",
     "MASK_GRID",
     "POOL_BINS",
     "SharedTrunkEncoder",
@@ -69,6 +76,12 @@ __all__ = [
 ]
 
 ARCHITECTURE = "shared_resnet18"
+# The same with layer2's map and a colour signature per box (SharedTrunkColourEncoder).
+COLOUR_ARCHITECTURE = "shared_resnet18_colour"
+# Input pixels per cell of the colour variant's map (56 x 56 at 224 px), and the share of each side of a box
+# its colour signature leaves out (as `colour_signatures`).
+COLOUR_STRIDE = 4
+COLOUR_SHRINK = 0.2
 # Bins per side of a box's pooled features (2: the box's quadrants, C * 4 values per box).
 POOL_BINS = 2
 # Side of a box's occupancy map.
@@ -220,13 +233,18 @@ class Trunk(nn.Module):
         self.lateral3 = nn.Conv2d(4 * width, self.out_channels, 1)
         self.lateral4 = nn.Conv2d(8 * width, self.out_channels, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def levels(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(layer2 output, stride 8, 2 * width channels; the fused stride-16 map, out_channels)."""
         x = F.relu(self.bn1(self.conv1(x)), inplace=True)
         x = F.max_pool2d(x, 3, stride=2, padding=1)
-        c3 = self.layer3(self.layer2(self.layer1(x)))
+        c2 = self.layer2(self.layer1(x))
+        c3 = self.layer3(c2)
         c4 = self.layer4(c3)
         up = F.interpolate(self.lateral4(c4), size=c3.shape[-2:], mode="nearest")
-        return F.relu(self.lateral3(c3) + up)
+        return c2, F.relu(self.lateral3(c3) + up)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.levels(x)[1]
 
 
 class SharedTrunkEncoder(ConfigDims, nn.Module):
@@ -244,11 +262,18 @@ class SharedTrunkEncoder(ConfigDims, nn.Module):
             )
         if config.pair_window != 1.0:
             raise ValueError(f"config {config.name!r}: the shared trunk sees the whole frame (pair_window 1)")
+        self._build(config)
+
+    def _build(self, config: EncoderConfig, fine_channels: int = 0, colour_dim: int = 0) -> None:
+        """The layers; a subclass's boxes have `fine_channels` more pooled channels and `colour_dim` more
+        values."""
         self.config = config
         self.trunk = Trunk(config.width)
+        self.fine_channels = fine_channels
         c = self.trunk.out_channels
         pooled = c * POOL_BINS * POOL_BINS
-        box_in = pooled + MASK_GRID * MASK_GRID + BOX_GEOMETRY_DIM
+        box_in = (c + fine_channels) * POOL_BINS * POOL_BINS + colour_dim + MASK_GRID * MASK_GRID
+        box_in += BOX_GEOMETRY_DIM
         f = config.feature_dim
         # The split first layer: f(box i) + g(box j) + h(pair), one bias.
         self.subject = nn.Linear(box_in, f, bias=False)
@@ -260,12 +285,15 @@ class SharedTrunkEncoder(ConfigDims, nn.Module):
 
     def feature_map(self, rgb: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) ImageNet-normalised RGB -> (B, C, S / 16, S / 16) trunk map."""
+        self._check_rgb(rgb)
+        return self.trunk(rgb)
+
+    def _check_rgb(self, rgb: torch.Tensor) -> None:
         s = self.config.image_size
         if rgb.ndim != 4 or rgb.shape[1] != 3 or rgb.shape[2] != s or rgb.shape[3] != s:
             raise ValueError(
                 f"encoder config {self.config.name!r} expects (B, 3, {s}, {s}) RGB, got {tuple(rgb.shape)}"
             )
-        return self.trunk(rgb)
 
     def _box_terms(self, fmap: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         terms = torch.cat([sat_pool(fmap, boxes), occupancy(boxes), box_geometry(boxes)], dim=1)
@@ -275,7 +303,8 @@ class SharedTrunkEncoder(ConfigDims, nn.Module):
         self, fmap: torch.Tensor, boxes: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor
     ) -> torch.Tensor:
         geometry = pair_geometry(boxes, ii, jj)
-        return self.pair(torch.cat([sat_pool(fmap, geometry[:, -4:]), geometry], dim=1))
+        deep = fmap[: self.trunk.out_channels]  # the union box's context: the stride-16 map's channels
+        return self.pair(torch.cat([sat_pool(deep, geometry[:, -4:]), geometry], dim=1))
 
     def embed(self, pre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(features, L2-normalised embeddings), float32, of first-layer pre-activations (`pair_terms`). In
@@ -322,7 +351,7 @@ class SharedTrunkEncoder(ConfigDims, nn.Module):
     def forward_both(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(features, embeddings) of per-pair inputs (B, 5, S, S) (`make_input`): one trunk pass per row."""
         self._check(x)
-        fmaps = self.trunk(x[:, :3])
+        fmaps = self.feature_map(x[:, :3])
         boxes_i, boxes_j = mask_boxes(x[:, 3]).to(x.device), mask_boxes(x[:, 4]).to(x.device)
         pre = []
         zero, one = (
@@ -381,11 +410,13 @@ def random_checkpoint(
     """Write a random-init shared-trunk checkpoint (an ordinary `save_checkpoint` file) to `path`. The BN
     running statistics are set to non-trivial values so eval mode is exercised."""
     from csr_ros.model.checkpoint import save_checkpoint
-    from csr_ros.model.encoder import get_config
+    from csr_ros.model.encoder import build_encoder, get_config
 
     cfg = get_config(config) if isinstance(config, str) else config
     torch.manual_seed(seed)
-    model = SharedTrunkEncoder(cfg)
+    model = build_encoder(cfg)
+    if not isinstance(model, SharedTrunkEncoder):
+        raise ValueError(f"config {cfg.name!r} is not a shared-trunk config")
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, nn.BatchNorm2d | nn.BatchNorm1d):
@@ -396,11 +427,98 @@ def random_checkpoint(
     )
 
 
+# ---------------------------------------------------------------------------------------------------------
+# The shared trunk with fine and colour terms per box
+
+
+def colour_bin_map(rgb: torch.Tensor, stride: int = COLOUR_STRIDE) -> torch.Tensor:
+    """(B, 3, S, S) ImageNet-normalised RGB -> (B, SIGNATURE_DIM, S / stride, S / stride): the share of each
+    stride x stride cell's pixels in each bin of the joint hue x saturation x value histogram of
+    `colour_signature.COLOUR_BINS` (hue-major, as `colour_signatures` orders its bins). Not differentiable
+    (a fixed input of the head)."""
+    b, _, h, w = rgb.shape
+    if h % stride or w % stride:
+        raise ValueError(f"colour_bin_map: a {h} x {w} image is not a whole number of {stride}-pixel cells")
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=rgb.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=rgb.device).view(1, 3, 1, 1)
+    x = (rgb.detach().float() * std + mean).clamp(0, 1)
+    r, g, bl = x[:, 0], x[:, 1], x[:, 2]
+    v, _ = x.max(dim=1)
+    c = v - x.min(dim=1).values
+    sat = torch.where(v > 0, c / v.clamp_min(_EPS), torch.zeros_like(v))
+    safe = c.clamp_min(_EPS)
+    hue = torch.where(
+        v == r, ((g - bl) / safe) % 6, torch.where(v == g, (bl - r) / safe + 2, (r - g) / safe + 4)
+    )
+    hue = torch.where(c > 0, hue / 6, torch.zeros_like(hue))  # [0, 1)
+    hb, sb, vb = COLOUR_BINS
+    code = ((hue * hb).long().clamp(0, hb - 1) * sb + (sat * sb).long().clamp(0, sb - 1)) * vb + (
+        (v * vb).long().clamp(0, vb - 1)
+    )
+    hc, wc = h // stride, w // stride
+    cell = (torch.arange(h, device=rgb.device) // stride)[:, None] * wc + (
+        torch.arange(w, device=rgb.device) // stride
+    )[None, :]
+    frame = torch.arange(b, device=rgb.device)[:, None, None]
+    index = (frame * SIGNATURE_DIM + code) * (hc * wc) + cell[None]
+    counts = torch.bincount(index.reshape(-1), minlength=b * SIGNATURE_DIM * hc * wc)
+    return counts.reshape(b, SIGNATURE_DIM, hc, wc).float() / float(stride * stride)
+
+
+def central_boxes(boxes: torch.Tensor, shrink: float = COLOUR_SHRINK) -> torch.Tensor:
+    """(n, 4) unit-square boxes with `shrink` of each side left out (less of the surface behind)."""
+    wh = boxes[:, 2:] - boxes[:, :2]
+    return torch.cat([boxes[:, :2] + shrink * wh, boxes[:, 2:] - shrink * wh], dim=1)
+
+
+class SharedTrunkColourEncoder(SharedTrunkEncoder):
+    """The shared trunk with two more per-box terms (issue 22): layer2's finer map (stride 8) pooled beside
+    the fused stride-16 map, and the colour signature of the box's centre from a stride-4 colour-bin map.
+
+    The stride-16 map sees far around a box (its context dominated the first trained encoders' node
+    features, docs/encoders.md); layer2 sees less of it, and the colour signature nothing but the box. The
+    colour signature (a fixed input, as `colour_signatures` but from the 224-px image the trunk sees) is the
+    cue a plain histogram tracks with; the learned head weighs it against the rest. One map holds all
+    three at stride 4: the two learned maps upsampled (nearest: the same piecewise-constant function, so
+    the summed-area pooling gives the same averages), then the colour bins."""
+
+    def __init__(self, config: EncoderConfig) -> None:
+        if config.architecture != COLOUR_ARCHITECTURE:
+            raise ValueError(
+                f"config {config.name!r}: architecture {config.architecture!r}, need {COLOUR_ARCHITECTURE}"
+            )
+        if config.image_size % 16:
+            raise ValueError(f"config {config.name!r}: image_size must be a multiple of 16 (the colour map)")
+        nn.Module.__init__(self)
+        self._build(config, fine_channels=2 * config.width, colour_dim=SIGNATURE_DIM)
+
+    def feature_map(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) ImageNet-normalised RGB -> (B, C + 2 * width + SIGNATURE_DIM, S / 4, S / 4)."""
+        self._check_rgb(rgb)
+        c2, deep = self.trunk.levels(rgb)
+        size = (rgb.shape[2] // COLOUR_STRIDE, rgb.shape[3] // COLOUR_STRIDE)
+        colour = colour_bin_map(rgb).to(deep.dtype)
+        up = [F.interpolate(m, size=size, mode="nearest") for m in (deep, c2)]
+        return torch.cat([*up, colour], dim=1)
+
+    def _box_terms(self, fmap: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        learned = self.trunk.out_channels + self.fine_channels
+        colour = sat_pool(fmap[learned:], central_boxes(boxes), bins=1).clamp_min(0).sqrt()
+        colour = F.normalize(colour, dim=1)
+        terms = torch.cat(
+            [sat_pool(fmap[:learned], boxes), colour, occupancy(boxes), box_geometry(boxes)], dim=1
+        )
+        return self.subject(terms), self.object(terms)
+
+
 ENCODER_MODELS[ARCHITECTURE] = SharedTrunkEncoder
+ENCODER_MODELS[COLOUR_ARCHITECTURE] = SharedTrunkColourEncoder
 
 # The shared-trunk encoder at 224 px with a width-32 trunk (issue 22; docs/encoders.md); "shared_tiny" is for
 # tests.
 register_config(EncoderConfig("shared32", image_size=224, width=32, architecture=ARCHITECTURE))
+# The same with layer2's map and a colour signature per box; "shared_tiny_colour" for tests.
+register_config(EncoderConfig("shared32c", image_size=224, width=32, architecture=COLOUR_ARCHITECTURE))
 register_config(
     EncoderConfig(
         "shared_tiny",
@@ -410,5 +528,16 @@ register_config(
         head_hidden=16,
         embedding_dim=24,
         architecture=ARCHITECTURE,
+    )
+)
+register_config(
+    EncoderConfig(
+        "shared_tiny_colour",
+        image_size=32,
+        width=8,
+        feature_dim=32,
+        head_hidden=16,
+        embedding_dim=24,
+        architecture=COLOUR_ARCHITECTURE,
     )
 )

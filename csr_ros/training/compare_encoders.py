@@ -11,6 +11,10 @@ calibrated, so the table gives the ARI at the best single threshold over all the
 an upper bound, for every encoder alike) and at the shipped 0.65. `eval_representation` builds its
 random-init baseline as a per-pair CSREncoder, so it cannot score a shared-trunk config; this tool builds
 every model with `build_encoder`.
+
+The tracking table also scores the issue's bar (issue 22): the boxes' HSV colour signatures
+(`csr_ros.model.colour_signature`, the square roots of a 12 x 4 x 4 histogram of each box's centre, whose
+cosine is the Bhattacharyya coefficient) as the node features, with no learning at all.
 """
 
 from __future__ import annotations
@@ -27,7 +31,10 @@ from typing import Any
 import numpy as np
 import torch
 
-TRACKING_GRID = (0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99)
+COLOUR_BASELINE = "colour histogram (no learning)"
+TRACKING_GRID = (
+    0.1, 0.2, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99
+)  # fmt: skip
 
 
 def _models(checkpoints: Sequence[Path], random_configs: Sequence[str], seed: int) -> list[tuple[str, Any]]:
@@ -64,15 +71,25 @@ def _summary(sequences: list[list[float]]) -> dict[str, Any]:
     }
 
 
+def _colour_nodes(frame: Any) -> Any:
+    """The frame with its boxes' colour signatures as node features (every edge one constant unit vector:
+    tracking reads the nodes)."""
+    edges = np.zeros((*frame.features.edge_features.shape[:-1], frame.colour.shape[1]), np.float32)
+    edges[..., 0] = 1.0
+    return replace(frame, features=replace(frame.features, node_features=frame.colour, edge_features=edges))
+
+
 def tracking_aris(
     models: Sequence[tuple[str, Any, Any]],
     seeds: Sequence[int],
     steps: int,
     log: Any = print,
     on_sequence: Any = None,
+    colour_baseline: bool = True,
 ) -> dict[str, dict[str, Any]]:
     """Per model: ARI per threshold of TRACKING_GRID, per (episode, phase) sequence, and its summary;
-    `on_sequence(results so far)` after each sequence (a long run keeps what it has)."""
+    `on_sequence(results so far)` after each sequence (a long run keeps what it has). With
+    `colour_baseline`, the boxes' colour signatures as node features are one more row (COLOUR_BASELINE)."""
     from csr_ros.core.types import Phase
     from csr_ros.eval.rearrangement import EpisodeRunner, build_phase, phase_ari
     from csr_ros.model.checkpoint import shipped_checkpoint
@@ -86,7 +103,21 @@ def tracking_aris(
     object_path = shipped_checkpoint("object")  # unused by tracking (node features), needed by FrameEncoder
     for name, model, _ in models:
         runner.encoders[name] = FrameEncoder(model, object_path, bf16=False)
-    sequences: dict[str, list[list[float]]] = {name: [] for name, _, _ in models}
+    if colour_baseline and not models:  # the baseline alone: boxes through the cheapest encoder
+        from csr_ros.model.encoder import build_encoder, get_config
+
+        runner.encoders["boxes"] = FrameEncoder(build_encoder(get_config("shared_tiny")).eval(), object_path)
+    names = [name for name, _, _ in models] + ([COLOUR_BASELINE] if colour_baseline else [])
+    sequences: dict[str, list[list[float]]] = {name: [] for name in names}
+
+    def score(name: str, obs: Any, frames: Any, phase: Any, line: list[str]) -> None:
+        aris = [
+            phase_ari(build_phase(phase, obs, frames, replace(mapping, match_threshold=t), False))
+            for t in TRACKING_GRID
+        ]
+        sequences[name].append(aris)
+        line.append(f"{name}: oracle {np.nanmax(aris):.3f}, at 0.65 {aris[TRACKING_GRID.index(0.65)]:.3f}")
+
     try:
         for seed in seeds:
             episode = make_episode(seed)
@@ -94,15 +125,15 @@ def tracking_aris(
                 t0 = time.perf_counter()
                 obs = simulate_phase(runner.env, episode, phase, "coverage", steps, False)[0]
                 line = [f"[compare] room {seed} {phase.name.lower()} ({len(obs)} frames)"]
+                frames = []
                 for name, _, _ in models:
                     frames = runner._encode(obs, "gt", name)
-                    aris = [
-                        phase_ari(build_phase(phase, obs, frames, replace(mapping, match_threshold=t), False))
-                        for t in TRACKING_GRID
-                    ]
-                    sequences[name].append(aris)
-                    at = aris[TRACKING_GRID.index(0.65)]
-                    line.append(f"{name}: oracle {np.nanmax(aris):.3f}, at 0.65 {at:.3f}")
+                    score(name, obs, frames, phase, line)
+                if colour_baseline:
+                    if not frames:
+                        frames = runner._encode(obs, "gt", "boxes")
+                    as_nodes = [_colour_nodes(f) for f in frames]
+                    score(COLOUR_BASELINE, obs, as_nodes, phase, line)
                 log(", ".join(line) + f" ({time.perf_counter() - t0:.0f} s)")
                 if on_sequence is not None:
                     on_sequence({name: _summary(v) for name, v in sequences.items()})
@@ -125,6 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--tracking-seeds", type=int, nargs="*", default=[], help="val episode seeds")
     p.add_argument("--steps", type=int, default=150, help="trajectory steps per phase (csr_eval: 150)")
     p.add_argument("--seed", type=int, default=0, help="random-init seed")
+    p.add_argument(
+        "--no-colour-baseline", action="store_true", help="leave the colour-histogram tracking row out"
+    )
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -156,13 +190,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def keep(partial: dict[str, dict[str, Any]]) -> None:
         for name, r in partial.items():
-            report[name]["tracking"] = r
+            report.setdefault(name, {"config": None})["tracking"] = r
         write()
 
     if args.tracking_seeds:
         say = lambda s: print(s, flush=True)  # noqa: E731
-        for name, r in tracking_aris(models, args.tracking_seeds, args.steps, say, keep).items():
-            report[name]["tracking"] = r
+        tracked = tracking_aris(
+            models, args.tracking_seeds, args.steps, say, keep, not args.no_colour_baseline
+        )
+        for name, r in tracked.items():
+            report.setdefault(name, {"config": None})["tracking"] = r
             print(
                 f"[compare] tracking ARI {name}: {r['ari_best_threshold']:.3f} at the best single threshold "
                 f"{r['best_threshold']:g}, {r['ari_at_0_65']:.3f} at 0.65, per-sequence oracle "

@@ -113,6 +113,9 @@ class TrainConfig:
     # hard-negative triplets; batch_size only has to exceed hard_negatives_per_batch. What a shared-trunk
     # encoder trains on: one trunk pass per frame.
     pairs_per_frame: int = 0
+    # Frame-grouped scene batches: this many consecutive frame pairs from one (room, configuration), so a
+    # node's in-batch negatives are its room's other objects (TrainingSet.sample_frame_groups' per_scene).
+    frame_pairs_per_scene: int = 1
     # Start from the weights of an encoder checkpoint of the same network ("" = random init; its input size
     # may differ), e.g. the object encoder from the scene encoder: it begins with features that already tell
     # objects apart.
@@ -142,6 +145,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.pairs_per_frame < 0 or (self.pairs_per_frame and self.frame_pairs_per_batch < 1):
             raise ValueError("pairs_per_frame needs frame_pairs_per_batch >= 1 (and must be >= 0)")
+        if isinstance(self.frame_pairs_per_scene, bool) or not isinstance(self.frame_pairs_per_scene, int):
+            raise ValueError(f"frame_pairs_per_scene must be an integer, got {self.frame_pairs_per_scene!r}")
+        if self.frame_pairs_per_scene < 1 or (self.frame_pairs_per_scene > 1 and self.kind != "scene"):
+            raise ValueError("frame_pairs_per_scene must be >= 1, and 1 for the object encoder")
         if self.hard_negatives_per_batch < 0 or self.hard_negatives_per_batch > self.batch_size:
             raise ValueError(
                 f"hard_negatives_per_batch must be in [0, batch_size], got {self.hard_negatives_per_batch}"

@@ -81,14 +81,18 @@ def make_sampler(  # noqa: ANN201 - a PairSampler
     rooms_per_batch: int = 0,
     frame_pairs_per_batch: int = 0,
     pairs_per_frame: int = 0,
+    frame_pairs_per_scene: int = 1,
 ):
     """The positive-pair sampler of a training set for the scene or the object encoder; with
-    pairs_per_frame > 0 frame-grouped (FrameBatch: frame_pairs_per_batch frame pairs, its batch argument
-    unused)."""
+    pairs_per_frame > 0 frame-grouped (FrameBatch: frame_pairs_per_batch frame pairs, frame_pairs_per_scene
+    of them at a time from one room and configuration; its batch argument unused)."""
     if pairs_per_frame > 0:
         across = kind == "object"
         return lambda rng, batch: _frame_batch(
-            data, data.sample_frame_groups(rng, frame_pairs_per_batch, pairs_per_frame, across)
+            data,
+            data.sample_frame_groups(
+                rng, frame_pairs_per_batch, pairs_per_frame, across, frame_pairs_per_scene
+            ),
         )
     if frame_pairs_per_batch > 0:
         across = kind == "object"
@@ -268,7 +272,12 @@ def _run(args: argparse.Namespace, config: TrainConfig, ranks: Ranks) -> int:
         say(f"[train_encoder] error: {exc}", file=sys.stderr)
         return 1
     sampler = make_sampler(
-        data, config.kind, config.rooms_per_batch, config.frame_pairs_per_batch, config.pairs_per_frame
+        data,
+        config.kind,
+        config.rooms_per_batch,
+        config.frame_pairs_per_batch,
+        config.pairs_per_frame,
+        config.frame_pairs_per_scene,
     )
     if config.hard_negatives_per_batch:
         try:

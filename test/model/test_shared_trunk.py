@@ -12,10 +12,22 @@ import torch
 from csr_ros.core.local_graph import edge_pairs
 from csr_ros.eval import bench_encoder
 from csr_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from csr_ros.model.encoder import CSREncoder, box_masks, build_encoder, get_config, make_input
+from csr_ros.model.colour_signature import colour_signatures
+from csr_ros.model.encoder import (
+    CSREncoder,
+    EncoderConfig,
+    box_masks,
+    build_encoder,
+    get_config,
+    make_input,
+)
 from csr_ros.model.inference import FrameEncoder
 from csr_ros.model.shared_trunk import (
+    COLOUR_ARCHITECTURE,
+    SharedTrunkColourEncoder,
     SharedTrunkEncoder,
+    central_boxes,
+    colour_bin_map,
     frame_inputs,
     mask_boxes,
     quantised_boxes,
@@ -24,11 +36,13 @@ from csr_ros.model.shared_trunk import (
 )
 
 TINY = get_config("shared_tiny")
+# Both shared-trunk architectures, at the same sizes: the plain trunk and the one with fine and colour terms.
+TINY_CONFIGS = ("shared_tiny", "shared_tiny_colour")
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return random_checkpoint(tmp_path_factory.mktemp("shared") / "shared.pt")
+@pytest.fixture(scope="module", params=TINY_CONFIGS)
+def checkpoint(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return random_checkpoint(tmp_path_factory.mktemp("shared") / f"{request.param}.pt", request.param)
 
 
 @pytest.fixture(scope="module")
@@ -120,9 +134,12 @@ def test_the_per_pair_input_path_agrees_with_the_frame_path(encoder: FrameEncode
 
 def test_checkpoint_round_trip_weights_only(checkpoint: Path, tmp_path: Path) -> None:
     raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    assert raw["config"] == TINY.to_dict()
+    assert raw["config"] == get_config(checkpoint.stem).to_dict()
     model, config, extra = load_checkpoint(checkpoint)
-    assert isinstance(model, SharedTrunkEncoder) and config == TINY and not model.training
+    assert isinstance(model, SharedTrunkEncoder) and config == get_config(checkpoint.stem)
+    assert not model.training
+    colour = config.architecture == COLOUR_ARCHITECTURE
+    assert isinstance(model, SharedTrunkColourEncoder) == colour
     assert "random init" in extra["note"]
     copy = save_checkpoint(tmp_path / "copy.pt", model, config, extra)
     again, _, _ = load_checkpoint(copy)
@@ -132,6 +149,31 @@ def test_checkpoint_round_trip_weights_only(checkpoint: Path, tmp_path: Path) ->
     torch.save({**raw, "config": get_config("tiny").to_dict()}, tmp_path / "mismatch.pt")
     with pytest.raises(CheckpointError, match="do not match"):
         load_checkpoint(tmp_path / "mismatch.pt")
+
+
+def test_the_colour_terms_are_the_colour_signatures_of_the_box_centres() -> None:
+    """The colour variant's per-box colour term: the colour-bin map pooled over a box's centre is the
+    colour signature `colour_signatures` gives the same image (the image the trunk sees) and box."""
+    image = np.zeros((64, 64, 3), np.uint8)
+    image[:32] = (200, 30, 30)
+    image[32:] = (20, 180, 40)
+    image[:, 40:] = (30, 30, 220)
+    image[0:8, 0:8] = (250, 250, 250)  # a white patch in the first box's border: not in its centre
+    rgb, _ = frame_inputs(image, np.zeros((0, 4)), 64)
+    bins = colour_bin_map(rgb)
+    assert bins.shape == (1, 192, 16, 16)
+    torch.testing.assert_close(bins.sum(dim=1), torch.ones(1, 16, 16))
+    # Box centres on whole pixels and cells (4 pixels here), where both pool the same pixels.
+    boxes = np.array([[0, 0, 40, 20], [0, 40, 40, 60], [20, 0, 60, 60]], np.float32)
+    ours = sat_pool(bins[0], central_boxes(torch.from_numpy(boxes / 64)), bins=1).clamp_min(0).sqrt()
+    ours = torch.nn.functional.normalize(ours, dim=1).numpy()
+    theirs = colour_signatures(image, boxes)
+    np.testing.assert_allclose(ours, theirs, atol=1e-5)
+    assert ours[2] @ ours[0] < 0.9  # the third box straddles three colours
+    with pytest.raises(ValueError, match="cells"):
+        colour_bin_map(torch.zeros(1, 3, 30, 30))
+    with pytest.raises(ValueError, match="multiple of 16"):
+        build_encoder(EncoderConfig("odd", image_size=40, width=8, architecture=COLOUR_ARCHITECTURE))
 
 
 def test_sat_pool_gives_exact_bin_averages() -> None:

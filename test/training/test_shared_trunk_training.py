@@ -12,9 +12,9 @@ import yaml
 
 from csr_ros.datasets.training_set import TrainingSet
 from csr_ros.model.checkpoint import load_checkpoint
-from csr_ros.model.encoder import EncoderConfig, register_config
+from csr_ros.model.encoder import EncoderConfig, get_config, register_config
 from csr_ros.model.inference import FrameEncoder
-from csr_ros.model.shared_trunk import ARCHITECTURE, SharedTrunkEncoder, frame_inputs
+from csr_ros.model.shared_trunk import ARCHITECTURE, COLOUR_ARCHITECTURE, SharedTrunkEncoder, frame_inputs
 from csr_ros.training.moco import EDGE, NODE, FrameBatch, MocoTrainer, TrainConfig
 from csr_ros.training.train_encoder import load_train_config, main, make_sampler
 from test.training.test_moco import config as moco_config
@@ -32,6 +32,18 @@ TOY = register_config(
         head_hidden=16,
         embedding_dim=24,
         architecture=ARCHITECTURE,
+    ),
+    overwrite=True,
+)
+TOY_COLOUR = register_config(
+    EncoderConfig(
+        "shared_toy64_colour",
+        image_size=64,
+        width=8,
+        feature_dim=32,
+        head_hidden=16,
+        embedding_dim=24,
+        architecture=COLOUR_ARCHITECTURE,
     ),
     overwrite=True,
 )
@@ -100,6 +112,29 @@ def test_frame_groups_are_two_views_of_the_objects_they_share(files: tuple[Path,
         data.sample_frame_groups(np.random.default_rng(0), 0, 6)
 
 
+def test_frame_groups_per_scene_draw_consecutive_frame_pairs_from_one_room(files: tuple[Path, Path]) -> None:
+    data = TrainingSet.load(files[0])
+    fp = data.sample_frame_groups(np.random.default_rng(3), 6, 6, per_scene=3)
+    scene = [(int(data.frame_room[f]), int(data.frame_configuration[f])) for f in fp.query_frames]
+    assert scene[0] == scene[1] == scene[2] and scene[3] == scene[4] == scene[5]
+    assert len({(int(a), int(b)) for a, b in zip(fp.query_frames, fp.key_frames, strict=True)}) > 1
+    # The same object seen in two frame pairs of the scene has one group (masked, never a negative).
+    first = fp.slot < 3
+    pair = data.box_instance[fp.query_box_i[first]] * 4096 + data.box_instance[fp.query_box_j[first]]
+    groups = fp.group[first]
+    assert all(len(set(groups[pair == v].tolist())) == 1 for v in pair)
+    assert len(set(groups.tolist())) == len(set(pair.tolist())) < len(pair)  # repeats across frame pairs
+    drawn = sum(len(data.sample_frame_groups(np.random.default_rng(s), 6, 6, per_scene=3)) for s in range(5))
+    rooms = {int(data.frame_room[f]) for s in range(20)
+             for f in data.sample_frame_groups(np.random.default_rng(s), 2, 6).query_frames}  # fmt: skip
+    assert drawn > 0 and len(rooms) > 1  # per_scene 1 still mixes rooms
+    for bad in ({"per_scene": 0}, {"per_scene": 2, "across_configurations": True}):
+        with pytest.raises(ValueError, match="per_scene"):
+            data.sample_frame_groups(np.random.default_rng(0), 4, 6, **bad)
+    with pytest.raises(ValueError, match="frame_pairs_per_scene"):
+        TrainConfig(encoder=TOY.name, kind="object", frame_pairs_per_scene=2)
+
+
 def test_shared_trunk_training_lowers_the_loss_on_a_toy_task() -> None:
     trainer = MocoTrainer(config(steps=120), lambda rng, batch: toy_frames(rng), log=lambda s: None)
     assert trainer.shared and isinstance(trainer.query, SharedTrunkEncoder)
@@ -114,10 +149,14 @@ def test_shared_trunk_training_lowers_the_loss_on_a_toy_task() -> None:
     assert after < before - 0.5 and accuracy > 0.7
 
 
-def test_training_embeds_pairs_as_the_frame_encoder_does(tmp_path: Path) -> None:
+@pytest.mark.parametrize("encoder", [TOY.name, TOY_COLOUR.name])
+def test_training_embeds_pairs_as_the_frame_encoder_does(tmp_path: Path, encoder: str) -> None:
     """The trainer's one-pass-per-frame pair embeddings (eval mode, no augmentation) equal what inference
-    (FrameEncoder, from the exported checkpoint) gives the same frame and boxes."""
-    trainer = MocoTrainer(config(steps=3), lambda rng, batch: toy_frames(rng), log=lambda s: None)
+    (FrameEncoder, from the exported checkpoint) gives the same frame and boxes, for both shared-trunk
+    architectures."""
+    trainer = MocoTrainer(
+        config(steps=3, encoder=encoder), lambda rng, batch: toy_frames(rng), log=lambda s: None
+    )
     trainer.train()
     trainer.query.eval()
     batch = toy_frames(np.random.default_rng(5), 2)
@@ -238,6 +277,7 @@ def test_the_shared_trunk_training_configs_parse() -> None:
     assert {"object", "scene"} <= {p.stem for p in found}
     for path in found:
         c = load_train_config(path, {})
-        assert c.encoder == "shared32" and c.pairs_per_frame > 0 and c.frame_pairs_per_batch > 0, path.name
-        assert c.in_batch_negatives and "Not shipped" in path.read_text(encoding="utf-8"), path.name
+        shared = get_config(c.encoder).architecture in (ARCHITECTURE, COLOUR_ARCHITECTURE)
+        assert shared and c.pairs_per_frame > 0 and c.frame_pairs_per_batch > 0, path.name
+        assert c.in_batch_negatives, path.name
     assert load_train_config(found[0].parent / "scene.yaml", {}).hard_negatives_per_batch > 0
