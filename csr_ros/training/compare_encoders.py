@@ -71,6 +71,16 @@ def _summary(sequences: list[list[float]]) -> dict[str, Any]:
     }
 
 
+def _fused_nodes(frame: Any, weight: float) -> Any:
+    """The frame with its node features fused with its boxes' colour signatures (`fuse_colour`)."""
+    from csr_ros.model.colour_signature import fuse_colour
+
+    f = frame.features
+    nodes = fuse_colour(f.node_features, frame.colour, weight)
+    edges = np.concatenate([f.edge_features, np.zeros((len(f.edge_features), frame.colour.shape[1]))], 1)
+    return replace(frame, features=replace(f, node_features=nodes, edge_features=edges.astype(np.float32)))
+
+
 def _colour_nodes(frame: Any) -> Any:
     """The frame with its boxes' colour signatures as node features (every edge one constant unit vector:
     tracking reads the nodes)."""
@@ -86,10 +96,13 @@ def tracking_aris(
     log: Any = print,
     on_sequence: Any = None,
     colour_baseline: bool = True,
+    fuse_weights: Sequence[float] = (),
 ) -> dict[str, dict[str, Any]]:
     """Per model: ARI per threshold of TRACKING_GRID, per (episode, phase) sequence, and its summary;
     `on_sequence(results so far)` after each sequence (a long run keeps what it has). With
-    `colour_baseline`, the boxes' colour signatures as node features are one more row (COLOUR_BASELINE)."""
+    `colour_baseline`, the boxes' colour signatures as node features are one more row (COLOUR_BASELINE);
+    each of `fuse_weights` adds a row per model, its node features fused with the colour signatures at that
+    weight (`fuse_colour`)."""
     from csr_ros.core.types import Phase
     from csr_ros.eval.rearrangement import EpisodeRunner, build_phase, phase_ari
     from csr_ros.model.checkpoint import shipped_checkpoint
@@ -108,6 +121,7 @@ def tracking_aris(
 
         runner.encoders["boxes"] = FrameEncoder(build_encoder(get_config("shared_tiny")).eval(), object_path)
     names = [name for name, _, _ in models] + ([COLOUR_BASELINE] if colour_baseline else [])
+    names += [f"{name} + colour {w:g}" for name, _, _ in models for w in fuse_weights]
     sequences: dict[str, list[list[float]]] = {name: [] for name in names}
 
     def score(name: str, obs: Any, frames: Any, phase: Any, line: list[str]) -> None:
@@ -129,6 +143,9 @@ def tracking_aris(
                 for name, _, _ in models:
                     frames = runner._encode(obs, "gt", name)
                     score(name, obs, frames, phase, line)
+                    for w in fuse_weights:
+                        fused = [_fused_nodes(f, w) for f in frames]
+                        score(f"{name} + colour {w:g}", obs, fused, phase, line)
                 if colour_baseline:
                     if not frames:
                         frames = runner._encode(obs, "gt", "boxes")
@@ -158,6 +175,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="random-init seed")
     p.add_argument(
         "--no-colour-baseline", action="store_true", help="leave the colour-histogram tracking row out"
+    )
+    p.add_argument(
+        "--fuse-colour",
+        type=float,
+        nargs="*",
+        default=[],
+        help="also score each model's node features fused with the colour signatures at these weights",
     )
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
@@ -196,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.tracking_seeds:
         say = lambda s: print(s, flush=True)  # noqa: E731
         tracked = tracking_aris(
-            models, args.tracking_seeds, args.steps, say, keep, not args.no_colour_baseline
+            models, args.tracking_seeds, args.steps, say, keep, not args.no_colour_baseline, args.fuse_colour
         )
         for name, r in tracked.items():
             report.setdefault(name, {"config": None})["tracking"] = r
