@@ -122,7 +122,10 @@ class FrameEncoder:
 
     colour_weight w > 0 appends each box's colour signature to its object feature, weighted
     (`csr_ros.model.colour_signature`: an object cosine becomes (1 - w) cos(learned) + w cos(colour));
-    0 leaves the object encoder's features as they are (the paper's).
+    0 leaves the object encoder's features as they are (the paper's). node_colour_weight does the same for
+    the node features (scene encoder), which M_CSR matches within a trajectory; the edge features get as many
+    zero columns (their cosines unchanged: a local graph's nodes and edges have one width). 0 by default:
+    the paper's node features.
     """
 
     def __init__(
@@ -134,9 +137,12 @@ class FrameEncoder:
         bf16: bool | str = False,
         channels_last: bool | None = None,
         colour_weight: float = 0.0,
+        node_colour_weight: float = 0.0,
     ) -> None:
-        fuse_colour(np.zeros((0, 1), np.float32), np.zeros((0, SIGNATURE_DIM), np.float32), colour_weight)
+        for w in (colour_weight, node_colour_weight):  # the checks of fuse_colour, before anything loads
+            fuse_colour(np.zeros((0, 1), np.float32), np.zeros((0, SIGNATURE_DIM), np.float32), w)
         self.colour_weight = float(colour_weight)
+        self.node_colour_weight = float(node_colour_weight)
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
         self.device = torch.device(device)
@@ -151,7 +157,7 @@ class FrameEncoder:
 
     @property
     def feature_dim(self) -> int:
-        return self.scene_config.embedding_dim
+        return self.scene_config.embedding_dim + (SIGNATURE_DIM if self.node_colour_weight > 0 else 0)
 
     @property
     def object_feature_dim(self) -> int:
@@ -244,9 +250,23 @@ class FrameEncoder:
         pairs = edge_pairs(n)
         nodes = scene[diag * n + diag]
         edges = scene[pairs[:, 0] * n + pairs[:, 1]]
-        if self.colour_weight > 0:
-            objects = fuse_colour(objects, colour_signatures(image, clipped), self.colour_weight)
+        if self.colour_weight > 0 or self.node_colour_weight > 0:
+            colour = colour_signatures(image, clipped)
+            if self.colour_weight > 0:
+                objects = fuse_colour(objects, colour, self.colour_weight)
+            if self.node_colour_weight > 0:
+                nodes, edges = fuse_node_colour(nodes, edges, colour, self.node_colour_weight)
         return FrameFeatures(nodes, edges, objects, clipped)
+
+
+def fuse_node_colour(
+    nodes: np.ndarray, edges: np.ndarray, colour: np.ndarray, weight: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(nodes fused with the boxes' colour signatures at `weight` (`fuse_colour`), edges with as many zero
+    columns: their cosines unchanged, the width of the nodes)."""
+    fused = fuse_colour(nodes, colour, weight)
+    pad = np.zeros((len(edges), fused.shape[1] - edges.shape[1]), np.float32)
+    return fused, np.concatenate([edges, pad], axis=1).astype(np.float32, copy=False)
 
 
 def to_local_graph(

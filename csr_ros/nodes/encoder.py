@@ -57,6 +57,9 @@ class Encoder(Node):
         colour = float(declare(self, "colour_weight", DEFAULT_COLOUR_WEIGHT, "weight in [0, 1) of each box's "
                                "colour signature in its object feature (0: the object encoder's alone, the "
                                "paper's)"))  # fmt: skip
+        node_colour = float(declare(self, "node_colour_weight", 0.0, "weight in [0, 1) of each box's "
+                                    "colour signature in its node feature, which the graph builder matches "
+                                    "(0: the scene encoder's alone, the paper's)"))  # fmt: skip
         threads = int(declare(self, "threads", 0, "torch CPU threads (0: torch's default)"))
         self.queue_size = int(declare(self, "queue_size", 8, "frames waiting for the encoder; beyond, "
                                       "the oldest is dropped"))  # fmt: skip
@@ -72,7 +75,13 @@ class Encoder(Node):
         # Emulated bf16 (AVX2-only CPUs) is several times slower than fp32: true means "where it is fast".
         precision = AUTO if bf16 else False
         self.encoder = FrameEncoder(
-            scene_path, object_path, device=device, batch_size=batch, bf16=precision, colour_weight=colour
+            scene_path,
+            object_path,
+            device=device,
+            batch_size=batch,
+            bf16=precision,
+            colour_weight=colour,
+            node_colour_weight=node_colour,
         )
         for model in (self.encoder.scene_model, self.encoder.object_model):
             model.register_forward_pre_hook(self._stop_check)

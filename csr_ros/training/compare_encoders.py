@@ -72,13 +72,13 @@ def _summary(sequences: list[list[float]]) -> dict[str, Any]:
 
 
 def _fused_nodes(frame: Any, weight: float) -> Any:
-    """The frame with its node features fused with its boxes' colour signatures (`fuse_colour`)."""
-    from csr_ros.model.colour_signature import fuse_colour
+    """The frame with its node features fused with its boxes' colour signatures, as
+    FrameEncoder(node_colour_weight=weight) gives them."""
+    from csr_ros.model.inference import fuse_node_colour
 
     f = frame.features
-    nodes = fuse_colour(f.node_features, frame.colour, weight)
-    edges = np.concatenate([f.edge_features, np.zeros((len(f.edge_features), frame.colour.shape[1]))], 1)
-    return replace(frame, features=replace(f, node_features=nodes, edge_features=edges.astype(np.float32)))
+    nodes, edges = fuse_node_colour(f.node_features, f.edge_features, frame.colour, weight)
+    return replace(frame, features=replace(f, node_features=nodes, edge_features=edges))
 
 
 def _colour_nodes(frame: Any) -> Any:

@@ -120,3 +120,35 @@ def test_frame_encoder_appends_the_signature() -> None:
     assert encoder.encode_frame(image, np.zeros((0, 4))).object_features.shape == (0, d + SIGNATURE_DIM)
     with pytest.raises(ValueError, match="colour weight"):
         FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), colour_weight=1.5)
+
+
+def test_frame_encoder_can_append_the_signature_to_the_node_features() -> None:
+    """FrameEncoder(node_colour_weight=w): node rows [sqrt(1-w) f, sqrt(w) s], edges with zero columns (the
+    same cosines, the nodes' width), objects as before; 0 (the default) is the paper's node features."""
+    import copy
+
+    import torch
+
+    from csr_ros.core.local_graph import LocalGraph
+    from csr_ros.model.encoder import CSREncoder, get_config
+    from csr_ros.model.inference import FrameEncoder, to_local_graph
+
+    torch.manual_seed(0)
+    tiny = get_config("tiny")
+    scene, objects = CSREncoder(tiny), CSREncoder(tiny)
+    d = tiny.embedding_dim
+    image, boxes = _scene()
+    plain = FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects)).encode_frame(image, boxes)
+    encoder = FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), node_colour_weight=0.5)
+    assert encoder.feature_dim == d + SIGNATURE_DIM and encoder.object_feature_dim == d
+    fused = encoder.encode_frame(image, boxes)
+    expected = fuse_colour(plain.node_features, colour_signatures(image, plain.boxes), 0.5)
+    np.testing.assert_allclose(fused.node_features, expected, atol=1e-6)
+    np.testing.assert_array_equal(fused.edge_features[:, :d], plain.edge_features)
+    assert not fused.edge_features[:, d:].any()
+    np.testing.assert_array_equal(fused.object_features, plain.object_features)
+    assert isinstance(to_local_graph(fused, 0), LocalGraph)
+    empty = encoder.encode_frame(image, np.zeros((0, 4)))
+    assert empty.node_features.shape == empty.edge_features.shape == (0, d + SIGNATURE_DIM)
+    with pytest.raises(ValueError, match="colour weight"):
+        FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), node_colour_weight=-0.1)

@@ -255,5 +255,8 @@ def test_a_colour_weight_out_of_range_stops_the_encoder_with_its_name(
 ) -> None:
     with processes(ros_env, tmp_path) as start:
         proc = start("encoder", node_command("encoder", "colour_weight:=1.5"))
+        nodes = start("encoder_nodes", node_command("encoder", "node_colour_weight:=1.0"))
         assert proc.wait(timeout=120) == 2, proc.log()
+        assert nodes.wait(timeout=120) == 2, nodes.log()
     assert "colour weight must be in [0, 1), got 1.5" in proc.log() and "Traceback" not in proc.log()
+    assert "colour weight must be in [0, 1), got 1.0" in nodes.log() and "Traceback" not in nodes.log()
