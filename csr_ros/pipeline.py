@@ -133,12 +133,15 @@ def load_pipeline_configs(path: str | None = None) -> tuple[DetectionConfig, Map
     )
 
 
-def load_colour_weight(path: str | None = None) -> float:
-    """The encoder node's colour_weight in a params file (default: config/csr.yaml), else its default: what
-    an in-process FrameEncoder takes to give the node's object features."""
-    value = load_node_params("encoder", path).get("colour_weight", DEFAULT_COLOUR_WEIGHT)
+def load_colour_weight(path: str | None = None, name: str = "colour_weight") -> float:
+    """The encoder node's colour_weight (or node_colour_weight) in a params file (default: config/csr.yaml),
+    else its default: what an in-process FrameEncoder takes to give the node's object (node) features."""
+    defaults = {"colour_weight": DEFAULT_COLOUR_WEIGHT, "node_colour_weight": 0.0}
+    if name not in defaults:
+        raise ValueError(f"no encoder colour weight {name!r}; one of {sorted(defaults)}")
+    value = load_node_params("encoder", path).get(name, defaults[name])
     if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < 1:
-        raise ValueError(f"encoder colour_weight must be a number in [0, 1), got {value!r}")
+        raise ValueError(f"encoder {name} must be a number in [0, 1), got {value!r}")
     return float(value)
 
 

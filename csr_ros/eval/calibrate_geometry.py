@@ -69,11 +69,15 @@ def f1(found: int, flagged: int, truth: int) -> float:
 
 
 def score_episode(
-    runner_of: Callable[[], Any], seed: int, change_only: bool = False, colour_weight: float = 0.0
+    runner_of: Callable[[], Any],
+    seed: int,
+    change_only: bool = False,
+    colour_weight: float = 0.0,
+    node_colour_weight: float = 0.0,
 ) -> dict[str, Any]:
     """ARIs per MAP_GRID point, (found, flagged, moved) per CHANGE_GRID point: one episode, both settings,
     on the worker's EpisodeRunner (`runner_of()`, csr_ros.eval.cluster), the object features fused with the
-    colour signature at `colour_weight`."""
+    colour signature at `colour_weight`, the node features at `node_colour_weight`."""
     from csr_ros.core.change_detection import detect_changes
     from csr_ros.core.types import Phase
     from csr_ros.eval.metrics import moved_f1
@@ -91,10 +95,8 @@ def score_episode(
         observations, frames = runner.last_frames(trajectory, boxes)
 
         def build(m: Any) -> list[Any]:
-            return [
-                build_phase(p, observations[p], frames[p], m, False, "noisy", colour_weight)  # noqa: B023
-                for p in phases
-            ]
+            weights = (colour_weight, node_colour_weight)
+            return [build_phase(p, observations[p], frames[p], m, False, "noisy", *weights) for p in phases]  # noqa: B023
 
         for k, params in enumerate(grid_points(MAP_GRID)):
             if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
@@ -124,7 +126,7 @@ def score_episodes(seeds: list[int], args: argparse.Namespace, t0: float) -> lis
     from csr_ros.pipeline import load_pipeline_configs
 
     make_runner = partial(make_episode_runner, args.steps, load_pipeline_configs(args.params))
-    calls = [(s, args.change_only, args.colour_weight) for s in seeds]
+    calls = [(s, args.change_only, args.colour_weight, args.node_colour_weight) for s in seeds]
     scored: dict[int, dict[str, Any]] = {}
     with ExitStack() as stack:
         if args.scheduler or args.workers > 1:
@@ -155,6 +157,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--colour-weight", type=float, default=None,
                         help="colour signature weight in the object features (default: the encoder "
                         "node's, from --params or config/csr.yaml; 0: none)")  # fmt: skip
+    parser.add_argument("--node-colour-weight", type=float, default=None,
+                        help="colour signature weight in the node features (default: the encoder "
+                        "node's node_colour_weight, from --params or config/csr.yaml; 0: none)")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="JSON file for every score")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.steps < 1 or args.workers < 1:
@@ -166,8 +171,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.colour_weight is None:
         args.colour_weight = load_colour_weight(args.params)
-    if not 0 <= args.colour_weight < 1:
-        parser.error(f"--colour-weight must be in [0, 1), got {args.colour_weight}")
+    if args.node_colour_weight is None:
+        args.node_colour_weight = load_colour_weight(args.params, "node_colour_weight")
+    for name in ("colour_weight", "node_colour_weight"):
+        if not 0 <= getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(args, name)}")
     from csr_ros.sim.rooms import SEED_SPLITS
 
     _, mapping, change = load_pipeline_configs(args.params)
@@ -177,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"[calibrate_geometry] {len(seeds)} val episodes (rooms {seeds[0]}-{seeds[-1]}), {len(map_grid)} "
         f"M_CSR geometries, {len(change_grid)} change rules, {args.workers} workers, colour weight "
-        f"{args.colour_weight:g}",
+        f"{args.colour_weight:g} (nodes {args.node_colour_weight:g})",
         flush=True,
     )
     episodes = score_episodes(seeds, args, t0)
@@ -217,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               "the configured one; set the chosen geometry and run again")  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"seeds": seeds, "steps": args.steps, "colour_weight": args.colour_weight,
-              "map_grid": map_grid, "ari": mean_ari,
+              "node_colour_weight": args.node_colour_weight, "map_grid": map_grid, "ari": mean_ari,
               "change_scores": scores, "chosen": chosen, "episodes": episodes}  # fmt: skip
     args.out.write_text(json.dumps(result, indent=1))
     print(f"[calibrate_geometry] wrote {args.out} ({time.perf_counter() - t0:.0f} s)")

@@ -38,7 +38,7 @@ from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
 from csr_ros.eval.metrics import moved_f1, moved_found, tracking_ari
 from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT, colour_signatures, fuse_colour
-from csr_ros.model.inference import FrameEncoder, FrameFeatures, to_local_graph
+from csr_ros.model.inference import FrameEncoder, FrameFeatures, fuse_node_colour, to_local_graph
 from csr_ros.pipeline import (
     ChangeConfig,
     DetectionConfig,
@@ -84,6 +84,7 @@ class Setting:
     depth: str = "none"
     what: str = ""
     colour_weight: float = 0.0
+    node_colour_weight: float = 0.0  # the same for the node features (FrameEncoder(node_colour_weight=...))
     change: tuple[tuple[str, float], ...] = ()  # change-rule values of this row (ChangeGeometry fields)
 
     @property
@@ -213,19 +214,26 @@ def build_phase(
     gt_matching: bool,
     depth: str = "none",
     colour_weight: float = 0.0,
+    node_colour_weight: float = 0.0,
 ) -> PhaseResult:
     """The phase's CSR and state graph, with M_CSR or with the ground-truth matching; with a depth mode, the
     frames' 3D grounding of that mode; with a colour weight, the object features fused with the boxes' colour
-    signatures (as FrameEncoder(colour_weight=...) gives them)."""
+    signatures (as FrameEncoder(colour_weight=...) gives them), with a node colour weight the node features
+    (as FrameEncoder(node_colour_weight=...))."""
 
     def local(obs: Observation, frame: Frame) -> LocalGraph:
         lifted, view = frame.grounding.get(depth, (None, None))
         features = frame.features
+        if (colour_weight > 0 or node_colour_weight > 0) and frame.colour is None:
+            raise ValueError("a colour weight needs the frames' colour signatures")
         if colour_weight > 0:
-            if frame.colour is None:
-                raise ValueError("a colour weight needs the frames' colour signatures")
             fused = fuse_colour(features.object_features, frame.colour, colour_weight)
             features = replace(features, object_features=fused)
+        if node_colour_weight > 0:
+            nodes, edges = fuse_node_colour(
+                features.node_features, features.edge_features, frame.colour, node_colour_weight
+            )
+            features = replace(features, node_features=nodes, edge_features=edges)
         return to_local_graph(features, obs.step, frame.instance_ids, lifted, view)
 
     steps = (
@@ -463,7 +471,16 @@ class EpisodeRunner:
         mapping = replace(self.mapping, averaging=setting.averaging)
         gt = setting.matching == "gt"
         built = {
-            p: build_phase(p, observations[p], frames[p], mapping, gt, setting.depth, setting.colour_weight)
+            p: build_phase(
+                p,
+                observations[p],
+                frames[p],
+                mapping,
+                gt,
+                setting.depth,
+                setting.colour_weight,
+                setting.node_colour_weight,
+            )
             for p in (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
         }
         w, u = built[Phase.WALKTHROUGH], built[Phase.UNSHUFFLE]
