@@ -478,9 +478,9 @@ class SharedTrunkColourEncoder(SharedTrunkEncoder):
     The stride-16 map sees far around a box (its context dominated the first trained encoders' node
     features, docs/encoders.md); layer2 sees less of it, and the colour signature nothing but the box. The
     colour signature (a fixed input, as `colour_signatures` but from the 224-px image the trunk sees) is the
-    cue a plain histogram tracks with; the learned head weighs it against the rest. One map holds all
-    three at stride 4: the two learned maps upsampled (nearest: the same piecewise-constant function, so
-    the summed-area pooling gives the same averages), then the colour bins."""
+    cue a plain histogram tracks with; the learned head weighs it against the rest. A frame's "map" is the
+    three maps (stride 16, 8 and 4), each at its own resolution, flattened into one row (B, L), so trainers
+    and `pair_terms` take it as they take the plain trunk's map."""
 
     def __init__(self, config: EncoderConfig) -> None:
         if config.architecture != COLOUR_ARCHITECTURE:
@@ -491,24 +491,45 @@ class SharedTrunkColourEncoder(SharedTrunkEncoder):
             raise ValueError(f"config {config.name!r}: image_size must be a multiple of 16 (the colour map)")
         nn.Module.__init__(self)
         self._build(config, fine_channels=2 * config.width, colour_dim=SIGNATURE_DIM)
+        s = config.image_size
+        self._shapes = (
+            (self.trunk.out_channels, s // 16, s // 16),
+            (self.fine_channels, s // 8, s // 8),
+            (SIGNATURE_DIM, s // COLOUR_STRIDE, s // COLOUR_STRIDE),
+        )
 
     def feature_map(self, rgb: torch.Tensor) -> torch.Tensor:
-        """(B, 3, S, S) ImageNet-normalised RGB -> (B, C + 2 * width + SIGNATURE_DIM, S / 4, S / 4)."""
+        """(B, 3, S, S) ImageNet-normalised RGB -> (B, L): the stride-16, layer2 (stride 8) and colour-bin
+        (stride 4) maps of each frame, flattened and concatenated (`_unpack`)."""
         self._check_rgb(rgb)
         c2, deep = self.trunk.levels(rgb)
-        size = (rgb.shape[2] // COLOUR_STRIDE, rgb.shape[3] // COLOUR_STRIDE)
         colour = colour_bin_map(rgb).to(deep.dtype)
-        up = [F.interpolate(m, size=size, mode="nearest") for m in (deep, c2)]
-        return torch.cat([*up, colour], dim=1)
+        for m, shape in zip((deep, c2, colour), self._shapes, strict=True):
+            if tuple(m.shape[1:]) != shape:  # a trunk whose strides are not the assumed ones
+                raise ValueError(f"map of shape {tuple(m.shape[1:])}, expected {shape}")
+        return torch.cat([m.flatten(1) for m in (deep, c2, colour)], dim=1)
+
+    def _unpack(self, fmap: torch.Tensor) -> list[torch.Tensor]:
+        """One frame's (L,) row of `feature_map` -> [stride-16 map, layer2 map, colour-bin map]."""
+        sizes = [c * h * w for c, h, w in self._shapes]
+        return [part.reshape(shape) for part, shape in zip(fmap.split(sizes), self._shapes, strict=True)]
 
     def _box_terms(self, fmap: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        learned = self.trunk.out_channels + self.fine_channels
-        colour = sat_pool(fmap[learned:], central_boxes(boxes), bins=1).clamp_min(0).sqrt()
+        deep, fine, bins = self._unpack(fmap)
+        colour = sat_pool(bins, central_boxes(boxes), bins=1).clamp_min(0).sqrt()
         colour = F.normalize(colour, dim=1)
-        terms = torch.cat(
-            [sat_pool(fmap[:learned], boxes), colour, occupancy(boxes), box_geometry(boxes)], dim=1
+        # Per channel and bin, as the plain trunk's layout: the stride-16 channels, then layer2's.
+        pooled = torch.cat(
+            [sat_pool(deep, boxes).reshape(len(boxes), -1), sat_pool(fine, boxes).reshape(len(boxes), -1)],
+            dim=1,
         )
+        terms = torch.cat([pooled, colour, occupancy(boxes), box_geometry(boxes)], dim=1)
         return self.subject(terms), self.object(terms)
+
+    def _pair_terms(
+        self, fmap: torch.Tensor, boxes: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor
+    ) -> torch.Tensor:
+        return super()._pair_terms(self._unpack(fmap)[0], boxes, ii, jj)
 
 
 ENCODER_MODELS[ARCHITECTURE] = SharedTrunkEncoder
