@@ -95,8 +95,9 @@ def test_fusion_mixes_the_cosines() -> None:
         fuse_colour(f, s[:3], w)
 
 
-def test_frame_encoder_appends_the_signature() -> None:
-    """FrameEncoder(colour_weight=w): nodes and edges as before, object rows [sqrt(1-w) f, sqrt(w) s]."""
+def _tiny_encoders(**weights: float):  # noqa: ANN202 - (make, plain features, encoder, d, image)
+    """(a maker of FrameEncoders of two fixed tiny random encoders, the plain features of _scene(), the
+    FrameEncoder with `weights`, the embedding width, the image)."""
     import copy
 
     import torch
@@ -107,41 +108,37 @@ def test_frame_encoder_appends_the_signature() -> None:
     torch.manual_seed(0)
     tiny = get_config("tiny")
     scene, objects = CSREncoder(tiny), CSREncoder(tiny)
-    d = tiny.embedding_dim
+
+    def make(**kw: float) -> FrameEncoder:
+        return FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), **kw)
+
     image, boxes = _scene()
-    plain = FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects)).encode_frame(image, boxes)
-    encoder = FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), colour_weight=0.5)
+    return make, make().encode_frame(image, boxes), make(**weights), tiny.embedding_dim, image
+
+
+def test_frame_encoder_appends_the_signature() -> None:
+    """FrameEncoder(colour_weight=w): nodes and edges as before, object rows [sqrt(1-w) f, sqrt(w) s]."""
+    make, plain, encoder, d, image = _tiny_encoders(colour_weight=0.5)
     assert encoder.object_feature_dim == d + SIGNATURE_DIM
-    fused = encoder.encode_frame(image, boxes)
+    fused = encoder.encode_frame(image, _scene()[1])
     np.testing.assert_array_equal(fused.node_features, plain.node_features)
     np.testing.assert_array_equal(fused.edge_features, plain.edge_features)
     expected = fuse_colour(plain.object_features, colour_signatures(image, plain.boxes), 0.5)
     np.testing.assert_allclose(fused.object_features, expected, atol=1e-6)
     assert encoder.encode_frame(image, np.zeros((0, 4))).object_features.shape == (0, d + SIGNATURE_DIM)
     with pytest.raises(ValueError, match="colour weight"):
-        FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), colour_weight=1.5)
+        make(colour_weight=1.5)
 
 
 def test_frame_encoder_can_append_the_signature_to_the_node_features() -> None:
     """FrameEncoder(node_colour_weight=w): node rows [sqrt(1-w) f, sqrt(w) s], edges with zero columns (the
     same cosines, the nodes' width), objects as before; 0 (the default) is the paper's node features."""
-    import copy
-
-    import torch
-
     from csr_ros.core.local_graph import LocalGraph
-    from csr_ros.model.encoder import CSREncoder, get_config
-    from csr_ros.model.inference import FrameEncoder, to_local_graph
+    from csr_ros.model.inference import to_local_graph
 
-    torch.manual_seed(0)
-    tiny = get_config("tiny")
-    scene, objects = CSREncoder(tiny), CSREncoder(tiny)
-    d = tiny.embedding_dim
-    image, boxes = _scene()
-    plain = FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects)).encode_frame(image, boxes)
-    encoder = FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), node_colour_weight=0.5)
+    make, plain, encoder, d, image = _tiny_encoders(node_colour_weight=0.5)
     assert encoder.feature_dim == d + SIGNATURE_DIM and encoder.object_feature_dim == d
-    fused = encoder.encode_frame(image, boxes)
+    fused = encoder.encode_frame(image, _scene()[1])
     expected = fuse_colour(plain.node_features, colour_signatures(image, plain.boxes), 0.5)
     np.testing.assert_allclose(fused.node_features, expected, atol=1e-6)
     np.testing.assert_array_equal(fused.edge_features[:, :d], plain.edge_features)
@@ -151,4 +148,4 @@ def test_frame_encoder_can_append_the_signature_to_the_node_features() -> None:
     empty = encoder.encode_frame(image, np.zeros((0, 4)))
     assert empty.node_features.shape == empty.edge_features.shape == (0, d + SIGNATURE_DIM)
     with pytest.raises(ValueError, match="colour weight"):
-        FrameEncoder(copy.deepcopy(scene), copy.deepcopy(objects), node_colour_weight=-0.1)
+        make(node_colour_weight=-0.1)
