@@ -27,7 +27,7 @@ help:
 	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
 	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 7.5 h on 2 CPU cores)"
-	@echo "make weights-shared  train the shared-trunk scene encoder from scratch (runs/shared/scene; not shipped)"
+	@echo "make weights-shared  train the shared-trunk colour scene encoder from scratch, 4 stages (runs/shared/; not shipped)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
@@ -117,10 +117,16 @@ weights: setup
 # MoCo from random init on frame-grouped batches, one thread. Not shipped: it leaves runs/shared/scene/.
 weights-shared: setup
 	$(BIN)/build_dataset --rooms 40 --out data/train_small.npz --min-box-fraction 0.004
+	$(BIN)/build_dataset --rooms 80 --out data/train_80.npz --min-box-fraction 0.004
 	$(BIN)/build_retrieval_set --split train --rooms 60 --per-room 40 --seed 1 --out data/train_triplets_60.npz
-	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene.yaml \
-		--data data/train_small.npz --out runs/shared/scene --threads 1
-	$(BIN)/export_encoder runs/shared/scene/encoder.pt --out runs/shared/scene/encoder_half.pt --half
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4.yaml \
+		--data data/train_small.npz --out runs/shared/scene_colour_rooms4 --threads 1
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4_long.yaml \
+		--data data/train_small.npz --out runs/shared/scene_colour_rooms4_long --threads 1
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4_03_80rooms.yaml \
+		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_03_80rooms --threads 1
+	$(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4_04_80rooms.yaml \
+		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_04_80rooms --threads 2
 
 lint: setup
 	$(BIN)/ruff check .
