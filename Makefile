@@ -27,7 +27,7 @@ help:
 	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
 	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 7.5 h on 2 CPU cores)"
-	@echo "make weights-shared  train the shared-trunk colour scene encoder from scratch, 4 stages (runs/shared/; not shipped)"
+	@echo "make weights-shared  train the shared-trunk colour scene encoder from scratch, 3 stages (runs/shared/; not shipped)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
@@ -125,8 +125,6 @@ weights-shared: setup
 		--data data/train_small.npz --out runs/shared/scene_colour_rooms4_long --threads 1
 	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4_03_80rooms.yaml \
 		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_03_80rooms --threads 1
-	$(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4_04_80rooms.yaml \
-		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_04_80rooms --threads 2
 
 lint: setup
 	$(BIN)/ruff check .
