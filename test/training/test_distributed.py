@@ -3,6 +3,7 @@ concatenated batch (outputs, gradients, running statistics), rows gather in rank
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -42,6 +43,10 @@ def _rank_main(rank: int, init_file: str, out_dir: str, shape: tuple[int, ...]) 
         dist.barrier()  # neither rank tears gloo down while the other still talks: that aborts the process
     finally:
         dist.destroy_process_group()
+    # The results are saved: leave without the interpreter's teardown, where a gloo or autograd thread still
+    # joinable at exit aborted a rank once (SIGABRT, "terminate called without an active exception") after
+    # both had passed the barrier. An error above still propagates, and spawn reports it.
+    os._exit(0)
 
 
 @pytest.mark.parametrize("shape", [(8, 3), (6, 4, 5, 5)])
