@@ -29,7 +29,7 @@ from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import AgentPose, Phase
-from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT
+from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT, DEFAULT_NODE_COLOUR_WEIGHT
 from csr_ros.model.detector import greedy_assignment
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 
@@ -136,7 +136,7 @@ def load_pipeline_configs(path: str | None = None) -> tuple[DetectionConfig, Map
 def load_colour_weight(path: str | None = None, name: str = "colour_weight") -> float:
     """The encoder node's colour_weight (or node_colour_weight) in a params file (default: config/csr.yaml),
     else its default: what an in-process FrameEncoder takes to give the node's object (node) features."""
-    defaults = {"colour_weight": DEFAULT_COLOUR_WEIGHT, "node_colour_weight": 0.0}
+    defaults = {"colour_weight": DEFAULT_COLOUR_WEIGHT, "node_colour_weight": DEFAULT_NODE_COLOUR_WEIGHT}
     if name not in defaults:
         raise ValueError(f"no encoder colour weight {name!r}; one of {sorted(defaults)}")
     value = load_node_params("encoder", path).get(name, defaults[name])

@@ -520,7 +520,7 @@ class TrainingSet(NpzSet):
             raise ValueError(f"the set has no {what}; frame groups need them")
         qf, kf, slot, rows = [], [], [], []
         attempts = 0
-        scene: int | None = None
+        scene = 0
         while len(qf) < frame_pairs:
             attempts += 1
             if attempts > 100 * frame_pairs:
@@ -535,7 +535,7 @@ class TrainingSet(NpzSet):
                 blocks = [og.rows[og.row_offsets[b0 + c] : og.row_offsets[b0 + c + 1]] for c in (x, y)]
                 fa, fb = (int(self.box_frame[r[rng.integers(0, r.size)]]) for r in blocks)
             else:
-                if len(qf) % per_scene == 0 or scene is None:
+                if len(qf) % per_scene == 0:  # a group's first frame pair draws its room
                     scene = int(rng.integers(0, self.num_node_groups))
                 entries = self.scene_group(scene)
                 x = int(rng.integers(0, len(entries)))

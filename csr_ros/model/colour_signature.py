@@ -22,12 +22,22 @@ import math
 import cv2
 import numpy as np
 
-__all__ = ["COLOUR_BINS", "DEFAULT_COLOUR_WEIGHT", "SIGNATURE_DIM", "colour_signatures", "fuse_colour"]
+__all__ = [
+    "COLOUR_BINS",
+    "DEFAULT_COLOUR_WEIGHT",
+    "DEFAULT_NODE_COLOUR_WEIGHT",
+    "SIGNATURE_DIM",
+    "colour_signatures",
+    "fuse_colour",
+]
 
 COLOUR_BINS = (12, 4, 4)  # hue, saturation, value
 SIGNATURE_DIM = COLOUR_BINS[0] * COLOUR_BINS[1] * COLOUR_BINS[2]
 # Calibrated on val rooms 101000-101005 (docs/results.md, "The colour signature"); 0: the paper's features.
 DEFAULT_COLOUR_WEIGHT = 0.5
+# The same in the node features: off, the paper's (docs/encoders.md: it helps appearance-only tracking, not
+# the 3D path).
+DEFAULT_NODE_COLOUR_WEIGHT = 0.0
 
 
 def _central_region(box: np.ndarray, hw: tuple[int, int], shrink: float) -> tuple[int, int, int, int]:

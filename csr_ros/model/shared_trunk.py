@@ -540,25 +540,16 @@ ENCODER_MODELS[COLOUR_ARCHITECTURE] = SharedTrunkColourEncoder
 register_config(EncoderConfig("shared32", image_size=224, width=32, architecture=ARCHITECTURE))
 # The same with layer2's map and a colour signature per box; "shared_tiny_colour" for tests.
 register_config(EncoderConfig("shared32c", image_size=224, width=32, architecture=COLOUR_ARCHITECTURE))
-register_config(
-    EncoderConfig(
-        "shared_tiny",
-        image_size=32,
-        width=8,
-        feature_dim=32,
-        head_hidden=16,
-        embedding_dim=24,
-        architecture=ARCHITECTURE,
+# Tiny test configs of both architectures, at the same sizes.
+for _name, _architecture in (("shared_tiny", ARCHITECTURE), ("shared_tiny_colour", COLOUR_ARCHITECTURE)):
+    register_config(
+        EncoderConfig(
+            _name,
+            image_size=32,
+            width=8,
+            feature_dim=32,
+            head_hidden=16,
+            embedding_dim=24,
+            architecture=_architecture,
+        )
     )
-)
-register_config(
-    EncoderConfig(
-        "shared_tiny_colour",
-        image_size=32,
-        width=8,
-        feature_dim=32,
-        head_hidden=16,
-        embedding_dim=24,
-        architecture=COLOUR_ARCHITECTURE,
-    )
-)

@@ -25,7 +25,7 @@ from rclpy.node import Node
 
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.model.checkpoint import resolve_checkpoint
-from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT
+from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT, DEFAULT_NODE_COLOUR_WEIGHT
 from csr_ros.model.inference import FrameEncoder, to_local_graph
 from csr_ros.model.precision import AUTO
 from csr_ros.nodes.common import RELIABLE_QOS, SENSOR_QOS, declare, declare_image_input, final_log, run_node
@@ -57,9 +57,10 @@ class Encoder(Node):
         colour = float(declare(self, "colour_weight", DEFAULT_COLOUR_WEIGHT, "weight in [0, 1) of each box's "
                                "colour signature in its object feature (0: the object encoder's alone, the "
                                "paper's)"))  # fmt: skip
-        node_colour = float(declare(self, "node_colour_weight", 0.0, "weight in [0, 1) of each box's "
-                                    "colour signature in its node feature, which the graph builder matches "
-                                    "(0: the scene encoder's alone, the paper's)"))  # fmt: skip
+        node_colour = float(declare(self, "node_colour_weight", DEFAULT_NODE_COLOUR_WEIGHT,
+                                    "weight in [0, 1) of each box's colour signature in its node feature, "
+                                    "which the graph builder matches (0: the scene encoder's alone, the "
+                                    "paper's)"))  # fmt: skip
         threads = int(declare(self, "threads", 0, "torch CPU threads (0: torch's default)"))
         self.queue_size = int(declare(self, "queue_size", 8, "frames waiting for the encoder; beyond, "
                                       "the oldest is dropped"))  # fmt: skip

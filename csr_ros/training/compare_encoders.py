@@ -71,16 +71,6 @@ def _summary(sequences: list[list[float]]) -> dict[str, Any]:
     }
 
 
-def _fused_nodes(frame: Any, weight: float) -> Any:
-    """The frame with its node features fused with its boxes' colour signatures, as
-    FrameEncoder(node_colour_weight=weight) gives them."""
-    from csr_ros.model.inference import fuse_node_colour
-
-    f = frame.features
-    nodes, edges = fuse_node_colour(f.node_features, f.edge_features, frame.colour, weight)
-    return replace(frame, features=replace(f, node_features=nodes, edge_features=edges))
-
-
 def _colour_nodes(frame: Any) -> Any:
     """The frame with its boxes' colour signatures as node features (every edge one constant unit vector:
     tracking reads the nodes)."""
@@ -102,7 +92,7 @@ def tracking_aris(
     `on_sequence(results so far)` after each sequence (a long run keeps what it has). With
     `colour_baseline`, the boxes' colour signatures as node features are one more row (COLOUR_BASELINE);
     each of `fuse_weights` adds a row per model, its node features fused with the colour signatures at that
-    weight (`fuse_colour`)."""
+    weight (`build_phase`'s node colour weight, as FrameEncoder(node_colour_weight=...) gives them)."""
     from csr_ros.core.types import Phase
     from csr_ros.eval.rearrangement import EpisodeRunner, build_phase, phase_ari
     from csr_ros.model.checkpoint import shipped_checkpoint
@@ -124,9 +114,20 @@ def tracking_aris(
     names += [f"{name} + colour {w:g}" for name, _, _ in models for w in fuse_weights]
     sequences: dict[str, list[list[float]]] = {name: [] for name in names}
 
-    def score(name: str, obs: Any, frames: Any, phase: Any, line: list[str]) -> None:
+    def score(
+        name: str, obs: Any, frames: Any, phase: Any, line: list[str], node_colour: float = 0.0
+    ) -> None:
         aris = [
-            phase_ari(build_phase(phase, obs, frames, replace(mapping, match_threshold=t), False))
+            phase_ari(
+                build_phase(
+                    phase,
+                    obs,
+                    frames,
+                    replace(mapping, match_threshold=t),
+                    False,
+                    node_colour_weight=node_colour,
+                )
+            )
             for t in TRACKING_GRID
         ]
         sequences[name].append(aris)
@@ -144,8 +145,7 @@ def tracking_aris(
                     frames = runner._encode(obs, "gt", name)
                     score(name, obs, frames, phase, line)
                     for w in fuse_weights:
-                        fused = [_fused_nodes(f, w) for f in frames]
-                        score(f"{name} + colour {w:g}", obs, fused, phase, line)
+                        score(f"{name} + colour {w:g}", obs, frames, phase, line, node_colour=w)
                 if colour_baseline:
                     if not frames:
                         frames = runner._encode(obs, "gt", "boxes")

@@ -1,5 +1,5 @@
 """compare_encoders' colour rows (issue 22): the colour histogram as node features, and node features fused
-with it, as the tracking table scores them."""
+with it (`fuse_node_colour`, which build_phase and FrameEncoder apply), as the tracking table scores them."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 from csr_ros.core.local_graph import LocalGraph
 from csr_ros.eval.rearrangement import Frame
 from csr_ros.model.colour_signature import colour_signatures
-from csr_ros.model.inference import FrameFeatures, to_local_graph
-from csr_ros.training.compare_encoders import _colour_nodes, _fused_nodes
+from csr_ros.model.inference import FrameFeatures, fuse_node_colour, to_local_graph
+from csr_ros.training.compare_encoders import _colour_nodes
 
 
 def _frame(n: int = 3, d: int = 8) -> Frame:
@@ -37,8 +37,10 @@ def test_the_colour_row_tracks_on_the_colour_signatures_alone() -> None:
 def test_fused_rows_weigh_the_node_cosines_against_the_colour_cosines() -> None:
     frame = _frame()
     w = 0.7
-    fused = _fused_nodes(frame, w).features
-    nodes, colour = frame.features.node_features, frame.colour
+    f = frame.features
+    fused_nodes, fused_edges = fuse_node_colour(f.node_features, f.edge_features, frame.colour, w)
+    fused = FrameFeatures(fused_nodes, fused_edges, f.object_features, f.boxes)
+    nodes, colour = f.node_features, frame.colour
     np.testing.assert_allclose(np.linalg.norm(fused.node_features, axis=1), 1.0, atol=1e-5)
     expected = (1 - w) * nodes @ nodes.T + w * colour @ colour.T
     np.testing.assert_allclose(fused.node_features @ fused.node_features.T, expected, atol=1e-5)

@@ -22,30 +22,22 @@ from test.training.test_moco import config as moco_config
 REPO = Path(__file__).resolve().parents[2]
 
 
-# The toy task at 64 px: shared_tiny's 32 px leave a 2 x 2 trunk map, too coarse to tell boxes apart.
-TOY = register_config(
-    EncoderConfig(
-        "shared_toy64",
-        image_size=64,
-        width=8,
-        feature_dim=32,
-        head_hidden=16,
-        embedding_dim=24,
-        architecture=ARCHITECTURE,
-    ),
-    overwrite=True,
-)
-TOY_COLOUR = register_config(
-    EncoderConfig(
-        "shared_toy64_colour",
-        image_size=64,
-        width=8,
-        feature_dim=32,
-        head_hidden=16,
-        embedding_dim=24,
-        architecture=COLOUR_ARCHITECTURE,
-    ),
-    overwrite=True,
+# The toy task at 64 px: shared_tiny's 32 px leave a 2 x 2 trunk map, too coarse to tell boxes apart. One
+# toy config per shared-trunk architecture, at the same sizes.
+TOY, TOY_COLOUR = (
+    register_config(
+        EncoderConfig(
+            name,
+            image_size=64,
+            width=8,
+            feature_dim=32,
+            head_hidden=16,
+            embedding_dim=24,
+            architecture=architecture,
+        ),
+        overwrite=True,
+    )
+    for name, architecture in (("shared_toy64", ARCHITECTURE), ("shared_toy64_colour", COLOUR_ARCHITECTURE))
 )
 
 
