@@ -149,6 +149,8 @@ class TrainConfig:
             raise ValueError(f"frame_pairs_per_scene must be an integer, got {self.frame_pairs_per_scene!r}")
         if self.frame_pairs_per_scene < 1 or (self.frame_pairs_per_scene > 1 and self.kind != "scene"):
             raise ValueError("frame_pairs_per_scene must be >= 1, and 1 for the object encoder")
+        if self.frame_pairs_per_scene > 1 and not self.pairs_per_frame:
+            raise ValueError("frame_pairs_per_scene > 1 needs frame-grouped batches (pairs_per_frame > 0)")
         if self.hard_negatives_per_batch < 0 or self.hard_negatives_per_batch > self.batch_size:
             raise ValueError(
                 f"hard_negatives_per_batch must be in [0, batch_size], got {self.hard_negatives_per_batch}"

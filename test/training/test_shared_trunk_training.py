@@ -125,6 +125,8 @@ def test_frame_groups_per_scene_draw_consecutive_frame_pairs_from_one_room(files
             data.sample_frame_groups(np.random.default_rng(0), 4, 6, **bad)
     with pytest.raises(ValueError, match="frame_pairs_per_scene"):
         TrainConfig(encoder=TOY.name, kind="object", frame_pairs_per_scene=2)
+    with pytest.raises(ValueError, match="pairs_per_frame > 0"):  # no sampler would use it
+        TrainConfig(encoder=TOY.name, kind="scene", frame_pairs_per_scene=2)
 
 
 def test_shared_trunk_training_lowers_the_loss_on_a_toy_task() -> None:
