@@ -19,6 +19,7 @@ here is the identity. The backend is gloo on CPU and nccl on CUDA.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -176,12 +177,21 @@ def globalise_batch_norm(model: nn.Module, ranks: Ranks) -> nn.Module:
 
 def finish_ranks(ranks: Ranks, run: Callable[[], int]) -> int:
     """run()'s exit code; then, distributed, a barrier and the process group destroyed (also when run raises).
-    No rank may tear its connections down while another still uses them: gloo aborts the process then."""
+    No rank may tear its connections down while another still uses them: gloo aborts the process then.
+
+    A distributed rank whose run returned leaves right there with os._exit(code), its output flushed: gloo's
+    worker threads can still abort the interpreter's own teardown (SIGABRT, 'terminate called without an
+    active exception', seen in CI after a run had saved everything), which torchrun reports as a failed run.
+    Everything a run writes is closed by then; a run that raises still propagates its exception."""
     try:
         code = run()
         if ranks.distributed:
             dist.barrier()
-        return code
     finally:
         if ranks.distributed and dist.is_initialized():
             dist.destroy_process_group()
+    if ranks.distributed:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code

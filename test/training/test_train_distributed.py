@@ -80,6 +80,7 @@ def train_on_rank(
         dist.barrier()  # neither rank tears gloo down while the other still talks: that aborts the process
     finally:
         dist.destroy_process_group()
+    os._exit(0)  # saved: skip the interpreter's teardown, where gloo can abort a rank (see finish_ranks)
 
 
 def _rank_main(rank: int, init_file: str, out_dir: str) -> None:
