@@ -125,7 +125,8 @@ def score_episodes(seeds: list[int], args: argparse.Namespace, t0: float) -> lis
     from csr_ros.eval.rearrangement import make_episode_runner
     from csr_ros.pipeline import load_pipeline_configs
 
-    make_runner = partial(make_episode_runner, args.steps, load_pipeline_configs(args.params))
+    checkpoints = (args.scene_checkpoint, args.object_checkpoint)
+    make_runner = partial(make_episode_runner, args.steps, load_pipeline_configs(args.params), checkpoints)
     calls = [(s, args.change_only, args.colour_weight, args.node_colour_weight) for s in seeds]
     scored: dict[int, dict[str, Any]] = {}
     with ExitStack() as stack:
@@ -153,6 +154,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="episode processes (1: in this process)")
     parser.add_argument("--scheduler", default=None, help="a running dask cluster (tcp://host:port) to use")
     parser.add_argument("--params", default=None, help="node parameter file (default: config/csr.yaml)")
+    parser.add_argument(
+        "--scene-checkpoint", default="", metavar="FILE", help="scene encoder (default: shipped)"
+    )
+    parser.add_argument(
+        "--object-checkpoint", default="", metavar="FILE", help="object encoder (default: shipped)"
+    )
     parser.add_argument("--change-only", action="store_true", help="score the configured M_CSR geometry only")
     parser.add_argument("--colour-weight", type=float, default=None,
                         help="colour signature weight in the object features (default: the encoder "
@@ -166,6 +173,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--episodes, --steps and --workers must be >= 1")
     if args.scheduler is not None and "://" not in args.scheduler:
         parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
+    for option, path in (
+        ("--scene-checkpoint", args.scene_checkpoint),
+        ("--object-checkpoint", args.object_checkpoint),
+    ):
+        if path and not Path(path).is_file():
+            parser.error(f"{option}: no file {path}")
 
     from csr_ros.pipeline import load_colour_weight, load_pipeline_configs
 
@@ -185,7 +198,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"[calibrate_geometry] {len(seeds)} val episodes (rooms {seeds[0]}-{seeds[-1]}), {len(map_grid)} "
         f"M_CSR geometries, {len(change_grid)} change rules, {args.workers} workers, colour weight "
-        f"{args.colour_weight:g} (nodes {args.node_colour_weight:g})",
+        f"{args.colour_weight:g} (nodes {args.node_colour_weight:g}), encoders "
+        f"{args.scene_checkpoint or 'shipped'} / {args.object_checkpoint or 'shipped'}",
         flush=True,
     )
     episodes = score_episodes(seeds, args, t0)

@@ -266,15 +266,20 @@ def gt_object_matching(walk: PhaseResult, unshuffle: PhaseResult) -> np.ndarray:
 
 
 def make_episode_runner(
-    steps: int, configs: tuple[DetectionConfig, MapConfig, ChangeConfig]
+    steps: int,
+    configs: tuple[DetectionConfig, MapConfig, ChangeConfig],
+    checkpoints: tuple[str, str] = ("", ""),
 ) -> EpisodeRunner:
     """The episode runner of one worker (or of a serial run; csr_ros.eval.cluster), built in the thread that
-    will use it: one torch thread, so N workers use N cores."""
+    will use it: one torch thread, so N workers use N cores. `checkpoints`: the scene and object encoder
+    files ('' = the shipped one)."""
     import torch
 
     torch.set_num_threads(1)
     detection, mapping, change = configs
-    return EpisodeRunner(mapping, change, detection, steps=steps)
+    scene, object_ = checkpoints
+    return EpisodeRunner(mapping, change, detection, steps=steps, scene_checkpoint=scene,
+                         object_checkpoint=object_)  # fmt: skip
 
 
 @dataclass
@@ -289,13 +294,15 @@ class EpisodeRunner:
     random_seed: int = 0
     bf16: bool | str = "auto"  # bf16 where the hardware has it (csr_ros.model.precision)
     depth_noise: DepthNoise | None = DepthNoise()  # noqa: RUF009 - frozen: one shared default is safe
+    scene_checkpoint: str = ""  # the scene encoder ('' = shipped); "shipped" rows use it
+    object_checkpoint: str = ""  # the object encoder ('' = shipped)
 
     def __post_init__(self) -> None:
         # The last episode's rendered and encoded frames: running it again (other thresholds, the figure)
         # redoes only the graphs, the change detection and the plan. The simulator is deterministic.
         self._last_episode: tuple[tuple[int, int], dict, dict] | None = None
-        from csr_ros.model.checkpoint import load_checkpoint, shipped_checkpoint
-        from csr_ros.model.encoder import CSREncoder
+        from csr_ros.model.checkpoint import load_checkpoint, resolve_checkpoint
+        from csr_ros.model.encoder import build_encoder
 
         self.env = RearrangementEnv(depth_noise=self.depth_noise)
         size = self.env.image_size
@@ -304,12 +311,13 @@ class EpisodeRunner:
             "gt": FrameDetector(replace(self.detection, backend="gt")),
             "learned": FrameDetector(replace(self.detection, backend="learned")),
         }
-        scene, object_ = shipped_checkpoint("scene"), shipped_checkpoint("object")
+        scene = resolve_checkpoint(self.scene_checkpoint, "scene")
+        object_ = resolve_checkpoint(self.object_checkpoint, "object")
         _, config, _ = load_checkpoint(scene)
         import torch
 
         torch.manual_seed(self.random_seed)
-        random_scene, random_object = CSREncoder(config), CSREncoder(config)
+        random_scene, random_object = build_encoder(config), build_encoder(config)  # the scene architecture
         self.encoders = {
             "shipped": FrameEncoder(scene, object_, bf16=self.bf16),
             "random": FrameEncoder(random_scene, random_object, bf16=self.bf16),

@@ -111,6 +111,7 @@ def run_episodes(
     record: Path | None = None,
     figure_path: Path | None = None,
     client: Client | None = None,
+    checkpoints: tuple[str, str] = ("", ""),
 ) -> list[dict[str, Any]]:
     """Episodes on `client`'s cluster, else on a local cluster of `workers` processes (made and closed here),
     else (workers 0 or 1) one after the other in this process; each worker builds its own simulator and
@@ -118,7 +119,8 @@ def run_episodes(
 
     Each result is appended to `record` (JSON lines) as it arrives; a failed episode is a dict with "error"
     (an exception in the episode, or a worker lost more often than dask allows). With `figure_path`, the first
-    seed's episode is also drawn there (PNG, FIGURE_SETTING).
+    seed's episode is also drawn there (PNG, FIGURE_SETTING). `checkpoints`: the scene and object encoder
+    files of the workers ('' = shipped).
     """
     from csr_ros.eval import cluster
     from csr_ros.eval.rearrangement import make_episode_runner
@@ -126,7 +128,7 @@ def run_episodes(
     from csr_ros.viz.episode_figure import save_png
 
     # Read here and shipped with the tasks, so workers on other machines need no copy of the file.
-    make_runner = partial(make_episode_runner, steps, load_pipeline_configs(config_path))
+    make_runner = partial(make_episode_runner, steps, load_pipeline_configs(config_path), checkpoints)
     calls = [(s, execute, thresholds, figure_path is not None and k == 0) for k, s in enumerate(seeds)]
     results: dict[int, dict[str, Any]] = {}
     t0 = time.perf_counter()
@@ -240,14 +242,16 @@ def tracking_summary(episodes: Sequence[dict[str, Any]]) -> tuple[dict[str, Any]
     return out, format_table(["method", f"mean ARI ({len(per)} sequences)", "std"], rows)
 
 
-def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[str, Any]:
-    """Held-out sets of test rooms (built once, cached in out/data), then the shipped encoders scored on them
-    beside a random-init one (eval_representation)."""
+def representation(
+    out: Path, size: Size, log: Callable[[str], None], checkpoints: tuple[str, str] = ("", "")
+) -> dict[str, Any]:
+    """Held-out sets of test rooms (built once, cached in out/data), then the encoders (`checkpoints`, '' =
+    shipped) scored on them beside a random-init one (eval_representation)."""
     from csr_ros.datasets.object_matching import build_object_matching_set
     from csr_ros.datasets.probes import build_probe_sets
     from csr_ros.datasets.retrieval import build_retrieval_triplets
     from csr_ros.eval.eval_representation import evaluate_checkpoints
-    from csr_ros.model.checkpoint import shipped_checkpoint
+    from csr_ros.model.checkpoint import resolve_checkpoint
 
     rooms = size.representation_rooms
     lo = SEED_SPLITS["test"][0]
@@ -266,7 +270,7 @@ def representation(out: Path, size: Size, log: Callable[[str], None]) -> dict[st
             log(f"[representation] building {what} on {rooms} test rooms")
             build(seeds, paths[name], progress=log, **options)
     results, _ = evaluate_checkpoints(
-        shipped_checkpoint("scene"), shipped_checkpoint("object"),
+        resolve_checkpoint(checkpoints[0], "scene"), resolve_checkpoint(checkpoints[1], "object"),
         paths["retrieval"], paths["probes"], paths["objects"],
     )  # fmt: skip
     text = json.dumps(results, indent=1)
@@ -391,6 +395,7 @@ class SuiteRun:
     params: str | None
     log: Callable[[str], None]
     client: Client | None = None  # the cluster every stage's episodes run on; None: serial, in this process
+    checkpoints: tuple[str, str] = ("", "")  # the scene and object encoders ('' = shipped)
     report: dict[str, Any] = field(default_factory=dict)
     sections: list[str] = field(default_factory=list)
 
@@ -416,6 +421,7 @@ class SuiteRun:
             what,
             record,
             client=self.client,
+            checkpoints=self.checkpoints,
             **kw,
         )
         return [e for e in done if "error" not in e], [e["room_seed"] for e in done if "error" in e], record
@@ -520,6 +526,13 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, str, set
     parser.add_argument(
         "--params", default=None, help="node parameter file (default: the shipped config/csr.yaml)"
     )
+    parser.add_argument(
+        "--scene-checkpoint", default="", metavar="FILE",
+        help="scene encoder checkpoint of the CSR rows and the representation stage (default: shipped)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--object-checkpoint", default="", metavar="FILE", help="object encoder checkpoint (default: shipped)"
+    )
     parser.add_argument("--skip", default="", help="comma-separated stages to skip: representation,speed")
     args = parser.parse_args(argv)
     name = "full" if args.full else "tiny" if args.tiny else "reduced"
@@ -530,6 +543,10 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, str, set
         parser.error("--test-episodes must be >= 1 and --val-episodes and --workers >= 0")
     if args.scheduler is not None and "://" not in args.scheduler:
         parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
+    checkpoints = {"--scene-checkpoint": args.scene_checkpoint, "--object-checkpoint": args.object_checkpoint}
+    for option, path in checkpoints.items():
+        if path and not Path(path).is_file():
+            parser.error(f"{option}: no file {path}")
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     if unknown := skip - {"representation", "speed"}:
         parser.error(f"unknown stages in --skip: {sorted(unknown)}")
@@ -559,7 +576,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out, size_name, size,
         list(range(val_lo + 1000, val_lo + 1000 + args.val_episodes)),
         list(range(test_lo + 1000, test_lo + 1000 + args.test_episodes)),
-        args.workers, args.params, log,
+        args.workers, args.params, log, checkpoints=(args.scene_checkpoint, args.object_checkpoint),
     )  # fmt: skip
     t_start = time.perf_counter()
     if args.scheduler:
@@ -572,9 +589,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"[csr_eval] {size_name} size: {args.val_episodes} val + {args.test_episodes} test episodes, "
         f"{size.steps}-step phases, {engine}; {machine()}; results in {out}"
     )
-    run.report.update(machine=machine(), size=size_name, val_seeds=run.val_seeds, test_seeds=run.test_seeds,
-                      steps=size.steps)  # fmt: skip
-    run.sections += [f"# csr_ros evaluation ({size_name} size)", "", f"Machine: {machine()}.", ""]
+    encoders = dict(zip(("scene", "object"), (path or "shipped" for path in run.checkpoints), strict=True))
+    log(f"[csr_eval] encoders: scene {encoders['scene']}, object {encoders['object']}")
+    run.report.update(machine=machine(), size=size_name, encoders=encoders, val_seeds=run.val_seeds,
+                      test_seeds=run.test_seeds, steps=size.steps)  # fmt: skip
+    run.sections += [f"# csr_ros evaluation ({size_name} size)", "", f"Machine: {machine()}.", "",
+                     f"Encoders: scene {encoders['scene']}, object {encoders['object']}.", ""]  # fmt: skip
     with ExitStack() as stack:
         if args.scheduler or args.workers > 1:  # one cluster for both episode stages, closed before the rest
             from csr_ros.eval.cluster import connect
@@ -587,7 +607,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     tracking_stage(run, test)
     if "representation" not in skip:
-        rep = representation(out, size, log)
+        rep = representation(out, size, log, run.checkpoints)
         run.report["representation"] = rep
         run.section(
             f"Representation ({size.representation_rooms} held-out test rooms)", representation_table(rep)

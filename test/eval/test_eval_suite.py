@@ -158,7 +158,13 @@ def test_tiny_suite_produces_every_table(tmp_path: Path, ros_env: dict[str, str]
 
 
 def test_bad_arguments_exit_with_a_usage_error(tmp_path: Path) -> None:
-    for args in (["--test-episodes", "0"], ["--skip", "everything"], ["--tiny", "--full"]):
+    for args in (
+        ["--test-episodes", "0"],
+        ["--skip", "everything"],
+        ["--tiny", "--full"],
+        ["--scene-checkpoint", str(tmp_path / "missing.pt")],
+        ["--object-checkpoint", str(tmp_path / "missing.pt")],
+    ):
         with pytest.raises(SystemExit) as exc:
             suite.main([*args, "--out", str(tmp_path)])
         assert exc.value.code == 2
@@ -183,3 +189,23 @@ def test_a_failing_episode_is_recorded_and_does_not_stop_the_others(tmp_path: Pa
     assert "error" not in out[1] and out[1]["room_seed"] == SEED
     assert len(record.read_text().splitlines()) == 2
     assert any("room -1 FAILED" in line for line in lines)
+
+
+def test_episodes_run_on_the_scene_encoder_given(tmp_path: Path) -> None:
+    # A shared-trunk scene encoder in place of the shipped per-pair one: the "shipped" rows use it, and the
+    # "random" rows a random init of its architecture.
+    from csr_ros.eval.rearrangement import make_episode_runner
+    from csr_ros.model.shared_trunk import random_checkpoint
+
+    scene = random_checkpoint(tmp_path / "scene.pt", "shared_tiny_colour")
+    runner = make_episode_runner(6, load_pipeline_configs(), (str(scene), ""))
+    try:
+        for name in ("shipped", "random"):
+            assert runner.encoders[name].scene_config.architecture == "shared_resnet18_colour", name
+        assert runner.encoders["shipped"].object_config.architecture != "shared_resnet18_colour"
+    finally:
+        runner.close()
+    lines: list[str] = []
+    out = suite.run_episodes([SEED], False, None, 1, 6, None, lines.append, "test", None,
+                             checkpoints=(str(scene), ""))  # fmt: skip
+    assert "error" not in out[0] and out[0]["room_seed"] == SEED, out[0].get("error")
