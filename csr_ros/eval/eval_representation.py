@@ -36,7 +36,7 @@ from csr_ros.datasets.object_matching import ObjectMatchingSet
 from csr_ros.datasets.probes import ProbeSet
 from csr_ros.datasets.retrieval import RetrievalSet
 from csr_ros.model.checkpoint import load_checkpoint
-from csr_ros.model.encoder import CSREncoder, EncoderConfig, get_config, make_input
+from csr_ros.model.encoder import CSREncoder, EncoderConfig, build_encoder, get_config, make_input
 from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 
 PROBE_TASKS = ("support", "sibling")
@@ -300,7 +300,7 @@ def evaluate_checkpoints(
     if base_config is None:
         raise ValueError("give --checkpoint, --object-checkpoint and/or --config")
     torch.manual_seed(seed)
-    models.append((f"random init ({base_config.name})", CSREncoder(base_config), base_config, True))
+    models.append((f"random init ({base_config.name})", build_encoder(base_config), base_config, True))
     results = {}
     for name, model, model_config, scene in models:
         if scene:

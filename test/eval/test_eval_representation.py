@@ -211,3 +211,16 @@ def test_cli_errors(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit):  # an object encoder needs the object-matching views
         eval_representation.main(["--object-checkpoint", "x.pt", "--probes", "p.npz"])
     assert "--object-checkpoint is scored on --objects" in capsys.readouterr().err
+
+
+def test_a_shared_trunk_checkpoint_is_scored_beside_a_random_init_of_its_architecture(
+    heldout, tmp_path
+) -> None:
+    # Before, the random-init row was always a per-pair CSREncoder, which refuses this architecture.
+    from csr_ros.model.shared_trunk import random_checkpoint
+
+    checkpoint = random_checkpoint(tmp_path / "shared.pt", "shared_tiny_colour")
+    results, _ = eval_representation.evaluate_checkpoints(checkpoint, None, heldout[0], None, None)
+    assert len(results) == 2 and "random init (shared_tiny_colour)" in results
+    for r in results.values():
+        assert 0.0 <= r["retrieval"]["accuracy"] <= 1.0 and r["retrieval"]["triplets"] > 0
