@@ -335,6 +335,11 @@ def _run(args: argparse.Namespace, config: TrainConfig, ranks: Ranks) -> int:
         + (f", {ranks.world_size} ranks ({ranks.backend})" if ranks.distributed else ""),
         flush=True,
     )
+    encoder_path = args.out / "encoder.pt"
+    if resume and trainer.step >= trainer.config.steps and encoder_path.is_file():
+        # Nothing left to train: the weights and the record of the run that trained them stay as they are.
+        say(f"[train_encoder] {state} is at its last step: {encoder_path} kept (delete it to write it again)")
+        return 0
     t0 = time.perf_counter()
     trainer.train(state)
     elapsed = time.perf_counter() - t0
@@ -353,9 +358,7 @@ def _run(args: argparse.Namespace, config: TrainConfig, ranks: Ranks) -> int:
         "torch": torch.__version__,
         "world_size": ranks.world_size,
     }
-    out = save_checkpoint(
-        args.out / "encoder.pt", trainer.query.float().eval(), trainer.encoder_config, extra
-    )
+    out = save_checkpoint(encoder_path, trainer.query.float().eval(), trainer.encoder_config, extra)
     say(f"[train_encoder] wrote {out} after {trainer.step} steps ({elapsed / 60:.1f} min this run)")
     return 0
 

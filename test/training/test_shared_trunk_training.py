@@ -264,6 +264,15 @@ def test_train_encoder_trains_exports_and_resumes_a_shared_trunk(
     assert "resuming" in capsys.readouterr().out
     resumed = torch.load(out / "state.pt", weights_only=True)
     assert resumed["step"] == 5 and resumed["losses"][:3] == state["losses"]
+    # Once more at the same steps: nothing left to train, and the encoder and its record stay as they were.
+    written = (out / "encoder.pt").read_bytes()
+    assert main(["--config", str(cfg), "--data", str(train), "--out", str(out), "--steps", "5"]) == 0
+    assert "at its last step" in capsys.readouterr().out
+    assert (out / "encoder.pt").read_bytes() == written
+    # Without the encoder (a run killed between its last state and the export), it is written again.
+    (out / "encoder.pt").unlink()
+    assert main(["--config", str(cfg), "--data", str(train), "--out", str(out), "--steps", "5"]) == 0
+    assert load_checkpoint(out / "encoder.pt")[2]["steps"] == 5
 
 
 def test_the_shared_trunk_training_configs_parse() -> None:
