@@ -17,7 +17,7 @@ Reports, never asserts:
 
     python -m csr_ros.eval.bench_encoder [--config shipped] [--also fast] [--sizes 5,10,15] [--repeats 5]
         [--json out.json]
-    python -m csr_ros.eval.bench_encoder --configs shipped,shared32 --precision fp32 --sizes 5,10,20,30 \
+    python -m csr_ros.eval.bench_encoder --configs shipped,fast192+fast --precision fp32 --sizes 5,10,20,30 \
         --reference-sizes 5,10 --threads 1 --json -
 """
 
@@ -62,11 +62,16 @@ def shipped_configs() -> tuple[EncoderConfig, EncoderConfig]:
 
 
 def _pair(name: str) -> tuple[str, EncoderConfig, EncoderConfig]:
-    """(label, scene config, object config) of "shipped" or of a registered config (KeyError if unknown)."""
+    """(label, scene config, object config) of "shipped", of a registered config for both, or of
+    "scene+object" (two registered configs, e.g. fast192+fast: the per-pair encoders shipped before); KeyError
+    if unknown."""
     if name == "shipped":
         scene, object_ = shipped_configs()
         label = scene.name if scene == object_ else f"{scene.name}+{object_.name}"
         return f"shipped ({label})", scene, object_
+    if "+" in name:
+        scene_name, object_name = name.split("+", 1)
+        return name, get_config(scene_name), get_config(object_name)
     cfg = get_config(name)
     return cfg.name, cfg, cfg
 

@@ -261,6 +261,13 @@ def test_bench_encoder_times_the_shipped_configs_and_more(
     assert "shipped (" in text and "object px" in text and "window" in text
     with pytest.raises(SystemExit):
         bench_encoder.main(["--also", "no_such_config", "--sizes", "1", "--repeats", "1"])
+    # "scene+object" times two registered configs together (the per-pair encoders shipped before: fast192+fast).
+    args = ["--reference", "tiny", "--configs", "tiny+shared_tiny", "--precision", "fp32", "--sizes", "1",
+            "--repeats", "1", "--json", str(out)]  # fmt: skip
+    assert bench_encoder.main(args) == 0
+    data = json.loads(out.read_text())
+    assert data["configs"]["tiny+shared_tiny"]["object"]["name"] == "shared_tiny"
+    assert data["configs"]["tiny+shared_tiny"]["scene"]["name"] == "tiny"
 
 
 def test_bench_encoder_says_when_the_shipped_checkpoints_are_missing(
