@@ -261,7 +261,7 @@ def test_bench_encoder_times_the_shipped_configs_and_more(
     assert "shipped (" in text and "object px" in text and "window" in text
     with pytest.raises(SystemExit):
         bench_encoder.main(["--also", "no_such_config", "--sizes", "1", "--repeats", "1"])
-    # "scene+object" times two registered configs together (the per-pair encoders shipped before: fast192+fast).
+    # "scene+object": two registered configs together (the per-pair encoders shipped before: fast192+fast)
     args = ["--reference", "tiny", "--configs", "tiny+shared_tiny", "--precision", "fp32", "--sizes", "1",
             "--repeats", "1", "--json", str(out)]  # fmt: skip
     assert bench_encoder.main(args) == 0
