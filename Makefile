@@ -11,7 +11,7 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml resource/csr_ros $(wildcard launch/*.py) $(shell find config -name '*.yaml') $(wildcard bags/room*/*/*) \
 	$(shell find csr_ros -name '*.py' 2>/dev/null) $(wildcard csr_ros/model/weights/*)
 
-.PHONY: setup test demo eval eval-full weights weights-shared lint bench bench-sim bench-pipeline bags clean help
+.PHONY: setup test demo eval eval-full weights weights-per-pair lint bench bench-sim bench-pipeline bags clean help
 # The suite runs on every core (pytest-xdist), a test file per worker so that a file's module fixtures run once,
 # the longest files first (test/conftest.py); at most 4 workers, since the end-to-end tests start whole node
 # graphs. TEST_WORKERS=0 runs it in one process.
@@ -26,8 +26,8 @@ help:
 	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
 	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
-	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/; about 7.5 h on 2 CPU cores)"
-	@echo "make weights-shared  train the shared-trunk colour scene encoder from scratch, 3 stages (runs/shared/; not shipped)"
+	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/shared/; about 1.5 h on 2 CPU cores)"
+	@echo "make weights-per-pair  the per-pair encoders shipped before, the baseline rows (runs/scene/, runs/object/; about 7.5 h)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
 	@echo "make bench-sim  simulator benchmark (render frames/s, episode time, memory)"
@@ -84,12 +84,35 @@ eval: setup
 eval-full: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OPENBLAS_NUM_THREADS=1 $(BIN)/csr_eval --out results-full --full
 
-# The shipped checkpoints, from seeds: the training set and the training triplets (hard negatives), then the
-# scene-encoder stages in the order of their names (config/training/scene/NN_*.yaml; each names in init_from the
-# stage it starts from), each with its float16 export; the object encoder (from the fifth stage), the detector.
+# The shipped checkpoints, from seeds (csr_ros/model/weights/MODEL_CARD.md): the training sets, the three
+# stages of the shared-trunk scene encoder (shared32c, one thread each, each from the one before), the object
+# encoder from its last stage, the detector; the float16 exports are the shipped files. About 1.5 h here.
 WEIGHTS := csr_ros/model/weights
-SCENE_STAGES := $(sort $(wildcard config/training/scene/*.yaml))
+SHARED := config/training/shared
 weights: setup
+	$(BIN)/build_dataset --rooms 120 --out data/train.npz --min-box-fraction 0.004
+	$(BIN)/build_dataset --rooms 40 --out data/train_small.npz --min-box-fraction 0.004
+	$(BIN)/build_dataset --rooms 80 --out data/train_80.npz --min-box-fraction 0.004
+	$(BIN)/build_retrieval_set --split train --rooms 60 --per-room 40 --seed 1 --out data/train_triplets_60.npz
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config $(SHARED)/scene_colour_rooms4.yaml \
+		--data data/train_small.npz --out runs/shared/scene_colour_rooms4 --threads 1
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config $(SHARED)/scene_colour_rooms4_long.yaml \
+		--data data/train_small.npz --out runs/shared/scene_colour_rooms4_long --threads 1
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config $(SHARED)/scene_colour_rooms4_03_80rooms.yaml \
+		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_03_80rooms --threads 1
+	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config $(SHARED)/object_colour.yaml \
+		--data data/train_80.npz --out runs/shared/object_colour --threads 1
+	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 2500 --batch-size 16 --seed 0
+	$(BIN)/export_encoder runs/shared/scene_colour_rooms4_03_80rooms/encoder.pt --out $(WEIGHTS)/scene.pt --half
+	$(BIN)/export_encoder runs/shared/object_colour/encoder.pt --out $(WEIGHTS)/object.pt --half
+	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
+
+# The per-pair encoders shipped until stop 31 (fast192 scene, fast object; the baseline rows of
+# docs/encoders.md), from seeds: the training set and triplets, the eight scene stages in the order of their
+# names (config/training/scene/NN_*.yaml; each names in init_from the stage it starts from), each with its
+# float16 export, then the object encoder (from the fifth stage). About 7.5 h here; they stay in runs/.
+SCENE_STAGES := $(sort $(wildcard config/training/scene/*.yaml))
+weights-per-pair: setup
 	$(BIN)/build_dataset --rooms 120 --out data/train.npz --min-box-fraction 0.004
 	$(BIN)/build_retrieval_set --split train --rooms 120 --per-room 40 --seed 1 --out data/train_triplets.npz
 	$(BIN)/build_retrieval_set --split train --rooms 360 --per-room 40 --seed 1 --out data/train_triplets_360.npz
@@ -107,24 +130,7 @@ weights: setup
 		$(BIN)/export_encoder $$stage/encoder.pt --out $$stage/encoder_half.pt --half; \
 	done
 	$(BIN)/train_encoder --config config/training/object.yaml --data data/train.npz --out runs/object
-	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 2500 --batch-size 16 --seed 0
-	$(BIN)/export_encoder $(lastword $(SCENE_STAGES:config/training/scene/%.yaml=runs/scene/%))/encoder.pt \
-		--out $(WEIGHTS)/scene.pt --half
-	$(BIN)/export_encoder runs/object/encoder.pt --out $(WEIGHTS)/object.pt --half
-	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
-
-# The shared-trunk scene encoder (issue 22; docs/encoders.md#the-shared-trunk-encoder-training): its data, then
-# MoCo from random init on frame-grouped batches, one thread. Not shipped: it leaves runs/shared/scene/.
-weights-shared: setup
-	$(BIN)/build_dataset --rooms 40 --out data/train_small.npz --min-box-fraction 0.004
-	$(BIN)/build_dataset --rooms 80 --out data/train_80.npz --min-box-fraction 0.004
-	$(BIN)/build_retrieval_set --split train --rooms 60 --per-room 40 --seed 1 --out data/train_triplets_60.npz
-	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4.yaml \
-		--data data/train_small.npz --out runs/shared/scene_colour_rooms4 --threads 1
-	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4_long.yaml \
-		--data data/train_small.npz --out runs/shared/scene_colour_rooms4_long --threads 1
-	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config config/training/shared/scene_colour_rooms4_03_80rooms.yaml \
-		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_03_80rooms --threads 1
+	$(BIN)/export_encoder runs/object/encoder.pt --out runs/object/encoder_half.pt --half
 
 lint: setup
 	$(BIN)/ruff check .

@@ -192,17 +192,19 @@ def test_a_failing_episode_is_recorded_and_does_not_stop_the_others(tmp_path: Pa
 
 
 def test_episodes_run_on_the_scene_encoder_given(tmp_path: Path) -> None:
-    # A shared-trunk scene encoder in place of the shipped per-pair one: the "shipped" rows use it, and the
-    # "random" rows a random init of its architecture.
+    # Another scene encoder in place of the shipped one: the "shipped" rows use it, and the "random" rows a
+    # random init of its config.
     from csr_ros.eval.rearrangement import make_episode_runner
+    from csr_ros.model.checkpoint import read_checkpoint, shipped_checkpoint
     from csr_ros.model.shared_trunk import random_checkpoint
 
     scene = random_checkpoint(tmp_path / "scene.pt", "shared_tiny_colour")
     runner = make_episode_runner(6, load_pipeline_configs(), (str(scene), ""))
     try:
         for name in ("shipped", "random"):
-            assert runner.encoders[name].scene_config.architecture == "shared_resnet18_colour", name
-        assert runner.encoders["shipped"].object_config.architecture != "shared_resnet18_colour"
+            assert runner.encoders[name].scene_config.name == "shared_tiny_colour", name
+        shipped_object = read_checkpoint(shipped_checkpoint("object"))["config"]
+        assert runner.encoders["shipped"].object_config == shipped_object
     finally:
         runner.close()
     lines: list[str] = []

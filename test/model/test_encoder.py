@@ -408,5 +408,7 @@ def test_shipped_checkpoints_load_with_weights_only() -> None:
         assert path.stat().st_size < 10_000_000
         model, config, extra = load_checkpoint(path)
         assert read_checkpoint(path)["config"] == config and extra["kind"] == kind
-        out = model(torch.zeros(1, 5, config.image_size, config.image_size))
+        x = torch.zeros(1, 5, config.image_size, config.image_size)
+        x[:, 3:, 40:90, 60:120] = 1.0  # one box as both masks (a shared trunk refuses an empty mask)
+        out = model(x)
         assert torch.allclose(out.norm(dim=1), torch.ones(1), atol=1e-4)

@@ -147,9 +147,16 @@ def test_sigint_to_a_busy_encoder_exits_cleanly(ros_env: dict[str, str], tmp_pat
     from csr_msgs.msg import DetectionArray
     from sensor_msgs.msg import CompressedImage
 
+    from csr_ros.model.checkpoint import save_checkpoint
+    from csr_ros.model.encoder import CSREncoder, get_config
+
     publish = [(CompressedImage, IMAGE), (DetectionArray, "csr/detections")]
-    # No cap: 150 boxes are 22,350 pairs, minutes of work on one thread.
-    with node_with_peer(ros_env, tmp_path, "encoder", ["threads:=1", "max_boxes:=0"], publish) as connected:
+    # No cap, and a per-pair encoder (the shipped shared trunk takes every pair from one pass): 150 boxes are
+    # 22,350 ResNet passes, minutes of work on one thread.
+    config = get_config("fast")
+    per_pair = save_checkpoint(tmp_path / "per_pair.pt", CSREncoder(config), config, {"kind": "scene"})
+    params = ["threads:=1", "max_boxes:=0", f"scene_checkpoint:={per_pair}", f"object_checkpoint:={per_pair}"]
+    with node_with_peer(ros_env, tmp_path, "encoder", params, publish) as connected:
         encoder, peer, _, (image_pub, det_pub) = connected
         det_pub.publish(detections(20, 150))
         before = _cpu_ticks(encoder)

@@ -12,6 +12,8 @@ from csr_ros.datasets.retrieval import RetrievalSet, build_retrieval_triplets
 from csr_ros.datasets.retrieval import main as retrieval_main
 from csr_ros.datasets.training_set import TrainingSet
 from csr_ros.model.checkpoint import load_checkpoint
+from csr_ros.model.encoder import get_config
+from csr_ros.model.shared_trunk import COLOUR_ARCHITECTURE
 from csr_ros.training.moco import EDGE, NODE
 from csr_ros.training.train_encoder import load_train_config, main, make_sampler, with_hard_negatives
 from test.training.conftest import POSES
@@ -224,10 +226,42 @@ def test_retrieval_cli_builds_train_triplets_only_on_request(tmp_path: Path) -> 
 REPO = Path(__file__).resolve().parents[2]
 
 
+def _recipe(target: str) -> str:
+    return (REPO / "Makefile").read_text(encoding="utf-8").split(f"\n{target}:", 1)[1].split("\n\n", 1)[0]
+
+
 def test_make_weights_builds_what_each_shipped_training_config_needs() -> None:
-    """Every config/training/ recipe parses; each scene stage starts from an earlier stage (in name order, the
-    order make weights trains them) and reads hard negatives that make weights builds before the stages."""
-    recipe = (REPO / "Makefile").read_text(encoding="utf-8").split("\nweights:", 1)[1].split("\n\n", 1)[0]
+    """make weights trains the shipped encoders in order: each train_encoder run reads data and hard negatives
+    built before it and starts from a run before it; the exports are the last scene run and the object run."""
+    recipe = _recipe("weights").replace("\\\n", " ").replace("$(SHARED)", "config/training/shared")
+    built: list[str] = []
+    runs: list[str] = []
+    for line in recipe.splitlines():
+        words = line.split()
+        if "train_encoder" in line:
+            config = load_train_config(REPO / words[words.index("--config") + 1], {})
+            assert words[words.index("--data") + 1] in built, line
+            if config.hard_negatives:
+                assert config.hard_negatives in built, f"{line}: reads {config.hard_negatives}, not built"
+            if config.init_from:
+                assert any(config.init_from == f"{r}/encoder.pt" for r in runs), (config.init_from, runs)
+            assert get_config(config.encoder).architecture == COLOUR_ARCHITECTURE, line
+            runs.append(words[words.index("--out") + 1])
+        elif "--out" in words:
+            built.append(words[words.index("--out") + 1])
+    scene_runs = [r for r in runs if "object" not in r]
+    object_runs = [r for r in runs if "object" in r]
+    assert len(scene_runs) == 3 and len(object_runs) == 1
+    assert f"export_encoder {scene_runs[-1]}/encoder.pt --out $(WEIGHTS)/scene.pt --half" in recipe
+    assert f"export_encoder {object_runs[0]}/encoder.pt --out $(WEIGHTS)/object.pt --half" in recipe
+    obj = load_train_config(REPO / "config" / "training" / "shared" / "object_colour.yaml", {})
+    assert obj.kind == "object" and obj.init_from == f"{scene_runs[-1]}/encoder.pt"
+
+
+def test_make_weights_per_pair_builds_what_each_per_pair_config_needs() -> None:
+    """Every per-pair scene stage starts from an earlier stage (in name order, the order make weights-per-pair
+    trains them) and reads hard negatives that the recipe builds before the stages."""
+    recipe = _recipe("weights-per-pair")
     built = [w.split()[0] for w in recipe.split("--out ")[1:]]
     stages = sorted((REPO / "config" / "training" / "scene").glob("*.yaml"))
     assert [p.stem[:3] for p in stages] == [f"{i:02d}_" for i in range(1, len(stages) + 1)]
