@@ -1,4 +1,4 @@
-# Shipped: the shipped object.pt (make weights).
+# Shipped: this run is object.pt (make weights).
 # The object encoder of the `shared32c` architecture (object.yaml's objective: the same instance across two
 # room configurations, frame-grouped, the other view's objects as in-batch negatives), from the best
 # shared32c scene stage (scene_colour_rooms4_03_80rooms.yaml) on its 80 training rooms, with its mild colour
