@@ -32,7 +32,7 @@ import torch
 from csr_ros import processes
 from csr_ros.bag.reader import decode, open_bag, read_episode
 from csr_ros.config import default_config_path, default_episode
-from csr_ros.eval.report import format_table, machine, write_json
+from csr_ros.eval.report import checkpoint_option, format_table, machine, write_json
 from csr_ros.model.checkpoint import resolve_checkpoint
 from csr_ros.model.inference import FrameEncoder
 from csr_ros.nodes.conversions import stamp_to_ns
@@ -225,15 +225,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=0,
         help="the detector's N best boxes a frame, no score threshold (0: its own)",
     )
-    parser.add_argument("--scene-checkpoint", default="", help="scene encoder checkpoint ('' = shipped)")
-    parser.add_argument("--object-checkpoint", default="", help="object encoder checkpoint ('' = shipped)")
+    parser.add_argument("--scene-checkpoint", type=checkpoint_option, default="",
+                        help="scene encoder checkpoint ('' = shipped)")  # fmt: skip
+    parser.add_argument("--object-checkpoint", type=checkpoint_option, default="",
+                        help="object encoder checkpoint ('' = shipped)")  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="also save the numbers here")
     args = parser.parse_args(argv)
     if args.pace < 0 or args.seconds < 0 or args.boxes < 0:
         parser.error("--pace, --seconds and --boxes must be >= 0")
-    for path in (args.scene_checkpoint, args.object_checkpoint):
-        if path and not Path(path).is_file():
-            parser.error(f"no checkpoint file {path}")
     load = Load(args.boxes, args.scene_checkpoint, args.object_checkpoint)
     payload = benchmark(args.episode, args.phase, args.rate, args.threads, args.seconds, args.pace, load)
     write_json(args.json, payload)

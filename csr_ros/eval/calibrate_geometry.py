@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from csr_ros.eval.report import checkpoint_option
+
 # Around the values an earlier, wider grid chose (docs/results.md: threshold 0.2 / 0.4, gate 0.1-0.25 m,
 # distance weight 0-0.5, extent factor 0.8-1.3), with the wide gate for large objects' partial views. Its
 # wide_min_extent_m is not here: it ties on ARI and was chosen by the change rule's F1 (docs/results.md).
@@ -154,12 +156,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="episode processes (1: in this process)")
     parser.add_argument("--scheduler", default=None, help="a running dask cluster (tcp://host:port) to use")
     parser.add_argument("--params", default=None, help="node parameter file (default: config/csr.yaml)")
-    parser.add_argument(
-        "--scene-checkpoint", default="", metavar="FILE", help="scene encoder (default: shipped)"
-    )
-    parser.add_argument(
-        "--object-checkpoint", default="", metavar="FILE", help="object encoder (default: shipped)"
-    )
+    parser.add_argument("--scene-checkpoint", type=checkpoint_option, default="", metavar="FILE",
+                        help="scene encoder (default: shipped)")  # fmt: skip
+    parser.add_argument("--object-checkpoint", type=checkpoint_option, default="", metavar="FILE",
+                        help="object encoder (default: shipped)")  # fmt: skip
     parser.add_argument("--change-only", action="store_true", help="score the configured M_CSR geometry only")
     parser.add_argument("--colour-weight", type=float, default=None,
                         help="colour signature weight in the object features (default: the encoder "
@@ -173,12 +173,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--episodes, --steps and --workers must be >= 1")
     if args.scheduler is not None and "://" not in args.scheduler:
         parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
-    for option, path in (
-        ("--scene-checkpoint", args.scene_checkpoint),
-        ("--object-checkpoint", args.object_checkpoint),
-    ):
-        if path and not Path(path).is_file():
-            parser.error(f"{option}: no file {path}")
 
     from csr_ros.pipeline import load_colour_weight, load_pipeline_configs
 

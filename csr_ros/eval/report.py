@@ -39,6 +39,13 @@ def positive_int_list(text: str) -> list[int]:
     return values
 
 
+def checkpoint_option(text: str) -> str:
+    """argparse type of a checkpoint option: '' (the shipped one) or an existing file."""
+    if text and not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"no checkpoint file {text}")
+    return text
+
+
 def format_table(head: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
     """Right-aligned columns under a header and a rule."""
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]

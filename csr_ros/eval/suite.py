@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from csr_ros.eval.report import format_table, machine, write_json
+from csr_ros.eval.report import checkpoint_option, format_table, machine, write_json
 from csr_ros.sim.episode import SAME_RECEPTACLE_MIN_DISTANCE
 from csr_ros.sim.rooms import SEED_SPLITS
 
@@ -527,12 +527,13 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, str, set
         "--params", default=None, help="node parameter file (default: the shipped config/csr.yaml)"
     )
     parser.add_argument(
-        "--scene-checkpoint", default="", metavar="FILE",
+        "--scene-checkpoint", type=checkpoint_option, default="", metavar="FILE",
         help="scene encoder checkpoint of the CSR rows and the representation stage (default: shipped)",
     )  # fmt: skip
     parser.add_argument(
-        "--object-checkpoint", default="", metavar="FILE", help="object encoder checkpoint (default: shipped)"
-    )
+        "--object-checkpoint", type=checkpoint_option, default="", metavar="FILE",
+        help="object encoder checkpoint (default: shipped)",
+    )  # fmt: skip
     parser.add_argument("--skip", default="", help="comma-separated stages to skip: representation,speed")
     args = parser.parse_args(argv)
     name = "full" if args.full else "tiny" if args.tiny else "reduced"
@@ -543,10 +544,6 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, str, set
         parser.error("--test-episodes must be >= 1 and --val-episodes and --workers >= 0")
     if args.scheduler is not None and "://" not in args.scheduler:
         parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
-    checkpoints = {"--scene-checkpoint": args.scene_checkpoint, "--object-checkpoint": args.object_checkpoint}
-    for option, path in checkpoints.items():
-        if path and not Path(path).is_file():
-            parser.error(f"{option}: no file {path}")
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     if unknown := skip - {"representation", "speed"}:
         parser.error(f"unknown stages in --skip: {sorted(unknown)}")

@@ -211,3 +211,15 @@ def test_episodes_run_on_the_scene_encoder_given(tmp_path: Path) -> None:
     out = suite.run_episodes([SEED], False, None, 1, 6, None, lines.append, "test", None,
                              checkpoints=(str(scene), ""))  # fmt: skip
     assert "error" not in out[0] and out[0]["room_seed"] == SEED, out[0].get("error")
+
+
+def test_every_checkpoint_option_refuses_a_missing_file_as_a_usage_error(tmp_path: Path) -> None:
+    from csr_ros.eval import bench_pipeline, calibrate_geometry
+
+    missing = str(tmp_path / "missing.pt")
+    commands = ((calibrate_geometry.main, ["--out", str(tmp_path / "g.json")]), (bench_pipeline.main, []))
+    for main, extra in commands:
+        for option in ("--scene-checkpoint", "--object-checkpoint"):
+            with pytest.raises(SystemExit) as exc:
+                main([option, missing, *extra])
+            assert exc.value.code == 2, (main, option)
