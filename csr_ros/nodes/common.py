@@ -203,6 +203,7 @@ def run_node(
         return 0
     # `kill -USR1 <pid>` prints every thread's stack to stderr: how to see where a node that does not stop is.
     faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+    _sigint.install()  # before rclpy.init, whose handler chains to it
     rclpy.init(args=argv)
     node: Node | None = None
     code = 0
@@ -218,10 +219,12 @@ def run_node(
             run(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except RCLError:
-        # Ctrl-C (rclpy's signal handler shuts the context down) landed while the executor was building its
-        # wait set: that is a clean stop too. With the context still valid it is a real error.
-        if rclpy.ok():
+    except RuntimeError:
+        # A Ctrl-C is a clean stop too where it surfaces as RuntimeError: RCLError when rclpy's signal handler
+        # shut the context down while the executor built its wait set, and pybind11's 'Unable to convert call
+        # argument' when the KeyboardInterrupt was raised inside a message class's __init__ while rclpy turned
+        # a taken message into Python (a flooded node's Ctrl-C, seen in CI). Any other is a real error.
+        if rclpy.ok() and not _sigint.received:
             raise
     except (ValueError, OSError) as exc:
         if node is not None:
@@ -242,7 +245,31 @@ def run_node(
                     guard.report()
                 node.destroy_node()
             rclpy.try_shutdown()
+        _sigint.uninstall()
     return code
+
+
+class _SigintRecorder:
+    """Python's Ctrl-C behaviour (KeyboardInterrupt), remembering that one came: run_node then knows that a
+    RuntimeError raised meanwhile is the interrupt in disguise."""
+
+    def __init__(self) -> None:
+        self.received = False
+        self._previous: Any = None
+
+    def install(self) -> None:
+        self.received = False
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def uninstall(self) -> None:
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.received = True
+        raise KeyboardInterrupt
+
+
+_sigint = _SigintRecorder()
 
 
 @contextmanager

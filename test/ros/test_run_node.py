@@ -56,3 +56,25 @@ def test_ctrl_c_during_the_clean_up_does_not_cut_it_short() -> None:
     assert run_node(_InterruptedWhileClosing, ["test"], run=lambda node: None) == 0
     assert not rclpy.ok()  # the clean-up went on to shut rclpy down
     assert signal.getsignal(signal.SIGINT) is before  # and Ctrl-C works again afterwards
+
+
+def test_ctrl_c_inside_a_message_conversion_is_a_clean_stop() -> None:
+    # pybind11 turns a KeyboardInterrupt raised while rclpy builds a taken message in Python into this.
+    def interrupted(node: Node) -> None:
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.2)  # Python runs the handler here
+        except KeyboardInterrupt:
+            raise RuntimeError("Unable to convert call argument '0' to Python object") from None
+
+    before = signal.getsignal(signal.SIGINT)
+    assert run_node(_node, ["test"], run=interrupted) == 0
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_runtime_error_without_ctrl_c_is_not_swallowed() -> None:
+    def broken(node: Node) -> None:
+        raise RuntimeError("Unable to convert call argument '0' to Python object")
+
+    with pytest.raises(RuntimeError, match="Unable to convert"):
+        run_node(_node, ["test"], run=broken)

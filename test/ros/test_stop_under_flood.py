@@ -1,0 +1,56 @@
+"""A Ctrl-C that lands while rclpy converts a taken message to Python (the message classes' __init__ run then)
+surfaces as pybind11's RuntimeError 'Unable to convert call argument' instead of KeyboardInterrupt: a
+fresh-clone CI run saw bag_player die with it on its SIGINT. A node flooded with large messages must still
+stop cleanly (exit 0, no traceback), every time. Before run_node knew this, the first round failed here."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from test.ros_helpers import RELIABLE, REPO_ROOT, node_command, processes, ros_peer
+
+ROUNDS = 6
+BAG = REPO_ROOT / "bags" / "room200000" / "walkthrough"
+IMAGES = "/camera/image_raw/compressed"
+
+
+def _large_update() -> Any:
+    """A GraphUpdate whose conversion to Python runs 800 nested message constructors."""
+    from csr_msgs.msg import GraphUpdate, SceneNode
+
+    nodes = [SceneNode(id=i, feature=[0.1] * 8) for i in range(400)]
+    return GraphUpdate(added_nodes=nodes, updated_nodes=nodes)
+
+
+def _flooding(publisher: Any, msg: Any, stop: threading.Event) -> None:
+    while not stop.is_set():
+        publisher.publish(msg)
+
+
+def test_a_flooded_bag_player_stops_cleanly_on_sigint(ros_env: dict[str, str], tmp_path: Path) -> None:
+    from csr_msgs.msg import GraphUpdate
+
+    params = [f"bags:=[{BAG}]", f"topics:=[{IMAGES}]", "settle_s:=0.0", "pace_topic:=csr/graph_updates",
+              "max_in_flight:=2", "pace_timeout_s:=120.0"]  # fmt: skip
+    with ros_peer(ros_env) as peer:
+        pace = peer.create_publisher(GraphUpdate, "csr/graph_updates", RELIABLE)
+        for round_ in range(ROUNDS):
+            log_dir = tmp_path / str(round_)
+            log_dir.mkdir()
+            with processes(ros_env, log_dir) as start:
+                proc = start("bag_player", node_command("bag_player", *params))
+                proc.wait_for_log("pacing: at most", timeout=60)
+                stop = threading.Event()
+                flood = threading.Thread(target=_flooding, args=(pace, _large_update(), stop))
+                flood.start()
+                time.sleep(0.5 + 0.1 * round_)
+                try:
+                    code = proc.stop(signal.SIGINT)  # while the updates still pour in
+                finally:
+                    stop.set()
+                    flood.join()
+                assert code == 0 and "Traceback" not in proc.log(), proc.log()
