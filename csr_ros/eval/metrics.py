@@ -10,11 +10,13 @@ from collections.abc import Sequence
 import numpy as np
 
 __all__ = [
+    "MISS_CAUSES",
     "MOVED_OUTCOMES",
     "adjusted_rand_index",
     "moved_breakdown",
     "moved_f1",
     "moved_found",
+    "moved_miss_causes",
     "tracking_ari",
 ]
 
@@ -90,6 +92,62 @@ def moved_breakdown(
         else:
             counts["no_node"] += 1
     return counts
+
+
+# Why a truly moved object was not found, in the order they are tested: the first that applies is its cause.
+MISS_CAUSES = (
+    "unseen",  # never in view in one of the phases (no detector could have found it)
+    "undetected",  # in view, but no kept box covers it (IoU >= 0.5) in one phase
+    "absorbed",  # detected, but no node is it by majority in one phase (its boxes joined another object's)
+    "in_place",  # its two nodes were matched and judged unmoved
+    "wrong_partner",  # a node of it is in a pair flagged moved with another object's node
+    "matched_to_another",  # a node of it was matched, unmoved, with another object's node
+    "not_gone",  # its walkthrough place was not evidence of a move (unseen in the unshuffle, or occupied)
+    "not_appeared",  # its unshuffle place was not evidence of a move (unseen in the walkthrough, or occupied)
+    "unpaired",  # gone and appeared, but not paired with each other (cosine, or another pairing won)
+)
+
+
+def moved_miss_causes(
+    matches: Sequence[tuple[int, int, bool]],
+    gone: Sequence[int],
+    appeared: Sequence[int],
+    w_inst: dict[int, int],
+    u_inst: dict[int, int],
+    truth: set[int],
+    seen: tuple[set[int], set[int]],
+    detected: tuple[set[int], set[int]],
+) -> dict[int, str]:
+    """The cause (`MISS_CAUSES`) of every truly moved instance the change detector did not find, from its
+    (walkthrough node, unshuffle node, flagged) matches, its gone and appeared nodes, the majority instance of
+    each node, and per phase (walkthrough, unshuffle) the instances in view and those a kept box covered."""
+    found = moved_found([(w, u) for w, u, flag in matches if flag], w_inst, u_inst, truth)
+    gone_set, appeared_set = set(gone), set(appeared)
+    causes: dict[int, str] = {}
+    for inst in sorted(truth - found):
+        ws = {n for n, i in w_inst.items() if i == inst}
+        us = {n for n, i in u_inst.items() if i == inst}
+        mine = [(w in ws, u in us, flag) for w, u, flag in matches if w in ws or u in us]
+        if inst not in seen[0] or inst not in seen[1]:
+            cause = "unseen"
+        elif inst not in detected[0] or inst not in detected[1]:
+            cause = "undetected"
+        elif not ws or not us:
+            cause = "absorbed"
+        elif any(a and b for a, b, _ in mine):
+            cause = "in_place"
+        elif any(flag for _, _, flag in mine):
+            cause = "wrong_partner"
+        elif mine:
+            cause = "matched_to_another"
+        elif not ws & gone_set:
+            cause = "not_gone"
+        elif not us & appeared_set:
+            cause = "not_appeared"
+        else:
+            cause = "unpaired"
+        causes[inst] = cause
+    return causes
 
 
 def moved_f1(

@@ -36,7 +36,7 @@ from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.phase_map import MapConfig
 from csr_ros.core.state_graph import fuse_state_graphs
 from csr_ros.core.types import Phase
-from csr_ros.eval.metrics import moved_f1, moved_found, tracking_ari
+from csr_ros.eval.metrics import MISS_CAUSES, moved_f1, moved_found, moved_miss_causes, tracking_ari
 from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT, colour_signatures, fuse_colour
 from csr_ros.model.inference import FrameEncoder, FrameFeatures, fuse_node_colour, to_local_graph
 from csr_ros.pipeline import (
@@ -504,6 +504,7 @@ class EpisodeRunner:
             "moved_seen_both": len(moved_truth & seen["walkthrough"] & seen["unshuffle"]),
             "moved_threshold": moved_threshold,
         }
+        in_view = (seen["walkthrough"], seen["unshuffle"])
         if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
             report = ChangeReport()
         else:
@@ -513,11 +514,11 @@ class EpisodeRunner:
                 grid = MOVED_DISTANCE_GRID if geo else sweep
                 out["sweep"] = {
                     f"{t:g}": _moved_scores(
-                        self._changes(w, u, gt, t, geo, setting.change), w, u, moved_truth
+                        self._changes(w, u, gt, t, geo, setting.change), w, u, moved_truth, in_view
                     )
                     for t in grid
                 }
-        out["changes"] = _moved_scores(report, w, u, moved_truth)
+        out["changes"] = _moved_scores(report, w, u, moved_truth, in_view)
         if not execute:
             return out
         fused = fuse_state_graphs(w.phase_map.state_graph, u.phase_map.state_graph)
@@ -594,10 +595,18 @@ def _num_nodes(built: PhaseResult) -> int:
     return 0 if graph is None else graph.num_nodes
 
 
-def _moved_scores(report: ChangeReport, w: PhaseResult, u: PhaseResult, truth: set[int]) -> dict[str, Any]:
+def _moved_scores(
+    report: ChangeReport, w: PhaseResult, u: PhaseResult, truth: set[int], seen: tuple[set[int], set[int]]
+) -> dict[str, Any]:
+    """Moved objects found and flagged, and why each missed one was missed (`metrics.MISS_CAUSES`); `seen`:
+    the instances in view in the walkthrough and in the unshuffle."""
     flagged = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
     precision, recall, f1 = moved_f1(flagged, w.node_instance, u.node_instance, truth)
     correct = len(moved_found(flagged, w.node_instance, u.node_instance, truth))
+    detected = tuple({int(i) for ids in b.instance_ids for i in np.asarray(ids).tolist()} for b in (w, u))
+    matches = [(m.walkthrough_node, m.unshuffle_node, m.moved) for m in report.matches]
+    causes = moved_miss_causes(matches, report.gone, report.appeared, w.node_instance, u.node_instance,
+                               truth, seen, detected)  # fmt: skip
     return {
         "matched": len(report.matches),
         "flagged": len(flagged),
@@ -605,6 +614,7 @@ def _moved_scores(report: ChangeReport, w: PhaseResult, u: PhaseResult, truth: s
         "precision": precision,
         "recall": recall,
         "f1": f1,
+        "missed": {cause: sum(c == cause for c in causes.values()) for cause in MISS_CAUSES},
     }
 
 
@@ -659,6 +669,9 @@ def summarize(episodes: Sequence[dict[str, Any]], settings: Sequence[Setting]) -
             row["moved_found"] = sum(c["correct"] for c in ch)
             row["moved_total"] = truth
             row["flagged"] = sum(c["flagged"] for c in ch)
+            # Episodes recorded before the causes were counted have none: the row then has no "missed".
+            if all("missed" in c for c in ch):
+                row["missed"] = {k: sum(c["missed"][k] for c in ch) for k in MISS_CAUSES}
             aris = [v for e in episodes for v in e["settings"][name]["ari"].values() if not math.isnan(v)]
             row["ari"] = float(np.mean(aris)) if aris else math.nan  # tiny phases: no ARI at all
             row["actions"] = float(np.mean([e["settings"][name]["execution"]["actions"] for e in episodes]))

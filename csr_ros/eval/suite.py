@@ -225,6 +225,23 @@ def rearrangement_table(rows: Sequence[dict[str, Any]]) -> str:
     return format_table(head, lines)
 
 
+def miss_table(rows: Sequence[dict[str, Any]]) -> str:
+    """Per row, why the truly moved objects it did not find were missed (`metrics.MISS_CAUSES`, in the order
+    they are tested), and the flagged pairs that were not a moved object; empty without the counts."""
+    from csr_ros.eval.metrics import MISS_CAUSES
+
+    counted = [r for r in rows if "missed" in r]
+    if not counted:
+        return ""
+    head = ["row", "missed", *MISS_CAUSES, "false flags"]
+    lines = [
+        [r["row"], str(r["moved_total"] - r["moved_found"]), *(str(r["missed"][k]) for k in MISS_CAUSES),
+         str(r["flagged"] - r["moved_found"])]
+        for r in counted
+    ]  # fmt: skip
+    return format_table(head, lines)
+
+
 def tracking_summary(episodes: Sequence[dict[str, Any]]) -> tuple[dict[str, Any], str]:
     per = [t for e in episodes for t in e.get("tracking", {}).values()]
     out: dict[str, Any] = {"sequences": len(per)}
@@ -478,7 +495,23 @@ def rearrangement_stage(run: SuiteRun, thresholds: dict[str, float]) -> list[dic
     title = f"Rearrangement ({len(test)} test episodes, rooms {seeds[0]}-{seeds[-1]}, closed loop"
     title += (f"; failed and left out: {failed}" if failed else "") + ")"
     run.section(title, table, f"- {NO_OP}: does nothing (the start state)", *what, "")
+    misses = miss_table(rows)
+    if misses:
+        run.log("[rearrangement] why the moved objects were missed (first cause that applies):\n" + misses)
+        run.section("Why the moved objects were missed (test episodes; the first cause that applies)", misses,
+                    *MISS_LEGEND, "")  # fmt: skip
     return test
+
+
+MISS_LEGEND = (
+    "- unseen: never in view in one phase; undetected: in view, no kept box on it (IoU 0.5) in one phase; "
+    "absorbed: detected, but no node is it by majority in one phase",
+    "- in_place: its nodes matched and judged unmoved; wrong_partner: a node of it flagged moved with "
+    "another object's node; matched_to_another: a node of it matched, unmoved, with another object's node",
+    "- not_gone / not_appeared: its walkthrough / unshuffle place was not seen free in the other phase (or a "
+    "look-alike stood there); unpaired: gone and appeared, not paired with each other",
+    "- false flags: flagged pairs that are not one moved object",
+)
 
 
 def tracking_stage(run: SuiteRun, test: list[dict[str, Any]]) -> None:

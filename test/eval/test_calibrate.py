@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csr_ros.eval.metrics import adjusted_rand_index, moved_breakdown, moved_f1
+from csr_ros.eval.metrics import (
+    MISS_CAUSES,
+    adjusted_rand_index,
+    moved_breakdown,
+    moved_f1,
+    moved_miss_causes,
+)
 
 
 def test_ari_known_values_and_invariances() -> None:
@@ -36,3 +42,29 @@ def test_moved_breakdown_says_where_each_moved_object_was_lost() -> None:
     # An object split into two nodes is found when any pair of its nodes is flagged, and counted once.
     split = moved_breakdown([(0, 5, False), (4, 5, True)], {0: 10, 4: 10}, {5: 10}, {10})
     assert split == {"found": 1, "paired_not_flagged": 0, "not_paired": 0, "no_node": 0}
+
+
+def test_moved_miss_causes_names_the_first_cause_that_applies() -> None:
+    # Walkthrough nodes by majority instance, and unshuffle nodes; instance 20 is found (flagged pair 0-10).
+    w_inst = {0: 20, 1: 23, 2: 24, 3: 25, 4: 26, 5: 27, 6: 28, 7: 99}
+    u_inst = {10: 20, 11: 23, 12: 24, 13: 88, 14: 26, 15: 27, 16: 28, 17: 25}
+    matches = [(0, 10, True), (1, 11, False), (2, 13, True), (3, 12, False)]  # 24 flagged with 88's node
+    seen = ({20, 21, 22, 23, 24, 25, 26, 27, 28, 30}, {20, 22, 23, 24, 25, 26, 27, 28, 29, 30})
+    detected = ({20, 22, 23, 24, 25, 26, 27, 28, 30}, {20, 23, 24, 25, 26, 27, 28, 30})
+    truth = {20, 21, 22, 23, 24, 25, 26, 27, 28, 30}
+    causes = moved_miss_causes(matches, [5, 6], [14, 16], w_inst, u_inst, truth, seen, detected)
+    assert causes == {
+        21: "unseen",  # never in the unshuffle's view
+        22: "undetected",  # seen in both, no kept box in the unshuffle
+        30: "absorbed",  # detected in both, no node of its own
+        23: "in_place",
+        24: "wrong_partner",
+        25: "matched_to_another",  # its walkthrough node matched 24's unshuffle node, unmoved
+        26: "not_gone",  # node 4 neither matched nor gone
+        27: "not_appeared",  # gone (5) but its unshuffle node 15 did not appear
+        28: "unpaired",  # gone (6) and appeared (16), not paired
+    }
+    assert set(causes.values()) == set(MISS_CAUSES)
+    # A found object has no cause, also when a second node of it is paired wrongly.
+    assert moved_miss_causes([(0, 10, True), (7, 10, True)], [], [], {0: 20, 7: 20}, {10: 20}, {20},
+                             ({20}, {20}), ({20}, {20})) == {}  # fmt: skip

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from csr_ros.eval import suite
+from csr_ros.eval.metrics import MISS_CAUSES
 from csr_ros.eval.rearrangement import (
     MOVED_DISTANCE_GRID,
     NO_OP,
@@ -65,6 +66,11 @@ def test_a_threshold_that_flags_nothing_leaves_the_room_as_it_was(runner: Episod
     r = out["settings"][name]
     assert r["changes"]["flagged"] == 0 and r["execution"]["actions"] == 0
     assert r["metrics"] == out[NO_OP]
+    # Nothing flagged, so every moved object is missed, each for one cause; the in-view ones whose two nodes
+    # ground-truth matching paired were missed in place.
+    missed = r["changes"]["missed"]
+    assert sum(missed.values()) == len(out["moved"]) > 0
+    assert missed["in_place"] >= 1 and missed["wrong_partner"] == missed["unpaired"] == 0, missed
 
 
 def _episode(moved: int, found: int, success: bool) -> dict:
@@ -82,7 +88,11 @@ def _episode(moved: int, found: int, success: bool) -> dict:
         "metrics": metrics,
         "execution": {"actions": 10},
         "ari": {"walkthrough": 0.5, "unshuffle": 0.7},
-        "changes": {"correct": found, "flagged": found + 1},
+        "changes": {
+            "correct": found,
+            "flagged": found + 1,
+            "missed": dict.fromkeys(MISS_CAUSES, 0) | {"undetected": moved - found},
+        },  # fmt: skip
         "sweep": {
             **{f"{t:g}": {"f1": 1.0 if t == 0.95 else 0.2} for t in suite.MOVED_GRID},
             # the 3D rows sweep moved distances in metres
@@ -108,6 +118,10 @@ def test_summary_means_and_threshold_choice() -> None:
     text = suite.rearrangement_table(rows)
     for s in SETTINGS:
         assert s.name in text
+    assert full["missed"]["undetected"] == 5 and sum(full["missed"].values()) == 5
+    misses = suite.miss_table(rows)
+    assert all(s.name in misses for s in SETTINGS) and NO_OP not in misses
+    assert suite.miss_table([rows[0]]) == ""  # the do-nothing row has no moved objects to miss
 
 
 def test_tiny_suite_produces_every_table(tmp_path: Path, ros_env: dict[str, str]) -> None:
@@ -119,6 +133,7 @@ def test_tiny_suite_produces_every_table(tmp_path: Path, ros_env: dict[str, str]
     for heading in (
         "## Calibration",
         "## Rearrangement",
+        "## Why the moved objects were missed",
         "## Tracking",
         "## Representation",
         "## Speed and scale",
