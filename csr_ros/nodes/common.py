@@ -203,7 +203,7 @@ def run_node(
         return 0
     # `kill -USR1 <pid>` prints every thread's stack to stderr: how to see where a node that does not stop is.
     faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
-    _sigint.install()  # before rclpy.init, whose handler chains to it
+    sigint_recorder.install()  # before rclpy.init, whose handler chains to it
     rclpy.init(args=argv)
     node: Node | None = None
     code = 0
@@ -220,11 +220,7 @@ def run_node(
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
-        # A Ctrl-C is a clean stop too where it surfaces as RuntimeError: RCLError when rclpy's signal handler
-        # shut the context down while the executor built its wait set, and pybind11's 'Unable to convert call
-        # argument' when the KeyboardInterrupt was raised inside a message class's __init__ while rclpy turned
-        # a taken message into Python (a flooded node's Ctrl-C, seen in CI). Any other is a real error.
-        if rclpy.ok() and not _sigint.received:
+        if not sigint_recorder.explains():  # a Ctrl-C in disguise is a clean stop too; any other is an error
             raise
     except (ValueError, OSError) as exc:
         if node is not None:
@@ -245,13 +241,14 @@ def run_node(
                     guard.report()
                 node.destroy_node()
             rclpy.try_shutdown()
-        _sigint.uninstall()
+        sigint_recorder.uninstall()
     return code
 
 
-class _SigintRecorder:
-    """Python's Ctrl-C behaviour (KeyboardInterrupt), remembering that one came: run_node then knows that a
-    RuntimeError raised meanwhile is the interrupt in disguise."""
+class SigintRecorder:
+    """Python's Ctrl-C behaviour (KeyboardInterrupt), remembering that one came, so that a RuntimeError raised
+    meanwhile can be told for the interrupt in disguise (`explains`). Installed before rclpy.init, whose
+    SIGINT handler chains to it."""
 
     def __init__(self) -> None:
         self.received = False
@@ -264,12 +261,19 @@ class _SigintRecorder:
     def uninstall(self) -> None:
         signal.signal(signal.SIGINT, self._previous)
 
+    def explains(self) -> bool:
+        """Whether a RuntimeError now is a Ctrl-C: pybind11's 'Unable to convert call argument' when the
+        KeyboardInterrupt was raised inside a message class's __init__ while rclpy built a taken message (a
+        flooded node's Ctrl-C, seen in CI), or RCLError when rclpy's handler shut the context down while the
+        executor built its wait set."""
+        return self.received or not rclpy.ok()
+
     def _handle(self, signum: int, frame: Any) -> None:
         self.received = True
         raise KeyboardInterrupt
 
 
-_sigint = _SigintRecorder()
+sigint_recorder = SigintRecorder()
 
 
 @contextmanager

@@ -33,6 +33,7 @@ from rosbags.rosbag2 import StoragePlugin
 from csr_ros.bag.rosbag2_writer import Rosbag2Writer
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.nodes.bag_player import message_class
+from csr_ros.nodes.common import sigint_recorder
 
 DRAIN_S = 0.5  # after --count is reached, seconds to keep taking messages already delivered
 
@@ -217,6 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--quiet", action="store_true", help="print nothing per message (recording only)")
     args = parser.parse_args(argv)
+    sigint_recorder.install()  # before rclpy.init, whose handler chains to it
     rclpy.init(args=["csr_echo", *ros_args])
     node: Echo | None = None
     code = 0
@@ -244,6 +246,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        if not sigint_recorder.explains():  # a Ctrl-C inside rclpy's conversion of a taken message is a stop
+            raise
     except (FileExistsError, OSError, ValueError) as exc:
         print(f"[csr_echo] error: {exc}", file=sys.stderr, flush=True)
         code = 2
@@ -253,6 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"[csr_echo] received {node.counts}", file=sys.stderr, flush=True)
             node.destroy_node()
         rclpy.try_shutdown()
+        sigint_recorder.uninstall()
     return code
 
 
