@@ -4,10 +4,16 @@ All of them are open-loop action lists: the grid world is deterministic, so a li
 replays exactly in the simulator.
 
 - `coverage_trajectory` uses no object ground truth. It knows what a robot with a floor plan knows: the free
-  floor and the receptacles' footprints and surface heights. It visits viewpoints that face receptacles, one
-  per receptacle first (nearest first), then the other sides, and looks at each support surface (shelf levels
-  included) by choosing the horizon, until the step budget (default 150) is spent. A random walk on a 0.25 m
-  grid sees 0.2-1 objects per frame; this sees several.
+  floor and the receptacles' footprints and surface heights. It samples points 0.1 m apart on every support
+  surface (shelf levels included) and plans greedy next-best views over all reachable grid poses (cell x yaw
+  x horizon): a pose covers a point inside its camera frustum (90 degree field of view, eye at EYE_HEIGHT)
+  within MAX_VIEW_RANGE, unless another receptacle (a solid box up to its top surface) is in between or, for
+  a point under a shelf board, the line of sight does not pass through the shelf's open front below the
+  board. The next view maximises newly covered points / (shortest action path + COVERAGE_COST_BIAS); every
+  pose along the path counts. When everything reachable has been covered, a second round looks at each point
+  from the sides (+-x, +-y) it was not yet seen from (places that objects hid), until the step budget
+  (default 150) is spent. Planning takes about 0.05-0.35 s a room. A random walk on a 0.25 m grid sees 0.2-1
+  objects per frame; this sees several.
 - `heuristic_trajectory` is the "GT-T" ablation of the paper's appendix: it uses the ground truth to visit the
   grid cells nearest the shuffled objects (their walkthrough and unshuffle places) in greedy nearest-first
   order, and the unshuffle phase visits them in the reverse of the walkthrough order (or in the same order).
@@ -23,6 +29,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
 
 from csr_ros.core.types import NAVIGATION_ACTIONS, AgentPose, Phase
 from csr_ros.sim.agent import GRID_STEP, HORIZONS, YAWS, GridNavigator
@@ -41,6 +49,15 @@ PREFERRED_DISTANCE = 1.0
 OBJECT_VIEW_DISTANCE = 0.75
 
 VISIBILITY_CANDIDATES = 40
+
+# The coverage explorer's surface-coverage model.
+FOV_DEG = 90.0  # the agent camera's field of view (square image), as RearrangementEnv's default
+FRUSTUM_MARGIN = 0.8  # a surface point counts as in view inside this fraction of the half field of view
+SURFACE_SPACING = 0.1  # metres between sample points on a support surface
+SURFACE_INSET = 0.05  # sample points keep this far from a surface's edges (objects sit inside)
+SURFACE_LIFT = 0.05  # sample points are this high above their surface (about half an object's height)
+MAX_VIEW_RANGE = 1.25  # metres from the eye; farther, a typical object's box is near the 0.4 % cut
+COVERAGE_COST_BIAS = 2.0  # the next view maximises newly covered points / (path length + this)
 
 PoseKey = tuple[int, int, int, int]  # grid i, grid j, yaw (deg), horizon (deg)
 
@@ -200,17 +217,251 @@ def _tour(
     return actions if budget is None else actions[:budget]
 
 
+@dataclass(frozen=True)
+class SurfacePoints:
+    """Sample points on every support surface of a room and what the occlusion test needs of each."""
+
+    points: np.ndarray  # (n, 3) in the room frame
+    receptacle: np.ndarray  # (n,) index of the receptacle the point lies on
+    rect: np.ndarray  # (n, 4) the rect of its surface
+    ceiling: np.ndarray  # (n,) height of the board above its surface (inf when open above)
+    front: np.ndarray  # (n,) the receptacle's open side: 0 +x, 1 +y, 2 -x, 3 -y
+
+
+def _axis_samples(lo: float, hi: float, spacing: float) -> np.ndarray:
+    lo_in, hi_in = lo + SURFACE_INSET, hi - SURFACE_INSET
+    if hi_in <= lo_in:
+        return np.array([(lo + hi) / 2])
+    count = int(math.floor((hi_in - lo_in) / spacing + 1e-9)) + 1
+    return np.linspace(lo_in, hi_in, count) if count > 1 else np.array([(lo + hi) / 2])
+
+
+def surface_points(receptacles: Sequence[ReceptacleSpec], spacing: float = SURFACE_SPACING) -> SurfacePoints:
+    """A grid of points about `spacing` apart on each support surface (rect at height z), lifted by
+    SURFACE_LIFT; the floor plan's only say on where objects can be."""
+    parts: list[tuple[np.ndarray, int, tuple[float, ...], float, int]] = []
+    for index, rec in enumerate(receptacles):
+        front = (int(round(rec.yaw_deg / 90.0)) + 1) % 4  # a body's open side is its +y (shelf backs: -y)
+        for s in rec.surfaces:
+            gx, gy = np.meshgrid(
+                _axis_samples(s.rect[0], s.rect[2], spacing),
+                _axis_samples(s.rect[1], s.rect[3], spacing),
+                indexing="ij",
+            )
+            xyz = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, s.z + SURFACE_LIFT)], axis=1)
+            parts.append((xyz, index, tuple(s.rect), s.z + s.clearance, front))
+    if not parts:
+        return SurfacePoints(
+            np.zeros((0, 3)), np.zeros(0, int), np.zeros((0, 4)), np.zeros(0), np.zeros(0, int)
+        )
+    counts = [len(p[0]) for p in parts]
+    return SurfacePoints(
+        points=np.concatenate([p[0] for p in parts]),
+        receptacle=np.repeat([p[1] for p in parts], counts),
+        rect=np.repeat(np.array([p[2] for p in parts], float), counts, axis=0),
+        ceiling=np.repeat([p[3] for p in parts], counts).astype(float),
+        front=np.repeat([p[4] for p in parts], counts),
+    )
+
+
+def _line_of_sight(
+    eyes: np.ndarray, surface: SurfacePoints, receptacles: Sequence[ReceptacleSpec]
+) -> np.ndarray:
+    """(cells, points) bool: the point is within MAX_VIEW_RANGE of the eye and no receptacle is in between.
+
+    Other receptacles block as solid boxes (footprint up to their highest surface); a point under a board
+    (finite clearance) is seen only through its receptacle's open front, below the board."""
+    pts = surface.points
+    d = eyes[:, None, :] - pts[None, :, :]  # from the point to the eye
+    visible = np.linalg.norm(d, axis=2) <= MAX_VIEW_RANGE
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        for k, rec in enumerate(receptacles):
+            top = max((s.z for s in rec.surfaces), default=0.0)
+            lo = np.array([rec.footprint[0] + 0.02, rec.footprint[1] + 0.02, 0.0])
+            hi = np.array([rec.footprint[2] - 0.02, rec.footprint[3] - 0.02, top])
+            t1 = (lo[None, None, :] - pts[None, :, :]) * inv
+            t2 = (hi[None, None, :] - pts[None, :, :]) * inv
+            t1 = np.where(np.isnan(t1), -np.inf, t1)
+            t2 = np.where(np.isnan(t2), np.inf, t2)
+            t_in = np.minimum(t1, t2).max(axis=2)
+            t_out = np.maximum(t1, t2).min(axis=2)
+            hit = (t_out > np.maximum(t_in, 0.0)) & (t_in < 1.0)
+            visible &= ~hit | (surface.receptacle == k)[None, :]
+        shelved = np.isfinite(surface.ceiling)
+        if shelved.any():
+            p, dd = pts[shelved], d[:, shelved, :]
+            rect = surface.rect[shelved]
+            tx = np.where(
+                dd[..., 0] > 0, (rect[:, 2] - p[:, 0]) / dd[..., 0], (rect[:, 0] - p[:, 0]) / dd[..., 0]
+            )
+            ty = np.where(
+                dd[..., 1] > 0, (rect[:, 3] - p[:, 1]) / dd[..., 1], (rect[:, 1] - p[:, 1]) / dd[..., 1]
+            )
+            tx = np.where(np.isfinite(tx), tx, np.inf)
+            ty = np.where(np.isfinite(ty), ty, np.inf)
+            face = np.where(tx < ty, np.where(dd[..., 0] > 0, 0, 2), np.where(dd[..., 1] > 0, 1, 3))
+            height = p[:, 2] + np.minimum(np.minimum(tx, ty), 1.0) * dd[..., 2]
+            through_front = (face == surface.front[shelved]) & (height < surface.ceiling[shelved] - 0.02)
+            visible[:, shelved] &= through_front
+    return visible
+
+
+class CoverageModel:
+    """Every reachable grid pose, the surface points its camera frustum covers, and its action transitions.
+
+    Poses are indexed cell * 16 + yaw index * 4 + horizon index over the cells reachable from `start`."""
+
+    def __init__(self, navigator: GridNavigator, start: tuple[float, float]) -> None:
+        self.cells = np.asarray(navigator.reachable_positions(start), float).reshape(-1, 2)
+        self.surface = surface_points(navigator.spec.receptacles)
+        n_cells = len(self.cells)
+        eyes = np.column_stack([self.cells, np.full(n_cells, EYE_HEIGHT)])
+        sight = _line_of_sight(eyes, self.surface, navigator.spec.receptacles)
+        rel = self.surface.points[None, :, :] - eyes[:, None, :]
+        limit = FRUSTUM_MARGIN * math.tan(math.radians(FOV_DEG) / 2)
+        covers = np.zeros((n_cells, len(YAWS), len(HORIZONS), len(self.surface.points)), bool)
+        for yi, yaw in enumerate(YAWS):
+            for hi, horizon in enumerate(HORIZONS):
+                y, p = math.radians(yaw), math.radians(horizon)
+                fwd = np.array([math.cos(p) * math.cos(y), math.cos(p) * math.sin(y), -math.sin(p)])
+                right = np.array([math.sin(y), -math.cos(y), 0.0])
+                up = np.cross(right, fwd)
+                zc = rel @ fwd
+                covers[:, yi, hi] = (
+                    sight
+                    & (zc > 0.05)
+                    & (np.abs(rel @ right) <= limit * zc)
+                    & (np.abs(rel @ up) <= limit * zc)
+                )
+        self.covers = covers.reshape(n_cells * len(YAWS) * len(HORIZONS), -1)
+        # The side (0 +x, 1 +y, 2 -x, 3 -y) each point is seen from, per pose.
+        bearing = np.arctan2(-rel[..., 1], -rel[..., 0])
+        side = (np.floor((bearing + math.pi / 4) / (math.pi / 2)) % 4).astype(np.int8)
+        self.side = np.repeat(side, len(YAWS) * len(HORIZONS), axis=0)
+        self._build_graph()
+
+    def _build_graph(self) -> None:
+        index = {(round(x / GRID_STEP), round(y / GRID_STEP)): c for c, (x, y) in enumerate(self.cells)}
+        n_cells, ny, nh = len(self.cells), len(YAWS), len(HORIZONS)
+        steps = ((1, 0), (0, 1), (-1, 0), (0, -1))  # the heading of yaw index 0, 1, 2, 3
+        src, dst, act = [], [], []
+        moves = {"MoveAhead": 0, "MoveLeft": 1, "MoveBack": 2, "MoveRight": 3}  # quarter turns from yaw
+        for (i, j), c in index.items():
+            for yi in range(ny):
+                for hi in range(nh):
+                    pose = (c * ny + yi) * nh + hi
+                    for action, turn in moves.items():
+                        di, dj = steps[(yi + turn) % 4]
+                        other = index.get((i + di, j + dj))
+                        if other is not None:
+                            src.append(pose), dst.append((other * ny + yi) * nh + hi), act.append(action)
+                    for action, turn in (("RotateLeft", 1), ("RotateRight", -1)):
+                        (
+                            src.append(pose),
+                            dst.append((c * ny + (yi + turn) % ny) * nh + hi),
+                            act.append(action),
+                        )
+                    for action, dh in (("LookUp", -1), ("LookDown", 1)):
+                        if 0 <= hi + dh < nh:
+                            src.append(pose), dst.append((c * ny + yi) * nh + hi + dh), act.append(action)
+        size = n_cells * ny * nh
+        self.graph = csr_matrix((np.ones(len(src)), (src, dst)), shape=(size, size))
+        self.action = dict(zip(zip(src, dst, strict=True), act, strict=True))
+        self.cell_index = index
+
+    def pose_index(self, pose: AgentPose) -> int | None:
+        c = self.cell_index.get((round(pose.x / GRID_STEP), round(pose.y / GRID_STEP)))
+        key = _key(pose)
+        if c is None or key[2] not in YAWS or key[3] not in HORIZONS:
+            return None
+        return (c * len(YAWS) + YAWS.index(key[2])) * len(HORIZONS) + HORIZONS.index(key[3])
+
+    def path(self, source: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shortest action counts from `source` to every pose (inf when unreachable) and BFS predecessors."""
+        dist, pred = shortest_path(
+            self.graph, directed=True, unweighted=True, indices=source, return_predecessors=True
+        )
+        return dist, pred
+
+    def trace(self, pred: np.ndarray, goal: int) -> tuple[list[int], list[str]]:
+        """Poses after each action and the actions of the shortest path to `goal`."""
+        poses = [goal]
+        while pred[poses[-1]] >= 0:
+            poses.append(int(pred[poses[-1]]))
+        poses.reverse()
+        actions = [self.action[(a, b)] for a, b in zip(poses[:-1], poses[1:], strict=True)]
+        return poses[1:], actions
+
+
+def coverage_plan(model: CoverageModel, start: AgentPose, budget: int) -> list[str]:
+    """Greedy next-best-view over the surface points: see CoverageModel and the module docstring."""
+    current = model.pose_index(start)
+    if current is None or budget <= 0:
+        return []
+    n_points = model.covers.shape[1]
+    cover = model.covers.astype(np.float32)
+    covered = np.zeros(n_points, bool)
+    seen_side = np.zeros((n_points, 4), bool)
+    by_side: list[csr_matrix] | None = None
+    rows = np.arange(n_points)
+
+    def look(pose: int) -> None:
+        covered[:] |= model.covers[pose]
+        seen_side[rows[model.covers[pose]], model.side[pose][model.covers[pose]]] = True
+
+    look(current)
+    actions: list[str] = []
+    while len(actions) < budget:
+        dist, pred = model.path(current)
+        if by_side is None:
+            gain = cover @ (~covered).astype(np.float32)
+        else:
+            gain = sum(by_side[q] @ (~seen_side[:, q]).astype(np.float32) for q in range(4))
+        useful = (dist >= 1) & np.isfinite(dist) & (gain > 0)
+        if not useful.any():
+            if by_side is not None:
+                break
+            # Everything reachable is covered: now look at each point from the sides not yet seen from.
+            by_side = [csr_matrix(model.covers & (model.side == q), dtype=np.float32) for q in range(4)]
+            continue
+        left = float(budget - len(actions))
+        if not (useful & (dist <= left)).any():
+            left = np.inf  # nothing new within the budget: head for the best view, cut at the budget
+        score = np.where(useful & (dist <= left), gain / (dist + COVERAGE_COST_BIAS), -1.0)
+        goal = int(np.argmax(score))
+        poses, steps = model.trace(pred, goal)
+        for p in poses:
+            look(p)
+        actions += steps
+        current = goal
+    return actions[:budget]
+
+
 def coverage_trajectory(
     navigator: GridNavigator, start: AgentPose, budget: int = DEFAULT_STEP_BUDGET
 ) -> list[str]:
     """Actions of the coverage explorer (no object ground truth), at most `budget` of them."""
     if budget < 0:
         raise ValueError(f"budget must be >= 0, got {budget}")
-    positions = navigator.reachable_positions((start.x, start.y))
-    per_receptacle = receptacle_viewpoints(positions, navigator.spec.receptacles)
-    first_round = [views[0] for views in per_receptacle if views]
-    second_round = [v for views in per_receptacle for v in views[1:]]
-    return _tour(PoseGraph(navigator), start, [first_round, second_round], budget)
+    if budget == 0 or not navigator.is_valid_pose(start):
+        return []
+    return coverage_plan(CoverageModel(navigator, (start.x, start.y)), start, budget)
+
+
+def surface_coverage(navigator: GridNavigator, start: AgentPose, actions: Sequence[str]) -> tuple[int, int]:
+    """(covered, coverable): surface points the poses from `start` along `actions` cover, of those that
+    some reachable pose covers, by the coverage explorer's model."""
+    model = CoverageModel(navigator, (start.x, start.y))
+    index = model.pose_index(start)
+    if index is None:
+        raise ValueError(f"start pose {start} is not a free grid pose")
+    covered = model.covers[index].copy()
+    pose = start
+    for action in actions:
+        pose, _ = navigator.step(pose, action)
+        covered |= model.covers[model.pose_index(pose)]
+    return int(covered.sum()), int(model.covers.any(axis=0).sum())
 
 
 def object_viewpoints(

@@ -14,6 +14,8 @@ from csr_ros.sim.trajectories import (
     heuristic_viewpoints,
     random_poses,
     run_actions,
+    surface_coverage,
+    surface_points,
     visibility_oracle,
 )
 
@@ -54,6 +56,39 @@ def test_coverage_explorer_succeeds_is_deterministic_and_beats_a_random_walk(env
     assert len(explored) > len(walked)
     pickupable = sum(1 for o in episode.objects.values() if o["pickupable"])
     assert len(explored) >= 0.4 * pickupable
+
+
+@pytest.mark.parametrize("room", ROOMS)
+def test_coverage_explorer_covers_every_support_surface_within_the_budget(env, room: int) -> None:
+    # By the explorer's own floor-plan model: every receptacle's surfaces are sampled, most sample points can
+    # be covered from some reachable pose, and the 150 steps cover nearly all of those (the receptacle-tour
+    # explorer covered 45 % and 64 % of them in these rooms).
+    episode = make_episode(room)
+    env.reset(episode, Phase.WALKTHROUGH)
+    receptacles = env.navigator.spec.receptacles
+    points = surface_points(receptacles)
+    assert set(points.receptacle.tolist()) == set(range(len(receptacles)))
+    actions = coverage_trajectory(env.navigator, episode.start_pose, budget=150)
+    covered, coverable = surface_coverage(env.navigator, episode.start_pose, actions)
+    assert coverable >= 0.85 * len(points.points)
+    assert covered >= 0.99 * coverable
+    # A short budget covers only part of it.
+    short = coverage_trajectory(env.navigator, episode.start_pose, budget=15)
+    assert surface_coverage(env.navigator, episode.start_pose, short)[0] < coverable
+
+
+def test_coverage_explorer_sees_most_objects(env) -> None:
+    # Ground-truth check of the explorer (which itself never looks at objects): over two rooms, nearly every
+    # pickupable object is in view at some step of the 150 (48 of 53; the receptacle-tour explorer saw 47).
+    seen, total = 0, 0
+    for room in ROOMS:
+        episode = make_episode(room)
+        env.reset(episode, Phase.WALKTHROUGH)
+        actions = coverage_trajectory(env.navigator, episode.start_pose, budget=150)
+        observations = run_actions(env, actions)
+        seen += len(seen_pickupable(observations))
+        total += sum(1 for o in episode.objects.values() if o["pickupable"])
+    assert seen >= total - 6, f"{seen} of {total} pickupable objects seen"
 
 
 def test_coverage_explorer_ignores_objects(env) -> None:
