@@ -494,3 +494,4 @@ def make_input(
 
 # Registers the shared-trunk architecture and its configs (it imports this module, hence at the end).
 from csr_ros.model import shared_trunk as _shared_trunk  # noqa: E402, F401
+from csr_ros.model import shared_trunk_lite as _shared_trunk_lite  # noqa: E402, F401
