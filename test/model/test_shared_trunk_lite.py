@@ -30,6 +30,7 @@ from csr_ros.model.shared_trunk_lite import (
     wheel_weights_path,
 )
 from csr_ros.training.moco import MocoTrainer, TrainConfig
+from test.model.test_shared_trunk import frame
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO.parent / "shared" / "data" / "7scenes-sample"  # real frames, never copied into the repo
@@ -59,12 +60,16 @@ def pretrained(wheel: dict[str, torch.Tensor]) -> LiteTrunk:
     return trunk.eval()
 
 
-def frame(seed: int = 0, n: int = 5, hw: tuple[int, int] = (48, 64)) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    image = rng.integers(0, 256, (*hw, 3), dtype=np.uint8)
-    wh = rng.uniform(0.1, 0.7, (n, 2)) * (hw[1], hw[0])
-    lo = rng.uniform(0, 1, (n, 2)) * ((hw[1], hw[0]) - wh)
-    return image, np.concatenate([lo, lo + wh], axis=1)
+def _python(script: str) -> subprocess.CompletedProcess:
+    """`script` in a fresh interpreter with the repository on its path, one thread."""
+    return subprocess.run(
+        [sys.executable, "-c", script],
+        cwd=REPO,
+        env={"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_registered_and_the_levels_have_the_colour_encoders_strides() -> None:
@@ -273,31 +278,15 @@ def test_a_pretrained_checkpoint_loads_without_the_wheel(
         print("loaded without the wheel")
         """
     )
-    done = subprocess.run(
-        [sys.executable, "-c", script],
-        cwd=REPO,
-        env={"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"},
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    done = _python(script)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "loaded without the wheel" in done.stdout
 
 
 def test_importing_the_model_does_not_import_the_wheel() -> None:
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            "import sys, csr_ros.model.encoder, csr_ros.training.moco; "
-            "print(any(m.startswith('efficientnet_lite0') for m in sys.modules))",
-        ],
-        cwd=REPO,
-        env={"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"},
-        capture_output=True,
-        text=True,
-        timeout=120,
+    done = _python(
+        "import sys, csr_ros.model.encoder, csr_ros.training.moco; "
+        "print(any(m.startswith('efficientnet_lite0') for m in sys.modules))"
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "False"
