@@ -174,7 +174,10 @@ def test_graph_builder_killed_mid_bag_keeps_every_accepted_update(
             wait = "wait_for:=[/camera/image_raw/compressed=2, /agent/step=1]"
             # Paced by the encoder's output (the graph builder's would stall while it is dead), so a slow CPU
             # drops no frame at the encoder either.
-            pace = ("pace_topic:=csr/local_graph", "max_in_flight:=2")
+            # After the SIGKILL the encoder's local graphs can reach the other readers minutes late (a fresh
+            # clone's CI run and one run here: its reliable writer still serving the dead builder's reader):
+            # give up on unanswered frames after 5 s, not 30, so that the bag still ends in time.
+            pace = ("pace_topic:=csr/local_graph", "max_in_flight:=2", "pace_timeout_s:=5.0")
             player_cmd = node_command("bag_player", f"bags:=[{BAG}]", "rate:=2.0", wait, *pace)
             player = start("bag_player", player_cmd)
             assert peer.spin_until(lambda: len(updates) >= 30, timeout=180), builder.log()
