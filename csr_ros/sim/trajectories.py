@@ -12,8 +12,8 @@ replays exactly in the simulator.
   board. The next view maximises newly covered points / (shortest action path + COVERAGE_COST_BIAS); every
   pose along the path counts. When everything reachable has been covered, a second round looks at each point
   from the sides (+-x, +-y) it was not yet seen from (places that objects hid), until the step budget
-  (default 150) is spent. Planning takes about 0.05-0.35 s a room. A random walk on a 0.25 m grid sees 0.2-1
-  objects per frame; this sees several.
+  (default 150) is spent. Planning takes about 0.3 s a room on the AMD EPYC. A random walk on a 0.25 m grid
+  sees 0.2-1 objects per frame; this sees several.
 - `heuristic_trajectory` is the "GT-T" ablation of the paper's appendix: it uses the ground truth to visit the
   grid cells nearest the shuffled objects (their walkthrough and unshuffle places) in greedy nearest-first
   order, and the unshuffle phase visits them in the reverse of the walkthrough order (or in the same order).
@@ -339,33 +339,22 @@ class CoverageModel:
         bearing = np.arctan2(-rel[..., 1], -rel[..., 0])
         side = (np.floor((bearing + math.pi / 4) / (math.pi / 2)) % 4).astype(np.int8)
         self.side = np.repeat(side, len(YAWS) * len(HORIZONS), axis=0)
-        self._build_graph()
+        self._build_graph(navigator)
 
-    def _build_graph(self) -> None:
+    def _build_graph(self, navigator: GridNavigator) -> None:
+        """The poses' action transitions, as the navigator takes them (`PoseGraph.successors`)."""
         index = {(round(x / GRID_STEP), round(y / GRID_STEP)): c for c, (x, y) in enumerate(self.cells)}
-        n_cells, ny, nh = len(self.cells), len(YAWS), len(HORIZONS)
-        steps = ((1, 0), (0, 1), (-1, 0), (0, -1))  # the heading of yaw index 0, 1, 2, 3
+        ny, nh = len(YAWS), len(HORIZONS)
+        transitions = PoseGraph(navigator)
         src, dst, act = [], [], []
-        moves = {"MoveAhead": 0, "MoveLeft": 1, "MoveBack": 2, "MoveRight": 3}  # quarter turns from yaw
         for (i, j), c in index.items():
-            for yi in range(ny):
-                for hi in range(nh):
-                    pose = (c * ny + yi) * nh + hi
-                    for action, turn in moves.items():
-                        di, dj = steps[(yi + turn) % 4]
-                        other = index.get((i + di, j + dj))
-                        if other is not None:
-                            src.append(pose), dst.append((other * ny + yi) * nh + hi), act.append(action)
-                    for action, turn in (("RotateLeft", 1), ("RotateRight", -1)):
-                        (
-                            src.append(pose),
-                            dst.append((c * ny + (yi + turn) % ny) * nh + hi),
-                            act.append(action),
-                        )
-                    for action, dh in (("LookUp", -1), ("LookDown", 1)):
-                        if 0 <= hi + dh < nh:
-                            src.append(pose), dst.append((c * ny + yi) * nh + hi + dh), act.append(action)
-        size = n_cells * ny * nh
+            for yi, yaw in enumerate(YAWS):
+                for hi, horizon in enumerate(HORIZONS):
+                    for action, (ni, nj, nyaw, nhorizon) in transitions.successors((i, j, yaw, horizon)):
+                        src.append((c * ny + yi) * nh + hi)
+                        dst.append((index[(ni, nj)] * ny + YAWS.index(nyaw)) * nh + HORIZONS.index(nhorizon))
+                        act.append(action)
+        size = len(self.cells) * ny * nh
         self.graph = csr_matrix((np.ones(len(src)), (src, dst)), shape=(size, size))
         self.action = dict(zip(zip(src, dst, strict=True), act, strict=True))
         self.cell_index = index
