@@ -171,6 +171,11 @@ class PhaseResult:
         """The majority ground-truth instance of each global node (read once the phase is built)."""
         return node_instances(self.instance_ids, self.assignments)
 
+    @cached_property
+    def instances_detected(self) -> set[int]:
+        """The ground-truth instances some kept box covered (read once the phase is built)."""
+        return {int(i) for ids in self.instance_ids for i in np.asarray(ids).tolist()}
+
 
 def build_phase_map(
     phase: Phase,

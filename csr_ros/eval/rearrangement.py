@@ -603,8 +603,8 @@ def _moved_scores(
     flagged = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
     precision, recall, f1 = moved_f1(flagged, w.node_instance, u.node_instance, truth)
     correct = len(moved_found(flagged, w.node_instance, u.node_instance, truth))
-    detected = tuple({int(i) for ids in b.instance_ids for i in np.asarray(ids).tolist()} for b in (w, u))
     matches = [(m.walkthrough_node, m.unshuffle_node, m.moved) for m in report.matches]
+    detected = (w.instances_detected, u.instances_detected)
     causes = moved_miss_causes(matches, report.gone, report.appeared, w.node_instance, u.node_instance,
                                truth, seen, detected)  # fmt: skip
     return {
