@@ -45,6 +45,10 @@ MAPPING_NODES = ("graph_builder", "change_detector", "planner")
 RECORDED = ("/csr/plan:csr_msgs/msg/RearrangementPlan", "/csr/changes:csr_msgs/msg/ChangeReport",
             "/csr/graph_updates:csr_msgs/msg/GraphUpdate", "/csr/local_graph:csr_msgs/msg/LocalGraph",
             "/agent/step:csr_msgs/msg/AgentStep")  # fmt: skip
+# The player sees the mapping side's subscriptions, but the encoder's local graphs and the graph builder's
+# updates match across the link on their own, later: a fresh-clone CI run lost step 0's update with the
+# default 2 s (volatile QoS). Discovery on a loaded 2-core machine takes seconds, so settle longer here.
+SETTLE_S = 8.0
 HANG_S = 900.0  # only a guard against a hung run; a loaded 2-core machine needs about 2-4 min
 
 
@@ -114,7 +118,8 @@ def multicast_run(
         sys.executable, "-m", "csr_ros.tools.launch", "--bags", str(EPISODE / "walkthrough"),
         str(EPISODE / "unshuffle"), "--rate", "1.0", "--pace", "2", "--nodes", *ROBOT_NODES,
         "--remote-nodes", *MAPPING_NODES, "--set", "encoder.threads=1", "--set", "detector.backend=gt",
-        "--set", f"bag_player.wait_for=[{', '.join(wait)}]", "--drain-timeout", str(HANG_S),
+        "--set", f"bag_player.wait_for=[{', '.join(wait)}]", "--set", f"bag_player.settle_s={SETTLE_S}",
+        "--drain-timeout", str(HANG_S),
     ]  # fmt: skip
     with veth_pair(multicast=True) as (robot, mapping), processes(env, logs) as start:
         run = TwoHostRun(
