@@ -18,8 +18,9 @@ Two rules decide what moved:
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
      `geometry.place_views`), at least min_free_fraction of those views saw free space there (the depth read
-     beyond the place by free_margin_m: the object no longer stands in the way; an object still there reads
-     at its surface, whatever the detector and encoder made of it) and no movable unshuffle object like it
+     beyond the place by free_margin_m + free_extent_factor * extent: the object no longer stands in the
+     way; an object still there reads at its surface, whatever the detector and encoder made of it) and no
+     movable unshuffle object like it
      (object cosine above occupied_threshold) stands within its gate; an occluded or unvisited place is no
      evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views;
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves.
@@ -66,7 +67,7 @@ class ChangeGeometry:
 
     distance_weight: float = param(0.5, "in-place matching: score lost per metre between the two positions")
     gate_m: float = param(
-        0.15,
+        0.25,
         "in-place matching: objects farther apart than max(gate_m, gate_extent_factor * extent) are not one "
         "object in place (m)",
     )
@@ -87,10 +88,15 @@ class ChangeGeometry:
     )
     visibility_extent_factor: float = param(0.5, "the visibility tolerance grows with the object's extent")
     free_margin_m: float = param(
-        0.05, "a view saw a place free when its depth there reads farther than the place by this (m)"
+        0.03,
+        "a view saw a place free when its depth there reads farther than the place by this plus "
+        "free_extent_factor * extent (m)",
+    )
+    free_extent_factor: float = param(
+        0.0, "the free-space margin grows with the object's extent (its far side is that much behind)"
     )
     min_free_fraction: float = param(
-        0.15,
+        0.25,
         "gone/appeared needs at least this fraction of the views that saw the place to have seen it free (0: "
         "seen is enough)",
     )
@@ -99,12 +105,12 @@ class ChangeGeometry:
     )
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
     min_occupier_observations: int = param(
-        1,
+        2,
         "nodes seen fewer times do not keep a look-alike's place occupied (a spurious one-view detection "
         "near an object's old place would hide that it left)",
     )
     in_place_threshold: float = param(
-        0.9,
+        0.7,
         "in-place matching: an object pair within the gate matches above this object cosine (with the colour "
         "signature at weight 0.5, different objects 0.45 +- 0.2, one object 0.8-1)",
     )
@@ -123,7 +129,8 @@ class ChangeGeometry:
     def __post_init__(self) -> None:
         for name in (
             "distance_weight", "gate_m", "gate_extent_factor", "moved_distance_m", "moved_extent_factor",
-            "visibility_tolerance_m", "visibility_extent_factor", "free_margin_m", "max_movable_extent_m",
+            "visibility_tolerance_m", "visibility_extent_factor", "free_margin_m", "free_extent_factor",
+            "max_movable_extent_m",
         ):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
@@ -404,10 +411,10 @@ def _geometric(
     u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, occupies_u.any(axis=0))
     w_views, w_free = place_views(wp[w_cand], unshuffle.views,
                                   g.visibility_tolerance_m + g.visibility_extent_factor * we[w_cand],
-                                  g.free_margin_m)  # fmt: skip
+                                  g.free_margin_m + g.free_extent_factor * we[w_cand])  # fmt: skip
     u_views, u_free = place_views(up[u_cand], walkthrough.views,
                                   g.visibility_tolerance_m + g.visibility_extent_factor * ue[u_cand],
-                                  g.free_margin_m)  # fmt: skip
+                                  g.free_margin_m + g.free_extent_factor * ue[u_cand])  # fmt: skip
 
     def evident(views: np.ndarray, free: np.ndarray) -> np.ndarray:
         return (views >= g.min_place_views) & (free >= g.min_free_fraction * views)

@@ -332,7 +332,7 @@ def place_views(
     points: np.ndarray,
     views: list[CameraView],
     tolerance_m: np.ndarray | float = 0.1,
-    free_margin_m: float = 0.05,
+    free_margin_m: np.ndarray | float = 0.05,
     min_depth_m: float = 0.1,
     max_depth_m: float = 10.0,
     margin_px: float = 2.0,
@@ -341,8 +341,9 @@ def place_views(
     that saw it free (module docstring).
 
     tolerance_m: per point (or one value), how much nearer than the point the depth may read and still count
-    (an object standing at the place reads nearer than its centre by about its radius). free_margin_m: how
-    much farther than the point the depth must read for free space.
+    (an object standing at the place reads nearer than its centre by about its radius). free_margin_m: per
+    point (or one value), how much farther than the point the depth must read for free space (an object
+    still there can read beyond its centre by up to its radius: its far side, seen past a thin front).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     m = p.shape[0]
@@ -351,6 +352,7 @@ def place_views(
     if m == 0 or not views:
         return seen_counts, free_counts
     tol = np.broadcast_to(np.asarray(tolerance_m, dtype=np.float64), (m,))
+    margin = np.broadcast_to(np.asarray(free_margin_m, dtype=np.float64), (m,))
     for view in views:
         t = view.pose
         cam = (p - t[:3, 3]) @ t[:3, :3]  # R^T (p - t), row-wise
@@ -374,7 +376,7 @@ def place_views(
         cols = np.clip((u[inside] * gw / k.width).astype(np.int64), 0, gw - 1)
         reading = view.depth[rows, cols].astype(np.float64)
         seen = (reading > 0) & (reading >= z[inside] - tol[inside])
-        free = seen & (reading > z[inside] + free_margin_m)
+        free = seen & (reading > z[inside] + margin[inside])
         idx = np.flatnonzero(inside)
         seen_counts[idx[seen]] += 1
         free_counts[idx[free]] += 1

@@ -201,10 +201,12 @@ def view_towards(target: np.ndarray, depth_m: float, occluded: bool = False) -> 
 
 
 CUP, BOOK, TABLE = unit(1, 0, 0), unit(0, 1, 0), unit(0, 0, 1)
-# The rule's mechanics at a wide gate (the shipped one is calibrated on val: docs/results.md)
+# The rule's mechanics at a wide gate and fixed thresholds (the shipped ones are calibrated on val:
+# docs/results.md)
 GEO = ChangeGeometry(
-    min_place_views=1, gate_m=0.5, in_place_scene_threshold=0.55, min_occupier_observations=2
-)
+    min_place_views=1, gate_m=0.5, in_place_scene_threshold=0.55, min_occupier_observations=2,
+    in_place_threshold=0.9, free_margin_m=0.05, min_free_fraction=0.15,
+)  # fmt: skip
 
 
 def test_a_small_move_on_the_same_receptacle_is_displaced() -> None:
@@ -259,6 +261,21 @@ def test_an_object_the_other_phase_missed_is_not_gone_while_its_place_reads_at_i
     assert detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, min_free_fraction=0.4)).gone == []
     with pytest.raises(ValueError, match="min_free_fraction"):
         ChangeGeometry(min_free_fraction=1.5)
+
+
+def test_a_large_object_whose_far_side_reads_beyond_its_centre_is_not_gone() -> None:
+    # A 0.6 m object the unshuffle missed: its views read 0.2 m beyond its centre (its far side, past a thin
+    # front), free space at a 5 cm margin, but not once the margin grows by half the extent.
+    here = np.array([1.0, 1.0, 0.8])
+    w = graph_of([(CUP, tuple(here), 0.6)])
+    u = graph_of([(BOOK, (4.0, 3.0, 0.9), 0.2)], [view_towards(here, 2.2), view_towards(here, 2.2)])
+    assert detect_changes(w, u, 0.4, 0.8, geometry=GEO).gone == [0]
+    assert detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, free_extent_factor=0.5)).gone == []
+    # a small object 0.2 m off a wall behind it still left: 0.05 + 0.5 * 0.1 = 0.1 m < 0.2 m
+    w_small = graph_of([(CUP, tuple(here), 0.1)])
+    assert detect_changes(w_small, u, 0.4, 0.8, geometry=replace(GEO, free_extent_factor=0.5)).gone == [0]
+    with pytest.raises(ValueError, match="free_extent_factor"):
+        ChangeGeometry(free_extent_factor=-0.1)
 
 
 def test_a_one_view_look_alike_at_the_old_place_does_not_hide_that_the_object_left() -> None:

@@ -170,6 +170,14 @@ def test_a_place_is_seen_free_only_when_the_depth_reads_beyond_it() -> None:
     assert place_views(place, [view_at(occluded)], 0.1)[1].tolist() == [0]  # free needs seen
 
 
+def test_the_free_space_margin_is_per_place() -> None:
+    # Two places on the same ray, 2 m and 2.1 m ahead, a wall at 2.3 m: with margins 0.05 and 0.25 (a large
+    # object's far side can read that far beyond its centre) only the first is seen free.
+    places = np.array([[2.0, 0.0, 1.5], [2.1, 0.0, 1.5]])
+    seen, free = place_views(places, [view_at(flat(2.3))], 0.1, free_margin_m=np.array([0.05, 0.25]))
+    assert seen.tolist() == [1, 1] and free.tolist() == [1, 0]
+
+
 def test_an_occluded_place_is_not_evidence() -> None:
     place = np.array([[2.0, 0.0, 1.5]])
     occluder = flat(3.0)
