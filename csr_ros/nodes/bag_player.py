@@ -255,7 +255,9 @@ class BagPlayer(Node):
         if not targets:
             return
         self.get_logger().info(
-            "waiting for subscribers: " + ", ".join(f"{t} {n}" for t, n in targets.items())
+            "waiting for subscribers: "
+            + ", ".join(f"{t} {n}" for t, n in targets.items())
+            + f"; then {self.settle_s:g} s to settle"
         )
         wait_for_subscriptions(
             self, [(t, pubs[t], n) for t, n in targets.items()], self.wait_timeout_s, self.settle_s

@@ -15,7 +15,8 @@ are out without their graph update, so a slow CPU merges every frame instead of 
 wait longer for a frame's parts: processes.PACED_PARAMS, e.g. the graph_builder's pair_timeout_s 120 s, not
 10; unless --set).
 --remote-nodes names nodes another csr_launch runs on another machine (docs/multi_host.md): the bag_player
-waits for their subscriptions as well, and --pace may wait for a remote graph_builder.
+waits for their subscriptions as well, then settles longer (REMOTE_SETTLE_S) before the first frame, and
+--pace may wait for a remote graph_builder.
 Exit codes: 0 done, 130 interrupted, else the code of the process that failed.
 """
 
@@ -40,6 +41,9 @@ from csr_ros.processes import (
     player_wait_for,
     run,
 )
+
+# The bag_player's settle_s with --remote-nodes (its own default, 2 s, lost a first frame across a link).
+REMOTE_SETTLE_S = 8.0
 
 
 def parse_overrides(items: Sequence[str]) -> dict[str, list[str]]:
@@ -124,9 +128,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.bags:
         # Wait until the started (and remote) nodes' subscriptions to the bag's topics are matched.
         wait = player_wait_for(args.nodes + args.remote_nodes)
+        # The player sees the remote subscriptions, but the nodes here and there match each other's topics
+        # on their own, later across a link: a longer settle before the first frame (--set overrides it).
+        settle = [f"settle_s:={REMOTE_SETTLE_S}"] if args.remote_nodes else []
         player_overrides = [
             f"bags:=[{', '.join(str(b) for b in args.bags)}]", f"rate:={args.rate}",
-            f"wait_for:=[{', '.join(wait)}]", *pace_params(args.pace), *overrides.get(PLAYER, []),
+            f"wait_for:=[{', '.join(wait)}]", *settle, *pace_params(args.pace), *overrides.get(PLAYER, []),
         ]  # fmt: skip
         player = ProcessSpec(PLAYER, node_command(PLAYER, params, player_overrides))
     until = args.until

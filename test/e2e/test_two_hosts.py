@@ -45,10 +45,6 @@ MAPPING_NODES = ("graph_builder", "change_detector", "planner")
 RECORDED = ("/csr/plan:csr_msgs/msg/RearrangementPlan", "/csr/changes:csr_msgs/msg/ChangeReport",
             "/csr/graph_updates:csr_msgs/msg/GraphUpdate", "/csr/local_graph:csr_msgs/msg/LocalGraph",
             "/agent/step:csr_msgs/msg/AgentStep")  # fmt: skip
-# The player sees the mapping side's subscriptions, but the encoder's local graphs and the graph builder's
-# updates match across the link on their own, later: a fresh-clone CI run lost step 0's update with the
-# default 2 s (volatile QoS). Discovery on a loaded 2-core machine takes seconds, so settle longer here.
-SETTLE_S = 8.0
 HANG_S = 900.0  # only a guard against a hung run; a loaded 2-core machine needs about 2-4 min
 
 
@@ -118,8 +114,7 @@ def multicast_run(
         sys.executable, "-m", "csr_ros.tools.launch", "--bags", str(EPISODE / "walkthrough"),
         str(EPISODE / "unshuffle"), "--rate", "1.0", "--pace", "2", "--nodes", *ROBOT_NODES,
         "--remote-nodes", *MAPPING_NODES, "--set", "encoder.threads=1", "--set", "detector.backend=gt",
-        "--set", f"bag_player.wait_for=[{', '.join(wait)}]", "--set", f"bag_player.settle_s={SETTLE_S}",
-        "--drain-timeout", str(HANG_S),
+        "--set", f"bag_player.wait_for=[{', '.join(wait)}]", "--drain-timeout", str(HANG_S),
     ]  # fmt: skip
     with veth_pair(multicast=True) as (robot, mapping), processes(env, logs) as start:
         run = TwoHostRun(
@@ -140,6 +135,9 @@ def multicast_run(
         )
         # The robot side's bag ended long ago; it drains until stopped (exit 130 on SIGINT, 0 if it ended).
         assert robot_side.stop() in (0, 130), robot_side.log()[-8000:]
+        # With --remote-nodes the player settles longer before the first frame (the nodes on the two sides
+        # match each other's topics after it sees the remote subscriptions; step 0 was lost with 2 s).
+        assert f"then {launch.REMOTE_SETTLE_S:g} s to settle" in robot_side.log(), robot_side.log()[-4000:]
     recording = read_recording(out / "recording")
     write_json_atomic(out / "changes.json", message_dict(recording["/csr/changes"][-1]))
     write_json_atomic(out / "plan.json", message_dict(recording["/csr/plan"][-1]))
