@@ -26,7 +26,7 @@ help:
 	@echo "make demo    setup (if needed), then replay the shipped episode through the node graph (runs/demo/)"
 	@echo "make eval    setup (if needed), then the evaluation suite at its reduced size (results/; 6 val + 12 test episodes)"
 	@echo "make eval-full  the evaluation suite at full size (100 val + 100 test episodes; hours)"
-	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/shared/; about 2 h on 2 CPU cores)"
+	@echo "make weights regenerate the shipped checkpoints from seeds (data/, runs/shared/; about 2.3 h on 2 CPU cores)"
 	@echo "make weights-per-pair  the per-pair encoders shipped before, the baseline rows (runs/scene/, runs/object/; about 7.5 h)"
 	@echo "make lint    ruff check"
 	@echo "make bench   graph-update benchmark (time and memory as the CSR grows)"
@@ -86,7 +86,7 @@ eval-full: setup
 
 # The shipped checkpoints, from seeds (csr_ros/model/weights/MODEL_CARD.md): the training sets, the three
 # stages of the shared-trunk scene encoder (shared32c, one thread each, each from the one before), the object
-# encoder from its last stage, the detector; the float16 exports are the shipped files. About 2 h here.
+# encoder from its last stage, the detector; the float16 exports are the shipped files. About 2.3 h here.
 WEIGHTS := csr_ros/model/weights
 SHARED := config/training/shared
 weights: setup
@@ -102,7 +102,7 @@ weights: setup
 		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_03_80rooms --threads 1
 	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config $(SHARED)/object_colour.yaml \
 		--data data/train_80.npz --out runs/shared/object_colour --threads 1
-	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 2500 --batch-size 16 --seed 0
+	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 7500 --batch-size 16 --seed 0
 	$(BIN)/export_encoder runs/shared/scene_colour_rooms4_03_80rooms/encoder.pt --out $(WEIGHTS)/scene.pt --half
 	$(BIN)/export_encoder runs/shared/object_colour/encoder.pt --out $(WEIGHTS)/object.pt --half
 	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt
