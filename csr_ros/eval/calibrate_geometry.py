@@ -55,7 +55,8 @@ CHANGE_GRID = {
     "pair_threshold": (0.6, 0.9),
     "moved_distance_m": (0.2, 0.3),
     "gate_m": (0.15, 0.25, 0.5),
-    "free_margin_m": (0.03, 0.05, 0.08),
+    "free_margin_m": (0.03, 0.05),
+    "min_observations": (1, 2, 3),
     "min_free_fraction": (0.0, 0.15, 0.25),
 }
 SETTINGS = (("heuristic", "gt"), ("coverage", "learned"))
@@ -92,6 +93,7 @@ def score_episode(
     phases = (Phase.WALKTHROUGH, Phase.UNSHUFFLE)
     aris: list[list[float]] = [[] for _ in grid_points(MAP_GRID)]
     counts = [[0, 0, 0] for _ in grid_points(CHANGE_GRID)]
+    map_counts = [[0, 0, 0] for _ in grid_points(MAP_GRID)]  # the configured change rule on each geometry
     for trajectory, boxes in SETTINGS:
         runner.run(seed, [Setting("calibration", trajectory, boxes, "learned", depth="noisy")], execute=False)
         observations, frames = runner.last_frames(trajectory, boxes)
@@ -100,25 +102,30 @@ def score_episode(
             weights = (colour_weight, node_colour_weight)
             return [build_phase(p, observations[p], frames[p], m, False, "noisy", *weights) for p in phases]  # noqa: B023
 
-        for k, params in enumerate(grid_points(MAP_GRID)):
-            if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
-                continue
-            aris[k].extend(phase_ari(b) for b in build(replace(mapping, **params)))
-        w, u = build(mapping)
-        for k, params in enumerate(grid_points(CHANGE_GRID)):
-            counts[k][2] += len(truth)
+        def count_changes(w: Any, u: Any, tally: list[int], geometry: Any) -> None:
+            tally[2] += len(truth)
             if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
-                continue
-            geometry = replace(change, use_geometry=True, **params).geometry()
+                return
             report = detect_changes(
                 w.phase_map.scene_graph, u.phase_map.scene_graph, change.object_match_threshold,
                 change.moved_threshold, geometry=geometry,
             )  # fmt: skip
             pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
             _, recall, _ = moved_f1(pairs, w.node_instance, u.node_instance, truth)
-            counts[k][0] += round(recall * len(truth))
-            counts[k][1] += len(pairs)
-    return {"seed": seed, "moved": sorted(truth), "ari": aris, "change": counts}
+            tally[0] += round(recall * len(truth))
+            tally[1] += len(pairs)
+
+        configured_rule = replace(change, use_geometry=True).geometry()
+        for k, params in enumerate(grid_points(MAP_GRID)):
+            if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
+                continue
+            built = build(replace(mapping, **params))
+            aris[k].extend(phase_ari(b) for b in built)
+            count_changes(*built, map_counts[k], configured_rule)
+        w, u = build(mapping)
+        for k, params in enumerate(grid_points(CHANGE_GRID)):
+            count_changes(w, u, counts[k], replace(change, use_geometry=True, **params).geometry())
+    return {"seed": seed, "moved": sorted(truth), "ari": aris, "change": counts, "map_change": map_counts}
 
 
 def score_episodes(seeds: list[int], args: argparse.Namespace, t0: float) -> list[dict[str, Any]]:
@@ -211,11 +218,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     # ties: fewer flags, then the fewest values away from the configured rule
     scores.sort(key=lambda r: (-r["f1"], r["flagged"], sum(r[k] != getattr(change, k) for k in CHANGE_GRID)))
-    print("[calibrate_geometry] M_CSR geometry by tracking ARI (both phases, GT-BT and full settings):")
+    map_f1 = []
+    for k in range(len(map_grid)):
+        found, flagged, moved = (sum(e["map_change"][k][i] for e in episodes) for i in range(3))
+        map_f1.append({"found": found, "flagged": flagged, "moved": moved, "f1": f1(found, flagged, moved)})
+    print("[calibrate_geometry] M_CSR geometry by tracking ARI (both phases, GT-BT and full settings), with "
+          "the configured change rule's moved-object F1 on its graphs:")  # fmt: skip
     for k in ranking[:10]:
+        m = map_f1[k]
         print(
-            f"  ARI {mean_ari[k]:.3f}  {map_grid[k]}"
-            + ("  (configured)" if map_grid[k] == configured else "")
+            f"  ARI {mean_ari[k]:.3f}  F1 {m['f1']:.3f} (found {m['found']}/{m['moved']}, flagged "
+            f"{m['flagged']})  {map_grid[k]}" + ("  (configured)" if map_grid[k] == configured else "")
         )
     print("[calibrate_geometry] change rule with the configured geometry, by moved-object F1:")
     for r in scores[:10]:
@@ -234,6 +247,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"seeds": seeds, "steps": args.steps, "colour_weight": args.colour_weight,
               "node_colour_weight": args.node_colour_weight, "map_grid": map_grid, "ari": mean_ari,
+              "map_change_scores": map_f1,
               "change_scores": scores, "chosen": chosen, "episodes": episodes}  # fmt: skip
     args.out.write_text(json.dumps(result, indent=1))
     print(f"[calibrate_geometry] wrote {args.out} ({time.perf_counter() - t0:.0f} s)")

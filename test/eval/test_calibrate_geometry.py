@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from csr_ros.eval.calibrate_geometry import CHANGE_GRID, f1, grid_points
+from csr_ros.pipeline import load_pipeline_configs
 from test.ros_helpers import REPO_ROOT
 
 
@@ -26,3 +27,13 @@ def test_one_short_episode_gives_every_score_and_a_choice(tmp_path: Path) -> Non
     assert set(data["chosen"]) == {"graph_builder", "change_detector"}
     assert all(0.0 <= r["f1"] <= 1.0 and r["found"] <= r["moved"] for r in data["change_scores"])
     assert "chosen (graph_builder / change_detector parameters)" in result.stdout
+    # --change-only builds the configured M_CSR geometry only; the configured change rule's counts on its
+    # graphs are the ones the change grid gives that rule.
+    _, _, change = load_pipeline_configs(None)  # config/csr.yaml, as the run
+    configured_map = [k for k, a in enumerate(data["ari"]) if a == a]  # not NaN
+    assert len(configured_map) == 1 and len(data["map_change_scores"]) == len(data["map_grid"])
+    on_map = data["map_change_scores"][configured_map[0]]
+    rule = next(r for r in data["change_scores"] if all(r[k] == getattr(change, k) for k in CHANGE_GRID))
+    counts = ("found", "flagged", "moved")
+    assert [on_map[k] for k in counts] == [rule[k] for k in counts]
+    assert on_map["moved"] > 0
