@@ -11,6 +11,11 @@ both with the noisy depth sensor. Then, without executing anything:
 2. with the configured M_CSR geometry (every grid point's graphs would not fit in memory), every change-rule
    setting of CHANGE_GRID is scored by the moved objects found and flagged (F1 over all episodes and both
    settings).
+With --static-graphs (the graph file of each phase of a scene where nothing moved, such as `csr_demo
+--episode` writes for an imported real sequence), every change rule is also run on those two graphs: each
+object it flags there is a false alarm, and only rules that flag at most --static-max-fraction of the
+objects matched across the phases are chosen (the simulator has no detector that splits objects into
+fragments the way the depth backend does on real frames; a static real scene shows what that costs).
 It prints both rankings and the chosen values (ties: the configured value), for the shipped defaults or a
 parameter file, and writes
 everything to --out. Only val rooms are used: the test split never chooses anything. Episodes run in
@@ -128,6 +133,32 @@ def score_episode(
     return {"seed": seed, "moved": sorted(truth), "ari": aris, "change": counts, "map_change": map_counts}
 
 
+def load_static_graphs(walkthrough: Path, unshuffle: Path) -> tuple[Any, Any]:
+    """The scene graphs of the two phases of a static scene, from graph files (csr_ros.core.persistence)."""
+    from csr_ros.core.persistence import load_graphs
+
+    graphs = []
+    for path in (walkthrough, unshuffle):
+        graph = load_graphs(path).scene_graph
+        if graph is None or not graph.position_valid.any():
+            raise ValueError(f"{path} holds no scene graph with node positions")
+        graphs.append(graph)
+    return graphs[0], graphs[1]
+
+
+def static_false_alarms(
+    walkthrough: Any, unshuffle: Any, change: Any, rule: dict[str, Any]
+) -> tuple[int, int]:
+    """(objects flagged as moved, objects matched across the phases) of a change rule (CHANGE_GRID values in
+    `rule`, the rest from `change`) on the two graphs of a scene where nothing moved."""
+    from csr_ros.core.change_detection import detect_changes
+
+    config = replace(change, use_geometry=True, **{k: rule[k] for k in CHANGE_GRID})
+    report = detect_changes(walkthrough, unshuffle, config.object_match_threshold, config.moved_threshold,
+                            geometry=config.geometry())  # fmt: skip
+    return len(report.moved), len(report.matches)
+
+
 def score_episodes(seeds: list[int], args: argparse.Namespace, t0: float) -> list[dict[str, Any]]:
     """score_episode of every seed, on a cluster (--scheduler, or --workers > 1 local processes) or here."""
     from csr_ros.eval import cluster
@@ -174,12 +205,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--node-colour-weight", type=float, default=None,
                         help="colour signature weight in the node features (default: the encoder "
                         "node's node_colour_weight, from --params or config/csr.yaml; 0: none)")  # fmt: skip
+    parser.add_argument("--static-graphs", type=Path, nargs=2, default=None,
+                        metavar=("WALKTHROUGH", "UNSHUFFLE"),
+                        help="graph files of a scene where nothing moved: each rule's flags there are false "
+                        "alarms (module docstring)")  # fmt: skip
+    parser.add_argument("--static-max-fraction", type=float, default=0.05,
+                        help="with --static-graphs: the most false alarms a chosen rule may flag there, as "
+                        "a fraction of the objects matched across the phases (default 1 in 20)")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="JSON file for every score")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.steps < 1 or args.workers < 1:
         parser.error("--episodes, --steps and --workers must be >= 1")
     if args.scheduler is not None and "://" not in args.scheduler:
         parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
+    if not 0 <= args.static_max_fraction <= 1:
+        parser.error(f"--static-max-fraction must be in [0, 1], got {args.static_max_fraction}")
+    static = None
+    if args.static_graphs is not None:
+        try:
+            static = load_static_graphs(*args.static_graphs)
+        except (OSError, ValueError) as exc:
+            parser.error(f"--static-graphs: {exc}")
 
     from csr_ros.pipeline import load_colour_weight, load_pipeline_configs
 
@@ -216,8 +262,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         scores.append(
             {**params, "found": found, "flagged": flagged, "moved": moved, "f1": f1(found, flagged, moved)}
         )
-    # ties: fewer flags, then the fewest values away from the configured rule
-    scores.sort(key=lambda r: (-r["f1"], r["flagged"], sum(r[k] != getattr(change, k) for k in CHANGE_GRID)))
+    if static is not None:
+        for r in scores:
+            r["static_flagged"], r["static_matched"] = static_false_alarms(*static, change, r)
+            r["static_ok"] = r["static_flagged"] <= args.static_max_fraction * r["static_matched"]
+    # the rules within the static scene's budget first; ties: fewer flags, then the fewest values away from
+    # the configured rule
+    scores.sort(key=lambda r: (not r.get("static_ok", True), -r["f1"], r["flagged"],
+                               sum(r[k] != getattr(change, k) for k in CHANGE_GRID)))  # fmt: skip
     map_f1 = []
     for k in range(len(map_grid)):
         found, flagged, moved = (sum(e["map_change"][k][i] for e in episodes) for i in range(3))
@@ -230,10 +282,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"  ARI {mean_ari[k]:.3f}  F1 {m['f1']:.3f} (found {m['found']}/{m['moved']}, flagged "
             f"{m['flagged']})  {map_grid[k]}" + ("  (configured)" if map_grid[k] == configured else "")
         )
-    print("[calibrate_geometry] change rule with the configured geometry, by moved-object F1:")
+    within = "" if static is None else (
+        f", among those flagging at most {args.static_max_fraction:g} of the static scene's matched objects "
+        f"({sum(r['static_ok'] for r in scores)} of {len(scores)} rules)"
+    )  # fmt: skip
+    print(f"[calibrate_geometry] change rule with the configured geometry, by moved-object F1{within}:")
     for r in scores[:10]:
-        print(f"  F1 {r['f1']:.3f}  found {r['found']}/{r['moved']}, flagged {r['flagged']}  "
+        alarms = "" if static is None else f", static scene {r['static_flagged']} of {r['static_matched']}"
+        print(f"  F1 {r['f1']:.3f}  found {r['found']}/{r['moved']}, flagged {r['flagged']}{alarms}  "
               f"{ {k: r[k] for k in CHANGE_GRID} }")  # fmt: skip
+    if static is not None and not scores[0]["static_ok"]:
+        print("[calibrate_geometry] no rule of the grid keeps the static scene within its budget: the best "
+              "F1 is chosen")  # fmt: skip
     chosen = {
         "graph_builder": map_grid[ranking[0]],
         "change_detector": {k: scores[0][k] for k in CHANGE_GRID},
@@ -247,6 +307,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"seeds": seeds, "steps": args.steps, "colour_weight": args.colour_weight,
               "node_colour_weight": args.node_colour_weight, "map_grid": map_grid, "ari": mean_ari,
+              "static_graphs": None if static is None else [str(p) for p in args.static_graphs],
+              "static_max_fraction": args.static_max_fraction,
               "map_change_scores": map_f1,
               "change_scores": scores, "chosen": chosen, "episodes": episodes}  # fmt: skip
     args.out.write_text(json.dumps(result, indent=1))
