@@ -7,7 +7,9 @@ Each val episode is simulated and encoded once per (trajectory, boxes): the heur
 ground-truth boxes (the GT-BT row) and the coverage explorer with the learned detector's boxes (the full row),
 both with the noisy depth sensor. Then, without executing anything:
 1. every M_CSR geometry of MAP_GRID builds both phases' graphs, scored by tracking ARI (mean over both phases,
-   both settings and every episode);
+   both settings and every episode) and by the configured change rule's moved-object F1 on those graphs; the
+   chosen geometry is the best F1 among those within --ari-tolerance of the best ARI (what moved is the
+   job; tracking is kept near its best);
 2. with the configured M_CSR geometry (every grid point's graphs would not fit in memory), every change-rule
    setting of CHANGE_GRID is scored by the moved objects found and flagged (F1 over all episodes and both
    settings).
@@ -40,16 +42,17 @@ import numpy as np
 
 from csr_ros.eval.report import checkpoint_option
 
-# Around the values an earlier, wider grid chose (docs/results.md: threshold 0.2 / 0.4, gate 0.1-0.25 m,
-# distance weight 0-0.5, extent factor 0.8-1.3), with the wide gate for large objects' partial views. Its
-# wide_min_extent_m is not here: it ties on ARI and was chosen by the change rule's F1 (docs/results.md).
+# Around the values earlier, wider grids chose (docs/results.md: threshold 0.2 / 0.4, gate 0.1-0.25 m,
+# distance weight 0-0.5, extent factor 0.8-1.3; the wide gate 0-1 x the larger extent above cosine 0.6-0.8),
+# now with the match threshold and the gate that decide whether a moved object is absorbed into a
+# neighbour's node. wide_min_extent_m is not here: it ties on ARI and was chosen by the change rule's F1.
 MAP_GRID = {
-    "geometric_match_threshold": (0.2,),
-    "gate_m": (0.1,),
+    "geometric_match_threshold": (0.2, 0.3, 0.4),
+    "gate_m": (0.1, 0.15),
     "distance_weight": (0.0,),
     "gate_extent_factor": (0.8, 1.0),
-    "wide_gate_extent_factor": (0.0, 0.5, 0.75, 1.0),
-    "wide_match_threshold": (0.6, 0.7, 0.8),
+    "wide_gate_extent_factor": (0.75,),
+    "wide_match_threshold": (0.7,),
 }
 CHANGE_GRID = {
     "in_place_threshold": (0.7, 0.9),
@@ -133,6 +136,16 @@ def score_episode(
     return {"seed": seed, "moved": sorted(truth), "ari": aris, "change": counts, "map_change": map_counts}
 
 
+def choose_geometry(
+    ranking: list[int], ari: list[float], f1s: list[float], tolerance: float
+) -> tuple[int, list[int]]:
+    """(the chosen M_CSR geometry, the candidates): the best F1 among the geometries within `tolerance` of
+    the best ARI; `ranking` lists the scored geometries by ARI (ties: the configured first), so among equal
+    F1 the better ARI wins."""
+    near_best = [k for k in ranking if ari[k] >= ari[ranking[0]] - tolerance]
+    return max(near_best, key=lambda k: f1s[k]), near_best
+
+
 def load_static_graphs(walkthrough: Path, unshuffle: Path) -> tuple[Any, Any]:
     """The scene graphs of the two phases of a static scene, from graph files (csr_ros.core.persistence)."""
     from csr_ros.core.persistence import load_graphs
@@ -212,12 +225,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--static-max-fraction", type=float, default=0.05,
                         help="with --static-graphs: the most false alarms a chosen rule may flag there, as "
                         "a fraction of the objects matched across the phases (default 1 in 20)")  # fmt: skip
+    parser.add_argument("--ari-tolerance", type=float, default=0.01,
+                        help="the M_CSR geometry is chosen by moved-object F1 among those within this of the "
+                        "best tracking ARI (default 0.01; 0: by ARI alone)")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="JSON file for every score")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.steps < 1 or args.workers < 1:
         parser.error("--episodes, --steps and --workers must be >= 1")
     if args.scheduler is not None and "://" not in args.scheduler:
         parser.error(f"--scheduler wants an address like tcp://host:8786, not {args.scheduler!r}")
+    if not 0 <= args.ari_tolerance <= 1:
+        parser.error(f"--ari-tolerance must be in [0, 1], got {args.ari_tolerance}")
     if not 0 <= args.static_max_fraction <= 1:
         parser.error(f"--static-max-fraction must be in [0, 1], got {args.static_max_fraction}")
     static = None
@@ -294,8 +312,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if static is not None and not scores[0]["static_ok"]:
         print("[calibrate_geometry] no rule of the grid keeps the static scene within its budget: the best "
               "F1 is chosen")  # fmt: skip
+    map_choice, near_best = choose_geometry(ranking, mean_ari, [m["f1"] for m in map_f1], args.ari_tolerance)
+    print(f"[calibrate_geometry] M_CSR geometry chosen by F1 among the {len(near_best)} within "
+          f"{args.ari_tolerance:g} of the best ARI: F1 {map_f1[map_choice]['f1']:.3f}, ARI "
+          f"{mean_ari[map_choice]:.3f}")  # fmt: skip
     chosen = {
-        "graph_builder": map_grid[ranking[0]],
+        "graph_builder": map_grid[map_choice],
         "change_detector": {k: scores[0][k] for k in CHANGE_GRID},
     }
     print("[calibrate_geometry] chosen (graph_builder / change_detector parameters):")
@@ -308,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result = {"seeds": seeds, "steps": args.steps, "colour_weight": args.colour_weight,
               "node_colour_weight": args.node_colour_weight, "map_grid": map_grid, "ari": mean_ari,
               "static_graphs": None if static is None else [str(p) for p in args.static_graphs],
-              "static_max_fraction": args.static_max_fraction,
+              "static_max_fraction": args.static_max_fraction, "ari_tolerance": args.ari_tolerance,
               "map_change_scores": map_f1,
               "change_scores": scores, "chosen": chosen, "episodes": episodes}  # fmt: skip
     args.out.write_text(json.dumps(result, indent=1))

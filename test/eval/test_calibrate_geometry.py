@@ -11,7 +11,7 @@ import numpy as np
 
 from csr_ros.core.persistence import save_graphs
 from csr_ros.core.scene_graph import SceneGraph
-from csr_ros.eval.calibrate_geometry import CHANGE_GRID, f1, grid_points
+from csr_ros.eval.calibrate_geometry import CHANGE_GRID, choose_geometry, f1, grid_points
 from csr_ros.pipeline import load_pipeline_configs
 from test.core.test_geometric_matching import BOOK, CUP, graph_of, view_towards
 from test.ros_helpers import REPO_ROOT
@@ -19,6 +19,14 @@ from test.ros_helpers import REPO_ROOT
 
 def test_f1_from_counts() -> None:
     assert f1(0, 0, 0) == 0.0 and f1(2, 2, 2) == 1.0 and f1(1, 3, 1) == 0.5
+
+
+def test_the_geometry_is_chosen_by_f1_near_the_best_tracking() -> None:
+    ari, f1s = [0.867, 0.866, 0.84, 0.866], [0.79, 0.82, 0.9, 0.82]
+    ranking = [0, 1, 3, 2]  # by ARI
+    assert choose_geometry(ranking, ari, f1s, 0.01) == (1, [0, 1, 3])  # 2 tracks worse; 1 before 3
+    assert choose_geometry(ranking, ari, f1s, 0.0) == (0, [0])  # by ARI alone
+    assert choose_geometry(ranking, ari, f1s, 0.05)[0] == 2
 
 
 def static_scene(tmp_path: Path) -> list[str]:
