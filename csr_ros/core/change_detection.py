@@ -88,7 +88,7 @@ class ChangeGeometry:
     )
     visibility_extent_factor: float = param(0.5, "the visibility tolerance grows with the object's extent")
     free_margin_m: float = param(
-        0.03,
+        0.05,
         "a view saw a place free when its depth there reads farther than the place by this plus "
         "free_extent_factor * extent (m)",
     )
@@ -96,7 +96,7 @@ class ChangeGeometry:
         0.0, "the free-space margin grows with the object's extent (its far side is that much behind)"
     )
     min_free_fraction: float = param(
-        0.25,
+        0.15,
         "gone/appeared needs at least this fraction of the views that saw the place to have seen it free (0: "
         "seen is enough)",
     )

@@ -49,7 +49,7 @@ def validate_threshold(value: object, name: str) -> float:
 class GeometricMatching:
     """M_CSR's 3D gate and weight (see the module docstring); the graph_builder's geometry parameters."""
 
-    match_threshold: float = 0.2
+    match_threshold: float = 0.4  # calibrate_geometry: best moved-object F1 near the best tracking ARI
     distance_weight: float = 0.0  # score lost per metre of distance
     gate_m: float = 0.1
     gate_extent_factor: float = 1.0
