@@ -79,6 +79,22 @@ def f1(found: int, flagged: int, truth: int) -> float:
     return 2.0 * found / (flagged + truth) if flagged + truth else 0.0
 
 
+def rule_report(walkthrough: Any, unshuffle: Any, change: Any, rule: dict[str, Any] | None = None) -> Any:
+    """detect_changes of two scene graphs under the geometric change rule: `change` with the CHANGE_GRID
+    values in `rule` (None: `change` as configured)."""
+    from csr_ros.core.change_detection import detect_changes
+
+    config = replace(change, use_geometry=True, **({k: rule[k] for k in CHANGE_GRID} if rule else {}))
+    return detect_changes(walkthrough, unshuffle, config.object_match_threshold, config.moved_threshold,
+                          geometry=config.geometry())  # fmt: skip
+
+
+def tally_totals(episodes: list[dict[str, Any]], key: str, k: int) -> tuple[int, int, int]:
+    """(found, flagged, moved) of grid point k of the episodes' `key` tallies ("change" or "map_change")."""
+    found, flagged, moved = (sum(e[key][k][i] for e in episodes) for i in range(3))
+    return found, flagged, moved
+
+
 def score_episode(
     runner_of: Callable[[], Any],
     seed: int,
@@ -89,7 +105,6 @@ def score_episode(
     """ARIs per MAP_GRID point, (found, flagged, moved) per CHANGE_GRID point: one episode, both settings,
     on the worker's EpisodeRunner (`runner_of()`, csr_ros.eval.cluster), the object features fused with the
     colour signature at `colour_weight`, the node features at `node_colour_weight`."""
-    from csr_ros.core.change_detection import detect_changes
     from csr_ros.core.types import Phase
     from csr_ros.eval.metrics import moved_f1
     from csr_ros.eval.rearrangement import Setting, build_phase, phase_ari
@@ -110,29 +125,25 @@ def score_episode(
             weights = (colour_weight, node_colour_weight)
             return [build_phase(p, observations[p], frames[p], m, False, "noisy", *weights) for p in phases]  # noqa: B023
 
-        def count_changes(w: Any, u: Any, tally: list[int], geometry: Any) -> None:
+        def count_changes(w: Any, u: Any, tally: list[int], rule: dict[str, Any] | None) -> None:
             tally[2] += len(truth)
             if w.phase_map.scene_graph is None or u.phase_map.scene_graph is None:
                 return
-            report = detect_changes(
-                w.phase_map.scene_graph, u.phase_map.scene_graph, change.object_match_threshold,
-                change.moved_threshold, geometry=geometry,
-            )  # fmt: skip
+            report = rule_report(w.phase_map.scene_graph, u.phase_map.scene_graph, change, rule)
             pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
             _, recall, _ = moved_f1(pairs, w.node_instance, u.node_instance, truth)
             tally[0] += round(recall * len(truth))
             tally[1] += len(pairs)
 
-        configured_rule = replace(change, use_geometry=True).geometry()
         for k, params in enumerate(grid_points(MAP_GRID)):
             if change_only and any(getattr(mapping, n) != v for n, v in params.items()):
                 continue
             built = build(replace(mapping, **params))
             aris[k].extend(phase_ari(b) for b in built)
-            count_changes(*built, map_counts[k], configured_rule)
+            count_changes(*built, map_counts[k], None)
         w, u = build(mapping)
         for k, params in enumerate(grid_points(CHANGE_GRID)):
-            count_changes(w, u, counts[k], replace(change, use_geometry=True, **params).geometry())
+            count_changes(w, u, counts[k], params)
     return {"seed": seed, "moved": sorted(truth), "ari": aris, "change": counts, "map_change": map_counts}
 
 
@@ -164,11 +175,7 @@ def static_false_alarms(
 ) -> tuple[int, int]:
     """(objects flagged as moved, objects matched across the phases) of a change rule (CHANGE_GRID values in
     `rule`, the rest from `change`) on the two graphs of a scene where nothing moved."""
-    from csr_ros.core.change_detection import detect_changes
-
-    config = replace(change, use_geometry=True, **{k: rule[k] for k in CHANGE_GRID})
-    report = detect_changes(walkthrough, unshuffle, config.object_match_threshold, config.moved_threshold,
-                            geometry=config.geometry())  # fmt: skip
+    report = rule_report(walkthrough, unshuffle, change, rule)
     return len(report.moved), len(report.matches)
 
 
@@ -276,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                      key=lambda k: (-mean_ari[k], map_grid[k] != configured))  # fmt: skip
     scores = []
     for k, params in enumerate(change_grid):
-        found, flagged, moved = (sum(e["change"][k][i] for e in episodes) for i in range(3))
+        found, flagged, moved = tally_totals(episodes, "change", k)
         scores.append(
             {**params, "found": found, "flagged": flagged, "moved": moved, "f1": f1(found, flagged, moved)}
         )
@@ -290,7 +297,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                sum(r[k] != getattr(change, k) for k in CHANGE_GRID)))  # fmt: skip
     map_f1 = []
     for k in range(len(map_grid)):
-        found, flagged, moved = (sum(e["map_change"][k][i] for e in episodes) for i in range(3))
+        found, flagged, moved = tally_totals(episodes, "map_change", k)
         map_f1.append({"found": found, "flagged": flagged, "moved": moved, "f1": f1(found, flagged, moved)})
     print("[calibrate_geometry] M_CSR geometry by tracking ARI (both phases, GT-BT and full settings), with "
           "the configured change rule's moved-object F1 on its graphs:")  # fmt: skip
