@@ -11,7 +11,10 @@ ray: test_sim_depth checks both against mj_ray. Pixels at the far clip plane (no
 
 Objects are free bodies whose frame has its origin at the centre of the object's base (the lowest point of
 its geoms in the upright orientation), so `ObjectPose.position` is that point. A held or removed object is
-"parked": moved far outside the walls, with gravity compensated so it hangs still and never collides.
+"parked": moved far outside the walls and held there, so it hangs still and never collides (`settle` pins
+it to its park pose after every physics step: MuJoCo applies body_gravcomp only to bodies that had it when the
+model was compiled, so setting it afterwards does nothing, and a parked object used to fall through every
+settle, which then never came to rest and ran its whole SETTLE_MAX_S while the other objects crept).
 """
 
 from __future__ import annotations
@@ -223,13 +226,16 @@ class RoomWorld:
         """Take an object out of the scene (held or removed): far outside the walls, floating, no contacts."""
         if not self.is_pickupable(instance_id):
             raise ValueError(f"instance {instance_id} is a receptacle and cannot be parked")
-        k = int(instance_id) - self._n_rec
-        a = self._qadr[int(instance_id)]
-        self.data.qpos[a : a + 3] = (-100.0 - 3.0 * k, -100.0, 5.0)
-        self.data.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
-        self.data.qvel[self._dadr[int(instance_id)] : self._dadr[int(instance_id)] + 6] = 0.0
+        self._pin(int(instance_id))
         self._set_parked(int(instance_id), True)
         mujoco.mj_forward(self.model, self.data)
+
+    def _pin(self, inst: int) -> None:
+        """Put a parked object at its park pose, at rest (one spot per object, 3 m apart)."""
+        a, dof = self._qadr[inst], self._dadr[inst]
+        self.data.qpos[a : a + 3] = (-100.0 - 3.0 * (inst - self._n_rec), -100.0, 5.0)
+        self.data.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
+        self.data.qvel[dof : dof + 6] = 0.0
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, frozenset[int]]:
         """The physical state (qpos, qvel, parked objects), for `restore`."""
@@ -249,7 +255,6 @@ class RoomWorld:
         return int(instance_id) in self._parked
 
     def _set_parked(self, inst: int, parked: bool) -> None:
-        self.model.body_gravcomp[self._body_of[inst]] = 1.0 if parked else 0.0
         (self._parked.add if parked else self._parked.discard)(inst)
 
     # ----------------------------------------------------------------------------------------- physics
@@ -259,10 +264,16 @@ class RoomWorld:
         m, d = self.model, self.data
         if not self._dadr:
             return True
-        dofs = np.concatenate([np.arange(a, a + 6) for a in self._dadr.values()])
+        free = [a for inst, a in self._dadr.items() if inst not in self._parked]
+        if not free:
+            return True
+        dofs = np.concatenate([np.arange(a, a + 6) for a in free])
+        parked = sorted(self._parked)
         steps = int(max_time / m.opt.timestep)
         for k in range(1, steps + 1):
             mujoco.mj_step(m, d)
+            for inst in parked:
+                self._pin(inst)
             if k % 25 == 0 and k * m.opt.timestep >= 0.2 and np.abs(d.qvel[dofs]).max() < REST_SPEED:
                 d.qvel[dofs] = 0.0
                 mujoco.mj_forward(m, d)

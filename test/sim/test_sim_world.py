@@ -116,8 +116,11 @@ def test_parked_object_is_gone(worlds) -> None:
     inst = w.object_ids[3]
     w.park(inst)
     assert w.is_parked(inst) and w.supporting_receptacle(inst) is None
-    w.settle(0.5)
-    assert w.object_pose(inst).position[0] < -50  # still parked: gravity is compensated
+    parked = w.object_pose(inst).position.copy()
+    # At rest: a parked object used to fall through every settle (body_gravcomp set after compiling does
+    # nothing), so settle never came to rest and ran its whole time while the rest of the room crept.
+    assert w.settle()
+    assert np.allclose(w.object_pose(inst).position, parked)  # still parked: it hangs still
     w.restore(state)
     assert not w.is_parked(inst)
 
