@@ -172,6 +172,7 @@ def plan_rearrangement(
     pickup_positions: Mapping[int, np.ndarray] | None = None,
     place_positions: Mapping[int, np.ndarray] | None = None,
     reach_m: float = 1.5,
+    clear_m: float = 0.25,
 ) -> RearrangementPlan:
     """Greedy pick-and-place plan for the moved (walkthrough_node, unshuffle_node) pairs.
 
@@ -181,10 +182,15 @@ def plan_rearrangement(
     stands at its place state. Objects never seen in a phase or with no path are returned as unreachable,
     with a reason, after the reachable ones. ValueError for an empty graph or an invalid start state.
     pickup_positions / place_positions: unshuffle node -> where it is, walkthrough node -> where it belongs
-    (room frame); the goals are then the states within reach_m of them (module docstring).
+    (room frame); the goals are then the states within reach_m of them (module docstring). An object whose
+    place is within clear_m of where another object still to be served now stands waits until that one has
+    been taken away (a shuffle often puts one object where another belonged: placed first, the two would
+    overlap, and the next Pickup aimed at the occupier's box would lift the one just put back); in a cycle of
+    such objects (a swap) nobody waits.
     """
-    if not (isinstance(reach_m, int | float) and math.isfinite(reach_m) and reach_m > 0):
-        raise ValueError(f"reach_m must be a finite number > 0, got {reach_m!r}")
+    for name, value in (("reach_m", reach_m), ("clear_m", clear_m)):
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     pickup_positions = pickup_positions or {}
     place_positions = place_positions or {}
     start = state_graph.start_state if start_state is None else start_state
@@ -216,19 +222,39 @@ def plan_rearrangement(
             place_paths[key] = state_graph.shortest_path_states(pickup_state, obj.place_goals)
         return place_paths[key]
 
+    def blocked(obj: _Pending) -> bool:
+        place = place_positions.get(obj.walkthrough_node)
+        if place is None:
+            return False
+        for other in pending:
+            here = pickup_positions.get(other.unshuffle_node)
+            if (
+                other is not obj
+                and here is not None
+                and float(np.linalg.norm(np.subtract(here, place))) < clear_m
+            ):
+                return True
+        return False
+
     current = start
     while pending:
         dist = state_graph.distances_from(current)
         order = {s: i for i, s in enumerate(dist)}  # BFS discovery order, the tie-break shortest_path uses
         best: tuple[tuple[int, int, int], _Pending, int] | None = None
-        for obj in pending:
-            reachable = sorted((s for s in obj.pickup_goals if s in dist), key=lambda s: (dist[s], order[s]))
-            for p in reachable:
-                if goal_path(obj, p) is not None:
-                    key = (dist[p], obj.walkthrough_node, obj.unshuffle_node)
-                    if best is None or key < best[0]:
-                        best = (key, obj, p)
-                    break
+        # Objects nobody stands on the place of first; when none of them can be served, any of them.
+        for group in ([obj for obj in pending if not blocked(obj)], pending):
+            for obj in group:
+                reachable = sorted(
+                    (s for s in obj.pickup_goals if s in dist), key=lambda s: (dist[s], order[s])
+                )
+                for p in reachable:
+                    if goal_path(obj, p) is not None:
+                        key = (dist[p], obj.walkthrough_node, obj.unshuffle_node)
+                        if best is None or key < best[0]:
+                            best = (key, obj, p)
+                        break
+            if best is not None:
+                break
         if best is None:
             break
         _, obj, pickup_state = best

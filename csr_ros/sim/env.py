@@ -43,6 +43,7 @@ from csr_ros.sim.types import ObjectPose, Observation
 from csr_ros.sim.world import RoomWorld
 
 INTERACTION_DISTANCE = 1.5
+PLACE_VIEW_MARGIN = 0.15  # place_in_view's margin: of the reach and of the image size
 _DROP_ROWS = (0.5, 0.6, 0.7, 0.8, 0.9)
 
 
@@ -194,6 +195,20 @@ class RearrangementEnv:
         self.held = -1
         world.settle()
         return True
+
+    def place_in_view(self, pose: AgentPose, point: np.ndarray, margin: float = PLACE_VIEW_MARGIN) -> bool:
+        """Whether a Place from `pose` would snap an object whose goal centre is `point` (room frame): within
+        INTERACTION_DISTANCE horizontally and inside the image, both with `margin` to spare (a fraction of the
+        distance and of the image size), for a place known only to within a few centimetres. The agent's own
+        camera model; no ground truth."""
+        p = np.asarray(point, float).reshape(3)
+        if not np.isfinite(p).all():
+            return False
+        if math.hypot(p[0] - pose.x, p[1] - pose.y) > (1.0 - margin) * INTERACTION_DISTANCE:
+            return False
+        uv, front = self.world.project(pose, p[None])
+        lo, hi = margin * self.image_size, (1.0 - margin) * self.image_size
+        return bool(front[0] and lo <= uv[0, 0] < hi and lo <= uv[0, 1] < hi)
 
     def _drop_spot(self) -> np.ndarray | None:
         world = self.world

@@ -57,6 +57,7 @@ def execute_plan(
     tries_per_object: int = 3,
     pickup_positions: dict[int, np.ndarray] | None = None,
     place_positions: dict[int, np.ndarray] | None = None,
+    place_by_view: bool = True,
 ) -> ExecutionResult:
     """Run the rearrangement plan closed loop in `env`, from the agent's current pose.
 
@@ -66,7 +67,11 @@ def execute_plan(
     up to tries_per_object states each. pickup_boxes[(fused state, unshuffle node)] is the node's box in the
     frame seen from that state (Pickup's target); place_boxes the same for walkthrough nodes. With 3D
     positions (unshuffle node -> where it is, walkthrough node -> where it belongs), the states within reach
-    of the position come first.
+    of the position come first. With place_by_view, a Place goes to the nearest states (by path) of the
+    whole fused graph from which the walkthrough position is in view and within reach (env.place_in_view,
+    the agent's camera model), then to the states that saw the node as before: a state that saw the
+    walkthrough node may face away from where it stood (a box of another object put in that node), and a
+    Place that does not snap drops the object where the agent looks.
     """
     place_boxes = place_boxes or {}
     pickup_positions = pickup_positions or {}
@@ -80,6 +85,16 @@ def execute_plan(
         positions = pickup_positions if phase == Phase.UNSHUFFLE else place_positions
         near = set(states_within_reach(fused, fused.states_seeing(node, phase), positions.get(node), 1.5))
         return sorted(fused.states_seeing(node, phase), key=lambda s: (s not in near, -area(s)))
+
+    def place_goals(node: int) -> list[list[int]]:
+        """The goal sets tried in turn for a Place: every state that views the place (go_to takes the
+        nearest), then the states that saw the node, one at a time."""
+        seeing = [[s] for s in by_view_size(node, Phase.WALKTHROUGH, place_boxes)[:tries_per_object]]
+        position = place_positions.get(node)
+        if not place_by_view or position is None:
+            return seeing
+        viewing = [s.id for s in fused.states if env.place_in_view(s.pose, position)]
+        return ([viewing] if viewing else []) + seeing
 
     result = ExecutionResult()
 
@@ -146,8 +161,8 @@ def execute_plan(
             continue
         result.picked += 1
         placed = False
-        for goal in by_view_size(nxt.walkthrough_node, Phase.WALKTHROUGH, place_boxes)[:tries_per_object]:
-            if go_to([goal]) is not None and act(PLACE):
+        for goals in place_goals(nxt.walkthrough_node):
+            if go_to(goals) is not None and act(PLACE):
                 placed = True
                 break
         # Put it down near where the agent stands rather than hold it forever: look down, turn, retry; then

@@ -135,6 +135,27 @@ def test_greedy_order_nearest_pickup_first() -> None:
     assert plan.end_state == second.place_state
 
 
+def test_an_object_standing_on_another_ones_place_is_served_first() -> None:
+    # Object 1 (nearest) belongs where object 2 now stands: 2 is taken away first, whatever the distances.
+    w_seen = {(0, 1, 0): [1], (3, 2, 0): [2]}
+    u_seen = {(1, 0, 0): [101], (3, 3, 0): [102]}
+    g = fused(w_seen, u_seen)
+    place = {1: np.array([1.0, 1.0, 0.5]), 2: np.array([3.0, 2.0, 0.5])}
+    pickup = {101: np.array([0.5, 0.5, 0.5]), 102: np.array([1.1, 1.05, 0.5])}  # 102 stands on 1's place
+    plan = plan_rearrangement(g, [(1, 101), (2, 102)], None, pickup, place)
+    assert [o.walkthrough_node for o in plan.objects] == [2, 1]
+    # Farther than clear_m from the place: nobody waits, the nearest goes first as before.
+    far = {101: pickup[101], 102: np.array([1.5, 1.0, 0.5])}
+    plan = plan_rearrangement(g, [(1, 101), (2, 102)], None, far, place)
+    assert [o.walkthrough_node for o in plan.objects] == [1, 2]
+    # A swap (each on the other's place): nobody waits, both are planned, nearest first.
+    swap = {101: place[2], 102: place[1]}
+    plan = plan_rearrangement(g, [(1, 101), (2, 102)], None, swap, place)
+    assert [o.walkthrough_node for o in plan.objects] == [1, 2] and not plan.unreachable
+    with pytest.raises(ValueError, match="clear_m"):
+        plan_rearrangement(g, [(1, 101)], clear_m=0.0)
+
+
 def test_greedy_ties_by_walkthrough_id() -> None:
     g = fused({(2, 2, 0): [3, 7]}, {(1, 0, 0): [30], (0, 1, 0): [70]})
     plan = plan_rearrangement(g, [(7, 70), (3, 30)])

@@ -1,0 +1,100 @@
+"""The executor's Place goal: a state that views the object's 3D place, not only one that saw its node."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
+from csr_ros.core.types import AgentPose, Phase
+from csr_ros.sim.env import INTERACTION_DISTANCE, RearrangementEnv
+from csr_ros.sim.episode import Episode, make_episode, pose_changed
+from csr_ros.sim.execute import execute_plan
+from csr_ros.sim.trajectories import PoseGraph, _key, _path_to
+from test.sim.test_sim_env import _find_view
+
+EPISODE_SEED = 4
+W_NODE, U_NODE = 7, 3
+
+
+@pytest.fixture(scope="module")
+def episode() -> Episode:
+    return make_episode(EPISODE_SEED)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = RearrangementEnv()
+    yield e
+    e.close()
+
+
+def test_place_in_view_is_reach_and_image_with_a_margin(env, episode) -> None:
+    env.reset(episode, Phase.WALKTHROUGH)
+    pose = AgentPose(env.pose.x, env.pose.y, 0.0, 30.0)  # facing +x, looking 30 degrees down
+    ahead = np.array([pose.x + 1.0, pose.y, 1.5 - math.tan(math.radians(30.0))])  # the image centre
+    assert env.place_in_view(pose, ahead)
+    behind = ahead - np.array([2.0, 0.0, 0.0])
+    assert not env.place_in_view(pose, behind)
+    far = np.array([pose.x + INTERACTION_DISTANCE * 0.9, pose.y, ahead[2]])  # within reach, not the margin
+    assert not env.place_in_view(pose, far) and env.place_in_view(pose, far, margin=0.0)
+    edge = ahead + np.array([0.0, 0.9, 0.0])  # about 42 degrees to the left: in the image, not in its margin
+    assert not env.place_in_view(pose, edge) and env.place_in_view(pose, edge, margin=0.0)
+    assert not env.place_in_view(pose, np.array([np.nan, 0.0, 0.0]))
+
+
+def _walk(env: RearrangementEnv, start: AgentPose, goal: AgentPose) -> list[str]:
+    parents = PoseGraph(env.navigator).bfs_from(start)
+    return _path_to(parents, _key(goal))
+
+
+def test_a_place_goes_to_a_state_that_views_the_place(env, episode) -> None:
+    """The only state that saw the walkthrough node faces away from where the object belongs (a box of
+    another object put in that node): placed from there it is dropped on the floor; with place_by_view the
+    executor walks to a state of the graph that has the place in view, and the Place snaps."""
+    inst = episode.shuffled[0]
+    goal = episode.poses(Phase.WALKTHROUGH)[inst].box_corners.mean(axis=0)
+    env.reset(episode, Phase.UNSHUFFLE)
+    seen = _find_view(env, inst, 0.3, 1.3)
+    assert seen is not None
+    pickup_pose, box = seen.pose, seen.boxes[list(seen.instance_ids).index(inst)]
+    cells = sorted(
+        env.navigator.largest_component(), key=lambda c: math.hypot(c[0] - goal[0], c[1] - goal[1])
+    )
+    view = next(
+        AgentPose(x, y, yaw, horizon)
+        for x, y in cells
+        for yaw in (0.0, 90.0, 180.0, 270.0)
+        for horizon in (30.0, 60.0, 0.0)
+        if env.place_in_view(AgentPose(x, y, yaw, horizon), goal)
+    )
+    # The walkthrough: from the pickup pose to the view, then a half turn; the node is seen only facing away.
+    walk, unshuffle = StateGraph(), StateGraph()
+    unshuffle.add_observation(pickup_pose, [U_NODE], Phase.UNSHUFFLE)
+    state = walk.add_observation(pickup_pose, [], Phase.WALKTHROUGH)
+    env.set_agent_pose(pickup_pose)
+    for action in [*_walk(env, pickup_pose, view), "RotateLeft", "RotateLeft"]:
+        obs = env.step(action)
+        assert obs.action_success
+        state = walk.add_observation(obs.pose, [], Phase.WALKTHROUGH, action, True, state)
+    away = walk.state(state).pose
+    assert not env.place_in_view(away, goal)
+    walk.add_observation(away, [W_NODE], Phase.WALKTHROUGH)
+    fused = fuse_state_graphs(walk, unshuffle)
+    start = fused.find_state(pickup_pose)
+    pickup_boxes = {(start, U_NODE): box}
+    place_boxes = {(fused.find_state(away), W_NODE): np.array([0.0, 0.0, 50.0, 50.0])}
+    placed = {}
+    for by_view in (False, True):
+        env.reset(episode, Phase.UNSHUFFLE)
+        env.set_agent_pose(pickup_pose)
+        result = execute_plan(
+            env, fused, [(W_NODE, U_NODE)], pickup_boxes, place_boxes, place_positions={W_NODE: goal},
+            place_by_view=by_view,
+        )  # fmt: skip
+        assert result.picked == 1 and result.placed == 1
+        goal_pose = episode.poses(Phase.WALKTHROUGH)[inst]
+        placed[by_view] = not pose_changed(goal_pose, env.world.object_pose(inst))
+    assert placed == {False: False, True: True}
