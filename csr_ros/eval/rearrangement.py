@@ -290,7 +290,7 @@ class EpisodeRunner:
     change: ChangeConfig
     detection: DetectionConfig = DetectionConfig()
     steps: int = DEFAULT_STEP_BUDGET
-    max_actions: int = 500
+    max_actions: int = 500  # the unshuffle phase's whole step budget, exploration included (RoomR's 500)
     random_seed: int = 0
     bf16: bool | str = "auto"  # bf16 where the hardware has it (csr_ros.model.precision)
     depth_noise: DepthNoise | None = DepthNoise()  # noqa: RUF009 - frozen: one shared default is safe
@@ -531,9 +531,11 @@ class EpisodeRunner:
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)
         pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
         pickup, place = moved_positions(report)
+        # RoomR's unshuffle phase has 500 steps in all: what the exploration took is not left for the plan.
+        explored = max(len(observations[Phase.UNSHUFFLE]) - 1, 0)
         execution = execute_plan(
-            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions,
-            pickup_positions=pickup, place_positions=place,
+            self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH],
+            max(self.max_actions - explored, 0), pickup_positions=pickup, place_positions=place,
         )  # fmt: skip
         end_poses = self.env.current_object_poses()
         metrics = episode_metrics(episode.poses(Phase.WALKTHROUGH), episode.poses(Phase.UNSHUFFLE), end_poses)

@@ -186,13 +186,17 @@ def test_bad_arguments_exit_with_a_usage_error(tmp_path: Path) -> None:
 
 
 def test_the_action_budget_is_never_exceeded(runner: EpisodeRunner) -> None:
+    # max_actions is the unshuffle phase's whole budget (RoomR's 500): the exploration's steps count too.
     name = "CSR (GT-MBT)"
-    runner.max_actions = 7
-    try:
-        out = runner.run(SEED, [setting_by_name(name)], moved_thresholds={name: 1.0})
-    finally:
-        runner.max_actions = 500
-    assert out["settings"][name]["execution"]["actions"] == 7
+    for extra, expect in ((7, 7), (-1, 0)):
+        runner.max_actions = runner.steps + extra
+        try:
+            out = runner.run(SEED, [setting_by_name(name)], moved_thresholds={name: 1.0})
+        finally:
+            runner.max_actions = 500
+        explored = out["settings"][name]["frames"]["unshuffle"] - 1
+        assert explored == runner.steps
+        assert out["settings"][name]["execution"]["actions"] == expect
 
 
 def test_a_failing_episode_is_recorded_and_does_not_stop_the_others(tmp_path: Path) -> None:
