@@ -31,9 +31,10 @@ from csr_ros.nodes.graph_conversions import state_graph_from_msg
 from csr_ros.nodes.guard import CallbackGuard
 from csr_ros.nodes.report_conversions import rearrangement_plan_to_msg
 
-# The planner's one parameter has its default in the core: plan_rearrangement's (the simulator's interaction
-# distance).
+# The planner's parameters have their defaults in the core: plan_rearrangement's (reach_m: the simulator's
+# interaction distance).
 REACH_M = inspect.signature(plan_rearrangement).parameters["reach_m"].default
+CLEAR_M = inspect.signature(plan_rearrangement).parameters["clear_m"].default
 
 
 class Planner(Node):
@@ -41,6 +42,8 @@ class Planner(Node):
         super().__init__("planner")
         self.reach_m = declare(self, "reach_m", REACH_M, "pick up and place from states within this "
                                "horizontal distance of the 3D position, when known (m)")  # fmt: skip
+        self.clear_m = declare(self, "clear_m", CLEAR_M, "an object whose place another moved object stands "
+                               "within this distance of waits until that one is taken away (m)")  # fmt: skip
         self.fused: dict[str, tuple[int, StateGraph]] = {}
         self.changes: dict[str, ChangeReportMsg] = {}
         self.planned: dict[str, tuple[int, int]] = {}  # episode -> (fused stamp, changes stamp) planned
@@ -95,7 +98,7 @@ class Planner(Node):
                 pickup[m.unshuffle_node_id] = point_from_msg(m.unshuffle_position)
                 place[m.walkthrough_node_id] = point_from_msg(m.walkthrough_position)
         try:
-            plan = plan_rearrangement(fused[1], moved, None, pickup, place, self.reach_m)
+            plan = plan_rearrangement(fused[1], moved, None, pickup, place, self.reach_m, self.clear_m)
         except ValueError as exc:
             self.guard.fail("cannot plan", f"episode {episode_id!r}: cannot plan: {exc}")
             return
