@@ -24,6 +24,9 @@ Two rules decide what moved:
      (object cosine above occupied_threshold) stands within its gate; an occluded or unvisited place is no
      evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views;
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves.
+  Two nodes of one phase seen in one frame are two objects (the graph's edges). So a node of the other phase
+  that stands more than claim_margin_m nearer a look-alike of such a neighbour than the candidate is that
+  neighbour's: it is no in-place partner of the candidate and keeps no place of it occupied (`_claimed`).
   Objects larger than max_movable_extent_m (furniture) and nodes seen fewer than min_observations times are
   never called gone or appeared; nodes seen fewer than min_occupier_observations times keep no place
   occupied. A matched pair where either position is missing falls back to the scene-feature rule for its
@@ -125,6 +128,13 @@ class ChangeGeometry:
     occupied_threshold: float = param(
         0.65, "a place is still occupied when a look-alike above this object cosine stands there"
     )
+    claim_margin_m: float = param(
+        math.inf,
+        "an object of the other phase nearer than this to a look-alike seen beside the candidate (in one "
+        "frame: another object) than to the candidate is that one's: it neither matches the candidate in "
+        "place nor keeps its place occupied (m; inf, the default: off, since a detector that cuts one object "
+        "into fragments sees them in one frame)",
+    )
 
     def __post_init__(self) -> None:
         for name in (
@@ -135,6 +145,9 @@ class ChangeGeometry:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"change geometry {name} must be a finite number >= 0, got {v!r}")
+        v = self.claim_margin_m
+        if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or v < 0:
+            raise ValueError(f"change geometry claim_margin_m must be a number >= 0 (inf: off), got {v!r}")
         for name in ("min_place_views", "min_observations", "min_occupier_observations"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -327,6 +340,45 @@ def _report(
     )
 
 
+def _co_observed(graph: SceneGraph) -> np.ndarray:
+    """(n, n) bool: the nodes were seen in one frame (the graph's edges are every ordered pair of a frame's
+    boxes), so they are two objects."""
+    n = graph.num_nodes
+    out = np.zeros((n, n), bool)
+    if graph.num_edges:
+        keys = graph.edge_keys()
+        out[keys[:, 0], keys[:, 1]] = True
+        out |= out.T
+    return out
+
+
+def _claimed(
+    walkthrough: SceneGraph,
+    unshuffle: SceneGraph,
+    similarity: np.ndarray,
+    distance: np.ndarray,
+    both: np.ndarray,
+    g: ChangeGeometry,
+) -> np.ndarray:
+    """(n_w, n_u) bool: the pair is not one object in place, because one of them belongs to a look-alike of
+    the other that was seen beside it. Unshuffle node u is claimed away from walkthrough node w when a
+    walkthrough node w2 seen in one frame with w (another object) looks like u (object cosine above
+    in_place_threshold) and stands more than claim_margin_m nearer u than w does; the same the other way
+    round. A moved object's old place is often beside a look-alike that stayed; an unshuffle map that split
+    the look-alike in two would otherwise give the moved object's node a partner, or an occupier, there."""
+    n_w, n_u = distance.shape
+    if not math.isfinite(g.claim_margin_m) or not n_w or not n_u:
+        return np.zeros((n_w, n_u), bool)
+    d = np.where(both, distance, np.inf)
+    alike = both & (similarity > g.in_place_threshold)
+    co_w, co_u = _co_observed(walkthrough), _co_observed(unshuffle)
+    # [w, w2, u]: w2 beside w, w2 like u, and w2 nearer u than w by the margin.
+    by_w = (co_w[:, :, None] & alike[None, :, :] & (d[None, :, :] + g.claim_margin_m < d[:, None, :])).any(1)
+    # [w, u, u2]: u2 beside u, w like u2, and w nearer u2 than u by the margin.
+    by_u = (co_u[None, :, :] & alike[:, None, :] & (d[:, None, :] + g.claim_margin_m < d[:, :, None])).any(2)
+    return by_w | by_u
+
+
 def _geometric(
     walkthrough: SceneGraph,
     unshuffle: SceneGraph,
@@ -349,7 +401,8 @@ def _geometric(
     # Scene features tell instances apart better than object features here (the same object in both phases:
     # 0.8 +- 0.1, different objects 0.3 +- 0.2 on val), so a look-alike that took the place is not the object.
     scene_all = walkthrough.node_features @ unshuffle.node_features.T if n_w and n_u else np.zeros((n_w, n_u))
-    same_here = in_place & (scene_all > g.in_place_scene_threshold)
+    claimed = _claimed(walkthrough, unshuffle, similarity, distance, both, g)
+    same_here = in_place & (scene_all > g.in_place_scene_threshold) & ~claimed
     if object_matching is None:
         score = np.where(both, similarity - g.distance_weight * distance, similarity)
         score = np.where(both & ~same_here, _REFUSED, score)
@@ -404,8 +457,8 @@ def _geometric(
     look_alike &= scene_all > g.in_place_scene_threshold
     u_holds = (ue <= g.max_movable_extent_m) & (unshuffle.observation_counts >= g.min_occupier_observations)
     w_holds = (we <= g.max_movable_extent_m) & (walkthrough.observation_counts >= g.min_occupier_observations)
-    occupies_w = both & (distance <= own_gate_w) & look_alike & u_holds[None, :]
-    occupies_u = both & (distance <= own_gate_u) & look_alike & w_holds[:, None]
+    occupies_w = both & (distance <= own_gate_w) & look_alike & u_holds[None, :] & ~claimed
+    occupies_u = both & (distance <= own_gate_u) & look_alike & w_holds[:, None] & ~claimed
     w_unmatched = assignment < 0
     w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched, occupies_w.any(axis=1))
     u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, occupies_u.any(axis=0))

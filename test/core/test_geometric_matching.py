@@ -3,6 +3,7 @@ geometric change detection (displacement, gone/appeared with visibility), and 3D
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -363,6 +364,45 @@ def test_look_alikes_that_swapped_places_are_two_moves_not_two_objects_in_place(
     # Without the scene-feature check the look-alikes are taken for the same objects, in place.
     blind = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, in_place_scene_threshold=-1.0))
     assert blind.moved == []
+
+
+def test_a_look_alike_that_stood_beside_a_moved_object_neither_matches_it_nor_holds_its_place() -> None:
+    # Mug a left for another table; mug b, which looks the same and stood 0.2 m beside it (both in one
+    # walkthrough frame: two objects), stayed, and the unshuffle map split b into two nodes. Without claims
+    # a's walkthrough node matches b's spare node in place, or b keeps a's place occupied: nothing moved.
+    mug_a, mug_b = unit(1, 0.2, 0), unit(1, 0.15, 0.05)  # object cosine 0.99
+    here, beside, there = np.array([1.0, 1.0, 0.8]), np.array([1.0, 1.2, 0.8]), np.array([4.0, 3.0, 0.9])
+    scene = unit(1, 0, 0, 0)
+
+    def graph(frames: list[list[tuple[np.ndarray, np.ndarray]]], views: list[CameraView]) -> SceneGraph:
+        g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
+        for step, objects in enumerate(frames):
+            local = frame(step, [scene] * len(objects), [tuple(o[1]) for o in objects],
+                          obj=[o[0] for o in objects], extents=[0.1] * len(objects))  # fmt: skip
+            g.update(local, assignment=np.full(len(objects), -1))
+        for v in views:
+            g.add_view(v)
+        return g
+
+    w = graph([[(mug_a, here), (mug_b, beside)]], [view_towards(there, 2.5)])
+    u = graph(
+        [[(mug_b, beside), (mug_a, there)], [(mug_b, beside + [0.0, 0.01, 0.0])]], [view_towards(here, 2.5)]
+    )
+    rule = ChangeGeometry(min_place_views=1, gate_m=0.5, in_place_threshold=0.9, pair_threshold=0.9,
+                          min_occupier_observations=1, claim_margin_m=0.05)  # fmt: skip
+    report = detect_changes(w, u, 0.4, 0.8, geometry=rule)
+    assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved] == [
+        (0, 1, EVIDENCE_GONE_APPEARED)
+    ]
+    in_place = {(m.walkthrough_node, m.unshuffle_node) for m in report.matches if not m.moved}
+    assert in_place and all(w_node == 1 for w_node, _ in in_place)  # mug b, in place
+    off = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, claim_margin_m=math.inf))  # the default
+    assert off.moved == [] and ChangeGeometry().claim_margin_m == math.inf
+    # Seen in different frames, the two walkthrough nodes could be one object: nothing is claimed.
+    w_apart = graph([[(mug_a, here)], [(mug_b, beside)]], [view_towards(there, 2.5)])
+    assert detect_changes(w_apart, u, 0.4, 0.8, geometry=rule).moved == []
+    with pytest.raises(ValueError, match="claim_margin_m"):
+        ChangeGeometry(claim_margin_m=-0.1)
 
 
 def test_a_graph_keeps_the_latest_views_only(monkeypatch: pytest.MonkeyPatch) -> None:
