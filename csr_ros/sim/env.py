@@ -174,20 +174,11 @@ class RearrangementEnv:
             return False
         inst = self.held
         goal = self.episode.poses(Phase.WALKTHROUGH).get(inst)
-        if goal is not None:
-            centre = goal.box_corners.mean(axis=0)
-            uv, front = world.project(self.pose, centre[None])
-            u, v = uv[0]
-            if (
-                self._horizontal_distance(centre) <= INTERACTION_DISTANCE
-                and front[0]
-                and 0 <= u < self.image_size
-                and 0 <= v < self.image_size
-            ):
-                world.set_object_pose(inst, goal.position, goal.quaternion)
-                self.held = -1
-                world.settle()
-                return True
+        if goal is not None and self.place_in_view(self.pose, goal.box_corners.mean(axis=0), margin=0.0):
+            world.set_object_pose(inst, goal.position, goal.quaternion)
+            self.held = -1
+            world.settle()
+            return True
         spot = self._drop_spot()
         if spot is None:
             return False
@@ -200,7 +191,7 @@ class RearrangementEnv:
         """Whether a Place from `pose` would snap an object whose goal centre is `point` (room frame): within
         INTERACTION_DISTANCE horizontally and inside the image, both with `margin` to spare (a fraction of the
         distance and of the image size), for a place known only to within a few centimetres. The agent's own
-        camera model; no ground truth."""
+        camera model; no ground truth. With margin 0 it is Place's own snap rule."""
         p = np.asarray(point, float).reshape(3)
         if not np.isfinite(p).all():
             return False

@@ -262,8 +262,6 @@ class RoomWorld:
     def settle(self, max_time: float = SETTLE_MAX_S) -> bool:
         """Step physics until every free object is at rest (at most max_time simulated s); True if at rest."""
         m, d = self.model, self.data
-        if not self._dadr:
-            return True
         free = [a for inst, a in self._dadr.items() if inst not in self._parked]
         if not free:
             return True
