@@ -33,9 +33,16 @@ class ProcessSpec:
     env: dict[str, str] = field(default_factory=dict)
 
 
+def module_command(module: str) -> list[str]:
+    """Run `module` with this Python. -P: not from the current directory, which `python -m` would search
+    first (a csr_ros/ or rclpy.py there would run in place of the installed code; `ros2 run` never looks
+    there either)."""
+    return [sys.executable, "-P", "-m", module]
+
+
 def node_command(node: str, params_file: Path | None, overrides: Sequence[str] = ()) -> list[str]:
     """The command line of one csr_ros node (its module run by this Python), with its ROS arguments."""
-    command = [sys.executable, "-m", f"csr_ros.nodes.{node}", "--ros-args"]
+    command = [*module_command(f"csr_ros.nodes.{node}"), "--ros-args"]
     if params_file is not None:
         command += ["--params-file", str(params_file)]
     for item in overrides:

@@ -91,7 +91,8 @@ def through_ros(
     bag: Path, rate: float, threads: int, work: Path, pace: int = 0, seconds: float = 0.0, load: Load = Load()
 ) -> tuple[dict[str, float], dict]:
     recording = work / "recording"
-    recorder = [sys.executable, "-m", "csr_ros.tools.echo", *TOPICS, "--record", str(recording), "--quiet"]
+    echo = processes.module_command("csr_ros.tools.echo")
+    recorder = [*echo, *TOPICS, "--record", str(recording), "--quiet"]
     launcher = processes.Launcher()
     params = default_config_path()
     specs = [

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from csr_ros import processes
 from csr_ros.bag.episode_bag import write_json_atomic
 from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
 from csr_ros.config import default_config_path, default_episode
@@ -286,7 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault(
         "OPENBLAS_NUM_THREADS", "1"
     )  # small matmuls: threads only stall (docs/benchmarks.md)
-    recorder = [sys.executable, "-m", "csr_ros.tools.echo", *RECORDED_TOPICS, "--record",
+    recorder = [*processes.module_command("csr_ros.tools.echo"), *RECORDED_TOPICS, "--record",
                 str(out / "recording"), "--count", "1", "--until-topic", "/csr/plan", "--quiet"]  # fmt: skip
     launch_args = [
         "--bags", str(episode / "walkthrough"), str(episode / "unshuffle"), "--rate", str(args.rate),
