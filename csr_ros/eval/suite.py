@@ -6,7 +6,8 @@
 
 Stages, each writing JSON under --out, then report.md with every table and episode.png:
 1. calibration (val episodes): per row of the rearrangement table, the moved threshold with the best
-   change-detection F1 (the val split only; the test split never chooses anything);
+   change-detection F1 (the val split only; the test split never chooses anything), and why the moved objects
+   were missed there at the chosen values;
 2. rearrangement (test episodes, closed loop): the paper's Table 1 rows and the baselines, RoomR metrics;
 3. tracking (the same test episodes, coverage trajectories, ground-truth boxes): ARI of CSR, No-Update, Opt;
 4. representation: triplet retrieval and linear probes on held-out test rooms, shipped vs random init;
@@ -190,6 +191,25 @@ def choose_thresholds(
         unit = " m" if s.geometric else ""
         table.append([s.name] + [f"{t:g}{unit}: {scores[t]:.2f}" for t in grid] + [f"{best:g}{unit}"])
     return chosen, table
+
+
+def val_miss_rows(val: Sequence[dict[str, Any]], chosen: dict[str, float]) -> list[dict[str, Any]]:
+    """Per row, its val episodes' moved objects found, flagged and missed (by cause) at the row's chosen
+    value, in the shape `miss_table` reads: finding on val, with no plan executed."""
+    from csr_ros.eval.metrics import MISS_CAUSES
+    from csr_ros.eval.rearrangement import SETTINGS
+
+    rows = []
+    for s in SETTINGS:
+        scored = [e["settings"][s.name].get("sweep", {}).get(f"{chosen[s.name]:g}") for e in val]
+        scored = [c for c in scored if c is not None and "missed" in c]
+        if not scored:
+            continue
+        missed = {k: sum(c["missed"][k] for c in scored) for k in MISS_CAUSES}
+        found = sum(c["correct"] for c in scored)
+        rows.append({"row": s.name, "moved_found": found, "moved_total": found + sum(missed.values()),
+                     "flagged": sum(c["flagged"] for c in scored), "missed": missed})  # fmt: skip
+    return rows
 
 
 def rearrangement_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -465,6 +485,13 @@ def calibration_stage(run: SuiteRun, moved_threshold: float, moved_distance_m: f
             f"Calibration: moved threshold per row ({len(seeds)} val episodes, rooms {seeds[0]}-{seeds[-1]})"
         )
         run.section(title, text)
+        rows = val_miss_rows(val, thresholds)
+        run.report["val_missed"] = rows
+        misses = miss_table(rows)
+        if misses:
+            run.log("[calibration] why the moved objects were missed on val (chosen values):\n" + misses)
+            title = "Why the moved objects were missed (val episodes at the chosen values; finding only)"
+            run.section(title, misses, *MISS_LEGEND, "")
     run.report["moved_thresholds"] = thresholds
     return thresholds
 

@@ -122,6 +122,20 @@ def test_summary_means_and_threshold_choice() -> None:
     misses = suite.miss_table(rows)
     assert all(s.name in misses for s in SETTINGS) and NO_OP not in misses
     assert suite.miss_table([rows[0]]) == ""  # the do-nothing row has no moved objects to miss
+    # on val, the sweep's counts at each row's chosen value (none in these episodes: no val table)
+    assert suite.val_miss_rows(episodes, chosen) == []
+    for e, (correct, flagged) in zip(episodes, [(1, 2), (0, 1)], strict=True):
+        for s in SETTINGS:
+            missed = dict.fromkeys(MISS_CAUSES, 0) | {"unseen": 1 - correct}
+            e["settings"][s.name]["sweep"][f"{chosen[s.name]:g}"].update(
+                correct=correct, flagged=flagged, missed=missed
+            )
+    val_rows = suite.val_miss_rows(episodes, chosen)
+    assert [r["row"] for r in val_rows] == [s.name for s in SETTINGS]
+    assert {(r["moved_found"], r["moved_total"], r["flagged"], r["missed"]["unseen"]) for r in val_rows} == {
+        (1, 2, 3, 1)
+    }
+    assert all(s.name in suite.miss_table(val_rows) for s in SETTINGS)
 
 
 def test_tiny_suite_produces_every_table(tmp_path: Path, ros_env: dict[str, str]) -> None:
@@ -133,7 +147,8 @@ def test_tiny_suite_produces_every_table(tmp_path: Path, ros_env: dict[str, str]
     for heading in (
         "## Calibration",
         "## Rearrangement",
-        "## Why the moved objects were missed",
+        "## Why the moved objects were missed (test",
+        "## Why the moved objects were missed (val",
         "## Tracking",
         "## Representation",
         "## Speed and scale",
