@@ -655,6 +655,19 @@ METRIC_COLUMNS = (
 )
 
 
+def change_totals(changes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Change-detection scores (`_moved_scores`) summed over episodes: moved objects found, pairs flagged
+    and, when every episode counted them, the misses per cause (episodes recorded before the causes were
+    counted have none: then no "missed")."""
+    out: dict[str, Any] = {
+        "moved_found": sum(c["correct"] for c in changes),
+        "flagged": sum(c["flagged"] for c in changes),
+    }
+    if all("missed" in c for c in changes):
+        out["missed"] = {k: sum(c["missed"][k] for c in changes) for k in MISS_CAUSES}
+    return out
+
+
 def summarize(episodes: Sequence[dict[str, Any]], settings: Sequence[Setting]) -> list[dict[str, Any]]:
     """Mean RoomR metrics (in %) per row, as in the paper's Table 1, plus change-detection recall."""
     rows = []
@@ -666,14 +679,8 @@ def summarize(episodes: Sequence[dict[str, Any]], settings: Sequence[Setting]) -
             values = [float(m[key]) for m in per]
             row[key] = 100.0 * float(np.mean(values)) if values else math.nan
         if name != NO_OP:
-            ch = [e["settings"][name]["changes"] for e in episodes]
-            truth = sum(len(e["moved"]) for e in episodes)
-            row["moved_found"] = sum(c["correct"] for c in ch)
-            row["moved_total"] = truth
-            row["flagged"] = sum(c["flagged"] for c in ch)
-            # Episodes recorded before the causes were counted have none: the row then has no "missed".
-            if all("missed" in c for c in ch):
-                row["missed"] = {k: sum(c["missed"][k] for c in ch) for k in MISS_CAUSES}
+            row.update(change_totals([e["settings"][name]["changes"] for e in episodes]))
+            row["moved_total"] = sum(len(e["moved"]) for e in episodes)
             aris = [v for e in episodes for v in e["settings"][name]["ari"].values() if not math.isnan(v)]
             row["ari"] = float(np.mean(aris)) if aris else math.nan  # tiny phases: no ARI at all
             row["actions"] = float(np.mean([e["settings"][name]["execution"]["actions"] for e in episodes]))

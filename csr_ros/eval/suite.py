@@ -196,8 +196,7 @@ def choose_thresholds(
 def val_miss_rows(val: Sequence[dict[str, Any]], chosen: dict[str, float]) -> list[dict[str, Any]]:
     """Per row, its val episodes' moved objects found, flagged and missed (by cause) at the row's chosen
     value, in the shape `miss_table` reads: finding on val, with no plan executed."""
-    from csr_ros.eval.metrics import MISS_CAUSES
-    from csr_ros.eval.rearrangement import SETTINGS
+    from csr_ros.eval.rearrangement import SETTINGS, change_totals
 
     rows = []
     for s in SETTINGS:
@@ -205,10 +204,9 @@ def val_miss_rows(val: Sequence[dict[str, Any]], chosen: dict[str, float]) -> li
         scored = [c for c in scored if c is not None and "missed" in c]
         if not scored:
             continue
-        missed = {k: sum(c["missed"][k] for c in scored) for k in MISS_CAUSES}
-        found = sum(c["correct"] for c in scored)
-        rows.append({"row": s.name, "moved_found": found, "moved_total": found + sum(missed.values()),
-                     "flagged": sum(c["flagged"] for c in scored), "missed": missed})  # fmt: skip
+        totals = change_totals(scored)
+        totals["moved_total"] = totals["moved_found"] + sum(totals["missed"].values())
+        rows.append({"row": s.name, **totals})
     return rows
 
 
