@@ -4,7 +4,6 @@ its threads' stacks (run_node's faulthandler) while it goes on (real processes o
 from __future__ import annotations
 
 import signal
-import time
 from pathlib import Path
 
 import pytest
@@ -20,11 +19,9 @@ def test_node_stops_cleanly_and_dumps_stacks_on_sigusr1(
         proc = start("change_detector", node_command("change_detector"))
         proc.wait_for_log(r"->", timeout=120)
         proc.proc.send_signal(signal.SIGUSR1)
-        deadline = time.monotonic() + 30
-        while "most recent call first" not in proc.log() and time.monotonic() < deadline:
-            time.sleep(0.1)
+        # faulthandler writes the dump frame by frame (CI once read it before run_node's frame was there).
+        proc.wait_for_log(r"most recent call first[\s\S]*run_node", timeout=30)
         log = proc.log()
-        assert "most recent call first" in log and "run_node" in log, log
         assert proc.proc.poll() is None, f"SIGUSR1 ended the node ({proc.proc.returncode}):\n{log}"
         assert proc.stop(sig, timeout=60) == 0, proc.log()
         assert "Traceback" not in proc.log(), proc.log()
