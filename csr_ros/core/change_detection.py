@@ -23,7 +23,9 @@ Two rules decide what moved:
      movable unshuffle object like it
      (object cosine above occupied_threshold) stands within its gate; an occluded or unvisited place is no
      evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views;
-  4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves.
+  4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
+     first those seen at least pair_min_observations times, then the rest with what is left (a one-view
+     node, often a box on no object, must not take a well-seen object's partner by a hair of cosine).
   Two nodes of one phase seen in one frame are two objects (the graph's edges). So a node of the other phase
   that stands more than claim_margin_m nearer a look-alike of such a neighbour than the candidate is that
   neighbour's: it is no in-place partner of the candidate and keeps no place of it occupied (`_claimed`).
@@ -125,6 +127,11 @@ class ChangeGeometry:
     pair_threshold: float = param(
         0.6, "gone and appeared objects pair into a move above this object-feature cosine"
     )
+    pair_min_observations: int = param(
+        2,
+        "gone and appeared nodes seen at least this often are paired first, the others then with what is "
+        "left (1: all at once)",
+    )
     occupied_threshold: float = param(
         0.65, "a place is still occupied when a look-alike above this object cosine stands there"
     )
@@ -148,7 +155,8 @@ class ChangeGeometry:
         v = self.claim_margin_m
         if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or v < 0:
             raise ValueError(f"change geometry claim_margin_m must be a number >= 0 (inf: off), got {v!r}")
-        for name in ("min_place_views", "min_observations", "min_occupier_observations"):
+        integers = ("min_place_views", "min_observations", "min_occupier_observations", "pair_min_observations")
+        for name in integers:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"change geometry {name} must be an integer >= 0, got {v!r}")
@@ -476,20 +484,30 @@ def _geometric(
     gone, gone_views, gone_free = w_cand[w_ok], w_views[w_ok], w_free[w_ok]
     appeared, app_views, app_free = u_cand[u_ok], u_views[u_ok], u_free[u_ok]
 
-    # 3. pair the gone with the appeared by object features
+    # 3. pair the gone with the appeared by object features: the well-seen first, then the rest
     paired_w, paired_u = set(), set()
-    if gone.size and appeared.size:
-        sub = similarity[np.ix_(gone, appeared)]
+    well_seen_w = walkthrough.observation_counts[gone] >= g.pair_min_observations
+    well_seen_u = unshuffle.observation_counts[appeared] >= g.pair_min_observations
+    rounds = [(np.ones_like(well_seen_w), np.ones_like(well_seen_u))]
+    if g.pair_min_observations > 1:
+        rounds.insert(0, (well_seen_w, well_seen_u))
+    for take_w, take_u in rounds:
+        rows_w = np.flatnonzero(take_w & ~np.isin(gone, list(paired_w)))
+        cols_u = np.flatnonzero(take_u & ~np.isin(appeared, list(paired_u)))
+        if not rows_w.size or not cols_u.size:
+            continue
+        sub = similarity[np.ix_(gone[rows_w], appeared[cols_u])]
         rows, cols = linear_sum_assignment(sub, maximize=True)
         for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
             if float(sub[r, c]) <= g.pair_threshold:
                 continue
-            w, u = int(gone[r]), int(appeared[c])
+            i, j = int(rows_w[r]), int(cols_u[c])
+            w, u = int(gone[i]), int(appeared[j])
             s = float(np.dot(walkthrough.node(w).feature, unshuffle.node(u).feature))
             matches.append(MatchedPair(
                 w, u, float(sub[r, c]), s, True, EVIDENCE_GONE_APPEARED, wp[w].copy(), up[u].copy(),
-                float(distance[w, u]), int(gone_views[r]), int(app_views[c]), int(gone_free[r]),
-                int(app_free[c]),
+                float(distance[w, u]), int(gone_views[i]), int(app_views[j]), int(gone_free[i]),
+                int(app_free[j]),
             ))  # fmt: skip
             paired_w.add(w)
             paired_u.add(u)

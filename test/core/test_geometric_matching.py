@@ -295,6 +295,28 @@ def test_a_one_view_look_alike_at_the_old_place_does_not_hide_that_the_object_le
         ChangeGeometry(min_occupier_observations=-1)
 
 
+def test_a_one_view_node_pairs_only_with_what_the_well_seen_leave() -> None:
+    old, new, other = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9]), np.array([3.0, -2.0, 0.8])
+    w = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5), view_towards(other, 2.5)])
+    cup_again = unit(1, 0.3, 0)  # the cup in the unshuffle: cosine 0.96
+    one_view = unit(1, 0.1, 0)  # a box on no object there, seen once: cosine 0.995, a hair above
+    u = graph_of([(cup_again, tuple(new), 0.1), (one_view, tuple(other), 0.1)], [view_towards(old, 2.5)])
+    for g, node, position, feature in ((w, 0, old, CUP), (u, 0, new, cup_again)):  # both cups seen twice
+        g.update(frame(1, [unit(1, 0, 0, 0)], [tuple(position)], obj=[feature]), assignment=np.array([node]))
+    assert (w.observation_counts[0], u.observation_counts.tolist()) == (2, [2, 1])
+    at_once = detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, pair_min_observations=1))
+    assert [(m.walkthrough_node, m.unshuffle_node) for m in at_once.moved] == [(0, 1)]
+    well_seen_first = detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, pair_min_observations=2))
+    assert [(m.walkthrough_node, m.unshuffle_node) for m in well_seen_first.moved] == [(0, 0)]
+    assert well_seen_first.appeared == [1]
+    # a walkthrough node seen once takes part in the second round only, with all that the first left
+    w_once = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5), view_towards(other, 2.5)])
+    late = detect_changes(w_once, u, 0.4, 0.8, geometry=replace(GEO, pair_min_observations=2))
+    assert [(m.walkthrough_node, m.unshuffle_node) for m in late.moved] == [(0, 1)]
+    with pytest.raises(ValueError, match="pair_min_observations"):
+        ChangeGeometry(pair_min_observations=-1)
+
+
 def test_furniture_and_unseen_places_are_never_called_moved() -> None:
     w = graph_of([(TABLE, (1.0, 1.0, 0.4), 2.0)], [view_towards(np.array([5.0, 5.0, 0.4]), 2.5)])
     u = graph_of([(TABLE, (5.0, 5.0, 0.4), 2.0)], [view_towards(np.array([1.0, 1.0, 0.4]), 2.5)])
