@@ -86,7 +86,7 @@ eval-full: setup
 
 # The shipped checkpoints, from seeds (csr_ros/model/weights/MODEL_CARD.md): the training sets, the three
 # stages of the shared-trunk scene encoder (shared32c, one thread each, each from the one before), the object
-# encoder from its last stage, the detector; the float16 exports are the shipped files. About 2.3 h here.
+# encoder from its last stage, the detector; the float16 exports are the shipped files. About 2.9 h here.
 WEIGHTS := csr_ros/model/weights
 SHARED := config/training/shared
 weights: setup
@@ -102,7 +102,7 @@ weights: setup
 		--data data/train_80.npz --out runs/shared/scene_colour_rooms4_03_80rooms --threads 1
 	OPENBLAS_NUM_THREADS=1 $(BIN)/train_encoder --config $(SHARED)/object_colour.yaml \
 		--data data/train_80.npz --out runs/shared/object_colour --threads 1
-	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 7500 --batch-size 16 --seed 0
+	$(BIN)/train_detector --data data/train.npz --out runs/detector --steps 15000 --batch-size 16 --seed 0
 	$(BIN)/export_encoder runs/shared/scene_colour_rooms4_03_80rooms/encoder.pt --out $(WEIGHTS)/scene.pt --half
 	$(BIN)/export_encoder runs/shared/object_colour/encoder.pt --out $(WEIGHTS)/object.pt --half
 	cp runs/detector/detector.pt $(WEIGHTS)/detector.pt

@@ -35,7 +35,7 @@ class DetectionConfig:
     max_detections: int = param(
         20, "keep at most this many boxes, best score first (0: all); the encoder sees n^2 pairs"
     )
-    score_threshold: float = param(0.3, "learned backend: minimum objectness score")
+    score_threshold: float = param(0.4, "learned backend: minimum objectness score")
     checkpoint: str = param("", "learned backend: detector checkpoint ('' = the shipped one)")
     use_depth: bool = param(
         True,
