@@ -155,8 +155,9 @@ class ChangeGeometry:
         v = self.claim_margin_m
         if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or v < 0:
             raise ValueError(f"change geometry claim_margin_m must be a number >= 0 (inf: off), got {v!r}")
-        integers = ("min_place_views", "min_observations", "min_occupier_observations", "pair_min_observations")
-        for name in integers:
+        for name in (
+            "min_place_views", "min_observations", "min_occupier_observations", "pair_min_observations",
+        ):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"change geometry {name} must be an integer >= 0, got {v!r}")
