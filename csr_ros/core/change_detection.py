@@ -25,7 +25,7 @@ Two rules decide what moved:
      evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views;
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
-     node, often a box on no object, must not take a well-seen object's partner by a hair of cosine).
+     node, often boxes on no object, must not take a well-seen object's partner by a higher cosine).
   Two nodes of one phase seen in one frame are two objects (the graph's edges). So a node of the other phase
   that stands more than claim_margin_m nearer a look-alike of such a neighbour than the candidate is that
   neighbour's: it is no in-place partner of the candidate and keeps no place of it occupied (`_claimed`).
