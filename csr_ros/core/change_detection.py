@@ -487,14 +487,10 @@ def _geometric(
 
     # 3. pair the gone with the appeared by object features: the well-seen first, then the rest
     paired_w, paired_u = set(), set()
-    well_seen_w = walkthrough.observation_counts[gone] >= g.pair_min_observations
-    well_seen_u = unshuffle.observation_counts[appeared] >= g.pair_min_observations
-    rounds = [(np.ones_like(well_seen_w), np.ones_like(well_seen_u))]
-    if g.pair_min_observations > 1:
-        rounds.insert(0, (well_seen_w, well_seen_u))
-    for take_w, take_u in rounds:
-        rows_w = np.flatnonzero(take_w & ~np.isin(gone, list(paired_w)))
-        cols_u = np.flatnonzero(take_u & ~np.isin(appeared, list(paired_u)))
+    w_seen, u_seen = walkthrough.observation_counts[gone], unshuffle.observation_counts[appeared]
+    for least in (g.pair_min_observations, 0) if g.pair_min_observations > 1 else (0,):
+        rows_w = np.flatnonzero((w_seen >= least) & ~np.isin(gone, list(paired_w)))
+        cols_u = np.flatnonzero((u_seen >= least) & ~np.isin(appeared, list(paired_u)))
         if not rows_w.size or not cols_u.size:
             continue
         sub = similarity[np.ix_(gone[rows_w], appeared[cols_u])]
