@@ -2,7 +2,9 @@
 
 For each object that moved between the walkthrough and the unshuffle trajectory: BFS to a state where the
 unshuffle trajectory saw it, Pickup, BFS to a state where the walkthrough saw it, Place. Objects are served
-greedily, nearest pickup state first. Pure Python: no ROS and no torch import here.
+greedily, nearest pickup state first. The BFS runs over the floor graph (`floor_state_graph`): every pose on
+the floor the agent stood on, so paths need not retrace the trajectories. Pure Python: no ROS and no torch
+import here.
 
 With 3D positions (the object where it is now, and its place in the walkthrough), the goal states are the
 states that saw it from within reach_m (horizontally) of that position: a Pickup or a Place from farther away
@@ -24,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.state_graph import StateGraph, floor_state_graph
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
 
 __all__ = ["ObjectPlan", "RearrangementPlan", "nearest_state", "plan_rearrangement", "plan_to_node"]
@@ -173,6 +175,7 @@ def plan_rearrangement(
     place_positions: Mapping[int, np.ndarray] | None = None,
     reach_m: float = 1.5,
     clear_m: float = 0.25,
+    floor_paths: bool = True,
 ) -> RearrangementPlan:
     """Greedy pick-and-place plan for the moved (walkthrough_node, unshuffle_node) pairs.
 
@@ -186,13 +189,16 @@ def plan_rearrangement(
     place is within clear_m of where another object still to be served now stands waits until that one has
     been taken away (a shuffle often puts one object where another belonged: placed first, the two would
     overlap, and the next Pickup aimed at the occupier's box would lift the one just put back); in a cycle of
-    such objects (a swap) nobody waits.
+    such objects (a swap) nobody waits. floor_paths: the paths go over the floor the agent stood on
+    (`floor_state_graph`; its new states are only passed through), not only along the trajectories.
     """
     for name, value in (("reach_m", reach_m), ("clear_m", clear_m)):
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     pickup_positions = pickup_positions or {}
     place_positions = place_positions or {}
+    if floor_paths:
+        state_graph = floor_state_graph(state_graph)  # the graph's own state ids stay
     start = state_graph.start_state if start_state is None else start_state
     if start is None:
         raise ValueError("state graph is empty: no start state to plan from")

@@ -20,12 +20,23 @@ from typing import Any
 import numpy as np
 
 from csr_ros.core.state_graph_arrays import ACTION_INDEX, read_header, read_states, state_graph_to_arrays
-from csr_ros.core.types import ACTIONS, INVERSE_ACTIONS, NAVIGATION_ACTIONS, AgentPose, Phase
+from csr_ros.core.types import (
+    ACTIONS,
+    GRID_STEP_M,
+    HORIZONS_DEG,
+    INVERSE_ACTIONS,
+    NAVIGATION_ACTIONS,
+    YAWS_DEG,
+    AgentPose,
+    Phase,
+    grid_action_pose,
+)
 
 __all__ = [
     "AgentState",
     "StateGraph",
     "Transition",
+    "floor_state_graph",
     "fuse_state_graphs",
     "poses_equal",
 ]
@@ -473,3 +484,45 @@ def fuse_state_graphs(
     if not shared:
         fused._start_state = mapping[unshuffle.start_state]
     return fused
+
+
+def _grid_key(pose: AgentPose, position_tolerance_m: float) -> tuple[int, int, int, int] | None:
+    """(i, j, yaw, horizon) of a pose on the grid world, or None when it is off the grid."""
+    i, j = round(pose.x / GRID_STEP_M), round(pose.y / GRID_STEP_M)
+    yaw, horizon = int(round(pose.yaw_deg)) % 360, int(round(pose.horizon_deg))
+    on_grid = (
+        math.hypot(pose.x - i * GRID_STEP_M, pose.y - j * GRID_STEP_M) <= position_tolerance_m
+        and yaw in YAWS_DEG
+        and horizon in HORIZONS_DEG
+    )
+    return (i, j, yaw, horizon) if on_grid else None
+
+
+def floor_state_graph(graph: StateGraph) -> StateGraph:
+    """A copy of the graph completed over the floor the agent has stood on, for shortest paths.
+
+    A trajectory's state graph only knows the actions it took, so BFS follows the trajectory: 104 actions to
+    an object 20 steps away on a val room. Every grid position the agent stood on is free floor, and on the
+    grid world a move fails only into occupied floor, so the copy gets every pose there (each yaw and
+    horizon; new states, with nothing seen, after the existing ones, whose ids stay) and the inferred
+    transitions between them that grid_action_pose gives. Observed transitions stay as they were. States off
+    the grid (a real camera's) get nothing.
+    """
+    floor = StateGraph.from_arrays(*graph.to_arrays())
+    cells = {
+        key[:2] for s in graph.states if (key := _grid_key(s.pose, graph.position_tolerance_m)) is not None
+    }
+    poses = {
+        (i, j, yaw, horizon): AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, float(yaw), float(horizon))
+        for i, j in sorted(cells)
+        for yaw in YAWS_DEG
+        for horizon in HORIZONS_DEG
+    }
+    ids = {key: floor._find_or_add(pose) for key, pose in poses.items()}
+    for key, pose in poses.items():
+        for action in NAVIGATION_ACTIONS:
+            nxt = grid_action_pose(pose, action)
+            target = None if nxt is None else ids.get(_grid_key(nxt, graph.position_tolerance_m))
+            if target is not None:
+                floor._put_transition(ids[key], action, target, inferred=True)
+    return floor

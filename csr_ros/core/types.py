@@ -59,3 +59,30 @@ INVERSE_ACTIONS: dict[str, str] = {
     "LookUp": "LookDown",
     "LookDown": "LookUp",
 }
+
+# The grid world's action effects (RoomR's): moves step GRID_STEP_M along the heading (MoveLeft: the agent's
+# left, counter-clockwise), rotations turn YAW_STEP_DEG, looks tilt HORIZON_STEP_DEG within HORIZONS_DEG.
+GRID_STEP_M = 0.25
+YAW_STEP_DEG = 90
+HORIZON_STEP_DEG = 30
+YAWS_DEG: tuple[int, ...] = (0, 90, 180, 270)
+HORIZONS_DEG: tuple[int, ...] = (-30, 0, 30, 60)
+MOVE_HEADING_DEG: dict[str, int] = {"MoveAhead": 0, "MoveBack": 180, "MoveLeft": 90, "MoveRight": -90}
+
+
+def grid_action_pose(pose: AgentPose, action: str) -> AgentPose | None:
+    """The pose a navigation action leads to on the grid world, free floor assumed; None for an action that
+    is not a navigation action or a look beyond HORIZONS_DEG. Moves land on the nearest grid position."""
+    if action in MOVE_HEADING_DEG:
+        heading = math.radians(pose.yaw_deg + MOVE_HEADING_DEG[action])
+        i = round(pose.x / GRID_STEP_M + math.cos(heading))
+        j = round(pose.y / GRID_STEP_M + math.sin(heading))
+        return AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, pose.yaw_deg, pose.horizon_deg)
+    if action in ("RotateLeft", "RotateRight"):
+        delta = YAW_STEP_DEG if action == "RotateLeft" else -YAW_STEP_DEG
+        return AgentPose(pose.x, pose.y, float((int(round(pose.yaw_deg)) + delta) % 360), pose.horizon_deg)
+    if action in ("LookUp", "LookDown"):
+        tilt = -HORIZON_STEP_DEG if action == "LookUp" else HORIZON_STEP_DEG
+        horizon = int(round(pose.horizon_deg)) + tilt
+        return AgentPose(pose.x, pose.y, pose.yaw_deg, float(horizon)) if horizon in HORIZONS_DEG else None
+    return None

@@ -5,7 +5,8 @@ actions to a state where the walkthrough saw it, Place (core.planner). Where the
 object's positions, those states are the ones within reach_m of them. Every object also gets the floor
 poses to stand at for the Pickup and the Place (map frame, the header's frame_id), also when there is no
 grid path (a real camera's trajectory: see core.planner). The csr/plan_to_node service plans
-from the start (or the agent's latest state) to any node of either phase.
+from the start (or the agent's latest state) to any node of either phase. With floor_paths, both plan over
+the floor graph (core.state_graph.floor_state_graph): every pose on the floor the agent stood on.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from rclpy.node import Node
 
 from csr_ros.core.geometry import ROOM_FRAME_ID
 from csr_ros.core.planner import plan_rearrangement
-from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.state_graph import StateGraph, floor_state_graph
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import RELIABLE_QOS, SNAPSHOT_QOS, declare, run_node
 from csr_ros.nodes.conversions import make_header, point_from_msg, pose_from_msg, stamp_to_ns
@@ -35,6 +36,7 @@ from csr_ros.nodes.report_conversions import rearrangement_plan_to_msg
 # interaction distance).
 REACH_M = inspect.signature(plan_rearrangement).parameters["reach_m"].default
 CLEAR_M = inspect.signature(plan_rearrangement).parameters["clear_m"].default
+FLOOR_PATHS = inspect.signature(plan_rearrangement).parameters["floor_paths"].default
 
 
 class Planner(Node):
@@ -44,6 +46,8 @@ class Planner(Node):
                                "horizontal distance of the 3D position, when known (m)")  # fmt: skip
         self.clear_m = declare(self, "clear_m", CLEAR_M, "an object whose place another moved object stands "
                                "within this distance of waits until that one is taken away (m)")  # fmt: skip
+        self.floor_paths = declare(self, "floor_paths", FLOOR_PATHS, "plan over every pose of the floor the "
+                                   "agent stood on, not only along the trajectories (grid)")  # fmt: skip
         self.fused: dict[str, tuple[int, StateGraph]] = {}
         self.changes: dict[str, ChangeReportMsg] = {}
         self.planned: dict[str, tuple[int, int]] = {}  # episode -> (fused stamp, changes stamp) planned
@@ -75,6 +79,8 @@ class Planner(Node):
                 "state graph rejected", f"fused state graph of {msg.episode_id!r} rejected: {exc}"
             )
             return
+        if self.floor_paths:
+            graph = floor_state_graph(graph)
         self.fused[msg.episode_id] = (stamp_to_ns(msg.header.stamp), graph)
         self.latest_episode = msg.episode_id
         self.try_plan(msg.episode_id)
@@ -98,7 +104,9 @@ class Planner(Node):
                 pickup[m.unshuffle_node_id] = point_from_msg(m.unshuffle_position)
                 place[m.walkthrough_node_id] = point_from_msg(m.walkthrough_position)
         try:
-            plan = plan_rearrangement(fused[1], moved, None, pickup, place, self.reach_m, self.clear_m)
+            plan = plan_rearrangement(
+                fused[1], moved, None, pickup, place, self.reach_m, self.clear_m, floor_paths=False
+            )  # the stored graph is the floor graph already when floor_paths
         except ValueError as exc:
             self.guard.fail("cannot plan", f"episode {episode_id!r}: cannot plan: {exc}")
             return

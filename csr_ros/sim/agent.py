@@ -15,25 +15,30 @@ success False and the pose is returned unchanged.
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from csr_ros.core.types import NAVIGATION_ACTIONS, AgentPose
+from csr_ros.core.types import (
+    GRID_STEP_M,
+    HORIZONS_DEG,
+    MOVE_HEADING_DEG,
+    NAVIGATION_ACTIONS,
+    YAWS_DEG,
+    AgentPose,
+    grid_action_pose,
+)
 
 if TYPE_CHECKING:
     from csr_ros.sim.room_spec import RoomSpec
 
-GRID_STEP = 0.25
+# The action effects live in the core (grid_action_pose), where the executor's floor graph uses them too.
+GRID_STEP = GRID_STEP_M
 AGENT_RADIUS = 0.2
-YAWS: tuple[int, ...] = (0, 90, 180, 270)
-HORIZONS: tuple[int, ...] = (-30, 0, 30, 60)
-HORIZON_STEP = 30
-
-_MOVE_OFFSETS_DEG = {"MoveAhead": 0, "MoveBack": 180, "MoveLeft": 90, "MoveRight": -90}
+YAWS: tuple[int, ...] = YAWS_DEG
+HORIZONS: tuple[int, ...] = HORIZONS_DEG
 
 
 def free_cell_grid(
@@ -121,26 +126,10 @@ class GridNavigator:
         """The pose after `action` and whether it succeeded; on failure the input pose comes back."""
         if action not in NAVIGATION_ACTIONS:
             return pose, False
-        if action in _MOVE_OFFSETS_DEG:
-            heading = math.radians(pose.yaw_deg + _MOVE_OFFSETS_DEG[action])
-            i, j = (
-                round(pose.x / GRID_STEP + math.cos(heading)),
-                round(pose.y / GRID_STEP + math.sin(heading)),
-            )
-            x, y = i * GRID_STEP, j * GRID_STEP
-            if not self.is_free(x, y):
-                return pose, False
-            return AgentPose(x, y, pose.yaw_deg, pose.horizon_deg), True
-        if action in ("RotateLeft", "RotateRight"):
-            delta = 90 if action == "RotateLeft" else -90
-            return AgentPose(
-                pose.x, pose.y, float((int(round(pose.yaw_deg)) + delta) % 360), pose.horizon_deg
-            ), True
-        delta = -HORIZON_STEP if action == "LookUp" else HORIZON_STEP
-        horizon = int(round(pose.horizon_deg)) + delta
-        if horizon not in HORIZONS:
+        nxt = grid_action_pose(pose, action)
+        if nxt is None or (action in MOVE_HEADING_DEG and not self.is_free(nxt.x, nxt.y)):
             return pose, False
-        return AgentPose(pose.x, pose.y, pose.yaw_deg, float(horizon)), True
+        return nxt, True
 
     def reachable_positions(self, start: tuple[float, float]) -> list[tuple[float, float]]:
         """Free grid positions reachable from `start` by moves (BFS order, start first); [] if not free."""

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from csr_ros.core.planner import plan_rearrangement, states_within_reach
-from csr_ros.core.state_graph import StateGraph
+from csr_ros.core.state_graph import StateGraph, floor_state_graph
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
 from csr_ros.sim.env import RearrangementEnv
 
@@ -58,6 +58,7 @@ def execute_plan(
     pickup_positions: dict[int, np.ndarray] | None = None,
     place_positions: dict[int, np.ndarray] | None = None,
     place_by_view: bool = True,
+    floor_paths: bool = True,
 ) -> ExecutionResult:
     """Run the rearrangement plan closed loop in `env`, from the agent's current pose.
 
@@ -71,8 +72,12 @@ def execute_plan(
     whole fused graph from which the walkthrough position is in view and within reach (env.place_in_view,
     the agent's camera model), then to the states that saw the node as before: a state that saw the
     walkthrough node may face away from where it stood (a box of another object put in that node), and a
-    Place that does not snap drops the object where the agent looks.
+    Place that does not snap drops the object where the agent looks. With floor_paths, the agent walks the
+    shortest paths over the floor it has stood on (floor_state_graph: every pose there, not only the ones
+    the trajectories took) and those poses are Place viewpoints too; without, it retraces the trajectories.
     """
+    if floor_paths:
+        fused = floor_state_graph(fused)  # the ids of the fused states, which the view indices use, stay
     place_boxes = place_boxes or {}
     pickup_positions = pickup_positions or {}
     place_positions = place_positions or {}
@@ -136,7 +141,9 @@ def execute_plan(
         if start is None:  # off the state graph (should not happen: recoveries are undone)
             result.gave_up += len(remaining)
             break
-        plan = plan_rearrangement(fused, remaining, start, pickup_positions, place_positions)
+        plan = plan_rearrangement(
+            fused, remaining, start, pickup_positions, place_positions, floor_paths=False
+        )  # fused is a floor graph already when floor_paths
         nxt = next((o for o in plan.objects if o.reachable), None)
         if nxt is None:
             result.gave_up += len(remaining)

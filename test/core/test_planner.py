@@ -211,7 +211,8 @@ def test_phase_id_spaces_are_not_mixed() -> None:
 
 
 def dead_end_graph() -> tuple[StateGraph, dict[str, int]]:
-    """A --MoveAhead--> B <-> C, with no way back from B or C to A (the only walkthrough sighting)."""
+    """A --MoveAhead--> B <-> C, with no way back from B or C to A (the only walkthrough sighting). Only
+    without floor paths: over the floor B is a step from A."""
     g = StateGraph()
     a = g.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [1], W)
     b = g.add_observation(AgentPose(0.25, 0.0, 0.0, 0.0), [50], U, action="MoveAhead", previous_state=a)
@@ -223,7 +224,7 @@ def dead_end_graph() -> tuple[StateGraph, dict[str, int]]:
 
 def test_place_unreachable_from_pickup() -> None:
     g, _ = dead_end_graph()
-    (op,) = plan_rearrangement(g, [(1, 50)]).objects
+    (op,) = plan_rearrangement(g, [(1, 50)], floor_paths=False).objects
     assert not op.reachable
     assert "no path from any reachable pickup state" in op.reason and "walkthrough" in op.reason
 
@@ -231,7 +232,7 @@ def test_place_unreachable_from_pickup() -> None:
 def test_falls_back_to_a_pickup_state_with_a_way_to_the_goal() -> None:
     g, s = dead_end_graph()
     d = g.add_observation(AgentPose(0.0, 0.0, 90.0, 0.0), [50], U, action="RotateLeft", previous_state=s["A"])
-    (op,) = plan_rearrangement(g, [(1, 50)]).objects
+    (op,) = plan_rearrangement(g, [(1, 50)], floor_paths=False).objects
     assert op.reachable
     assert op.pickup_state == d  # B is as near and found first by BFS, but a dead end
     assert op.actions == ["RotateLeft", PICKUP, "RotateRight", PLACE]
@@ -314,3 +315,11 @@ def test_an_object_never_seen_has_no_target_pose() -> None:
     g = fused({(1, 1, 0): [1]}, {(2, 0, 0): [101]})
     (op,) = plan_rearrangement(g, [(1, 999)]).objects
     assert op.pickup_pose is None and op.place_pose == cell_pose((1, 1, 0))
+
+
+def test_floor_paths_reach_what_the_trajectory_cannot() -> None:
+    g, s = dead_end_graph()
+    (op,) = plan_rearrangement(g, [(1, 50)]).objects
+    assert op.reachable and op.pickup_state == s["B"] and op.place_state == s["A"]
+    assert op.actions_to_object == ["MoveAhead"]
+    assert len(op.actions_to_goal) == 3  # turn left, a step to the left (-x), turn back: over the floor

@@ -10,8 +10,26 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csr_ros.core.state_graph import AgentState, StateGraph, Transition, fuse_state_graphs, poses_equal
-from csr_ros.core.types import ACTIONS, INVERSE_ACTIONS, NAVIGATION_ACTIONS, PICKUP, PLACE, AgentPose, Phase
+from csr_ros.core.state_graph import (
+    AgentState,
+    StateGraph,
+    Transition,
+    floor_state_graph,
+    fuse_state_graphs,
+    poses_equal,
+)
+from csr_ros.core.types import (
+    ACTIONS,
+    HORIZONS_DEG,
+    INVERSE_ACTIONS,
+    NAVIGATION_ACTIONS,
+    PICKUP,
+    PLACE,
+    YAWS_DEG,
+    AgentPose,
+    Phase,
+    grid_action_pose,
+)
 
 W = Phase.WALKTHROUGH
 U = Phase.UNSHUFFLE
@@ -630,3 +648,59 @@ def test_random_walk_properties(steps: list[tuple[str, bool, bool]], start: Cell
             assert replay(g, 0, path) == goal
         else:
             assert path is None
+
+
+# ---------------------------------------------------------------------------------------------- floor graph
+def _u_turn_trajectory() -> tuple[StateGraph, int, int]:
+    """Out along y = 0 (yaw 0), a step to y = 0.25, back along it (yaw 180): (graph, start, end state)."""
+    g = StateGraph()
+    start = state = g.add_observation(grid_pose((0, 0, 0, 0)), [1], W)
+    actions = ["MoveAhead"] * 4 + ["RotateLeft", "MoveAhead", "RotateLeft"] + ["MoveAhead"] * 4
+    pose = grid_pose((0, 0, 0, 0))
+    for action in actions:
+        pose = grid_action_pose(pose, action)
+        state = g.add_observation(pose, [], W, action, True, state)
+    return g, start, state
+
+
+def test_floor_graph_takes_the_short_way_over_visited_floor() -> None:
+    g, start, end = _u_turn_trajectory()
+    assert g.state(end).pose == AgentPose(0.0, 0.25, 180.0, 0.0)
+    along = g.shortest_path(end, [start])
+    assert along is not None and len(along) == 11  # back along the trajectory, inverses only
+    floor = floor_state_graph(g)
+    short = floor.shortest_path(end, [start])
+    # One step to the agent's left (-y when facing -x), then a half turn.
+    assert short is not None and len(short) == 3
+    assert replay(floor, end, short) == start
+
+
+def test_floor_graph_keeps_the_graph_and_adds_only_inferred_grid_steps() -> None:
+    g, start, _ = _u_turn_trajectory()
+    before = g.to_arrays()
+    floor = floor_state_graph(g)
+    assert json.dumps(g.to_arrays()[0], sort_keys=True) == json.dumps(before[0], sort_keys=True)  # a copy
+    cells = {(s.pose.x, s.pose.y) for s in g.states}
+    assert len(cells) == 10
+    assert floor.num_states == len(cells) * len(YAWS_DEG) * len(HORIZONS_DEG)
+    for s in g.states:  # ids, poses and what was seen stay
+        assert floor.state(s.id).pose == s.pose and floor.state(s.id).visible == s.visible
+    assert floor.start_state == start and floor.conflicts == g.conflicts
+    for t in g.transitions():
+        assert floor.transition(t.source, t.action) == t
+    observed = {(t.source, t.action) for t in g.transitions()}
+    for t in floor.transitions():
+        assert (t.source, t.action) in observed or t.inferred
+        target = floor.state(t.target).pose
+        assert grid_action_pose(floor.state(t.source).pose, t.action) == target
+        assert (target.x, target.y) in cells  # never onto floor nobody stood on
+    new = [s for s in floor.states if s.id >= g.num_states]
+    assert all(not s.visible for s in new)
+
+
+def test_floor_graph_leaves_off_grid_states_alone() -> None:
+    g = StateGraph()
+    state = g.add_observation(AgentPose(0.13, 0.41, 17.0, 5.0), [1], W)  # a real camera's pose
+    g.add_observation(AgentPose(0.6, 0.41, 17.0, 5.0), [2], W, "MoveAhead", True, state)
+    floor = floor_state_graph(g)
+    assert floor.num_states == 2 and len(floor.transitions()) == len(g.transitions())

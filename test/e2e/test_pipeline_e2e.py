@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from csr_ros.core.phase_map import load_phase_map
-from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
+from csr_ros.core.state_graph import StateGraph, floor_state_graph, fuse_state_graphs
 from csr_ros.core.types import NAVIGATION_ACTIONS, PICKUP, PLACE, Phase
+from csr_ros.sim.agent import GridNavigator
+from csr_ros.sim.rooms import generate_room
 from csr_ros.tools.demo import read_recording
 from test.ros_helpers import REPO_ROOT
 
@@ -37,8 +39,9 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory, worker_domain_id: int) ->
     return out, result.stdout
 
 
-def execute_plan(graph: StateGraph, plan: dict) -> list[str]:
-    """Walk the plan through the fused state graph; returns the problems found (none: valid)."""
+def execute_plan(graph: StateGraph, plan: dict, navigator: GridNavigator | None = None) -> list[str]:
+    """Walk the plan through the state graph, and the simulator's navigator when given (every action must
+    succeed there and land on the graph's next state); returns the problems found (none: valid)."""
     problems = []
     state = plan["start_state"]
     for obj in plan["objects"]:
@@ -54,6 +57,10 @@ def execute_plan(graph: StateGraph, plan: dict) -> list[str]:
                 if nxt is None:
                     problems.append(f"no {action} from state {state}")
                     break
+                if navigator is not None:
+                    pose, ok = navigator.step(graph.state(state).pose, action)
+                    if not ok or graph.find_state(pose) != nxt:
+                        problems.append(f"{action} from state {state} does not reach {nxt} in the simulator")
                 state = nxt
             if node not in graph.state(state).visible.get(phase, set()):
                 problems.append(f"node {node} ({phase.name}) is not visible from state {state}")
@@ -117,11 +124,13 @@ def test_plan_is_non_empty_and_valid_on_the_fused_state_graph(demo_run: tuple[Pa
     unshuffle, _ = load_phase_map(out / "graphs" / "room200000.unshuffle.npz")
     fused = fuse_state_graphs(walkthrough.state_graph, unshuffle.state_graph)
     changes = json.loads((out / "changes.json").read_text())
+    # The planner plans over the floor graph; its steps must be the simulator's.
+    navigator = GridNavigator(generate_room(200000))
     flagged = {(m["walkthrough_node_id"], m["unshuffle_node_id"]) for m in changes["matches"] if m["moved"]}
     # One plan per flagged object (none when nothing was flagged), each executable on the fused state graph.
     assert {(o["walkthrough_node_id"], o["unshuffle_node_id"]) for o in plan["objects"]} == flagged
     assert bool(plan["actions"]) == any(o["reachable"] for o in plan["objects"])
-    assert execute_plan(fused, plan) == []
+    assert execute_plan(floor_state_graph(fused), plan, navigator) == []
 
 
 def test_ros_pipeline_matches_the_in_process_run(

@@ -1,4 +1,5 @@
-"""The executor's Place goal: a state that views the object's 3D place, not only one that saw its node."""
+"""The executor's Place goal (a state that views the object's 3D place, not only one that saw its node) and
+its paths over the floor graph."""
 
 from __future__ import annotations
 
@@ -7,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
+from csr_ros.core.state_graph import StateGraph, floor_state_graph, fuse_state_graphs
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.sim.env import INTERACTION_DISTANCE, RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode, pose_changed
 from csr_ros.sim.execute import execute_plan
-from csr_ros.sim.trajectories import PoseGraph, _key, _path_to
+from csr_ros.sim.trajectories import PoseGraph, _key, _path_to, coverage_trajectory
 from test.sim.test_sim_env import _find_view
 
 EPISODE_SEED = 4
@@ -98,3 +99,21 @@ def test_a_place_goes_to_a_state_that_views_the_place(env, episode) -> None:
         goal_pose = episode.poses(Phase.WALKTHROUGH)[inst]
         placed[by_view] = not pose_changed(goal_pose, env.world.object_pose(inst))
     assert placed == {False: False, True: True}
+
+
+def test_the_floor_graph_steps_are_the_simulators(env, episode) -> None:
+    """Every transition floor_state_graph infers over a coverage trajectory's state graph succeeds in the
+    simulator and lands where it says: the floor the agent stood on is free."""
+    env.reset(episode, Phase.WALKTHROUGH)
+    start = env.pose
+    graph = StateGraph()
+    state = graph.add_observation(start, [], Phase.WALKTHROUGH)
+    for action in coverage_trajectory(env.navigator, start, 60):
+        obs = env.step(action)
+        state = graph.add_observation(obs.pose, [], Phase.WALKTHROUGH, action, obs.action_success, state)
+    floor = floor_state_graph(graph)
+    inferred = [t for t in floor.transitions() if t.inferred]
+    assert len(inferred) > 4 * len(graph.transitions())
+    for t in inferred:
+        pose, ok = env.navigator.step(floor.state(t.source).pose, t.action)
+        assert ok and floor.find_state(pose) == t.target, t
