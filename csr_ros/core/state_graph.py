@@ -498,7 +498,10 @@ def _grid_key(pose: AgentPose, position_tolerance_m: float) -> tuple[int, int, i
     return (i, j, yaw, horizon) if on_grid else None
 
 
-def floor_state_graph(graph: StateGraph) -> StateGraph:
+FLOOR_MAX_STATES = 50_000  # 3,125 grid positions: about 195 m2 of floor at 0.25 m
+
+
+def floor_state_graph(graph: StateGraph, max_states: int = FLOOR_MAX_STATES) -> StateGraph:
     """A copy of the graph completed over the floor the agent has stood on, for shortest paths.
 
     A trajectory's state graph only knows the actions it took, so BFS follows the trajectory: 104 actions to
@@ -506,23 +509,40 @@ def floor_state_graph(graph: StateGraph) -> StateGraph:
     grid world a move fails only into occupied floor, so the copy gets every pose there (each yaw and
     horizon; new states, with nothing seen, after the existing ones, whose ids stay) and the inferred
     transitions between them that grid_action_pose gives. Observed transitions stay as they were. States off
-    the grid (a real camera's) get nothing.
+    the grid (a real camera's) get nothing. ValueError when the copy would hold more than max_states states
+    (a hostile graph: each position becomes 16 states).
     """
+    existing: dict[tuple[int, int, int, int], int] = {}
+    for s in graph.states:
+        key = _grid_key(s.pose, graph.position_tolerance_m)
+        if key is not None:
+            existing.setdefault(key, s.id)
+    cells = sorted({key[:2] for key in existing})
+    total = graph.num_states - len(existing) + len(cells) * len(YAWS_DEG) * len(HORIZONS_DEG)
+    if total > max_states:
+        raise ValueError(f"the floor graph would have {total} states, more than max_states={max_states}")
     floor = StateGraph.from_arrays(*graph.to_arrays())
-    cells = {
-        key[:2] for s in graph.states if (key := _grid_key(s.pose, graph.position_tolerance_m)) is not None
-    }
-    poses = {
-        (i, j, yaw, horizon): AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, float(yaw), float(horizon))
-        for i, j in sorted(cells)
-        for yaw in YAWS_DEG
-        for horizon in HORIZONS_DEG
-    }
-    ids = {key: floor._find_or_add(pose) for key, pose in poses.items()}
-    for key, pose in poses.items():
-        for action in NAVIGATION_ACTIONS:
-            nxt = grid_action_pose(pose, action)
-            target = None if nxt is None else ids.get(_grid_key(nxt, graph.position_tolerance_m))
+    ids: dict[tuple[int, int, int, int], int] = {}
+    for i, j in cells:
+        for yaw in YAWS_DEG:
+            for horizon in HORIZONS_DEG:
+                key = (i, j, yaw, horizon)
+                pose = AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, float(yaw), float(horizon))
+                ids[key] = existing[key] if key in existing else floor._new_state(pose)
+    # An action's effect does not depend on where on the grid it is taken: take it once per (yaw, horizon).
+    effects: dict[tuple[int, int], list[tuple[str, tuple[int, int, int, int]]]] = {}
+    for yaw in YAWS_DEG:
+        for horizon in HORIZONS_DEG:
+            here = AgentPose(0.0, 0.0, float(yaw), float(horizon))
+            effects[(yaw, horizon)] = [
+                (action, key)
+                for action in NAVIGATION_ACTIONS
+                if (nxt := grid_action_pose(here, action)) is not None
+                and (key := _grid_key(nxt, graph.position_tolerance_m)) is not None
+            ]
+    for (i, j, yaw, horizon), sid in ids.items():
+        for action, (di, dj, yaw_to, horizon_to) in effects[(yaw, horizon)]:
+            target = ids.get((i + di, j + dj, yaw_to, horizon_to))
             if target is not None:
-                floor._put_transition(ids[key], action, target, inferred=True)
+                floor._put_transition(sid, action, target, inferred=True)
     return floor

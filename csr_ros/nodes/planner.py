@@ -80,7 +80,12 @@ class Planner(Node):
             )
             return
         if self.floor_paths:
-            graph = floor_state_graph(graph)
+            try:
+                graph = floor_state_graph(graph)
+            except ValueError as exc:
+                self.get_logger().warning(
+                    f"episode {msg.episode_id!r}: no floor graph ({exc}); planning along the trajectories"
+                )
         self.fused[msg.episode_id] = (stamp_to_ns(msg.header.stamp), graph)
         self.latest_episode = msg.episode_id
         self.try_plan(msg.episode_id)

@@ -334,6 +334,7 @@ class SimRobot(Node):
             "failed_actions": execution.failed_actions,
             "picked": execution.picked,
             "placed": execution.placed,
+            "floor_paths": execution.floor_paths,
             "success": bool(m.success),
             "fixed_strict": m.fixed_strict,
             "misplaced": m.misplaced,
@@ -346,6 +347,7 @@ class SimRobot(Node):
             f"picked, {execution.placed} placed): Success {int(m.success)}, "
             f"%FixedStrict {100 * m.fixed_strict:.0f}, %Misplaced {100 * m.misplaced:.0f}, "
             f"%E {100 * m.energy_fraction:.0f}"
+            + ("" if execution.floor_paths else "; walked along the trajectories (no floor graph)")
         )
         if self.result_path:
             from csr_ros.bag.episode_bag import write_json_atomic

@@ -29,6 +29,7 @@ class ExecutionResult:
     picked: int = 0
     placed: int = 0
     gave_up: int = 0
+    floor_paths: bool = False  # whether it walked the floor graph (not when asked not to, or too large)
     trace: list[tuple[str, bool]] = field(default_factory=list)
     poses: list[AgentPose] = field(default_factory=list)  # the agent's pose after each action
 
@@ -76,8 +77,13 @@ def execute_plan(
     shortest paths over the floor it has stood on (floor_state_graph: every pose there, not only the ones
     the trajectories took) and those poses are Place viewpoints too; without, it retraces the trajectories.
     """
+    result = ExecutionResult()
     if floor_paths:
-        fused = floor_state_graph(fused)  # the ids of the fused states, which the view indices use, stay
+        try:
+            fused = floor_state_graph(fused)  # the ids of the fused states, which the view indices use, stay
+            result.floor_paths = True
+        except ValueError:
+            pass  # a graph too large to complete (a hostile one): along the trajectories
     place_boxes = place_boxes or {}
     pickup_positions = pickup_positions or {}
     place_positions = place_positions or {}
@@ -100,8 +106,6 @@ def execute_plan(
             return seeing
         viewing = [s.id for s in fused.states if env.place_in_view(s.pose, position)]
         return ([viewing] if viewing else []) + seeing
-
-    result = ExecutionResult()
 
     def act(action: str, target: np.ndarray | None = None) -> bool:
         if result.actions >= max_actions:

@@ -704,3 +704,10 @@ def test_floor_graph_leaves_off_grid_states_alone() -> None:
     g.add_observation(AgentPose(0.6, 0.41, 17.0, 5.0), [2], W, "MoveAhead", True, state)
     floor = floor_state_graph(g)
     assert floor.num_states == 2 and len(floor.transitions()) == len(g.transitions())
+
+
+def test_floor_graph_refuses_to_grow_past_max_states() -> None:
+    g, _, _ = _u_turn_trajectory()  # 10 positions: 160 states in the floor graph
+    assert floor_state_graph(g, max_states=160).num_states == 160
+    with pytest.raises(ValueError, match="160 states, more than max_states=159"):
+        floor_state_graph(g, max_states=159)

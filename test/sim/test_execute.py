@@ -117,3 +117,17 @@ def test_the_floor_graph_steps_are_the_simulators(env, episode) -> None:
     for t in inferred:
         pose, ok = env.navigator.step(floor.state(t.source).pose, t.action)
         assert ok and floor.find_state(pose) == t.target, t
+
+
+def test_a_graph_too_large_for_the_floor_graph_is_walked_as_it_is(env, episode) -> None:
+    """A fused graph whose floor graph would pass FLOOR_MAX_STATES (a hostile one, from the topic) does not
+    stop the executor: it walks the graph as it is, and says so."""
+    graph = StateGraph()
+    for i in range(63):
+        for j in range(50):  # 3,150 positions: 50,400 floor states
+            graph.add_observation(AgentPose(i * 0.25, j * 0.25, 0.0, 0.0), [], Phase.UNSHUFFLE)
+    env.reset(episode, Phase.UNSHUFFLE)
+    assert execute_plan(env, graph, [], {}).floor_paths is False
+    small = StateGraph()
+    small.add_observation(env.pose, [], Phase.UNSHUFFLE)
+    assert execute_plan(env, small, [], {}).floor_paths is True
