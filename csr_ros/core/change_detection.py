@@ -22,10 +22,7 @@ Two rules decide what moved:
      way; an object still there reads at its surface, whatever the detector and encoder made of it) and no
      movable unshuffle object like it
      (object cosine above occupied_threshold) stands within its gate; an occluded or unvisited place is no
-     evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views. With
-     taken_place_evidence, a candidate whose place an unmatched candidate of the other phase now holds (seen
-     at least min_occupier_observations times, within the gate) needs no free space: one object put where
-     another stood reads at its own surface there;
+     evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views;
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
      node, often boxes on no object, must not take a well-seen object's partner by a higher cosine).
@@ -137,12 +134,6 @@ class ChangeGeometry:
     )
     occupied_threshold: float = param(
         0.65, "a place is still occupied when a look-alike above this object cosine stands there"
-    )
-    taken_place_evidence: bool = param(
-        False,
-        "a gone or appeared candidate whose place an unmatched candidate of the other phase now holds (a "
-        "swap, or one put where another stood) has that as evidence, free space or not; such a pair at one "
-        "place is never a move",
     )
     claim_margin_m: float = param(
         math.inf,
@@ -491,18 +482,6 @@ def _geometric(
         return (views >= g.min_place_views) & (free >= g.min_free_fraction * views)
 
     w_ok, u_ok = evident(w_views, w_free), evident(u_views, u_free)
-    if g.taken_place_evidence and w_cand.size and u_cand.size:
-        # One object put where another stood reads at its own surface there, never free space: the other
-        # phase's unmatched candidate standing within the gate is the evidence instead.
-        near = distance[np.ix_(w_cand, u_cand)]
-        u_holder = unshuffle.observation_counts[u_cand] >= g.min_occupier_observations
-        w_holder = walkthrough.observation_counts[w_cand] >= g.min_occupier_observations
-        w_ok |= ((near <= own_gate_w[w_cand]) & u_holder[None, :]).any(axis=1) & (
-            w_views >= g.min_place_views
-        )
-        u_ok |= ((near <= own_gate_u[:, u_cand]) & w_holder[:, None]).any(axis=0) & (
-            u_views >= g.min_place_views
-        )
     gone, gone_views, gone_free = w_cand[w_ok], w_views[w_ok], w_free[w_ok]
     appeared, app_views, app_free = u_cand[u_ok], u_views[u_ok], u_free[u_ok]
 
@@ -515,9 +494,6 @@ def _geometric(
         if not rows_w.size or not cols_u.size:
             continue
         sub = similarity[np.ix_(gone[rows_w], appeared[cols_u])]
-        if g.taken_place_evidence:  # a gone and an appeared node at one place are no move
-            same_place = distance[np.ix_(gone[rows_w], appeared[cols_u])] <= own_gate_w[gone[rows_w]]
-            sub = np.where(same_place, -2.0, sub)  # below any cosine and pair_threshold: never paired
         rows, cols = linear_sum_assignment(sub, maximize=True)
         for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
             if float(sub[r, c]) <= g.pair_threshold:

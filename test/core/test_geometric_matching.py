@@ -435,32 +435,3 @@ def test_a_graph_keeps_the_latest_views_only(monkeypatch: pytest.MonkeyPatch) ->
     for k in range(5):
         g.add_view(CameraView(np.eye(4), K, np.full((2, 2), 1.0 + k, np.float32)))
     assert [float(v.depth[0, 0]) for v in g.views] == [3.0, 4.0, 5.0]
-
-
-def test_objects_that_took_each_others_places_are_moves_with_taken_place_evidence() -> None:
-    # A cup and a book swap places. Each place reads at the surface of the object standing there now, never
-    # beyond it: no free space, so by free space alone nothing left. The unmatched object of the other phase
-    # standing at the place is the evidence instead.
-    here, there = np.array([1.0, 1.0, 0.8]), np.array([3.0, 1.0, 0.8])
-    at_surface = [view_towards(here, 2.0), view_towards(there, 2.0)]
-    w = graph_of([(CUP, tuple(here), 0.1), (BOOK, tuple(there), 0.1)], at_surface)
-    u = graph_of([(BOOK, tuple(here), 0.1), (CUP, tuple(there), 0.1)], at_surface)
-    rule = replace(GEO, min_occupier_observations=1)  # the nodes here were seen once
-    assert detect_changes(w, u, 0.4, 0.8, geometry=rule).moved == []
-    report = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, taken_place_evidence=True))
-    assert sorted((m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved) == [
-        (0, 1, EVIDENCE_GONE_APPEARED), (1, 0, EVIDENCE_GONE_APPEARED),
-    ]  # fmt: skip
-    # The holder must have been seen min_occupier_observations times.
-    assert detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, taken_place_evidence=True)).moved == []
-
-
-def test_a_gone_and_an_appeared_node_at_one_place_are_no_move() -> None:
-    # One object the two phases saw differently (fragments that do not look alike): each holds the other's
-    # place, so one is gone and the other appeared, but at one place they pair into no move, at any cosine.
-    here = np.array([1.0, 1.0, 0.8])
-    w = graph_of([(CUP, tuple(here), 0.1)], [view_towards(here, 2.0)])
-    u = graph_of([(BOOK, tuple(here), 0.1)], [view_towards(here, 2.0)])
-    rule = replace(GEO, min_occupier_observations=1, taken_place_evidence=True, pair_threshold=-0.5)
-    report = detect_changes(w, u, 0.4, 0.8, geometry=rule)
-    assert report.moved == [] and report.gone == [0] and report.appeared == [0]
