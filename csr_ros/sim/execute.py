@@ -59,6 +59,8 @@ def add_views(
     into the node in one frame would make Pickup lift the neighbour."""
     state = fused.find_state(pose)
     positions = None if box_positions is None else np.asarray(box_positions, np.float64).reshape(-1, 3)
+    if positions is not None and len(positions) != len(boxes):
+        positions = None  # not this frame's: the boxes alone
     for k, (node, box) in enumerate(zip(np.asarray(assignment).tolist(), boxes, strict=True)):
         where = None if node_positions is None else node_positions.get(node)
         if positions is not None and where is not None and np.isfinite(positions[k]).all():
