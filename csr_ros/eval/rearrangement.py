@@ -522,15 +522,18 @@ class EpisodeRunner:
         if not execute:
             return out
         fused = fuse_state_graphs(w.phase_map.state_graph, u.phase_map.state_graph)
+        pickup, place = moved_positions(report)
         boxes: dict[Phase, ViewIndex] = {p: {} for p in built}
         for p, b in built.items():
+            nodes = pickup if p == Phase.UNSHUFFLE else place
             for obs, frame, assignment in zip(observations[p], frames[p], b.assignments, strict=True):
-                add_views(boxes[p], fused, obs.pose, assignment, frame.boxes)
+                lifted = frame.grounding.get(setting.depth, (None, None))[0]
+                where = None if lifted is None else np.where(lifted.valid[:, None], lifted.positions, np.nan)
+                add_views(boxes[p], fused, obs.pose, assignment, frame.boxes, where, nodes)
         # The agent starts where the unshuffle exploration left it, in the shuffled room.
         self.env.reset(episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)
         pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
-        pickup, place = moved_positions(report)
         # RoomR's unshuffle phase has 500 steps in all: what the exploration took is not left for the plan.
         explored = max(len(observations[Phase.UNSHUFFLE]) - 1, 0)
         execution = execute_plan(

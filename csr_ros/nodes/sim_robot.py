@@ -50,6 +50,7 @@ from csr_ros.nodes.conversions import (
     boxes_from_msg,
     camera_pose_to_msg,
     detections_to_msg,
+    lifted_from_msg,
     make_header,
     point_from_msg,
     pose_to_msg,
@@ -145,6 +146,7 @@ class SimRobot(Node):
         self.create_subscription(RearrangementPlanMsg, "csr/plan", self.on_plan, SNAPSHOT_QOS)
         self.poses: dict[int, tuple[Phase, Any]] = {}  # stamp -> (phase, pose) of every frame sent
         self.detections: dict[int, np.ndarray] = {}  # stamp -> boxes the pipeline used
+        self.box_positions: dict[int, np.ndarray | None] = {}  # stamp -> their 3D positions (NaN: none)
         self.updates: dict[int, np.ndarray] = {}  # stamp -> global node of each box
         self.fused: StateGraphMsg | None = None
         self.fused_graph: Any = None  # self.fused, validated
@@ -165,6 +167,11 @@ class SimRobot(Node):
         if stamp not in self.poses:  # not a frame this robot sent: nothing to keep (and no unbounded store)
             return
         self.detections[stamp] = boxes_from_msg(msg)
+        try:
+            lifted = lifted_from_msg(msg)
+            self.box_positions[stamp] = np.where(lifted.valid[:, None], lifted.positions, np.nan)
+        except ValueError:
+            self.box_positions[stamp] = None  # a NaN 3D field: the boxes are kept without their positions
 
     def on_update(self, msg: GraphUpdate) -> None:
         if msg.episode_id == self.episode_id:
@@ -298,11 +305,19 @@ class SimRobot(Node):
             rclpy.spin_once(self, timeout_sec=0.05)
         spin_for(self, 0.5)  # the last graph updates
         fused = self.fused_graph
+        # The plan's 3D goals (from the change report's positions), as the in-process evaluation uses them.
+        pickup = {o.unshuffle_node_id: point_from_msg(o.pickup_position)
+                  for o in self.plan.objects if o.pickup_position_valid}  # fmt: skip
+        place = {o.walkthrough_node_id: point_from_msg(o.place_position)
+                 for o in self.plan.objects if o.place_position_valid}  # fmt: skip
         boxes: dict[Phase, ViewIndex] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
             if det is not None and assignment is not None and len(det) == len(assignment):
-                add_views(boxes[phase], fused, pose, assignment, det)
+                where = self.box_positions.get(stamp_ns)
+                where = where if where is not None and len(where) == len(det) else None
+                nodes = pickup if phase == Phase.UNSHUFFLE else place
+                add_views(boxes[phase], fused, pose, assignment, det, where, nodes)
         # Every planned object: the executor replans from the agent's pose, so one the plan could not reach
         # from its start may still be reachable from where the agent is.
         pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects]
@@ -313,11 +328,6 @@ class SimRobot(Node):
         )
         self.env.reset(self.episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(self.last_pose)
-        # The plan's 3D goals (from the change report's positions), as the in-process evaluation uses them.
-        pickup = {o.unshuffle_node_id: point_from_msg(o.pickup_position)
-                  for o in self.plan.objects if o.pickup_position_valid}  # fmt: skip
-        place = {o.walkthrough_node_id: point_from_msg(o.place_position)
-                 for o in self.plan.objects if o.place_position_valid}  # fmt: skip
         execution = execute_plan(
             self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions,
             pickup_positions=pickup, place_positions=place,

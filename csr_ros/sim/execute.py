@@ -37,13 +37,35 @@ class ExecutionResult:
 ViewIndex = dict[tuple[int, int], np.ndarray]  # (fused state, global node) -> the node's box seen from there
 
 
+# A box farther than this from its node's 3D position is another object's, gone into the node in one frame.
+VIEW_BOX_TOLERANCE_M = 0.15
+
+
 def add_views(
-    views: ViewIndex, fused: StateGraph, pose: AgentPose, assignment: np.ndarray, boxes: np.ndarray
+    views: ViewIndex,
+    fused: StateGraph,
+    pose: AgentPose,
+    assignment: np.ndarray,
+    boxes: np.ndarray,
+    box_positions: np.ndarray | None = None,
+    node_positions: dict[int, np.ndarray] | None = None,
+    tolerance_m: float = VIEW_BOX_TOLERANCE_M,
 ) -> None:
     """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
-    from a state wins. These are Pickup's targets and what orders the states by view size."""
+    from a state wins. These are Pickup's targets and what orders the states by view size.
+
+    With box_positions ((n, 3), room frame, NaN where a box has none) and node_positions (node -> where it
+    is), a box more than tolerance_m from its node's position is not recorded: a neighbour's box that went
+    into the node in one frame would make Pickup lift the neighbour."""
     state = fused.find_state(pose)
-    for node, box in zip(np.asarray(assignment).tolist(), boxes, strict=True):
+    positions = None if box_positions is None else np.asarray(box_positions, np.float64).reshape(-1, 3)
+    if positions is not None and len(positions) != len(boxes):
+        positions = None  # not this frame's: the boxes alone
+    for k, (node, box) in enumerate(zip(np.asarray(assignment).tolist(), boxes, strict=True)):
+        where = None if node_positions is None else node_positions.get(node)
+        if positions is not None and where is not None and np.isfinite(positions[k]).all():
+            if float(np.linalg.norm(positions[k] - np.asarray(where, np.float64))) > tolerance_m:
+                continue
         views.setdefault((state, node), box)
 
 

@@ -12,7 +12,7 @@ from csr_ros.core.state_graph import StateGraph, floor_state_graph, fuse_state_g
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.sim.env import INTERACTION_DISTANCE, RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode, pose_changed
-from csr_ros.sim.execute import execute_plan
+from csr_ros.sim.execute import add_views, execute_plan
 from csr_ros.sim.trajectories import PoseGraph, _key, _path_to, coverage_trajectory
 from test.sim.test_sim_env import _find_view
 
@@ -131,3 +131,22 @@ def test_a_graph_too_large_for_the_floor_graph_is_walked_as_it_is(env, episode) 
     small = StateGraph()
     small.add_observation(env.pose, [], Phase.UNSHUFFLE)
     assert execute_plan(env, small, [], {}).floor_paths is True
+
+
+def test_a_box_far_from_its_nodes_position_is_not_what_pickup_aims_at() -> None:
+    """A neighbour's box that went into the moved object's node in one frame is 0.24 m from the node's
+    position: with 3D it is not recorded, and the object's own box from a later frame is."""
+    graph = StateGraph()
+    pose = AgentPose(0.0, 0.0, 0.0, 30.0)
+    graph.add_observation(pose, [5], Phase.UNSHUFFLE)
+    node_at = {5: np.array([1.0, 0.0, 0.4])}
+    neighbour, own = np.array([10.0, 10.0, 40.0, 40.0]), np.array([50.0, 50.0, 80.0, 80.0])
+    views: dict = {}
+    add_views(views, graph, pose, np.array([5]), neighbour[None], np.array([[1.0, 0.24, 0.4]]), node_at)
+    add_views(views, graph, pose, np.array([5]), own[None], np.array([[1.02, 0.01, 0.41]]), node_at)
+    np.testing.assert_array_equal(views[(0, 5)], own)
+    # Without positions (or without the node's) the first sighting wins, as before.
+    first: dict = {}
+    add_views(first, graph, pose, np.array([5]), neighbour[None])
+    add_views(first, graph, pose, np.array([5]), own[None], np.array([[np.nan] * 3]), node_at)
+    np.testing.assert_array_equal(first[(0, 5)], neighbour)
