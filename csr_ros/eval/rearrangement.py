@@ -528,8 +528,7 @@ class EpisodeRunner:
             nodes = pickup if p == Phase.UNSHUFFLE else place
             for obs, frame, assignment in zip(observations[p], frames[p], b.assignments, strict=True):
                 lifted = frame.grounding.get(setting.depth, (None, None))[0]
-                where = None if lifted is None else np.where(lifted.valid[:, None], lifted.positions, np.nan)
-                add_views(boxes[p], fused, obs.pose, assignment, frame.boxes, where, nodes)
+                add_views(boxes[p], fused, obs.pose, assignment, frame.boxes, lifted, nodes)
         # The agent starts where the unshuffle exploration left it, in the shuffled room.
         self.env.reset(episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)

@@ -35,7 +35,7 @@ from std_msgs.msg import Header
 
 from csr_ros.bag import encoding
 from csr_ros.bag.episode_bag import camera_matrix
-from csr_ros.core.geometry import ROOM_FRAME_ID
+from csr_ros.core.geometry import ROOM_FRAME_ID, Lifted
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import (
     RELIABLE_QOS,
@@ -146,7 +146,7 @@ class SimRobot(Node):
         self.create_subscription(RearrangementPlanMsg, "csr/plan", self.on_plan, SNAPSHOT_QOS)
         self.poses: dict[int, tuple[Phase, Any]] = {}  # stamp -> (phase, pose) of every frame sent
         self.detections: dict[int, np.ndarray] = {}  # stamp -> boxes the pipeline used
-        self.box_positions: dict[int, np.ndarray | None] = {}  # stamp -> their 3D positions (NaN: none)
+        self.lifted: dict[int, Lifted | None] = {}  # stamp -> those boxes' 3D grounding
         self.updates: dict[int, np.ndarray] = {}  # stamp -> global node of each box
         self.fused: StateGraphMsg | None = None
         self.fused_graph: Any = None  # self.fused, validated
@@ -168,10 +168,9 @@ class SimRobot(Node):
             return
         self.detections[stamp] = boxes_from_msg(msg)
         try:
-            lifted = lifted_from_msg(msg)
-            self.box_positions[stamp] = np.where(lifted.valid[:, None], lifted.positions, np.nan)
+            self.lifted[stamp] = lifted_from_msg(msg)
         except ValueError:
-            self.box_positions[stamp] = None  # a NaN 3D field: the boxes are kept without their positions
+            self.lifted[stamp] = None  # a NaN 3D field: the boxes are kept without their positions
 
     def on_update(self, msg: GraphUpdate) -> None:
         if msg.episode_id == self.episode_id:
@@ -314,10 +313,8 @@ class SimRobot(Node):
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
             if det is not None and assignment is not None and len(det) == len(assignment):
-                where = self.box_positions.get(stamp_ns)
-                where = where if where is not None and len(where) == len(det) else None
                 nodes = pickup if phase == Phase.UNSHUFFLE else place
-                add_views(boxes[phase], fused, pose, assignment, det, where, nodes)
+                add_views(boxes[phase], fused, pose, assignment, det, self.lifted.get(stamp_ns), nodes)
         # Every planned object: the executor replans from the agent's pose, so one the plan could not reach
         # from its start may still be reachable from where the agent is.
         pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects]

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from csr_ros.core.geometry import Lifted
 from csr_ros.core.planner import plan_rearrangement, states_within_reach
 from csr_ros.core.state_graph import StateGraph, floor_state_graph
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
@@ -47,24 +48,24 @@ def add_views(
     pose: AgentPose,
     assignment: np.ndarray,
     boxes: np.ndarray,
-    box_positions: np.ndarray | None = None,
+    lifted: Lifted | None = None,
     node_positions: dict[int, np.ndarray] | None = None,
     tolerance_m: float = VIEW_BOX_TOLERANCE_M,
 ) -> None:
     """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
     from a state wins. These are Pickup's targets and what orders the states by view size.
 
-    With box_positions ((n, 3), room frame, NaN where a box has none) and node_positions (node -> where it
-    is), a box more than tolerance_m from its node's position is not recorded: a neighbour's box that went
-    into the node in one frame would make Pickup lift the neighbour."""
+    With the boxes' 3D grounding (`lifted`, room frame) and node_positions (node -> where it is), a box whose
+    valid position lies more than tolerance_m from its node's is not recorded: a neighbour's box that went
+    into the node in one frame would make Pickup lift the neighbour. A grounding of another length than the
+    boxes is not this frame's and is ignored."""
     state = fused.find_state(pose)
-    positions = None if box_positions is None else np.asarray(box_positions, np.float64).reshape(-1, 3)
-    if positions is not None and len(positions) != len(boxes):
-        positions = None  # not this frame's: the boxes alone
+    if lifted is not None and len(lifted.valid) != len(boxes):
+        lifted = None
     for k, (node, box) in enumerate(zip(np.asarray(assignment).tolist(), boxes, strict=True)):
         where = None if node_positions is None else node_positions.get(node)
-        if positions is not None and where is not None and np.isfinite(positions[k]).all():
-            if float(np.linalg.norm(positions[k] - np.asarray(where, np.float64))) > tolerance_m:
+        if lifted is not None and where is not None and lifted.valid[k]:
+            if float(np.linalg.norm(lifted.positions[k] - np.asarray(where, np.float64))) > tolerance_m:
                 continue
         views.setdefault((state, node), box)
 

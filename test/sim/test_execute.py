@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from csr_ros.core.geometry import Lifted
 from csr_ros.core.state_graph import StateGraph, floor_state_graph, fuse_state_graphs
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.sim.env import INTERACTION_DISTANCE, RearrangementEnv
@@ -141,12 +142,21 @@ def test_a_box_far_from_its_nodes_position_is_not_what_pickup_aims_at() -> None:
     graph.add_observation(pose, [5], Phase.UNSHUFFLE)
     node_at = {5: np.array([1.0, 0.0, 0.4])}
     neighbour, own = np.array([10.0, 10.0, 40.0, 40.0]), np.array([50.0, 50.0, 80.0, 80.0])
+
+    def at(x: float, y: float, z: float, valid: bool = True) -> Lifted:
+        return Lifted(np.array([[x, y, z]]), np.array([0.1], np.float32), np.array([valid]))
+
     views: dict = {}
-    add_views(views, graph, pose, np.array([5]), neighbour[None], np.array([[1.0, 0.24, 0.4]]), node_at)
-    add_views(views, graph, pose, np.array([5]), own[None], np.array([[1.02, 0.01, 0.41]]), node_at)
+    add_views(views, graph, pose, np.array([5]), neighbour[None], at(1.0, 0.24, 0.4), node_at)
+    add_views(views, graph, pose, np.array([5]), own[None], at(1.02, 0.01, 0.41), node_at)
     np.testing.assert_array_equal(views[(0, 5)], own)
-    # Without positions (or without the node's) the first sighting wins, as before.
+    # Without positions (or without a valid one) the first sighting wins, as before.
     first: dict = {}
     add_views(first, graph, pose, np.array([5]), neighbour[None])
-    add_views(first, graph, pose, np.array([5]), own[None], np.array([[np.nan] * 3]), node_at)
+    add_views(first, graph, pose, np.array([5]), own[None], at(0.0, 0.0, 0.0, valid=False), node_at)
     np.testing.assert_array_equal(first[(0, 5)], neighbour)
+    # A grounding of another frame (another length) is ignored, not an IndexError.
+    other: dict = {}
+    far = Lifted(np.full((3, 3), 9.0), np.zeros(3, np.float32), np.ones(3, bool))
+    add_views(other, graph, pose, np.array([5]), neighbour[None], far, node_at)
+    np.testing.assert_array_equal(other[(0, 5)], neighbour)
