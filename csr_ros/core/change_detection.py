@@ -125,7 +125,7 @@ class ChangeGeometry:
         "is another object: one object 0.8 +- 0.1, two 0.3 +- 0.2)",
     )
     pair_threshold: float = param(
-        0.6, "gone and appeared objects pair into a move above this object-feature cosine"
+        0.55, "gone and appeared objects pair into a move above this object-feature cosine"
     )
     pair_min_observations: int = param(
         2,

@@ -9,10 +9,13 @@ outright when the distance exceeds the gate max(gate_m, gate_extent_factor * min
 objects are seen in parts, so their lifted positions spread by about their size; the smaller extent keeps a
 small object off a large one's node); such a pair matches when the score is above
 geometry.match_threshold. Beyond that gate a pair is still allowed within wide_gate_extent_factor * the
-LARGER extent, if that extent is at least wide_min_extent_m, when its cosine is above wide_match_threshold:
-two partial views of a bed or a counter lift to places up to its size apart, and only a near-identical
-appearance lets the wider gate in (a cup on a table does not look like the table). A pair where either
-position is missing is scored by appearance alone against match_threshold, exactly as without geometry.
+LARGER extent, if that extent is at least wide_min_extent_m and the smaller one at least
+wide_min_smaller_extent_m, when its cosine is above wide_match_threshold: two partial views of a bed or a
+counter lift to places up to its size apart, and only a near-identical appearance lets the wider gate in (a
+cup on a table does not look like the table). A partial view of a large object is itself not cup-sized,
+while the learned detector's box on a cup is, and its features can look like the table's under it. A pair
+where either position is missing is scored by appearance alone against match_threshold, exactly as without
+geometry.
 """
 
 from __future__ import annotations
@@ -56,12 +59,13 @@ class GeometricMatching:
     wide_gate_extent_factor: float = 0.75  # 0: no wide gate
     wide_match_threshold: float = 0.7
     wide_min_extent_m: float = 0.6
+    wide_min_smaller_extent_m: float = 0.3  # val rooms (stop 39): fewer small objects absorbed by furniture
 
     def __post_init__(self) -> None:
         validate_threshold(self.match_threshold, "geometry match_threshold")
         validate_threshold(self.wide_match_threshold, "geometry wide_match_threshold")
         for name in ("distance_weight", "gate_m", "gate_extent_factor", "wide_gate_extent_factor",
-                     "wide_min_extent_m"):  # fmt: skip
+                     "wide_min_extent_m", "wide_min_smaller_extent_m"):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"geometry {name} must be a finite number >= 0, got {v!r}")
@@ -76,11 +80,12 @@ class GeometricMatching:
 
     def wide_gates(self, extents_a: np.ndarray, extents_b: np.ndarray) -> np.ndarray:
         """(n, m) wide gate distances: from the LARGER extent, for near-identical pairs only; -1 (none) where
-        the larger extent is under wide_min_extent_m."""
-        larger = np.maximum(
-            np.asarray(extents_a, np.float64)[:, None], np.asarray(extents_b, np.float64)[None]
-        )
-        return np.where(larger >= self.wide_min_extent_m, self.wide_gate_extent_factor * larger, -1.0)
+        the larger extent is under wide_min_extent_m or the smaller under wide_min_smaller_extent_m."""
+        a = np.asarray(extents_a, np.float64)[:, None]
+        b = np.asarray(extents_b, np.float64)[None]
+        larger, smaller = np.maximum(a, b), np.minimum(a, b)
+        wide = (larger >= self.wide_min_extent_m) & (smaller >= self.wide_min_smaller_extent_m)
+        return np.where(wide, self.wide_gate_extent_factor * larger, -1.0)
 
 
 def hungarian_match(similarity: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:

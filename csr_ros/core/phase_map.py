@@ -82,6 +82,11 @@ class MapConfig:
         _GEOMETRY.wide_min_extent_m,
         "the wide gate applies to pairs whose larger extent is at least this (large objects only) (m)",
     )
+    wide_min_smaller_extent_m: float = param(
+        _GEOMETRY.wide_min_smaller_extent_m,
+        "... and whose smaller extent is at least this: a partial view of a large object, not a small object "
+        "on it (m)",
+    )
 
     def __post_init__(self) -> None:
         # What the graphs would refuse at the first frame, refused now.

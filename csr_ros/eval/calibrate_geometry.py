@@ -45,7 +45,8 @@ from csr_ros.eval.report import checkpoint_option
 # Around the values earlier, wider grids chose (docs/results.md: threshold 0.2 / 0.4, gate 0.1-0.25 m,
 # distance weight 0-0.5, extent factor 0.8-1.3; the wide gate 0-1 x the larger extent above cosine 0.6-0.8),
 # now with the match threshold and the gate that decide whether a moved object is absorbed into a
-# neighbour's node. wide_min_extent_m is not here: it ties on ARI and was chosen by the change rule's F1.
+# neighbour's node. wide_min_extent_m is not here: it ties on ARI and was chosen by the change rule's F1;
+# nor is wide_min_smaller_extent_m, chosen on 30 val rooms by the moved objects found (stop 39).
 MAP_GRID = {
     "geometric_match_threshold": (0.2, 0.3, 0.4),
     "gate_m": (0.1, 0.15),
@@ -60,7 +61,7 @@ CHANGE_GRID = {
     "min_place_views": (1, 3),
     "occupied_threshold": (0.65, 0.75, 0.95),
     "min_occupier_observations": (1, 2),
-    "pair_threshold": (0.6, 0.9),
+    "pair_threshold": (0.55, 0.9),
     "moved_distance_m": (0.2, 0.3),
     "gate_m": (0.15, 0.25, 0.5),
     "free_margin_m": (0.03, 0.05),

@@ -93,6 +93,7 @@ def scene_graph_to_msg(graph: SceneGraph, header: Header, episode_id: str, phase
         wide_gate_extent_factor=float(g.wide_gate_extent_factor) if g else 0.0,
         wide_match_threshold=float(g.wide_match_threshold) if g else 0.0,
         wide_min_extent_m=float(g.wide_min_extent_m) if g else 0.0,
+        wide_min_smaller_extent_m=float(g.wide_min_smaller_extent_m) if g else 0.0,
         views=[camera_view_to_msg(v) for v in graph.views],
     )
 
@@ -181,6 +182,7 @@ def scene_graph_from_msg(msg: SceneGraphMsg) -> SceneGraph:
             float(msg.geometric_match_threshold), float(msg.distance_weight), float(msg.gate_m),
             float(msg.gate_extent_factor), float(msg.wide_gate_extent_factor),
             float(msg.wide_match_threshold), float(msg.wide_min_extent_m),
+            float(msg.wide_min_smaller_extent_m),
         )  # fmt: skip
     if averaging == "mean":
         for name, counts, out in (

@@ -98,6 +98,21 @@ def test_a_partial_view_of_a_large_object_matches_in_the_wide_gate_only_when_it_
     assert second_view(cup, GEOMETRY) == [1]
     assert second_view(A2, replace(GEOMETRY, wide_gate_extent_factor=0.0)) == [1]  # off
     assert second_view(A2, replace(GEOMETRY, wide_min_extent_m=2.5)) == [1]  # for larger objects only
+
+
+def test_a_small_object_on_a_large_one_stays_out_of_the_wide_gate_even_when_it_looks_the_same() -> None:
+    def second_view(extent: float, geometry: GeometricMatching) -> list[int]:
+        g = SceneGraph(L, LO, 0.5, "ema", geometry)
+        g.update(frame(0, [A], [(0.0, 0.0, 0.5)], extents=[2.0]))  # a counter
+        # a box 0.8 m from its centre that looks like it (a learned box on a cup can): cosine 0.999
+        return g.update(frame(1, [A2], [(0.8, 0.0, 0.5)], extents=[extent])).assignment.tolist()
+
+    assert GEOMETRY.wide_min_smaller_extent_m == 0.3
+    assert second_view(0.15, GEOMETRY) == [1]  # cup-sized: a new node
+    assert second_view(0.3, GEOMETRY) == [0]  # a part of the counter
+    assert second_view(0.15, replace(GEOMETRY, wide_min_smaller_extent_m=0.0)) == [0]  # the rule before
+    with pytest.raises(ValueError, match="wide_min_smaller_extent_m"):
+        GeometricMatching(wide_min_smaller_extent_m=float("inf"))
     with pytest.raises(ValueError, match="wide_match_threshold"):
         GeometricMatching(wide_match_threshold=2.0)
     with pytest.raises(ValueError, match="wide_gate_extent_factor"):
@@ -157,9 +172,13 @@ def test_graph_files_before_the_wide_gate_load_with_its_defaults_and_crafted_gat
     meta, arrays = g.to_arrays()
     old = {k: v for k, v in meta["geometry"].items() if not k.startswith("wide_")}
     back = SceneGraph.from_arrays(dict(meta, geometry=old), arrays)
-    assert back.geometry == replace(GEOMETRY, **{k: getattr(GeometricMatching(), k) for k in
-                                                 ("wide_gate_extent_factor", "wide_match_threshold",
-                                                  "wide_min_extent_m")})  # fmt: skip
+    wide = (
+        "wide_gate_extent_factor",
+        "wide_match_threshold",
+        "wide_min_extent_m",
+        "wide_min_smaller_extent_m",
+    )
+    assert back.geometry == replace(GEOMETRY, **{k: getattr(GeometricMatching(), k) for k in wide})
     for crafted in ({"wide_match_threshold": 5.0}, {"wide_min_extent_m": float("nan")},
                     {"wide_gate_extent_factor": -1.0}):  # fmt: skip
         with pytest.raises(ValueError, match="wide_"):

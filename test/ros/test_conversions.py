@@ -197,11 +197,15 @@ def test_grounded_local_graph_and_scene_graph_round_trip() -> None:
     assert rebuilt.geometry is not None and graphs_equal(rebuilt, scene_graph_from_msg(scene_graph_to_msg(
         rebuilt, make_header(0), "e", 0)))  # fmt: skip
     for name in ("gate_m", "gate_extent_factor", "wide_gate_extent_factor", "wide_match_threshold",
-                 "wide_min_extent_m"):  # fmt: skip
+                 "wide_min_extent_m", "wide_min_smaller_extent_m"):  # fmt: skip
         assert getattr(rebuilt.geometry, name) == pytest.approx(getattr(graph.geometry, name)), name
     hostile = scene_graph_to_msg(graph, make_header(0), "e", 0)
     hostile.wide_min_extent_m = float("nan")  # anyone on the domain may publish a snapshot
     with pytest.raises(ValueError, match="wide_min_extent_m"):
+        scene_graph_from_msg(hostile)
+    hostile = scene_graph_to_msg(graph, make_header(0), "e", 0)
+    hostile.wide_min_smaller_extent_m = -1.0
+    with pytest.raises(ValueError, match="wide_min_smaller_extent_m"):
         scene_graph_from_msg(hostile)
 
 
