@@ -98,6 +98,10 @@ def test_a_partial_view_of_a_large_object_matches_in_the_wide_gate_only_when_it_
     assert second_view(cup, GEOMETRY) == [1]
     assert second_view(A2, replace(GEOMETRY, wide_gate_extent_factor=0.0)) == [1]  # off
     assert second_view(A2, replace(GEOMETRY, wide_min_extent_m=2.5)) == [1]  # for larger objects only
+    with pytest.raises(ValueError, match="wide_match_threshold"):
+        GeometricMatching(wide_match_threshold=2.0)
+    with pytest.raises(ValueError, match="wide_gate_extent_factor"):
+        GeometricMatching(wide_gate_extent_factor=-1.0)
 
 
 def test_a_small_object_on_a_large_one_stays_out_of_the_wide_gate_even_when_it_looks_the_same() -> None:
@@ -113,10 +117,6 @@ def test_a_small_object_on_a_large_one_stays_out_of_the_wide_gate_even_when_it_l
     assert second_view(0.15, replace(GEOMETRY, wide_min_smaller_extent_m=0.0)) == [0]  # the rule before
     with pytest.raises(ValueError, match="wide_min_smaller_extent_m"):
         GeometricMatching(wide_min_smaller_extent_m=float("inf"))
-    with pytest.raises(ValueError, match="wide_match_threshold"):
-        GeometricMatching(wide_match_threshold=2.0)
-    with pytest.raises(ValueError, match="wide_gate_extent_factor"):
-        GeometricMatching(wide_gate_extent_factor=-1.0)
 
 
 def test_nodes_without_positions_fall_back_to_appearance() -> None:
