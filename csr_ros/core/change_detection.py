@@ -21,8 +21,10 @@ Two rules decide what moved:
      beyond the place by free_margin_m + free_extent_factor * extent: the object no longer stands in the
      way; an object still there reads at its surface, whatever the detector and encoder made of it) and no
      movable unshuffle object like it
-     (object cosine above occupied_threshold) stands within its gate; an occluded or unvisited place is no
-     evidence. Unmatched unshuffle objects "appeared" by the same test against the walkthrough views;
+     (object cosine above occupied_threshold) stands within its gate, unless at least gone_clear_fraction of
+     those views saw the place free (a place seen empty again and again is empty, whatever stands beside
+     it); an occluded or unvisited place is no evidence. Unmatched unshuffle objects "appeared" by the same
+     test against the walkthrough views (appeared_clear_fraction);
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
      node, often boxes on no object, must not take a well-seen object's partner by a higher cosine).
@@ -135,6 +137,17 @@ class ChangeGeometry:
     occupied_threshold: float = param(
         0.65, "a place is still occupied when a look-alike above this object cosine stands there"
     )
+    gone_clear_fraction: float = param(
+        0.85,
+        "a look-alike beside a walkthrough object's place does not keep it occupied once at least this "
+        "fraction of the unshuffle views that saw the place saw it free (seen empty again and again: empty, "
+        "whoever stands beside it; inf: it always does)",
+    )
+    appeared_clear_fraction: float = param(
+        math.inf,
+        "the same for an unshuffle object's place, against the walkthrough views (inf, the default: a "
+        "look-alike always keeps it occupied; on the real sample every place it cleared was a false alarm)",
+    )
     claim_margin_m: float = param(
         math.inf,
         "an object of the other phase nearer than this to a look-alike seen beside the candidate (in one "
@@ -168,6 +181,10 @@ class ChangeGeometry:
         f = self.min_free_fraction
         if isinstance(f, bool) or not isinstance(f, int | float) or not 0 <= f <= 1:
             raise ValueError(f"change geometry min_free_fraction must be a number in [0, 1], got {f!r}")
+        for name in ("gone_clear_fraction", "appeared_clear_fraction"):
+            f = getattr(self, name)
+            if isinstance(f, bool) or not isinstance(f, int | float) or math.isnan(f) or f < 0:
+                raise ValueError(f"change geometry {name} must be a number >= 0 (inf: off), got {f!r}")
 
 
 @dataclass(frozen=True)
@@ -448,14 +465,11 @@ def _geometric(
     matched_u = np.zeros(n_u, bool)
     matched_u[u_rows] = True
 
-    def candidates(valid: np.ndarray, extents: np.ndarray, counts: np.ndarray, unmatched: np.ndarray,
-                   occupied: np.ndarray) -> np.ndarray:  # fmt: skip
+    def candidates(
+        valid: np.ndarray, extents: np.ndarray, counts: np.ndarray, unmatched: np.ndarray
+    ) -> np.ndarray:
         return np.flatnonzero(
-            unmatched
-            & valid
-            & (extents <= g.max_movable_extent_m)
-            & (counts >= g.min_observations)
-            & ~occupied
+            unmatched & valid & (extents <= g.max_movable_extent_m) & (counts >= g.min_observations)
         )
 
     # A place is still occupied when an object of movable size that looks like the candidate stands within the
@@ -469,14 +483,24 @@ def _geometric(
     occupies_w = both & (distance <= own_gate_w) & look_alike & u_holds[None, :] & ~claimed
     occupies_u = both & (distance <= own_gate_u) & look_alike & w_holds[:, None] & ~claimed
     w_unmatched = assignment < 0
-    w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched, occupies_w.any(axis=1))
-    u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u, occupies_u.any(axis=0))
+    w_cand = candidates(wv, we, walkthrough.observation_counts, w_unmatched)
+    u_cand = candidates(uv, ue, unshuffle.observation_counts, ~matched_u)
     w_views, w_free = place_views(wp[w_cand], unshuffle.views,
                                   g.visibility_tolerance_m + g.visibility_extent_factor * we[w_cand],
                                   g.free_margin_m + g.free_extent_factor * we[w_cand])  # fmt: skip
     u_views, u_free = place_views(up[u_cand], walkthrough.views,
                                   g.visibility_tolerance_m + g.visibility_extent_factor * ue[u_cand],
                                   g.free_margin_m + g.free_extent_factor * ue[u_cand])  # fmt: skip
+
+    def unoccupied(occupied: np.ndarray, views: np.ndarray, free: np.ndarray, clear: float) -> np.ndarray:
+        if math.isinf(clear):
+            return ~occupied
+        return ~occupied | ((views > 0) & (free >= clear * views))
+
+    keep_w = unoccupied(occupies_w.any(axis=1)[w_cand], w_views, w_free, g.gone_clear_fraction)
+    keep_u = unoccupied(occupies_u.any(axis=0)[u_cand], u_views, u_free, g.appeared_clear_fraction)
+    w_cand, w_views, w_free = w_cand[keep_w], w_views[keep_w], w_free[keep_w]
+    u_cand, u_views, u_free = u_cand[keep_u], u_views[keep_u], u_free[keep_u]
 
     def evident(views: np.ndarray, free: np.ndarray) -> np.ndarray:
         return (views >= g.min_place_views) & (free >= g.min_free_fraction * views)

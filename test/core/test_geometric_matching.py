@@ -304,14 +304,45 @@ def test_a_one_view_look_alike_at_the_old_place_does_not_hide_that_the_object_le
     w = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5)])
     near_old = tuple(old + [0.0, 0.3, 0.0])
     u = graph_of([(CUP, tuple(new), 0.1), (ghost, near_old, 0.1)], [view_towards(old, 2.5)])
-    held = detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, min_occupier_observations=1))
+    rule = replace(GEO, gone_clear_fraction=math.inf)  # however often the place was seen empty
+    held = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, min_occupier_observations=1))
     assert held.moved == [] and held.gone == []  # any look-alike, even seen once, keeps the place occupied
-    report = detect_changes(w, u, 0.4, 0.8, geometry=GEO)  # GEO: occupiers must be seen twice or more
+    report = detect_changes(w, u, 0.4, 0.8, geometry=rule)  # GEO: occupiers must be seen twice or more
     assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved] == [
         (0, 0, EVIDENCE_GONE_APPEARED)
     ]
     with pytest.raises(ValueError, match="min_occupier_observations"):
         ChangeGeometry(min_occupier_observations=-1)
+
+
+def test_a_look_alike_beside_a_place_seen_empty_again_and_again_does_not_keep_it_occupied() -> None:
+    old, new = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9])
+    neighbour = unit(1, 0.75, 0)  # another object 0.2 m from the old place: object cosine 0.8 with the cup
+    free, blocked = view_towards(old, 2.5), view_towards(old, 1.98)  # the wall behind, or the cup's surface
+    w = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5)])
+    u = graph_of(
+        [(CUP, tuple(new), 0.1), (neighbour, tuple(old + [0.0, 0.2, 0.0]), 0.1)], [free, free, blocked]
+    )
+    rule = replace(GEO, min_occupier_observations=1, gone_clear_fraction=math.inf)
+    assert detect_changes(w, u, 0.4, 0.8, geometry=rule).moved == []  # inf: a look-alike always holds
+    # two of the three views saw the old place free: enough at 0.6, not at 0.7
+    report = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, gone_clear_fraction=0.6))
+    assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved] == [
+        (0, 0, EVIDENCE_GONE_APPEARED)
+    ]
+    assert report.moved[0].walkthrough_place_views == 3 and report.moved[0].walkthrough_free_views == 2
+    assert detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, gone_clear_fraction=0.7)).moved == []
+    assert detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, appeared_clear_fraction=0.6)).moved == []
+    # the same the other way round: a look-alike beside the cup's new place, in the walkthrough
+    w = graph_of([(CUP, tuple(old), 0.1), (neighbour, tuple(new + [0.0, 0.2, 0.0]), 0.1)],
+                 [view_towards(new, 3.5), view_towards(new, 3.5), view_towards(new, 1.98)])  # fmt: skip
+    u = graph_of([(CUP, tuple(new), 0.1)], [view_towards(old, 2.5)])
+    assert detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, gone_clear_fraction=0.6)).moved == []
+    assert len(detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, appeared_clear_fraction=0.6)).moved) == 1
+    for name in ("gone_clear_fraction", "appeared_clear_fraction"):
+        for bad in (-0.1, math.nan, True, "1"):
+            with pytest.raises(ValueError, match=name):
+                ChangeGeometry(**{name: bad})
 
 
 def test_a_one_view_node_pairs_only_with_what_the_well_seen_leave() -> None:
