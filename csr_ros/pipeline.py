@@ -27,6 +27,7 @@ from csr_ros.core.local_graph import LocalGraph
 from csr_ros.core.params import make_config
 from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
+from csr_ros.core.scene_graph import SceneGraph
 from csr_ros.core.state_graph import StateGraph, fuse_state_graphs
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.model.colour_signature import DEFAULT_COLOUR_WEIGHT, DEFAULT_NODE_COLOUR_WEIGHT
@@ -118,6 +119,26 @@ def moved_positions(report: ChangeReport) -> tuple[dict[int, np.ndarray], dict[i
     place = {m.walkthrough_node: m.walkthrough_position for m in report.moved
              if m.walkthrough_position is not None}  # fmt: skip
     return pickup, place
+
+
+def pickup_references(
+    moved: Iterable[tuple[int, int]], walkthrough: SceneGraph | None
+) -> dict[int, np.ndarray]:
+    """unshuffle node -> the unit object feature of its walkthrough node, for each moved (walkthrough node,
+    unshuffle node) pair: what the object looks like, which the executor's Pickup target must resemble
+    (`add_views`). Pairs naming no walkthrough node are left out."""
+    if walkthrough is None:
+        return {}
+    features = walkthrough.object_features
+    out = {}
+    for w, u in moved:
+        if not 0 <= w < len(features):
+            continue
+        f = features[w].astype(np.float64)
+        norm = float(np.linalg.norm(f))
+        if np.isfinite(norm) and norm > 0:
+            out[int(u)] = f / norm
+    return out
 
 
 def load_pipeline_configs(path: str | None = None) -> tuple[DetectionConfig, MapConfig, ChangeConfig]:

@@ -47,6 +47,7 @@ from csr_ros.pipeline import (
     PhaseResult,
     build_phase_map,
     moved_positions,
+    pickup_references,
 )
 from csr_ros.sim.depth_noise import DepthNoise
 from csr_ros.sim.env import RearrangementEnv
@@ -206,6 +207,16 @@ class Frame:
     colour: np.ndarray | None = None  # the boxes' colour signatures (n, SIGNATURE_DIM)
 
 
+def frame_object_features(frame: Frame, colour_weight: float = 0.0) -> np.ndarray:
+    """The frame's boxes' object features as the graph takes them: with a colour weight, fused with the
+    boxes' colour signatures (as FrameEncoder(colour_weight=...) gives them)."""
+    if colour_weight <= 0:
+        return frame.features.object_features
+    if frame.colour is None:
+        raise ValueError("a colour weight needs the frames' colour signatures")
+    return fuse_colour(frame.features.object_features, frame.colour, colour_weight)
+
+
 def build_phase(
     phase: Phase,
     observations: Sequence[Observation],
@@ -227,8 +238,7 @@ def build_phase(
         if (colour_weight > 0 or node_colour_weight > 0) and frame.colour is None:
             raise ValueError("a colour weight needs the frames' colour signatures")
         if colour_weight > 0:
-            fused = fuse_colour(features.object_features, frame.colour, colour_weight)
-            features = replace(features, object_features=fused)
+            features = replace(features, object_features=frame_object_features(frame, colour_weight))
         if node_colour_weight > 0:
             nodes, edges = fuse_node_colour(
                 features.node_features, features.edge_features, frame.colour, node_colour_weight
@@ -523,16 +533,21 @@ class EpisodeRunner:
             return out
         fused = fuse_state_graphs(w.phase_map.state_graph, u.phase_map.state_graph)
         pickup, place = moved_positions(report)
+        # What each moved object looks like where it belongs: a box of a node unlike it is no Pickup target.
+        pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
+        references = {p: {} for p in built}
+        references[Phase.UNSHUFFLE] = pickup_references(pairs, w.phase_map.scene_graph)
         boxes: dict[Phase, ViewIndex] = {p: {} for p in built}
         for p, b in built.items():
             nodes = pickup if p == Phase.UNSHUFFLE else place
             for obs, frame, assignment in zip(observations[p], frames[p], b.assignments, strict=True):
                 lifted = frame.grounding.get(setting.depth, (None, None))[0]
-                add_views(boxes[p], fused, obs.pose, assignment, frame.boxes, lifted, nodes)
+                features = frame_object_features(frame, setting.colour_weight) if references[p] else None
+                add_views(boxes[p], fused, obs.pose, assignment, frame.boxes, lifted, nodes,
+                          features=features, references=references[p])  # fmt: skip
         # The agent starts where the unshuffle exploration left it, in the shuffled room.
         self.env.reset(episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)
-        pairs = [(m.walkthrough_node, m.unshuffle_node) for m in report.moved]
         # RoomR's unshuffle phase has 500 steps in all: what the exploration took is not left for the plan.
         explored = max(len(observations[Phase.UNSHUFFLE]) - 1, 0)
         execution = execute_plan(

@@ -9,8 +9,10 @@ the pipeline's graph updates, which a simulator can and a camera cannot); then i
 plan, executes it in the simulator closed loop (replanning when an action fails: the evaluation suite's
 `execute_plan`) and reports the RoomR metrics.
 
-To find what Pickup and Place refer to, it listens to the pipeline like any robot would: the detections and
-the graph updates of every frame it sent (which box became which global node) and the fused state graph.
+To find what Pickup and Place refer to, it listens to the pipeline like any robot would: the detections,
+the local graphs (each box's object feature) and the graph updates of every frame it sent (which box became
+which global node), the walkthrough scene graph (what each moved object looks like where it belongs: a box
+unlike it is no Pickup target) and the fused state graph.
 
     sim_robot --ros-args -p room_seed:=201000 -p result_path:=/tmp/result.json
 """
@@ -26,7 +28,9 @@ from typing import Any
 import numpy as np
 import rclpy
 from csr_msgs.msg import AgentStep, DetectionArray, GraphUpdate
+from csr_msgs.msg import LocalGraph as LocalGraphMsg
 from csr_msgs.msg import RearrangementPlan as RearrangementPlanMsg
+from csr_msgs.msg import SceneGraph as SceneGraphMsg
 from csr_msgs.msg import StateGraph as StateGraphMsg
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
@@ -54,9 +58,10 @@ from csr_ros.nodes.conversions import (
     make_header,
     point_from_msg,
     pose_to_msg,
+    read_float_array,
     stamp_to_ns,
 )
-from csr_ros.nodes.graph_conversions import state_graph_from_msg
+from csr_ros.nodes.graph_conversions import scene_graph_from_msg, state_graph_from_msg
 from csr_ros.nodes.pacing import InFlightWindow
 from csr_ros.sim.types import Observation
 
@@ -141,13 +146,18 @@ class SimRobot(Node):
         self.step_pub = self.create_publisher(AgentStep, "agent/step", RELIABLE_QOS)
         self.gt_pub = self.create_publisher(DetectionArray, "csr/gt/detections", RELIABLE_QOS)
         self.create_subscription(DetectionArray, "csr/detections", self.on_detections, RELIABLE_QOS)
+        self.create_subscription(LocalGraphMsg, "csr/local_graph", self.on_local_graph, RELIABLE_QOS)
         self.create_subscription(GraphUpdate, "csr/graph_updates", self.on_update, RELIABLE_QOS)
+        self.create_subscription(SceneGraphMsg, "csr/scene_graph", self.on_scene_graph, SNAPSHOT_QOS)
         self.create_subscription(StateGraphMsg, "csr/state_graph", self.on_state_graph, SNAPSHOT_QOS)
         self.create_subscription(RearrangementPlanMsg, "csr/plan", self.on_plan, SNAPSHOT_QOS)
         self.poses: dict[int, tuple[Phase, Any]] = {}  # stamp -> (phase, pose) of every frame sent
         self.detections: dict[int, np.ndarray] = {}  # stamp -> boxes the pipeline used
         self.lifted: dict[int, Lifted | None] = {}  # stamp -> those boxes' 3D grounding
         self.updates: dict[int, np.ndarray] = {}  # stamp -> global node of each box
+        self.object_features: dict[int, np.ndarray] = {}  # stamp -> each box's object feature
+        self.walkthrough_graph: SceneGraphMsg | None = None  # the latest of this run (converted when used)
+        self.run_start_ns = 2**63  # nothing is accepted before this run has started
         self.fused: StateGraphMsg | None = None
         self.fused_graph: Any = None  # self.fused, validated
         self.rejected = 0  # fused state graphs refused
@@ -171,6 +181,26 @@ class SimRobot(Node):
             self.lifted[stamp] = lifted_from_msg(msg)
         except ValueError:
             self.lifted[stamp] = None  # a NaN 3D field: the boxes are kept without their positions
+
+    def on_local_graph(self, msg: LocalGraphMsg) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        if stamp not in self.poses:
+            return
+        n, dim = len(msg.detections.detections), int(msg.object_feature_dim)
+        try:
+            values = read_float_array(msg.object_features, "object_features")
+        except ValueError:
+            return  # NaN features: no appearance check for this frame's boxes
+        if dim >= 1 and values.size == n * dim:
+            self.object_features[stamp] = values.reshape(n, dim)
+
+    def on_scene_graph(self, msg: SceneGraphMsg) -> None:
+        if (
+            msg.episode_id == self.episode_id
+            and msg.phase == AgentStep.PHASE_WALKTHROUGH
+            and stamp_to_ns(msg.header.stamp) >= self.run_start_ns
+        ):
+            self.walkthrough_graph = msg
 
     def on_update(self, msg: GraphUpdate) -> None:
         if msg.episode_id == self.episode_id:
@@ -284,7 +314,21 @@ class SimRobot(Node):
         assert self.window is not None
         return spin_until_window(self, self.window, room, "csr/graph_updates")
 
+    def walkthrough_scene_graph(self) -> Any:
+        """This run's latest walkthrough scene graph, or None (none came, or a broken one: logged)."""
+        if self.walkthrough_graph is None:
+            self.get_logger().warning(
+                "no walkthrough scene graph: Pickup targets are not checked by appearance"
+            )
+            return None
+        try:
+            return scene_graph_from_msg(self.walkthrough_graph)
+        except ValueError as exc:
+            self.get_logger().warning(f"refusing the walkthrough scene graph ({exc}): no appearance check")
+            return None
+
     def run(self) -> None:
+        from csr_ros.pipeline import pickup_references
         from csr_ros.sim.execute import ViewIndex, add_views, execute_plan
         from csr_ros.sim.metrics import episode_metrics
 
@@ -293,7 +337,7 @@ class SimRobot(Node):
             for p, n in ((self.image_pub, self.image_subscribers), (self.step_pub, self.step_subscribers))
         ]
         wait_for_subscriptions(self, targets, self.wait_timeout_s, self.settle_s)
-        t0 = time.time_ns()
+        t0 = self.run_start_ns = time.time_ns()
         stamp = self.explore(Phase.WALKTHROUGH, t0)
         self.unshuffle_start_ns = stamp + 1_000_000_000
         self.explore(Phase.UNSHUFFLE, self.unshuffle_start_ns)
@@ -309,15 +353,23 @@ class SimRobot(Node):
                   for o in self.plan.objects if o.pickup_position_valid}  # fmt: skip
         place = {o.walkthrough_node_id: point_from_msg(o.place_position)
                  for o in self.plan.objects if o.place_position_valid}  # fmt: skip
+        # Every planned object: the executor replans from the agent's pose, so one the plan could not reach
+        # from its start may still be reachable from where the agent is.
+        pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects]
+        references = pickup_references(pairs, self.walkthrough_scene_graph())
+        with_features = sum(stamp in self.object_features for stamp in self.poses)
+        self.get_logger().info(
+            f"Pickup targets checked against the walkthrough appearance of {len(references)} of "
+            f"{len(pairs)} objects ({with_features} of {len(self.poses)} frames with box features)"
+        )
         boxes: dict[Phase, ViewIndex] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
             if det is not None and assignment is not None and len(det) == len(assignment):
                 nodes = pickup if phase == Phase.UNSHUFFLE else place
-                add_views(boxes[phase], fused, pose, assignment, det, self.lifted.get(stamp_ns), nodes)
-        # Every planned object: the executor replans from the agent's pose, so one the plan could not reach
-        # from its start may still be reachable from where the agent is.
-        pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects]
+                add_views(boxes[phase], fused, pose, assignment, det, self.lifted.get(stamp_ns), nodes,
+                          features=self.object_features.get(stamp_ns),
+                          references=references if phase == Phase.UNSHUFFLE else None)  # fmt: skip
         reachable = sum(o.reachable for o in self.plan.objects)
         self.get_logger().info(
             f"plan: {len(self.plan.objects)} objects ({reachable} reachable), {len(self.plan.actions)} "

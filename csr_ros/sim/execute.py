@@ -40,6 +40,9 @@ ViewIndex = dict[tuple[int, int], np.ndarray]  # (fused state, global node) -> t
 
 # A box farther than this from its node's 3D position is another object's, gone into the node in one frame.
 VIEW_BOX_TOLERANCE_M = 0.15
+# A moved object's Pickup target must look at least this much like the object (object-feature cosine with its
+# walkthrough node; one object 0.8-1, two different ones 0.45 +- 0.2 with the colour signature).
+PICKUP_MIN_SIMILARITY = 0.5
 
 
 def add_views(
@@ -51,6 +54,9 @@ def add_views(
     lifted: Lifted | None = None,
     node_positions: dict[int, np.ndarray] | None = None,
     tolerance_m: float = VIEW_BOX_TOLERANCE_M,
+    features: np.ndarray | None = None,
+    references: dict[int, np.ndarray] | None = None,
+    min_similarity: float = PICKUP_MIN_SIMILARITY,
 ) -> None:
     """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
     from a state wins. These are Pickup's targets and what orders the states by view size.
@@ -58,12 +64,24 @@ def add_views(
     With the boxes' 3D grounding (`lifted`, room frame) and node_positions (node -> where it is), a box whose
     valid position lies more than tolerance_m from its node's is not recorded: a neighbour's box that went
     into the node in one frame would make Pickup lift the neighbour. A grounding of another length than the
-    boxes is not this frame's and is ignored."""
+    boxes is not this frame's and is ignored.
+
+    With the boxes' object features (unit rows) and references (node -> the unit object feature of what it
+    is, for a moved object its walkthrough node's), a referenced node's box less like its reference than
+    min_similarity (cosine) is not recorded either: a node that took in a touching neighbour's boxes must not
+    make Pickup lift the neighbour. Features of another length than the boxes, and references of another
+    dimension than the features, are ignored."""
     state = fused.find_state(pose)
     if lifted is not None and len(lifted.valid) != len(boxes):
         lifted = None
+    if features is not None and (np.ndim(features) != 2 or len(features) != len(boxes)):
+        features = None
     for k, (node, box) in enumerate(zip(np.asarray(assignment).tolist(), boxes, strict=True)):
         where = None if node_positions is None else node_positions.get(node)
+        reference = None if references is None or features is None else references.get(node)
+        if reference is not None and np.shape(reference) == features[k].shape:
+            if float(np.dot(features[k], reference)) < min_similarity:
+                continue
         if lifted is not None and where is not None and lifted.valid[k]:
             if float(np.linalg.norm(lifted.positions[k] - np.asarray(where, np.float64))) > tolerance_m:
                 continue

@@ -345,6 +345,17 @@ def test_a_look_alike_beside_a_place_seen_empty_again_and_again_does_not_keep_it
                 ChangeGeometry(**{name: bad})
 
 
+def test_pickup_references_are_the_moved_objects_walkthrough_object_features() -> None:
+    from csr_ros.pipeline import pickup_references
+
+    w = graph_of([(CUP, (1.0, 1.0, 0.8), 0.1), (2.0 * BOOK, (2.0, 0.0, 0.8), 0.2)])
+    refs = pickup_references([(0, 7), (1, 3), (9, 4), (-1, 5)], w)  # node 9 and -1: not in the graph
+    assert sorted(refs) == [3, 7]
+    np.testing.assert_allclose(refs[7], w.object_features[0] / np.linalg.norm(w.object_features[0]))
+    np.testing.assert_allclose(np.linalg.norm(refs[3]), 1.0)
+    assert pickup_references([(0, 7)], None) == {}
+
+
 def test_a_one_view_node_pairs_only_with_what_the_well_seen_leave() -> None:
     old, new, other = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9]), np.array([3.0, -2.0, 0.8])
     w = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5), view_towards(other, 2.5)])

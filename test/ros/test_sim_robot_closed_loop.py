@@ -41,6 +41,13 @@ def test_episode_closed_loop_through_the_node_graph(tmp_path: Path, ros_env: dic
     arrays, grounded = map(int, re.search(r"(\d+) detection arrays \((\d+) with 3D\)", out.stdout).groups())
     assert grounded >= arrays - 2 > 0, logs  # the first frames may come before the CameraInfo subscription
     assert result["plan_objects"] > 0, result
+    # Pickup targets are checked against what each planned object looked like in the walkthrough.
+    checked = re.search(
+        r"walkthrough appearance of (\d+) of (\d+) objects \((\d+) of (\d+) frames", out.stdout
+    )
+    assert checked is not None, logs
+    assert int(checked[1]) == int(checked[2]) == result["plan_objects"], logs
+    assert int(checked[3]) >= int(checked[4]) - 2 > 0, logs
     # The action budget may run out with one object in hand.
     assert result["actions"] > 0 and result["picked"] >= 1, result
     assert result["picked"] - 1 <= result["placed"] <= result["picked"], result

@@ -160,3 +160,36 @@ def test_a_box_far_from_its_nodes_position_is_not_what_pickup_aims_at() -> None:
     far = Lifted(np.full((3, 3), 9.0), np.zeros(3, np.float32), np.ones(3, bool))
     add_views(other, graph, pose, np.array([5]), neighbour[None], far, node_at)
     np.testing.assert_array_equal(other[(0, 5)], neighbour)
+
+
+def test_a_box_unlike_the_moved_object_is_not_what_pickup_aims_at() -> None:
+    """A touching neighbour's box that went into the moved object's node, right at its position (so the 3D
+    check keeps it), is refused when it does not look like the object's walkthrough node; the object's own
+    box from a later frame is recorded, and a node without a reference keeps the first sighting."""
+    graph = StateGraph()
+    pose = AgentPose(0.0, 0.0, 0.0, 30.0)
+    graph.add_observation(pose, [5, 6], Phase.UNSHUFFLE)
+    can, cone = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    neighbour, own = np.array([10.0, 10.0, 40.0, 40.0]), np.array([50.0, 50.0, 80.0, 80.0])
+    references = {5: can}
+    views: dict = {}
+    add_views(views, graph, pose, np.array([5]), neighbour[None], features=cone[None], references=references)
+    assert (0, 5) not in views  # cosine 0 with the can
+    add_views(views, graph, pose, np.array([5]), own[None], features=can[None], references=references)
+    np.testing.assert_array_equal(views[(0, 5)], own)
+    # the threshold decides: a box at cosine 0.6 is kept at 0.5, refused at 0.7
+    like = np.array([[0.6, 0.8, 0.0]])
+    for threshold, kept in ((0.5, True), (0.7, False)):
+        some: dict = {}
+        add_views(some, graph, pose, np.array([5]), neighbour[None], features=like, references=references,
+                  min_similarity=threshold)  # fmt: skip
+        assert ((0, 5) in some) is kept
+    # Node 6 has no reference; features of another frame (another length) or dimension are ignored.
+    plain: dict = {}
+    add_views(plain, graph, pose, np.array([6]), neighbour[None], features=cone[None], references=references)
+    add_views(plain, graph, pose, np.array([5]), neighbour[None], features=np.stack([can, can]),
+              references=references)  # fmt: skip
+    add_views(plain, graph, pose, np.array([5]), neighbour[None], features=np.ones((1, 4)) / 2,
+              references=references)  # fmt: skip
+    np.testing.assert_array_equal(plain[(0, 6)], neighbour)
+    np.testing.assert_array_equal(plain[(0, 5)], neighbour)
