@@ -538,13 +538,14 @@ class EpisodeRunner:
         references = {p: {} for p in built}
         references[Phase.UNSHUFFLE] = pickup_references(pairs, w.phase_map.scene_graph)
         boxes: dict[Phase, ViewIndex] = {p: {} for p in built}
+        similarities: dict[tuple[int, int], float] = {}
         for p, b in built.items():
             nodes = pickup if p == Phase.UNSHUFFLE else place
             for obs, frame, assignment in zip(observations[p], frames[p], b.assignments, strict=True):
                 lifted = frame.grounding.get(setting.depth, (None, None))[0]
                 features = frame_object_features(frame, setting.colour_weight) if references[p] else None
                 add_views(boxes[p], fused, obs.pose, assignment, frame.boxes, lifted, nodes,
-                          features=features, references=references[p])  # fmt: skip
+                          features=features, references=references[p], similarities=similarities)  # fmt: skip
         # The agent starts where the unshuffle exploration left it, in the shuffled room.
         self.env.reset(episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)
@@ -553,6 +554,7 @@ class EpisodeRunner:
         execution = execute_plan(
             self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH],
             max(self.max_actions - explored, 0), pickup_positions=pickup, place_positions=place,
+            pickup_similarities=similarities,
         )  # fmt: skip
         end_poses = self.env.current_object_poses()
         metrics = episode_metrics(episode.poses(Phase.WALKTHROUGH), episode.poses(Phase.UNSHUFFLE), end_poses)

@@ -363,13 +363,15 @@ class SimRobot(Node):
             f"{len(pairs)} objects ({with_features} of {len(self.poses)} frames with box features)"
         )
         boxes: dict[Phase, ViewIndex] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
+        similarities: dict[tuple[int, int], float] = {}
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
             if det is not None and assignment is not None and len(det) == len(assignment):
                 nodes = pickup if phase == Phase.UNSHUFFLE else place
                 add_views(boxes[phase], fused, pose, assignment, det, self.lifted.get(stamp_ns), nodes,
                           features=self.object_features.get(stamp_ns),
-                          references=references if phase == Phase.UNSHUFFLE else None)  # fmt: skip
+                          references=references if phase == Phase.UNSHUFFLE else None,
+                          similarities=similarities)  # fmt: skip
         reachable = sum(o.reachable for o in self.plan.objects)
         self.get_logger().info(
             f"plan: {len(self.plan.objects)} objects ({reachable} reachable), {len(self.plan.actions)} "
@@ -379,7 +381,7 @@ class SimRobot(Node):
         self.env.set_agent_pose(self.last_pose)
         execution = execute_plan(
             self.env, fused, pairs, boxes[Phase.UNSHUFFLE], boxes[Phase.WALKTHROUGH], self.max_actions,
-            pickup_positions=pickup, place_positions=place,
+            pickup_positions=pickup, place_positions=place, pickup_similarities=similarities,
         )  # fmt: skip
         m = episode_metrics(
             self.episode.poses(Phase.WALKTHROUGH),

@@ -6,6 +6,7 @@ when an action fails; `add_views` records, per (fused state, global node), the b
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -17,7 +18,7 @@ from csr_ros.core.state_graph import StateGraph, floor_state_graph
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
 from csr_ros.sim.env import RearrangementEnv
 
-__all__ = ["ExecutionResult", "ViewIndex", "add_views", "execute_plan"]
+__all__ = ["ExecutionResult", "ViewIndex", "add_views", "execute_plan", "order_views"]
 
 
 @dataclass
@@ -57,6 +58,7 @@ def add_views(
     features: np.ndarray | None = None,
     references: dict[int, np.ndarray] | None = None,
     min_similarity: float = PICKUP_MIN_SIMILARITY,
+    similarities: dict[tuple[int, int], float] | None = None,
 ) -> None:
     """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
     from a state wins. These are Pickup's targets and what orders the states by view size.
@@ -70,7 +72,8 @@ def add_views(
     is, for a moved object its walkthrough node's), a referenced node's box less like its reference than
     min_similarity (cosine) is not recorded either: a node that took in a touching neighbour's boxes must not
     make Pickup lift the neighbour. Features of another length than the boxes, and references of another
-    dimension than the features, are ignored."""
+    dimension than the features, are ignored. `similarities`, when given, gets the cosine of each recorded
+    referenced box (the executor tries the views most like the object first)."""
     state = fused.find_state(pose)
     if lifted is not None and len(lifted.valid) != len(boxes):
         lifted = None
@@ -79,13 +82,37 @@ def add_views(
     for k, (node, box) in enumerate(zip(np.asarray(assignment).tolist(), boxes, strict=True)):
         where = None if node_positions is None else node_positions.get(node)
         reference = None if references is None or features is None else references.get(node)
+        cosine = None
         if reference is not None and np.shape(reference) == features[k].shape:
-            if float(np.dot(features[k], reference)) < min_similarity:
+            cosine = float(np.dot(features[k], reference))
+            if not cosine >= min_similarity:  # NaN too
                 continue
         if lifted is not None and where is not None and lifted.valid[k]:
             if float(np.linalg.norm(lifted.positions[k] - np.asarray(where, np.float64))) > tolerance_m:
                 continue
-        views.setdefault((state, node), box)
+        if (state, node) not in views:
+            views[(state, node)] = box
+            if cosine is not None and similarities is not None:
+                similarities[(state, node)] = cosine
+
+
+def order_views(
+    states: Sequence[int],
+    node: int,
+    near: set[int],
+    boxes: ViewIndex,
+    similarities: dict[tuple[int, int], float] | None = None,
+) -> list[int]:
+    """The order in which the executor tries the states that saw `node`: those in `near` (within reach)
+    first; then, with similarities, the views whose box looks most like the object; then the larger boxes;
+    a state with no recorded box last."""
+
+    def area(s: int) -> float:
+        b = boxes.get((s, node))
+        return 0.0 if b is None else float((b[2] - b[0]) * (b[3] - b[1]))
+
+    similar = similarities or {}
+    return sorted(states, key=lambda s: (s not in near, -similar.get((s, node), -math.inf), -area(s)))
 
 
 def execute_plan(
@@ -101,6 +128,7 @@ def execute_plan(
     place_positions: dict[int, np.ndarray] | None = None,
     place_by_view: bool = True,
     floor_paths: bool = True,
+    pickup_similarities: dict[tuple[int, int], float] | None = None,
 ) -> ExecutionResult:
     """Run the rearrangement plan closed loop in `env`, from the agent's current pose.
 
@@ -117,6 +145,9 @@ def execute_plan(
     Place that does not snap drops the object where the agent looks. With floor_paths, the agent walks the
     shortest paths over the floor it has stood on (floor_state_graph: every pose there, not only the ones
     the trajectories took) and those poses are Place viewpoints too; without, it retraces the trajectories.
+    pickup_similarities[(fused state, unshuffle node)] (`add_views`): among the states within reach, those
+    whose box looks most like the object come first, then the larger (a box that also covers a neighbour is
+    the larger, and Pickup lifts whichever covers more of it).
     """
     result = ExecutionResult()
     if floor_paths:
@@ -126,17 +157,15 @@ def execute_plan(
         except ValueError:
             pass  # a graph too large to complete (a hostile one): along the trajectories
     place_boxes = place_boxes or {}
+    similarities = pickup_similarities or {}
     pickup_positions = pickup_positions or {}
     place_positions = place_positions or {}
 
     def by_view_size(node: int, phase: Phase, boxes: dict[tuple[int, int], np.ndarray]) -> list[int]:
-        def area(s: int) -> float:
-            b = boxes.get((s, node))
-            return 0.0 if b is None else float((b[2] - b[0]) * (b[3] - b[1]))
-
         positions = pickup_positions if phase == Phase.UNSHUFFLE else place_positions
-        near = set(states_within_reach(fused, fused.states_seeing(node, phase), positions.get(node), 1.5))
-        return sorted(fused.states_seeing(node, phase), key=lambda s: (s not in near, -area(s)))
+        seeing = fused.states_seeing(node, phase)
+        near = set(states_within_reach(fused, seeing, positions.get(node), 1.5))
+        return order_views(seeing, node, near, boxes, similarities if phase == Phase.UNSHUFFLE else None)
 
     def place_goals(node: int) -> list[list[int]]:
         """The goal sets tried in turn for a Place: every state that views the place (go_to takes the

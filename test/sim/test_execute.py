@@ -13,7 +13,7 @@ from csr_ros.core.state_graph import StateGraph, floor_state_graph, fuse_state_g
 from csr_ros.core.types import AgentPose, Phase
 from csr_ros.sim.env import INTERACTION_DISTANCE, RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode, pose_changed
-from csr_ros.sim.execute import add_views, execute_plan
+from csr_ros.sim.execute import add_views, execute_plan, order_views
 from csr_ros.sim.trajectories import PoseGraph, _key, _path_to, coverage_trajectory
 from test.sim.test_sim_env import _find_view
 
@@ -193,3 +193,25 @@ def test_a_box_unlike_the_moved_object_is_not_what_pickup_aims_at() -> None:
               references=references)  # fmt: skip
     np.testing.assert_array_equal(plain[(0, 6)], neighbour)
     np.testing.assert_array_equal(plain[(0, 5)], neighbour)
+
+
+def test_the_views_most_like_the_object_are_tried_first_then_the_larger() -> None:
+    """A detector box that covers the object and a neighbour is the larger and the less alike: Pickup lifts
+    whichever covers more of it, so the executor tries the cleaner view first. Within reach comes first."""
+    small, large = np.array([0.0, 0.0, 10.0, 10.0]), np.array([0.0, 0.0, 30.0, 20.0])
+    boxes = {(1, 5): large, (2, 5): small, (3, 5): small, (4, 5): large}
+    near = {1, 2, 4}
+    assert order_views([1, 2, 3, 4, 6], 5, near, boxes) == [1, 4, 2, 3, 6]  # by size: state 6 has no box
+    similar = {(1, 5): 0.71, (2, 5): 0.79, (3, 5): 0.95}
+    assert order_views([1, 2, 3, 4, 6], 5, near, boxes, similar) == [2, 1, 4, 3, 6]
+    assert order_views([1, 2, 3, 4, 6], 5, set(), boxes, similar) == [3, 2, 1, 4, 6]
+    # add_views records the cosine of each referenced box it keeps, and no other
+    graph = StateGraph()
+    pose = AgentPose(0.0, 0.0, 0.0, 30.0)
+    graph.add_observation(pose, [5, 6], Phase.UNSHUFFLE)
+    views: dict = {}
+    cosines: dict = {}
+    features, references = np.array([[0.6, 0.8, 0.0], [0.0, 0.0, 1.0]]), {5: np.array([1.0, 0.0, 0.0])}
+    add_views(views, graph, pose, np.array([5, 6]), np.stack([small, large]), features=features,
+              references=references, similarities=cosines)  # fmt: skip
+    assert set(views) == {(0, 5), (0, 6)} and cosines == {(0, 5): pytest.approx(0.6)}
