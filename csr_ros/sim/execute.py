@@ -42,7 +42,8 @@ ViewIndex = dict[tuple[int, int], np.ndarray]  # (fused state, global node) -> t
 # A box farther than this from its node's 3D position is another object's, gone into the node in one frame.
 VIEW_BOX_TOLERANCE_M = 0.15
 # A moved object's Pickup target must look at least this much like the object (object-feature cosine with its
-# walkthrough node; one object 0.8-1, two different ones 0.45 +- 0.2 with the colour signature).
+# walkthrough node): box by box the same object scores 0.55-0.95 across the phases (val traces), a touching
+# neighbour 0.42 in the case that asked for it (docs/results.md, stop 40).
 PICKUP_MIN_SIMILARITY = 0.5
 
 
