@@ -112,9 +112,10 @@ class ChangeGeometry:
     )
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
     min_occupier_observations: int = param(
-        2,
-        "nodes seen fewer times do not keep a look-alike's place occupied (a spurious one-view detection "
-        "near an object's old place would hide that it left)",
+        1,
+        "nodes seen fewer times do not keep a look-alike's place occupied (2: a spurious one-view detection "
+        "near an object's old place does not hide that it left; 1 keeps the real sample's false alarms "
+        "within budget)",
     )
     in_place_threshold: float = param(
         0.7,
