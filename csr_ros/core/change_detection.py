@@ -22,8 +22,9 @@ Two rules decide what moved:
      way; an object still there reads at its surface, whatever the detector and encoder made of it) and no
      movable unshuffle object like it
      (object cosine above occupied_threshold) stands within its gate, unless at least gone_clear_fraction of
-     those views saw the place free (a place seen empty again and again is empty, whatever stands beside
-     it); an occluded or unvisited place is no evidence. Unmatched unshuffle objects "appeared" by the same
+     those views saw the place free (a place its views saw free that often is empty, whatever look-alike
+     stands within the gate; with one view, that view decides); an occluded or unvisited place is no
+     evidence. Unmatched unshuffle objects "appeared" by the same
      test against the walkthrough views (appeared_clear_fraction);
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
@@ -141,8 +142,8 @@ class ChangeGeometry:
     gone_clear_fraction: float = param(
         0.85,
         "a look-alike beside a walkthrough object's place does not keep it occupied once at least this "
-        "fraction of the unshuffle views that saw the place saw it free (seen empty again and again: empty, "
-        "whoever stands beside it; inf: it always does)",
+        "fraction of the unshuffle views that saw the place saw it free (that often seen free: empty, "
+        "whatever stands within the gate; inf: it always does)",
     )
     appeared_clear_fraction: float = param(
         math.inf,

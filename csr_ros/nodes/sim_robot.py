@@ -156,7 +156,8 @@ class SimRobot(Node):
         self.lifted: dict[int, Lifted | None] = {}  # stamp -> those boxes' 3D grounding
         self.updates: dict[int, np.ndarray] = {}  # stamp -> global node of each box
         self.object_features: dict[int, np.ndarray] = {}  # stamp -> each box's object feature
-        self.walkthrough_graph: SceneGraphMsg | None = None  # the latest of this run (converted when used)
+        self.walkthrough_graph: Any = None  # the latest valid walkthrough SceneGraph of this run
+        self.rejected_scene_graphs = 0
         self.run_start_ns = 2**63  # nothing is accepted before this run has started
         self.fused: StateGraphMsg | None = None
         self.fused_graph: Any = None  # self.fused, validated
@@ -188,19 +189,32 @@ class SimRobot(Node):
             return
         n, dim = len(msg.detections.detections), int(msg.object_feature_dim)
         try:
-            values = read_float_array(msg.object_features, "object_features")
+            values = read_float_array(msg.object_features, "object_features").astype(np.float64)
         except ValueError:
-            return  # NaN features: no appearance check for this frame's boxes
-        if dim >= 1 and values.size == n * dim:
-            self.object_features[stamp] = values.reshape(n, dim)
+            return  # not a float array: no appearance check for this frame's boxes
+        if n < 1 or dim < 1 or values.size != n * dim or not np.isfinite(values).all():
+            return  # inconsistent sizes or NaN: the same
+        rows = values.reshape(n, dim)
+        norms = np.linalg.norm(rows, axis=1, keepdims=True)
+        if (
+            norms > 0
+        ).all():  # unit rows, as the encoder publishes them (a crafted scale must not sort first)
+            self.object_features[stamp] = rows / norms
 
     def on_scene_graph(self, msg: SceneGraphMsg) -> None:
         if (
-            msg.episode_id == self.episode_id
-            and msg.phase == AgentStep.PHASE_WALKTHROUGH
-            and stamp_to_ns(msg.header.stamp) >= self.run_start_ns
+            msg.episode_id != self.episode_id
+            or msg.phase != AgentStep.PHASE_WALKTHROUGH
+            or stamp_to_ns(msg.header.stamp) < self.run_start_ns
         ):
-            self.walkthrough_graph = msg
+            return
+        try:
+            self.walkthrough_graph = scene_graph_from_msg(msg)  # the latest valid one of this run
+        except ValueError as exc:
+            self.rejected_scene_graphs += 1
+            self.get_logger().warning(
+                f"refusing a walkthrough scene graph ({self.rejected_scene_graphs} so far): {exc}"
+            )
 
     def on_update(self, msg: GraphUpdate) -> None:
         if msg.episode_id == self.episode_id:
@@ -314,19 +328,6 @@ class SimRobot(Node):
         assert self.window is not None
         return spin_until_window(self, self.window, room, "csr/graph_updates")
 
-    def walkthrough_scene_graph(self) -> Any:
-        """This run's latest walkthrough scene graph, or None (none came, or a broken one: logged)."""
-        if self.walkthrough_graph is None:
-            self.get_logger().warning(
-                "no walkthrough scene graph: Pickup targets are not checked by appearance"
-            )
-            return None
-        try:
-            return scene_graph_from_msg(self.walkthrough_graph)
-        except ValueError as exc:
-            self.get_logger().warning(f"refusing the walkthrough scene graph ({exc}): no appearance check")
-            return None
-
     def run(self) -> None:
         from csr_ros.pipeline import pickup_references
         from csr_ros.sim.execute import ViewIndex, add_views, execute_plan
@@ -356,7 +357,11 @@ class SimRobot(Node):
         # Every planned object: the executor replans from the agent's pose, so one the plan could not reach
         # from its start may still be reachable from where the agent is.
         pairs = [(o.walkthrough_node_id, o.unshuffle_node_id) for o in self.plan.objects]
-        references = pickup_references(pairs, self.walkthrough_scene_graph())
+        if self.walkthrough_graph is None:
+            self.get_logger().warning(
+                "no walkthrough scene graph: Pickup targets are not checked by appearance"
+            )
+        references = pickup_references(pairs, self.walkthrough_graph)
         with_features = sum(stamp in self.object_features for stamp in self.poses)
         self.get_logger().info(
             f"Pickup targets checked against the walkthrough appearance of {len(references)} of "

@@ -104,16 +104,19 @@ def order_views(
     boxes: ViewIndex,
     similarities: dict[tuple[int, int], float] | None = None,
 ) -> list[int]:
-    """The order in which the executor tries the states that saw `node`: those in `near` (within reach)
-    first; then, with similarities, the views whose box looks most like the object; then the larger boxes;
-    a state with no recorded box last."""
+    """The order in which the executor tries the states that saw `node`: the states with a recorded box (a
+    Pickup target) first, those in `near` (within reach) first among them; then, with similarities, the
+    views whose box looks most like the object; then the larger boxes."""
 
     def area(s: int) -> float:
         b = boxes.get((s, node))
         return 0.0 if b is None else float((b[2] - b[0]) * (b[3] - b[1]))
 
     similar = similarities or {}
-    return sorted(states, key=lambda s: (s not in near, -similar.get((s, node), -math.inf), -area(s)))
+    return sorted(
+        states,
+        key=lambda s: ((s, node) not in boxes, s not in near, -similar.get((s, node), -math.inf), -area(s)),
+    )
 
 
 def execute_plan(

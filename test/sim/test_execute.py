@@ -189,10 +189,12 @@ def test_a_box_unlike_the_moved_object_is_not_what_pickup_aims_at() -> None:
     add_views(plain, graph, pose, np.array([6]), neighbour[None], features=cone[None], references=references)
     add_views(plain, graph, pose, np.array([5]), neighbour[None], features=np.stack([can, can]),
               references=references)  # fmt: skip
-    add_views(plain, graph, pose, np.array([5]), neighbour[None], features=np.ones((1, 4)) / 2,
-              references=references)  # fmt: skip
     np.testing.assert_array_equal(plain[(0, 6)], neighbour)
     np.testing.assert_array_equal(plain[(0, 5)], neighbour)
+    other_dim: dict = {}
+    add_views(other_dim, graph, pose, np.array([5]), neighbour[None], features=np.ones((1, 4)) / 2,
+              references=references)  # fmt: skip
+    np.testing.assert_array_equal(other_dim[(0, 5)], neighbour)
 
 
 def test_the_views_most_like_the_object_are_tried_first_then_the_larger() -> None:
@@ -205,6 +207,8 @@ def test_the_views_most_like_the_object_are_tried_first_then_the_larger() -> Non
     similar = {(1, 5): 0.71, (2, 5): 0.79, (3, 5): 0.95}
     assert order_views([1, 2, 3, 4, 6], 5, near, boxes, similar) == [2, 1, 4, 3, 6]
     assert order_views([1, 2, 3, 4, 6], 5, set(), boxes, similar) == [3, 2, 1, 4, 6]
+    # a state within reach whose box was refused (no Pickup target) comes after a farther one with a box
+    assert order_views([6, 3], 5, {6}, boxes, similar) == [3, 6]
     # add_views records the cosine of each referenced box it keeps, and no other
     graph = StateGraph()
     pose = AgentPose(0.0, 0.0, 0.0, 30.0)
