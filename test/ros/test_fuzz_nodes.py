@@ -230,11 +230,18 @@ def test_fuzz_bag_player(ros_env: dict[str, str], tmp_path: Path) -> None:
 
 
 def test_fuzz_sim_robot(ros_env: dict[str, str], tmp_path: Path) -> None:
-    """sim_robot's subscriptions (detections, graph updates, the fused state graph, the plan) get drawn
-    messages while it explores, half of them of its own episode and stamped after its unshuffle's start
-    (what it takes). It finishes exploring, then waits for a valid plan and fused state graph, or executes
-    the (drawn) plan it got and exits 0."""
-    from csr_msgs.msg import DetectionArray, GraphUpdate, RearrangementPlan, StateGraph
+    """sim_robot's subscriptions (detections, local graphs, graph updates, the walkthrough scene graph, the
+    fused state graph, the plan) get drawn messages while it explores, half of them of its own episode and
+    stamped after its unshuffle's start (what it takes). It finishes exploring, then waits for a valid plan
+    and fused state graph, or executes the (drawn) plan it got and exits 0."""
+    from csr_msgs.msg import (
+        DetectionArray,
+        GraphUpdate,
+        LocalGraph,
+        RearrangementPlan,
+        SceneGraph,
+        StateGraph,
+    )
 
     from csr_ros.nodes.common import SNAPSHOT_QOS
     from csr_ros.sim.record import episode_id_of
@@ -249,14 +256,17 @@ def test_fuzz_sim_robot(ros_env: dict[str, str], tmp_path: Path) -> None:
                 msg.episode_id = ours
                 if kind is StateGraph:
                     msg.phase = StateGraph.PHASE_FUSED
+                if kind is SceneGraph:
+                    msg.phase = 0  # the walkthrough's, which sim_robot takes for the Pickup check
                 msg.header.stamp.sec = 2**31 - 1  # after the unshuffle's start: taken, when valid
             return msg
 
         return st.tuples(message(kind), st.booleans()).map(own)
 
-    publish = [(DetectionArray, "csr/detections"), (GraphUpdate, "csr/graph_updates"),
+    publish = [(DetectionArray, "csr/detections"), (LocalGraph, "csr/local_graph"),
+               (GraphUpdate, "csr/graph_updates"), (SceneGraph, "csr/scene_graph"),
                (StateGraph, "csr/state_graph"), (RearrangementPlan, "csr/plan")]  # fmt: skip
-    qos = [RELIABLE, RELIABLE, SNAPSHOT_QOS, SNAPSHOT_QOS]
+    qos = [RELIABLE, RELIABLE, RELIABLE, SNAPSHOT_QOS, SNAPSHOT_QOS, SNAPSHOT_QOS]
     params = [f"room_seed:={seed}", "steps:=20", "rate_hz:=10.0", "image_subscribers:=0",
               "step_subscribers:=0", "settle_s:=0.0", "plan_timeout_s:=600.0"]  # fmt: skip
     with processes(ros_env, tmp_path) as start, ros_peer(ros_env) as peer:
