@@ -192,7 +192,7 @@ class SimRobot(Node):
             values = read_float_array(msg.object_features, "object_features").astype(np.float64)
         except ValueError:
             return  # not a float array: no appearance check for this frame's boxes
-        if n < 1 or dim < 1 or values.size != n * dim or not np.isfinite(values).all():
+        if dim < 1 or values.size != n * dim or not np.isfinite(values).all():
             return  # inconsistent sizes or NaN: the same
         rows = values.reshape(n, dim)
         norms = np.linalg.norm(rows, axis=1, keepdims=True)
