@@ -23,7 +23,7 @@ from csr_ros.config import load_node_params
 from csr_ros.core.change_detection import ChangeConfig, ChangeReport, detect_changes
 from csr_ros.core.detections import DetectionConfig, select_detections
 from csr_ros.core.geometry import CameraView, Intrinsics, Lifted, ground_frame
-from csr_ros.core.local_graph import LocalGraph
+from csr_ros.core.local_graph import LocalGraph, normalize_rows
 from csr_ros.core.params import make_config
 from csr_ros.core.phase_map import MapConfig, PhaseMap
 from csr_ros.core.planner import RearrangementPlan, plan_rearrangement
@@ -132,12 +132,11 @@ def pickup_references(
     features = walkthrough.object_features
     out = {}
     for w, u in moved:
-        if not 0 <= w < len(features):
-            continue
-        f = features[w].astype(np.float64)
-        norm = float(np.linalg.norm(f))
-        if np.isfinite(norm) and norm > 0:
-            out[int(u)] = f / norm
+        if 0 <= w < len(features):
+            try:
+                out[int(u)] = normalize_rows(features[w][None], "walkthrough object feature")[0]
+            except ValueError:
+                pass  # NaN or zero: no reference, no check
     return out
 
 

@@ -40,6 +40,7 @@ from std_msgs.msg import Header
 from csr_ros.bag import encoding
 from csr_ros.bag.episode_bag import camera_matrix
 from csr_ros.core.geometry import ROOM_FRAME_ID, Lifted
+from csr_ros.core.local_graph import normalize_rows
 from csr_ros.core.types import Phase
 from csr_ros.nodes.common import (
     RELIABLE_QOS,
@@ -189,17 +190,12 @@ class SimRobot(Node):
             return
         n, dim = len(msg.detections.detections), int(msg.object_feature_dim)
         try:
-            values = read_float_array(msg.object_features, "object_features").astype(np.float64)
+            values = read_float_array(msg.object_features, "object_features")
+            if dim >= 1 and values.size == n * dim:
+                # unit rows, as the encoder publishes them: a crafted scale must not sort a box first
+                self.object_features[stamp] = normalize_rows(values.reshape(n, dim), "object_features")
         except ValueError:
-            return  # not a float array: no appearance check for this frame's boxes
-        if dim < 1 or values.size != n * dim or not np.isfinite(values).all():
-            return  # inconsistent sizes or NaN: the same
-        rows = values.reshape(n, dim)
-        norms = np.linalg.norm(rows, axis=1, keepdims=True)
-        if (
-            norms > 0
-        ).all():  # unit rows, as the encoder publishes them (a crafted scale must not sort first)
-            self.object_features[stamp] = rows / norms
+            pass  # not a float array, NaN or a zero row: no appearance check for this frame's boxes
 
     def on_scene_graph(self, msg: SceneGraphMsg) -> None:
         if (

@@ -161,7 +161,6 @@ def execute_plan(
         except ValueError:
             pass  # a graph too large to complete (a hostile one): along the trajectories
     place_boxes = place_boxes or {}
-    similarities = pickup_similarities or {}
     pickup_positions = pickup_positions or {}
     place_positions = place_positions or {}
 
@@ -169,7 +168,9 @@ def execute_plan(
         positions = pickup_positions if phase == Phase.UNSHUFFLE else place_positions
         seeing = fused.states_seeing(node, phase)
         near = set(states_within_reach(fused, seeing, positions.get(node), 1.5))
-        return order_views(seeing, node, near, boxes, similarities if phase == Phase.UNSHUFFLE else None)
+        return order_views(
+            seeing, node, near, boxes, pickup_similarities if phase == Phase.UNSHUFFLE else None
+        )
 
     def place_goals(node: int) -> list[list[int]]:
         """The goal sets tried in turn for a Place: every state that views the place (go_to takes the
