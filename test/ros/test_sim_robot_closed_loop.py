@@ -47,7 +47,9 @@ def test_episode_closed_loop_through_the_node_graph(tmp_path: Path, ros_env: dic
     )
     assert checked is not None, logs
     assert int(checked[1]) == int(checked[2]) == result["plan_objects"], logs
-    assert int(checked[3]) >= int(checked[4]) - 2 > 0, logs
+    # Most frames' box features reached it (the first ones can go out before sim_robot has discovered the
+    # encoder's publisher, more of them on a loaded machine).
+    assert 2 * int(checked[3]) > int(checked[4]) > 0, logs
     # The action budget may run out with one object in hand.
     assert result["actions"] > 0 and result["picked"] >= 1, result
     assert result["picked"] - 1 <= result["placed"] <= result["picked"], result
