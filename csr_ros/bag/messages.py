@@ -155,6 +155,7 @@ def agent_step_msg(
         y=float(obs.pose.y),
         yaw_deg=float(obs.pose.yaw_deg),
         horizon_deg=float(obs.pose.horizon_deg),
+        crouching=bool(obs.pose.crouching),
     )
     return t[AGENT_STEP_TYPE](
         header=header_msg(t, stamp_ns, ""),

@@ -366,6 +366,20 @@ def _stamp_ns(header: Any) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
+def _check_definitions(bag: Bag, topics: Collection[str]) -> None:
+    """BagError when a csr_msgs topic was recorded with another definition of its type than this csr_ros
+    has (its bytes would decode into the wrong fields): e.g. an AgentStep from before AgentPose.crouching."""
+    store = csr_typestore()
+    for topic in topics:
+        msgtype, recorded = bag.topics[topic], bag.type_hashes.get(topic)
+        if recorded and msgtype.startswith("csr_msgs/") and msgtype in store.fielddefs:
+            if recorded != store.hash_rihs01(msgtype):
+                raise BagError(
+                    f"bag {bag.path}: {topic} was recorded with another definition of {msgtype} (an older "
+                    f"csr_ros?); re-record the bag with this one"
+                )
+
+
 def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
     """Decode a recorded phase into per-step records, grouped by header stamp, in stamp order."""
     path = Path(path)
@@ -383,6 +397,7 @@ def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
         wanted = [AGENT_STEP_TOPIC, image_topic]
         optional = (GT_DETECTIONS_TOPIC, CAMERA_INFO_TOPIC, depth_topic, CAMERA_POSE_TOPIC)
         wanted += [t for t in optional if t is not None and t in bag.topics]
+        _check_definitions(bag, wanted)
         by_stamp: dict[int, dict[str, Any]] = {}
         camera_k: np.ndarray | None = None
         for message in bag.messages(wanted):
@@ -436,6 +451,7 @@ def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
                     float(step_msg.pose.y),
                     float(step_msg.pose.yaw_deg),
                     float(step_msg.pose.horizon_deg),
+                    bool(step_msg.pose.crouching),
                 ),
                 end_of_phase=bool(step_msg.end_of_phase),
                 rgb=rgb,

@@ -26,6 +26,7 @@ from csr_ros.core.types import (
     HORIZONS_DEG,
     INVERSE_ACTIONS,
     NAVIGATION_ACTIONS,
+    STANCES,
     YAWS_DEG,
     AgentPose,
     Phase,
@@ -70,13 +71,15 @@ def poses_equal(
     position_tolerance_m: float = DEFAULT_POSITION_TOLERANCE_M,
     rotation_tolerance_deg: float = DEFAULT_ROTATION_TOLERANCE_DEG,
 ) -> bool:
-    """True when a and b are the same state: (x, y) within the position tolerance and yaw and horizon each
-    within the rotation tolerance (inclusive).
+    """True when a and b are the same state: the same stance, (x, y) within the position tolerance and yaw
+    and horizon each within the rotation tolerance (inclusive).
 
     Yaw is compared modulo 360; horizon (pitch) is not wrapped. Each angle is checked against its own bound:
     the official CSR code folded horizon into the rotation check incorrectly, which merged poses that only
     differ in camera pitch.
     """
+    if a.crouching != b.crouching:
+        return False
     if math.hypot(a.x - b.x, a.y - b.y) > position_tolerance_m + _SLACK:
         return False
     if _yaw_difference_deg(a.yaw_deg, b.yaw_deg) > rotation_tolerance_deg + _SLACK:
@@ -486,8 +489,11 @@ def fuse_state_graphs(
     return fused
 
 
-def _grid_key(pose: AgentPose, position_tolerance_m: float) -> tuple[int, int, int, int] | None:
-    """(i, j, yaw, horizon) of a pose on the grid world, or None when it is off the grid."""
+GridKey = tuple[int, int, int, int, bool]  # grid i, grid j, yaw (deg), horizon (deg), crouching
+
+
+def _grid_key(pose: AgentPose, position_tolerance_m: float) -> GridKey | None:
+    """(i, j, yaw, horizon, crouching) of a pose on the grid world, or None when it is off the grid."""
     i, j = round(pose.x / GRID_STEP_M), round(pose.y / GRID_STEP_M)
     yaw, horizon = int(round(pose.yaw_deg)) % 360, int(round(pose.horizon_deg))
     on_grid = (
@@ -495,7 +501,7 @@ def _grid_key(pose: AgentPose, position_tolerance_m: float) -> tuple[int, int, i
         and yaw in YAWS_DEG
         and horizon in HORIZONS_DEG
     )
-    return (i, j, yaw, horizon) if on_grid else None
+    return (i, j, yaw, horizon, pose.crouching) if on_grid else None
 
 
 FLOOR_MAX_STATES = 50_000  # 3,125 grid positions: about 195 m2 of floor at 0.25 m
@@ -507,42 +513,44 @@ def floor_state_graph(graph: StateGraph, max_states: int = FLOOR_MAX_STATES) -> 
     A trajectory's state graph only knows the actions it took, so BFS follows the trajectory: 104 actions to
     an object 20 steps away on a val room. Every grid position the agent stood on is free floor, and on the
     grid world a move fails only into occupied floor, so the copy gets every pose there (each yaw and
-    horizon; new states, with nothing seen, after the existing ones, whose ids stay) and the inferred
-    transitions between them that grid_action_pose gives. Observed transitions stay as they were. States off
-    the grid (a real camera's) get nothing. ValueError when the copy would hold more than max_states states
-    (a hostile graph: each position becomes 16 states).
+    horizon and stance; new states, with nothing seen, after the existing ones, whose ids stay) and the
+    inferred transitions between them that grid_action_pose gives. Observed transitions stay as they were.
+    States off the grid (a real camera's) get nothing. ValueError when the copy would hold more than
+    max_states states (a hostile graph: each position becomes 32 states).
     """
-    existing: dict[tuple[int, int, int, int], int] = {}
+    existing: dict[GridKey, int] = {}
     for s in graph.states:
         key = _grid_key(s.pose, graph.position_tolerance_m)
         if key is not None:
             existing.setdefault(key, s.id)
     cells = sorted({key[:2] for key in existing})
-    total = graph.num_states - len(existing) + len(cells) * len(YAWS_DEG) * len(HORIZONS_DEG)
+    total = graph.num_states - len(existing) + len(cells) * len(YAWS_DEG) * len(HORIZONS_DEG) * len(STANCES)
     if total > max_states:
         raise ValueError(f"the floor graph would have {total} states, more than max_states={max_states}")
     floor = StateGraph.from_arrays(*graph.to_arrays())
-    ids: dict[tuple[int, int, int, int], int] = {}
+    ids: dict[GridKey, int] = {}
     for i, j in cells:
+        for crouching in STANCES:
+            for yaw in YAWS_DEG:
+                for horizon in HORIZONS_DEG:
+                    key = (i, j, yaw, horizon, crouching)
+                    pose = AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, float(yaw), float(horizon), crouching)
+                    ids[key] = existing[key] if key in existing else floor._new_state(pose)
+    # An action's effect does not depend on where on the grid it is taken: take it once per orientation.
+    effects: dict[tuple[int, int, bool], list[tuple[str, GridKey]]] = {}
+    for crouching in STANCES:
         for yaw in YAWS_DEG:
             for horizon in HORIZONS_DEG:
-                key = (i, j, yaw, horizon)
-                pose = AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, float(yaw), float(horizon))
-                ids[key] = existing[key] if key in existing else floor._new_state(pose)
-    # An action's effect does not depend on where on the grid it is taken: take it once per (yaw, horizon).
-    effects: dict[tuple[int, int], list[tuple[str, tuple[int, int, int, int]]]] = {}
-    for yaw in YAWS_DEG:
-        for horizon in HORIZONS_DEG:
-            here = AgentPose(0.0, 0.0, float(yaw), float(horizon))
-            effects[(yaw, horizon)] = [
-                (action, key)
-                for action in NAVIGATION_ACTIONS
-                if (nxt := grid_action_pose(here, action)) is not None
-                and (key := _grid_key(nxt, graph.position_tolerance_m)) is not None
-            ]
-    for (i, j, yaw, horizon), sid in ids.items():
-        for action, (di, dj, yaw_to, horizon_to) in effects[(yaw, horizon)]:
-            target = ids.get((i + di, j + dj, yaw_to, horizon_to))
+                here = AgentPose(0.0, 0.0, float(yaw), float(horizon), crouching)
+                effects[(yaw, horizon, crouching)] = [
+                    (action, key)
+                    for action in NAVIGATION_ACTIONS
+                    if (nxt := grid_action_pose(here, action)) is not None
+                    and (key := _grid_key(nxt, graph.position_tolerance_m)) is not None
+                ]
+    for (i, j, yaw, horizon, crouching), sid in ids.items():
+        for action, (di, dj, yaw_to, horizon_to, crouch_to) in effects[(yaw, horizon, crouching)]:
+            target = ids.get((i + di, j + dj, yaw_to, horizon_to, crouch_to))
             if target is not None:
                 floor._put_transition(sid, action, target, inferred=True)
     return floor

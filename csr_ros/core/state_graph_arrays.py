@@ -1,10 +1,12 @@
 """The state graph's array form (`StateGraph.to_arrays` / `StateGraph.from_arrays`) and its validation.
 
-Arrays: poses (n, 4) float64 [x, y, yaw, horizon]; state_phase_mask (n,) uint8, bit p set when the state
+Arrays: poses (n, 5) float64 [x, y, yaw, horizon, crouching 0/1] (version 1, before Crouch / Stand: (n, 4),
+all standing); state_phase_mask (n,) uint8, bit p set when the state
 holds a visible set for phase p (possibly empty); per phase (name in lower case) visible_offsets_<phase>
 (n + 1,) int64 and visible_ids_<phase> int64, sorted within each state (CSR layout); transitions (k, 3)
-int64 [source, target, index into ACTIONS]; transition_inferred (k,) uint8. Transitions are in
-StateGraph.transitions() order. The metadata holds the tolerances, start state, conflicts and counts.
+int64 [source, target, index into the metadata's "actions" list, ACTIONS when it has none];
+transition_inferred (k,) uint8. Transitions are in StateGraph.transitions() order. The metadata holds the
+tolerances, start state, conflicts, counts and the action vocabulary (version 1's lacked Crouch and Stand).
 """
 
 from __future__ import annotations
@@ -23,7 +25,11 @@ if TYPE_CHECKING:
 __all__ = ["ACTION_INDEX", "LoadedStates", "read_header", "read_states", "state_graph_to_arrays"]
 
 _FORMAT = "csr_ros.state_graph"
-_VERSION = 1
+_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
+_POSE_COLUMNS = {1: 4, 2: 5}
+# Version 1's vocabulary: the navigation actions before Crouch and Stand, then Pickup and Place.
+_VERSION_1_ACTIONS = [a for a in ACTIONS if a not in ("Crouch", "Stand")]
 ACTION_INDEX: dict[str, int] = {a: i for i, a in enumerate(ACTIONS)}
 
 
@@ -31,11 +37,11 @@ def state_graph_to_arrays(graph: StateGraph) -> tuple[dict[str, Any], dict[str, 
     """(JSON-able metadata, numeric arrays) of a state graph, in the layout of the module docstring."""
     states = graph.states
     n = len(states)
-    poses = np.empty((n, 4), dtype=np.float64)
+    poses = np.empty((n, 5), dtype=np.float64)
     mask = np.zeros(n, dtype=np.uint8)
     for s in states:
         p = s.pose
-        poses[s.id] = (p.x, p.y, p.yaw_deg, p.horizon_deg)
+        poses[s.id] = (p.x, p.y, p.yaw_deg, p.horizon_deg, float(p.crouching))
         for phase in s.visible:
             mask[s.id] |= 1 << int(phase)
     arrays: dict[str, np.ndarray] = {"poses": poses, "state_phase_mask": mask}
@@ -85,10 +91,21 @@ def read_header(meta: Mapping[str, Any]) -> None:
             raise ValueError(f"state graph metadata is missing {key!r}")
     if meta.get("format", _FORMAT) != _FORMAT:
         raise ValueError(f"not a state graph: format is {meta.get('format')!r}, expected {_FORMAT!r}")
-    if meta.get("version", _VERSION) != _VERSION:
-        raise ValueError(f"unsupported state graph version {meta.get('version')!r} (expected {_VERSION})")
-    if "actions" in meta and list(meta["actions"]) != list(ACTIONS):
-        raise ValueError(f"state graph action vocabulary {meta['actions']!r} differs from {list(ACTIONS)}")
+    if meta.get("version", _VERSION) not in _READABLE_VERSIONS:
+        raise ValueError(
+            f"unsupported state graph version {meta.get('version')!r} (expected one of {_READABLE_VERSIONS})"
+        )
+    _vocabulary(meta)
+
+
+def _vocabulary(meta: Mapping[str, Any]) -> list[str]:
+    """The action names the transitions' indices refer to; ValueError for one this code does not know."""
+    version = meta.get("version", _VERSION)
+    default = list(ACTIONS) if version == _VERSION else _VERSION_1_ACTIONS
+    names = meta.get("actions", default)
+    if not isinstance(names, (list, tuple)) or list(names) not in (list(ACTIONS), _VERSION_1_ACTIONS):
+        raise ValueError(f"state graph action vocabulary {names!r} differs from {list(ACTIONS)}")
+    return list(names)
 
 
 @dataclass
@@ -108,11 +125,14 @@ def read_states(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> Lo
     n = _meta_int(meta, "num_states")
     conflicts = _meta_int(meta, "conflicts")
 
+    columns = _POSE_COLUMNS[meta.get("version", _VERSION)]
     poses = _get_array(arrays, "poses", "f")
-    if poses.shape != (n, 4):
-        raise ValueError(f"poses must have shape ({n}, 4), got {poses.shape}")
+    if poses.shape != (n, columns):
+        raise ValueError(f"poses must have shape ({n}, {columns}), got {poses.shape}")
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses contain NaN or infinite values")
+    if columns == 5 and not np.all((poses[:, 4] == 0.0) | (poses[:, 4] == 1.0)):
+        raise ValueError("poses' crouching column must hold only 0 or 1")
     mask = _get_array(arrays, "state_phase_mask", "iu")
     if mask.shape != (n,):
         raise ValueError(f"state_phase_mask must have shape ({n},), got {mask.shape}")
@@ -150,8 +170,8 @@ def read_states(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> Lo
 
     agent_poses = []
     for i in range(n):
-        x, y, yaw, hor = (float(v) for v in poses[i])
-        agent_poses.append(AgentPose(x, y, yaw, hor))
+        x, y, yaw, hor = (float(v) for v in poses[i, :4])
+        agent_poses.append(AgentPose(x, y, yaw, hor, columns == 5 and bool(poses[i, 4])))
 
     start = meta["start_state"]
     if n == 0:
@@ -173,6 +193,7 @@ def read_states(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> Lo
         raise ValueError(f"metadata says {meta['num_transitions']} transitions, arrays hold {k}")
     if np.any((inferred != 0) & (inferred != 1)):
         raise ValueError("transition_inferred must hold only 0 or 1")
+    vocabulary = _vocabulary(meta)
     transitions: list[tuple[int, int, str, bool]] = []
     taken: set[tuple[int, str]] = set()
     for row, flag in zip(trs.tolist(), inferred.tolist(), strict=True):
@@ -181,9 +202,9 @@ def read_states(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> Lo
             raise ValueError(f"transition {row} references a state outside 0..{n - 1}")
         if src == dst:
             raise ValueError(f"transition {row} is a self-loop")
-        if not 0 <= a < len(NAVIGATION_ACTIONS):
+        if not 0 <= a < len(vocabulary) or vocabulary[a] not in NAVIGATION_ACTIONS:
             raise ValueError(f"transition {row} has action index {a}, not a navigation action of ACTIONS")
-        action = ACTIONS[a]
+        action = vocabulary[a]
         if (src, action) in taken:
             raise ValueError(f"duplicate transition from state {src} with action {action}")
         taken.add((src, action))

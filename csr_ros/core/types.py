@@ -19,18 +19,21 @@ class AgentPose:
     """Agent pose on the floor plane.
 
     x, y: metres in the room (world) frame; yaw_deg: heading in degrees, counter-clockwise from +x;
-    horizon_deg: camera pitch in degrees, positive looking down (AI2-THOR convention).
+    horizon_deg: camera pitch in degrees, positive looking down (AI2-THOR convention); crouching: the camera
+    is CROUCH_DROP_M lower than standing (AI2-THOR's Crouch / Stand), to see under shelf boards.
     """
 
     x: float
     y: float
     yaw_deg: float
     horizon_deg: float
+    crouching: bool = False
 
     def __post_init__(self) -> None:
         for name in ("x", "y", "yaw_deg", "horizon_deg"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"AgentPose.{name} must be finite, got {getattr(self, name)!r}")
+        object.__setattr__(self, "crouching", bool(self.crouching))  # numpy bools compare and hash alike
 
 
 # Navigation actions of the agent (paper, Sec. 4 / RoomR) and the interaction actions.
@@ -43,6 +46,8 @@ NAVIGATION_ACTIONS: tuple[str, ...] = (
     "RotateRight",
     "LookUp",
     "LookDown",
+    "Crouch",
+    "Stand",
 )
 PICKUP = "Pickup"
 PLACE = "Place"
@@ -58,6 +63,8 @@ INVERSE_ACTIONS: dict[str, str] = {
     "RotateRight": "RotateLeft",
     "LookUp": "LookDown",
     "LookDown": "LookUp",
+    "Crouch": "Stand",
+    "Stand": "Crouch",
 }
 
 # The grid world's action effects (RoomR's): moves step GRID_STEP_M along the heading (MoveLeft: the agent's
@@ -68,6 +75,15 @@ HORIZON_STEP_DEG = 30
 YAWS_DEG: tuple[int, ...] = (0, 90, 180, 270)
 HORIZONS_DEG: tuple[int, ...] = (-30, 0, 30, 60)
 MOVE_HEADING_DEG: dict[str, int] = {"MoveAhead": 0, "MoveBack": 180, "MoveLeft": 90, "MoveRight": -90}
+STANCES: tuple[bool, ...] = (False, True)  # AgentPose.crouching: standing, crouching
+# How much lower a crouching camera is than a standing one. From a 1.5 m eye that is 0.9 m: level with the
+# board (0.65-0.9 m) over a shelf's bottom level (0.3-0.45 m), which a standing camera cannot see into.
+CROUCH_DROP_M = 0.6
+
+
+def eye_height_m(pose: AgentPose, standing_eye_height_m: float) -> float:
+    """The camera's height above the floor at `pose` for a robot whose standing eye is at the given height."""
+    return standing_eye_height_m - (CROUCH_DROP_M if pose.crouching else 0.0)
 
 
 def grid_action_pose(pose: AgentPose, action: str) -> AgentPose | None:
@@ -77,12 +93,20 @@ def grid_action_pose(pose: AgentPose, action: str) -> AgentPose | None:
         heading = math.radians(pose.yaw_deg + MOVE_HEADING_DEG[action])
         i = round(pose.x / GRID_STEP_M + math.cos(heading))
         j = round(pose.y / GRID_STEP_M + math.sin(heading))
-        return AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, pose.yaw_deg, pose.horizon_deg)
+        return AgentPose(i * GRID_STEP_M, j * GRID_STEP_M, pose.yaw_deg, pose.horizon_deg, pose.crouching)
     if action in ("RotateLeft", "RotateRight"):
         delta = YAW_STEP_DEG if action == "RotateLeft" else -YAW_STEP_DEG
-        return AgentPose(pose.x, pose.y, float((int(round(pose.yaw_deg)) + delta) % 360), pose.horizon_deg)
+        yaw = float((int(round(pose.yaw_deg)) + delta) % 360)
+        return AgentPose(pose.x, pose.y, yaw, pose.horizon_deg, pose.crouching)
     if action in ("LookUp", "LookDown"):
         tilt = -HORIZON_STEP_DEG if action == "LookUp" else HORIZON_STEP_DEG
         horizon = int(round(pose.horizon_deg)) + tilt
-        return AgentPose(pose.x, pose.y, pose.yaw_deg, float(horizon)) if horizon in HORIZONS_DEG else None
+        if horizon not in HORIZONS_DEG:
+            return None
+        return AgentPose(pose.x, pose.y, pose.yaw_deg, float(horizon), pose.crouching)
+    if action in ("Crouch", "Stand"):
+        crouching = action == "Crouch"
+        if pose.crouching == crouching:
+            return None  # already there: the action fails, as AI2-THOR's does
+        return AgentPose(pose.x, pose.y, pose.yaw_deg, pose.horizon_deg, crouching)
     return None

@@ -87,7 +87,9 @@ def camera_pose_from_msg(msg: Pose) -> np.ndarray:
 
 
 def pose_to_msg(pose: AgentPose) -> AgentPoseMsg:
-    return AgentPoseMsg(x=pose.x, y=pose.y, yaw_deg=pose.yaw_deg, horizon_deg=pose.horizon_deg)
+    return AgentPoseMsg(
+        x=pose.x, y=pose.y, yaw_deg=pose.yaw_deg, horizon_deg=pose.horizon_deg, crouching=pose.crouching
+    )
 
 
 def floor_pose_to_msg(pose: AgentPose | None) -> Pose:
@@ -106,7 +108,7 @@ def pose_from_msg(msg: AgentPoseMsg) -> AgentPose:
     values = (msg.x, msg.y, msg.yaw_deg, msg.horizon_deg)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"agent pose has non-finite values: {values}")
-    return AgentPose(*values)
+    return AgentPose(*values, crouching=bool(msg.crouching))
 
 
 def camera_view_to_msg(view: CameraView | None, frame_id: str = ROOM_FRAME_ID) -> CameraViewMsg:

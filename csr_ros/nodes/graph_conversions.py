@@ -239,13 +239,13 @@ def state_graph_to_msg(
 def state_graph_from_msg(msg: StateGraphMsg) -> StateGraph:
     """A state graph rebuilt from its message, validated (ValueError with the reason)."""
     n = len(msg.states)
-    poses = np.zeros((n, 4), np.float64)
+    poses = np.zeros((n, 5), np.float64)
     mask = np.zeros(n, np.uint8)
     visible = {Phase.WALKTHROUGH: [], Phase.UNSHUFFLE: []}
     for k, s in enumerate(msg.states):
         if int(s.id) != k:
             raise ValueError(f"state {k} has id {s.id}; states must be ordered by id")
-        poses[k] = (s.pose.x, s.pose.y, s.pose.yaw_deg, s.pose.horizon_deg)
+        poses[k] = (s.pose.x, s.pose.y, s.pose.yaw_deg, s.pose.horizon_deg, float(s.pose.crouching))
         for phase, ids in (
             (Phase.WALKTHROUGH, s.walkthrough_visible_node_ids),
             (Phase.UNSHUFFLE, s.unshuffle_visible_node_ids),

@@ -1,4 +1,4 @@
-"""The grid agent: navigability of the floor and the semantics of the eight navigation actions.
+"""The grid agent: navigability of the floor and the semantics of the ten navigation actions.
 
 Positions are multiples of GRID_STEP = 0.25 m in the room frame, yaw is in {0, 90, 180, 270} degrees
 (counter-clockwise from +x), horizon in {-30, 0, 30, 60} degrees (positive looks down).
@@ -9,8 +9,10 @@ block the agent (they normally sit on receptacles; one dropped on the floor can 
 
 Actions: MoveAhead / MoveBack / MoveLeft / MoveRight step 0.25 m along yaw, yaw + 180, yaw + 90 (the agent's
 left, counter-clockwise) and yaw - 90; RotateLeft: yaw + 90; RotateRight: yaw - 90; LookUp: horizon - 30;
-LookDown: horizon + 30. A move into an occupied cell, a look beyond [-30, 60] or an unknown action fails:
-success False and the pose is returned unchanged.
+LookDown: horizon + 30; Crouch / Stand: lower the camera by CROUCH_DROP_M (csr_ros.core.types) or raise it
+back, without moving (moves, turns and looks keep the stance). A move into an occupied cell, a look beyond
+[-30, 60], a Crouch when crouching, a Stand when standing or an unknown action fails: success False and the
+pose is returned unchanged.
 """
 
 from __future__ import annotations

@@ -112,7 +112,7 @@ class RearrangementEnv:
     # -------------------------------------------------------------------------------------------- step
 
     def step(self, action: str, target: tuple[float, float] | np.ndarray | None = None) -> Observation:
-        """Apply one of the 10 actions; see the module docstring for Pickup and Place."""
+        """Apply one of the 12 actions; see the module docstring for Pickup and Place."""
         if self.world is None or self.pose is None:
             raise RuntimeError("call reset(episode, phase) before step()")
         self.step_count += 1

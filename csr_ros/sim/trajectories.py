@@ -5,15 +5,16 @@ replays exactly in the simulator.
 
 - `coverage_trajectory` uses no object ground truth. It knows what a robot with a floor plan knows: the free
   floor and the receptacles' footprints and surface heights. It samples points 0.1 m apart on every support
-  surface (shelf levels included) and plans greedy next-best views over all reachable grid poses (cell x yaw
-  x horizon): a pose covers a point inside its camera frustum (90 degree field of view, eye at EYE_HEIGHT)
-  within MAX_VIEW_RANGE, unless another receptacle (a solid box up to its top surface) is in between or, for
-  a point under a shelf board, the line of sight does not pass through the shelf's open front below the
-  board. The next view maximises newly covered points / (shortest action path + COVERAGE_COST_BIAS); every
-  pose along the path counts. When everything reachable has been covered, a second round looks at each point
-  from the sides (+-x, +-y) it was not yet seen from (places that objects hid), until the step budget
-  (default 150) is spent. Planning takes about 0.3 s a room on the AMD EPYC. A random walk on a 0.25 m grid
-  sees 0.2-1 objects per frame; this sees several.
+  surface (shelf levels included) and plans greedy next-best views over all reachable grid poses (cell x
+  stance x yaw x horizon): a pose covers a point inside its camera frustum (90 degree field of view, eye at
+  EYE_HEIGHT standing, CROUCH_DROP_M lower crouching, and then CROUCH_MIN_EYE_ABOVE_SURFACE above the surface)
+  within MAX_VIEW_RANGE, unless another receptacle (a solid box up to its top surface) is in between or, for a
+  point under a shelf board, the line of sight does not pass through the shelf's open front below the board.
+  The next view maximises newly covered points / (shortest action path + COVERAGE_COST_BIAS); every pose along
+  the path counts. When everything reachable has been covered, a second round looks at each point from the
+  sides (+-x, +-y) it was not yet seen from (places that objects hid), until the step budget (default 150) is
+  spent. Planning takes about 0.3 s a room on the AMD EPYC. A random walk on a 0.25 m grid sees 0.2-1 objects
+  per frame; this sees several.
 - `heuristic_trajectory` is the "GT-T" ablation of the paper's appendix: it uses the ground truth to visit the
   grid cells nearest the shuffled objects (their walkthrough and unshuffle places) in greedy nearest-first
   order, and the unshuffle phase visits them in the reverse of the walkthrough order (or in the same order).
@@ -32,7 +33,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from csr_ros.core.types import NAVIGATION_ACTIONS, AgentPose, Phase
+from csr_ros.core.types import CROUCH_DROP_M, NAVIGATION_ACTIONS, STANCES, AgentPose, Phase
 from csr_ros.sim.agent import GRID_STEP, HORIZONS, YAWS, GridNavigator
 from csr_ros.sim.episode import Episode
 from csr_ros.sim.room_spec import ReceptacleSpec
@@ -42,7 +43,8 @@ if TYPE_CHECKING:
     from csr_ros.sim.env import RearrangementEnv
 
 DEFAULT_STEP_BUDGET = 150
-EYE_HEIGHT = 1.5
+EYE_HEIGHT = 1.5  # standing; RearrangementEnv's default
+EYE_HEIGHTS: dict[bool, float] = {c: EYE_HEIGHT - (CROUCH_DROP_M if c else 0.0) for c in STANCES}
 # Viewing distance band for a viewpoint, metres from the target (footprint edge or object).
 VIEW_DISTANCE = (0.5, 1.75)
 PREFERRED_DISTANCE = 1.0
@@ -58,8 +60,11 @@ SURFACE_INSET = 0.05  # sample points keep this far from a surface's edges (obje
 SURFACE_LIFT = 0.05  # sample points are this high above their surface (about half an object's height)
 MAX_VIEW_RANGE = 1.25  # metres from the eye; farther, a typical object's box is near the 0.4 % cut
 COVERAGE_COST_BIAS = 2.0  # the next view maximises newly covered points / (path length + this)
+# A crouching eye covers only surfaces at least this far below it. Crouching is for looking under shelf
+# boards; level with a table top the objects on it hide each other and its edge hides most of them.
+CROUCH_MIN_EYE_ABOVE_SURFACE = 0.25
 
-PoseKey = tuple[int, int, int, int]  # grid i, grid j, yaw (deg), horizon (deg)
+PoseKey = tuple[int, int, int, int, bool]  # grid i, grid j, yaw (deg), horizon (deg), crouching
 
 
 @dataclass(frozen=True)
@@ -71,11 +76,13 @@ class Viewpoint:
     yaw_deg: int
     horizons: tuple[int, ...]
     target: int  # index of the receptacle or object it looks at
+    crouching: bool = False
 
     @property
     def key(self) -> PoseKey:
-        """The grid pose of arrival: position, yaw and the first horizon."""
-        return (round(self.x / GRID_STEP), round(self.y / GRID_STEP), self.yaw_deg, self.horizons[0])
+        """The grid pose of arrival: position, yaw, the first horizon and the stance."""
+        i, j = round(self.x / GRID_STEP), round(self.y / GRID_STEP)
+        return (i, j, self.yaw_deg, self.horizons[0], self.crouching)
 
 
 # (viewpoint, target index) -> the viewpoint with a horizon from which the target is seen, or None.
@@ -88,11 +95,12 @@ def _key(pose: AgentPose) -> PoseKey:
         round(pose.y / GRID_STEP),
         int(round(pose.yaw_deg)) % 360,
         int(round(pose.horizon_deg)),
+        pose.crouching,
     )
 
 
 def _pose(key: PoseKey) -> AgentPose:
-    return AgentPose(key[0] * GRID_STEP, key[1] * GRID_STEP, float(key[2]), float(key[3]))
+    return AgentPose(key[0] * GRID_STEP, key[1] * GRID_STEP, float(key[2]), float(key[3]), key[4])
 
 
 class PoseGraph:
@@ -146,9 +154,9 @@ def _yaw_towards(dx: float, dy: float) -> int:
     return min(YAWS, key=lambda y: abs((bearing - y + 180) % 360 - 180))
 
 
-def _horizon_towards(distance: float, height: float) -> int:
+def _horizon_towards(distance: float, height: float, crouching: bool = False) -> int:
     # Horizon is positive looking down; pick the allowed step nearest to the direction of the target.
-    angle = math.degrees(math.atan2(EYE_HEIGHT - height, max(distance, 1e-6)))
+    angle = math.degrees(math.atan2(EYE_HEIGHTS[crouching] - height, max(distance, 1e-6)))
     return min(HORIZONS, key=lambda h: abs(h - angle))
 
 
@@ -213,7 +221,7 @@ def _tour(
                 step = "LookDown" if h > horizon else "LookUp"
                 actions += [step] * (abs(h - horizon) // 30)
                 horizon = h
-            pose = AgentPose(choice.x, choice.y, float(choice.yaw_deg), float(horizon))
+            pose = AgentPose(choice.x, choice.y, float(choice.yaw_deg), float(horizon), choice.crouching)
     return actions if budget is None else actions[:budget]
 
 
@@ -310,61 +318,79 @@ def _line_of_sight(
 class CoverageModel:
     """Every reachable grid pose, the surface points its camera frustum covers, and its action transitions.
 
-    Poses are indexed cell * 16 + yaw index * 4 + horizon index over the cells reachable from `start`."""
+    Poses are indexed ((cell * 2 + stance) * 4 + yaw index) * 4 + horizon index over the cells reachable
+    from `start` (stance: STANCES.index(crouching))."""
 
     def __init__(self, navigator: GridNavigator, start: tuple[float, float]) -> None:
         self.cells = np.asarray(navigator.reachable_positions(start), float).reshape(-1, 2)
         self.surface = surface_points(navigator.spec.receptacles)
         n_cells = len(self.cells)
-        eyes = np.column_stack([self.cells, np.full(n_cells, EYE_HEIGHT)])
-        sight = _line_of_sight(eyes, self.surface, navigator.spec.receptacles)
-        rel = self.surface.points[None, :, :] - eyes[:, None, :]
         limit = FRUSTUM_MARGIN * math.tan(math.radians(FOV_DEG) / 2)
-        covers = np.zeros((n_cells, len(YAWS), len(HORIZONS), len(self.surface.points)), bool)
-        for yi, yaw in enumerate(YAWS):
-            for hi, horizon in enumerate(HORIZONS):
-                y, p = math.radians(yaw), math.radians(horizon)
-                fwd = np.array([math.cos(p) * math.cos(y), math.cos(p) * math.sin(y), -math.sin(p)])
-                right = np.array([math.sin(y), -math.cos(y), 0.0])
-                up = np.cross(right, fwd)
-                zc = rel @ fwd
-                covers[:, yi, hi] = (
-                    sight
-                    & (zc > 0.05)
-                    & (np.abs(rel @ right) <= limit * zc)
-                    & (np.abs(rel @ up) <= limit * zc)
-                )
-        self.covers = covers.reshape(n_cells * len(YAWS) * len(HORIZONS), -1)
-        # The side (0 +x, 1 +y, 2 -x, 3 -y) each point is seen from, per pose.
+        shape = (n_cells, len(STANCES), len(YAWS), len(HORIZONS), len(self.surface.points))
+        covers = np.zeros(shape, bool)
+        for si, crouching in enumerate(STANCES):
+            eyes = np.column_stack([self.cells, np.full(n_cells, EYE_HEIGHTS[crouching])])
+            sight = _line_of_sight(eyes, self.surface, navigator.spec.receptacles)
+            if crouching:
+                surface_z = self.surface.points[:, 2] - SURFACE_LIFT
+                sight &= (EYE_HEIGHTS[True] >= surface_z + CROUCH_MIN_EYE_ABOVE_SURFACE)[None, :]
+            rel = self.surface.points[None, :, :] - eyes[:, None, :]
+            for yi, yaw in enumerate(YAWS):
+                for hi, horizon in enumerate(HORIZONS):
+                    y, p = math.radians(yaw), math.radians(horizon)
+                    fwd = np.array([math.cos(p) * math.cos(y), math.cos(p) * math.sin(y), -math.sin(p)])
+                    right = np.array([math.sin(y), -math.cos(y), 0.0])
+                    up = np.cross(right, fwd)
+                    zc = rel @ fwd
+                    covers[:, si, yi, hi] = (
+                        sight
+                        & (zc > 0.05)
+                        & (np.abs(rel @ right) <= limit * zc)
+                        & (np.abs(rel @ up) <= limit * zc)
+                    )
+        # Crouching is for what no standing pose sees: the detector and the encoder learnt from standing
+        # views, and every crouched frame is one the map gets from an unfamiliar height.
+        standing, crouching = STANCES.index(False), STANCES.index(True)
+        covers[:, crouching] &= ~covers[:, standing].any(axis=(0, 1, 2))
+        per_cell = len(STANCES) * len(YAWS) * len(HORIZONS)
+        self.covers = covers.reshape(n_cells * per_cell, -1)
+        # The side (0 +x, 1 +y, 2 -x, 3 -y) each point is seen from, per pose (the stance does not change it).
+        rel = self.surface.points[None, :, :2] - self.cells[:, None, :]
         bearing = np.arctan2(-rel[..., 1], -rel[..., 0])
         side = (np.floor((bearing + math.pi / 4) / (math.pi / 2)) % 4).astype(np.int8)
-        self.side = np.repeat(side, len(YAWS) * len(HORIZONS), axis=0)
+        self.side = np.repeat(side, per_cell, axis=0)
         self._build_graph(navigator)
 
     def _build_graph(self, navigator: GridNavigator) -> None:
         """The poses' action transitions, as the navigator takes them (`PoseGraph.successors`)."""
         index = {(round(x / GRID_STEP), round(y / GRID_STEP)): c for c, (x, y) in enumerate(self.cells)}
-        ny, nh = len(YAWS), len(HORIZONS)
         transitions = PoseGraph(navigator)
         src, dst, act = [], [], []
         for (i, j), c in index.items():
-            for yi, yaw in enumerate(YAWS):
-                for hi, horizon in enumerate(HORIZONS):
-                    for action, (ni, nj, nyaw, nhorizon) in transitions.successors((i, j, yaw, horizon)):
-                        src.append((c * ny + yi) * nh + hi)
-                        dst.append((index[(ni, nj)] * ny + YAWS.index(nyaw)) * nh + HORIZONS.index(nhorizon))
-                        act.append(action)
-        size = len(self.cells) * ny * nh
+            for crouching in STANCES:
+                for yaw in YAWS:
+                    for horizon in HORIZONS:
+                        key = (i, j, yaw, horizon, crouching)
+                        for action, nkey in transitions.successors(key):
+                            src.append(self._index(c, key))
+                            dst.append(self._index(index[nkey[:2]], nkey))
+                            act.append(action)
+        size = len(self.cells) * len(STANCES) * len(YAWS) * len(HORIZONS)
         self.graph = csr_matrix((np.ones(len(src)), (src, dst)), shape=(size, size))
         self.action = dict(zip(zip(src, dst, strict=True), act, strict=True))
         self.cell_index = index
+
+    @staticmethod
+    def _index(cell: int, key: PoseKey) -> int:
+        stance = cell * len(STANCES) + STANCES.index(key[4])
+        return (stance * len(YAWS) + YAWS.index(key[2])) * len(HORIZONS) + HORIZONS.index(key[3])
 
     def pose_index(self, pose: AgentPose) -> int | None:
         c = self.cell_index.get((round(pose.x / GRID_STEP), round(pose.y / GRID_STEP)))
         key = _key(pose)
         if c is None or key[2] not in YAWS or key[3] not in HORIZONS:
             return None
-        return (c * len(YAWS) + YAWS.index(key[2])) * len(HORIZONS) + HORIZONS.index(key[3])
+        return self._index(c, key)
 
     def path(self, source: int) -> tuple[np.ndarray, np.ndarray]:
         """Shortest action counts from `source` to every pose (inf when unreachable) and BFS predecessors."""
@@ -516,7 +542,7 @@ def heuristic_viewpoints(
             break
         choice = pending.pop(min(keyed)[1])
         order.append(choice)
-        pose = AgentPose(choice.x, choice.y, float(choice.yaw_deg), float(choice.horizons[0]))
+        pose = _pose(choice.key)
     return graph, order
 
 
@@ -566,10 +592,13 @@ def visibility_oracle(env: RearrangementEnv, episode: Episode) -> VisibilityOrac
         if env.phase != phase or env.episode is not episode:
             env.reset(episode, phase)
         first = view.horizons[0]
-        for horizon in sorted(HORIZONS, key=lambda h: (abs(h - first), h)):
-            obs = env.set_agent_pose(AgentPose(view.x, view.y, float(view.yaw_deg), float(horizon)))
-            if episode.shuffled[target_index // 2] in obs.instance_ids:
-                return Viewpoint(view.x, view.y, view.yaw_deg, (horizon,), view.target)
+        # Standing first; crouching only where no standing horizon sees the place (a bottom shelf).
+        for crouching in STANCES:
+            for horizon in sorted(HORIZONS, key=lambda h: (abs(h - first), h)):
+                pose = AgentPose(view.x, view.y, float(view.yaw_deg), float(horizon), crouching)
+                obs = env.set_agent_pose(pose)
+                if episode.shuffled[target_index // 2] in obs.instance_ids:
+                    return Viewpoint(view.x, view.y, view.yaw_deg, (horizon,), view.target, crouching)
         return None
 
     return can_see

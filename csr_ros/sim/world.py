@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from csr_ros.core.types import AgentPose
+from csr_ros.core.types import CROUCH_DROP_M, AgentPose, eye_height_m
 from csr_ros.sim.gl import make_renderer, mujoco
 from csr_ros.sim.mjcf import build_mjcf, yaw_quat
 from csr_ros.sim.objects import sample_spot
@@ -49,14 +49,15 @@ def camera_axes(pose: AgentPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def optical_pose(pose: AgentPose, eye_height: float) -> np.ndarray:
     """(4, 4) float64 T_room_camera of the camera's optical frame (REP 103: x right, y down, z forward).
 
-    Rotation columns: right, down (= -up), forward from `camera_axes`; translation: the eye (x, y,
-    eye_height). p_room = T[:3, :3] @ p_cam + T[:3, 3]; a p_cam = (x, y, z) projects to u = cx + fx * x / z,
+    Rotation columns: right, down (= -up), forward from `camera_axes`; translation: the eye (x, y, and
+    `eye_height`, the standing eye's height, CROUCH_DROP_M lower when the pose crouches).
+    p_room = T[:3, :3] @ p_cam + T[:3, 3]; a p_cam = (x, y, z) projects to u = cx + fx * x / z,
     v = cy + fy * y / z, exactly as `RoomWorld.project`.
     """
     fwd, right, up = camera_axes(pose)
     t = np.eye(4)
     t[:3, 0], t[:3, 1], t[:3, 2] = right, -up, fwd
-    t[:3, 3] = (pose.x, pose.y, float(eye_height))
+    t[:3, 3] = (pose.x, pose.y, eye_height_m(pose, float(eye_height)))
     return t
 
 
@@ -81,9 +82,10 @@ class RoomWorld:
             raise ValueError(f"image_size must be an int in [16, 2048], got {image_size!r}")
         if not 10.0 <= float(fov_deg) <= 170.0:
             raise ValueError(f"fov_deg must be in [10, 170], got {fov_deg!r}")
-        if not 0.1 <= float(eye_height) < spec.wall_height:
+        if not 0.1 + CROUCH_DROP_M <= float(eye_height) < spec.wall_height:
             raise ValueError(
-                f"eye_height must be in [0.1, wall height {spec.wall_height}), got {eye_height!r}"
+                f"eye_height (standing) must be in [{0.1 + CROUCH_DROP_M:g}, wall height "
+                f"{spec.wall_height}), got {eye_height!r}"
             )
         self.spec = spec
         self.image_size = image_size
@@ -406,8 +408,8 @@ class RoomWorld:
     # ------------------------------------------------------------------------------------------ camera
 
     def eye(self, pose: AgentPose) -> np.ndarray:
-        """Camera position for an agent pose."""
-        return np.array([pose.x, pose.y, self.eye_height])
+        """Camera position for an agent pose (lower when it crouches)."""
+        return np.array([pose.x, pose.y, eye_height_m(pose, self.eye_height)])
 
     def project(self, pose: AgentPose, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (n, 2) (x right, y down) of world points and whether each is in front."""

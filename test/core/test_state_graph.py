@@ -25,6 +25,7 @@ from csr_ros.core.types import (
     NAVIGATION_ACTIONS,
     PICKUP,
     PLACE,
+    STANCES,
     YAWS_DEG,
     AgentPose,
     Phase,
@@ -58,6 +59,8 @@ def grid_step(c: Cell, action: str, size: int) -> Cell | None:
         return (i, j, (yaw + 1) % 4, hor)
     if action == "RotateRight":
         return (i, j, (yaw - 1) % 4, hor)
+    if action in ("Crouch", "Stand"):
+        return None  # this grid world has one stance
     nh = hor + (1 if action == "LookDown" else -1)
     return (i, j, yaw, nh) if 0 <= nh < len(HORIZONS) else None
 
@@ -564,7 +567,7 @@ def _set(d: dict, key: str, value) -> None:
         (lambda m, a: _set(m, "version", 99), "version"),
         (lambda m, a: _set(m, "actions", ["MoveAhead"]), "vocabulary"),
         (lambda m, a: _set(m, "position_tolerance_m", -1.0), "finite and > 0"),
-        (lambda m, a: _set(m, "num_states", 2), r"shape \(2, 4\)"),
+        (lambda m, a: _set(m, "num_states", 2), r"shape \(2, 5\)"),
         (lambda m, a: _set(m, "num_states", -1), "non-negative integer"),
         (lambda m, a: _set(m, "conflicts", 1.5), "non-negative integer"),
         (lambda m, a: _set(m, "start_state", 99), "start_state 99 out of range"),
@@ -682,7 +685,7 @@ def test_floor_graph_keeps_the_graph_and_adds_only_inferred_grid_steps() -> None
     assert json.dumps(g.to_arrays()[0], sort_keys=True) == json.dumps(before[0], sort_keys=True)  # a copy
     cells = {(s.pose.x, s.pose.y) for s in g.states}
     assert len(cells) == 10
-    assert floor.num_states == len(cells) * len(YAWS_DEG) * len(HORIZONS_DEG)
+    assert floor.num_states == len(cells) * len(YAWS_DEG) * len(HORIZONS_DEG) * len(STANCES)
     for s in g.states:  # ids, poses and what was seen stay
         assert floor.state(s.id).pose == s.pose and floor.state(s.id).visible == s.visible
     assert floor.start_state == start and floor.conflicts == g.conflicts
@@ -707,7 +710,66 @@ def test_floor_graph_leaves_off_grid_states_alone() -> None:
 
 
 def test_floor_graph_refuses_to_grow_past_max_states() -> None:
-    g, _, _ = _u_turn_trajectory()  # 10 positions: 160 states in the floor graph
-    assert floor_state_graph(g, max_states=160).num_states == 160
-    with pytest.raises(ValueError, match="160 states, more than max_states=159"):
-        floor_state_graph(g, max_states=159)
+    g, _, _ = _u_turn_trajectory()  # 10 positions: 320 states in the floor graph
+    assert floor_state_graph(g, max_states=320).num_states == 320
+    with pytest.raises(ValueError, match="320 states, more than max_states=319"):
+        floor_state_graph(g, max_states=319)
+
+
+# ---------------------------------------------------------------------------------------------- stances
+def test_crouch_and_stand_change_only_the_stance_and_fail_when_already_there() -> None:
+    standing = AgentPose(0.5, 0.25, 90.0, 30.0)
+    crouched = grid_action_pose(standing, "Crouch")
+    assert crouched == AgentPose(0.5, 0.25, 90.0, 30.0, crouching=True)
+    assert grid_action_pose(crouched, "Crouch") is None and grid_action_pose(standing, "Stand") is None
+    assert grid_action_pose(crouched, "Stand") == standing
+    assert INVERSE_ACTIONS["Crouch"] == "Stand" and INVERSE_ACTIONS["Stand"] == "Crouch"
+    # Moves, turns and looks keep the stance.
+    for action in ("MoveAhead", "RotateLeft", "LookDown"):
+        moved = grid_action_pose(crouched, action)
+        assert moved is not None and moved.crouching
+
+
+def test_a_crouching_pose_is_another_state_and_survives_the_array_form() -> None:
+    g = StateGraph()
+    standing = g.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [1], W)
+    crouched = g.add_observation(
+        AgentPose(0.0, 0.0, 0.0, 0.0, True), [2], W, action="Crouch", previous_state=standing
+    )
+    assert crouched != standing and not poses_equal(g.state(standing).pose, g.state(crouched).pose)
+    assert g.successors(standing) == {"Crouch": crouched}
+    assert g.successors(crouched) == {"Stand": standing}  # the inverse, inferred
+    back = StateGraph.from_arrays(*g.to_arrays())
+    assert back.state(crouched).pose.crouching and not back.state(standing).pose.crouching
+    assert back.transitions() == g.transitions()
+
+
+def test_a_version_1_state_graph_still_loads_with_its_action_indices() -> None:
+    g = StateGraph()
+    a = g.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [1], W)
+    g.add_observation(AgentPose(0.0, 0.0, 90.0, 0.0), [], W, action="RotateLeft", previous_state=a)
+    meta, arrays = g.to_arrays()
+    old = [x for x in ACTIONS if x not in ("Crouch", "Stand")]
+    rows = arrays["transitions"].copy()
+    rows[:, 2] = [old.index(ACTIONS[k]) for k in rows[:, 2]]
+    v1 = {**meta, "version": 1, "actions": old}
+    back = StateGraph.from_arrays(v1, {**arrays, "poses": arrays["poses"][:, :4], "transitions": rows})
+    assert back.transitions() == g.transitions()
+    assert not any(s.pose.crouching for s in back.states)
+    with pytest.raises(ValueError, match="crouching column"):
+        bad = arrays["poses"].copy()
+        bad[0, 4] = 0.5
+        StateGraph.from_arrays(meta, {**arrays, "poses": bad})
+    with pytest.raises(ValueError, match="vocabulary"):
+        StateGraph.from_arrays({**meta, "actions": ["Jump"]}, arrays)
+
+
+def test_the_floor_graph_reaches_a_crouching_pose() -> None:
+    g = StateGraph()
+    g.add_observation(AgentPose(0.0, 0.0, 0.0, 0.0), [], W)
+    floor = floor_state_graph(g)
+    assert floor.num_states == len(YAWS_DEG) * len(HORIZONS_DEG) * len(STANCES)
+    goal = floor.find_state(AgentPose(0.0, 0.0, 90.0, 30.0, True))
+    assert goal is not None
+    path = floor.shortest_path(0, [goal])
+    assert sorted(path) == ["Crouch", "LookDown", "RotateLeft"]

@@ -152,6 +152,8 @@ def test_state_graph_change_report_and_plan_messages() -> None:
 def test_pose_round_trip_and_nan() -> None:
     pose = AgentPose(1.25, -0.5, 270.0, 30.0)
     assert pose_from_msg(pose_to_msg(pose)) == pose
+    crouched = AgentPose(1.25, -0.5, 270.0, 30.0, crouching=True)
+    assert pose_to_msg(crouched).crouching and pose_from_msg(pose_to_msg(crouched)) == crouched
     bad = pose_to_msg(pose)
     bad.yaw_deg = math.nan
     with pytest.raises(ValueError, match="non-finite"):

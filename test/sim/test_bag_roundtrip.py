@@ -25,6 +25,7 @@ from csr_ros.bag.episode_bag import (
     write_episode_bags,
 )
 from csr_ros.bag.reader import BagError, decode, iter_messages, open_bag, read_episode, read_episode_metadata
+from csr_ros.bag.typestore import csr_typestore
 from csr_ros.core.types import ACTIONS, AgentPose, Phase
 from csr_ros.sim.types import Observation
 
@@ -126,6 +127,7 @@ def make_observations(seed: int, count: int, smooth: bool) -> list[Observation]:
                     y=float(rng.uniform(-3, 3)),
                     yaw_deg=float(rng.choice([0.0, 90.0, 180.0, 270.0])),
                     horizon_deg=float(rng.choice([-30.0, 0.0, 30.0, 60.0])),
+                    crouching=step % 2 == 1,
                 ),
                 step=step,
                 action="" if step == 0 else str(rng.choice(ACTIONS)),
@@ -283,11 +285,12 @@ def test_every_message_decodes_with_rclpy(episodes, storage, image_format, phase
         assert step.step_index == obs.step
         assert step.action == obs.action
         assert step.action_success == obs.action_success
-        assert (step.pose.x, step.pose.y, step.pose.yaw_deg, step.pose.horizon_deg) == (
+        assert (step.pose.x, step.pose.y, step.pose.yaw_deg, step.pose.horizon_deg, step.pose.crouching) == (
             obs.pose.x,
             obs.pose.y,
             obs.pose.yaw_deg,
             obs.pose.horizon_deg,
+            obs.pose.crouching,
         )
         assert step.end_of_phase == (index == len(observations) - 1)
 
@@ -509,6 +512,24 @@ def test_unknown_message_types_are_reported(tmp_path) -> None:
         with pytest.raises(BagError, match="foo_msgs/msg/Bar"):
             decode(message)
     with pytest.raises(BagError, match="no /camera/image_raw"):
+        read_episode(path)
+
+
+def test_a_bag_with_an_older_agent_step_definition_is_refused_by_name(tmp_path) -> None:
+    # An AgentStep recorded before AgentPose.crouching: its bytes would decode into the wrong fields.
+    path = tmp_path / "old"
+    store = csr_typestore()
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        image = writer.add_connection(topics.IMAGE_TOPIC, "sensor_msgs/msg/Image", typestore=store)
+        step = writer.add_connection(
+            topics.AGENT_STEP_TOPIC,
+            "csr_msgs/msg/AgentStep",
+            msgdef="uint32 step_index",
+            rihs01="RIHS01_" + "ab" * 32,
+        )
+        writer.write(image, 1, b"\x00\x01\x00\x00")  # never decoded: the definitions are checked first
+        writer.write(step, 1, b"\x00\x01\x00\x00\x07\x00\x00\x00")
+    with pytest.raises(BagError, match="recorded with another definition of csr_msgs/msg/AgentStep"):
         read_episode(path)
 
 

@@ -5,10 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csr_ros.core.types import NAVIGATION_ACTIONS, AgentPose, Phase
+from csr_ros.core.types import CROUCH_DROP_M, NAVIGATION_ACTIONS, STANCES, AgentPose, Phase
+from csr_ros.sim.agent import HORIZONS, YAWS
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import make_episode
 from csr_ros.sim.trajectories import (
+    CROUCH_MIN_EYE_ABOVE_SURFACE,
+    EYE_HEIGHTS,
+    CoverageModel,
     coverage_trajectory,
     heuristic_trajectory,
     heuristic_viewpoints,
@@ -164,3 +168,29 @@ def test_heuristic_same_order_repeats_the_walkthrough_actions(env) -> None:
     unshuffle = heuristic_trajectory(env.navigator, episode, Phase.UNSHUFFLE, None, reverse_unshuffle=False)
     assert walk == unshuffle and len(walk) > 0
     assert heuristic_trajectory(env.navigator, episode, Phase.UNSHUFFLE, None) != walk
+
+
+def test_the_explorer_crouches_to_see_under_shelf_boards(env) -> None:
+    # The demo room's plate (object 13) stands at the back of a shelf's bottom level, under a board: from a
+    # standing eye (1.5 m) no pose within the model's range sees it, so before Crouch it was never in view.
+    episode = make_episode(ROOMS[0])
+    env.reset(episode, Phase.WALKTHROUGH)
+    model = CoverageModel(env.navigator, (episode.start_pose.x, episode.start_pose.y))
+    stance = np.arange(len(model.covers)) // (len(YAWS) * len(HORIZONS)) % len(STANCES)
+    under_board = np.isfinite(model.surface.ceiling)
+    standing = model.covers[stance == STANCES.index(False)].any(axis=0)
+    crouching = model.covers[stance == STANCES.index(True)].any(axis=0)
+    only_crouching = under_board & crouching & ~standing
+    assert only_crouching.sum() >= 10, "no point under a board is coverable only crouching"
+    # A crouching eye does not count a table top level with it.
+    low = model.surface.points[:, 2] - 0.05 > EYE_HEIGHTS[True] - CROUCH_MIN_EYE_ABOVE_SURFACE
+    assert not crouching[low].any()
+
+    actions = coverage_trajectory(env.navigator, episode.start_pose, budget=150)
+    assert "Crouch" in actions
+    observations = run_actions(env, actions)
+    assert all(o.action_success for o in observations)
+    plate = [o for o in observations if 13 in o.instance_ids.tolist()]
+    assert plate and all(o.pose.crouching for o in plate)
+    # The camera is CROUCH_DROP_M lower in those frames.
+    assert all(abs(o.camera_pose[2, 3] - (env.eye_height - CROUCH_DROP_M)) < 1e-9 for o in plate)
