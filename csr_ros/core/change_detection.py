@@ -28,7 +28,10 @@ Two rules decide what moved:
      test against the walkthrough views (appeared_clear_fraction);
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
-     node, often boxes on no object, must not take a well-seen object's partner by a higher cosine).
+     node, often boxes on no object, must not take a well-seen object's partner by a higher cosine);
+  5. two moves whose walkthrough places and unshuffle places both lie within duplicate_move_m of each other
+     are one object mapped as two nodes in each phase: the pair with the higher cosine is kept, the other's
+     nodes are left unmatched (else the executor lifts whatever stands at the restored object's place).
   Two nodes of one phase seen in one frame are two objects (the graph's edges). So a node of the other phase
   that stands more than claim_margin_m nearer a look-alike of such a neighbour than the candidate is that
   neighbour's: it is no in-place partner of the candidate and keeps no place of it occupied (`_claimed`).
@@ -150,6 +153,11 @@ class ChangeGeometry:
         "the same for an unshuffle object's place, against the walkthrough views (inf, the default: a "
         "look-alike always keeps it occupied; on the real sample every place it cleared was a false alarm)",
     )
+    duplicate_move_m: float = param(
+        0.25,
+        "two gone-appeared moves whose walkthrough places and unshuffle places are each within this of one "
+        "another are one object seen as two nodes in both phases: only the better paired is kept (m; 0: off)",
+    )
     claim_margin_m: float = param(
         math.inf,
         "an object of the other phase nearer than this to a look-alike seen beside the candidate (in one "
@@ -162,7 +170,7 @@ class ChangeGeometry:
         for name in (
             "distance_weight", "gate_m", "gate_extent_factor", "moved_distance_m", "moved_extent_factor",
             "visibility_tolerance_m", "visibility_extent_factor", "free_margin_m", "free_extent_factor",
-            "max_movable_extent_m",
+            "max_movable_extent_m", "duplicate_move_m",
         ):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
@@ -368,6 +376,24 @@ def _report(
     )
 
 
+def _without_duplicate_moves(matches: list[MatchedPair], within_m: float) -> list[MatchedPair]:
+    """Drop a gone-appeared move whose two places both lie within `within_m` of a better paired one's."""
+    if within_m <= 0:
+        return matches
+    moves = [m for m in matches if m.evidence == EVIDENCE_GONE_APPEARED]
+    kept: list[MatchedPair] = []
+    for m in sorted(moves, key=lambda m: -m.object_similarity):
+        assert m.walkthrough_position is not None and m.unshuffle_position is not None
+        if not any(
+            np.linalg.norm(m.walkthrough_position - k.walkthrough_position) <= within_m
+            and np.linalg.norm(m.unshuffle_position - k.unshuffle_position) <= within_m
+            for k in kept
+        ):
+            kept.append(m)
+    dropped = {id(m) for m in moves} - {id(m) for m in kept}
+    return [m for m in matches if id(m) not in dropped]
+
+
 def _co_observed(graph: SceneGraph) -> np.ndarray:
     """(n, n) bool: the nodes were seen in one frame (the graph's edges are every ordered pair of a frame's
     boxes), so they are two objects."""
@@ -534,6 +560,7 @@ def _geometric(
             ))  # fmt: skip
             paired_w.add(w)
             paired_u.add(u)
+    matches = _without_duplicate_moves(matches, g.duplicate_move_m)
     return _report(
         matches, n_w, n_u, object_match_threshold, moved_threshold, "geometric",
         [int(w) for w in gone if int(w) not in paired_w],

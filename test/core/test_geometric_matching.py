@@ -496,3 +496,26 @@ def test_a_graph_keeps_the_latest_views_only(monkeypatch: pytest.MonkeyPatch) ->
     for k in range(5):
         g.add_view(CameraView(np.eye(4), K, np.full((2, 2), 1.0 + k, np.float32)))
     assert [float(v.depth[0, 0]) for v in g.views] == [3.0, 4.0, 5.0]
+
+
+def test_one_object_mapped_as_two_nodes_in_both_phases_is_one_move() -> None:
+    # A detector that cut the cup in two: two walkthrough nodes 0.1 m apart, and two at its new place.
+    old, new = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9])
+    part = unit(1, 0.3, 0)  # the second fragment: object cosine 0.96 with the first
+    side = np.array([0.0, 0.1, 0.0])
+    w = graph_of([(CUP, tuple(old), 0.1), (part, tuple(old + side), 0.1)], [view_towards(new, 2.5)])
+    u = graph_of([(CUP, tuple(new), 0.1), (part, tuple(new + side), 0.1)], [view_towards(old, 2.5)])
+    rule = replace(GEO, gate_m=0.05, duplicate_move_m=0.0)
+    assert len(detect_changes(w, u, 0.4, 0.8, geometry=rule).moved) == 2  # off: two moves
+    report = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, duplicate_move_m=0.25))
+    assert [(m.walkthrough_node, m.unshuffle_node) for m in report.moved] == [(0, 0)]  # the better paired
+    assert report.unmatched_walkthrough == [1] and report.unmatched_unshuffle == [1]
+    assert report.gone == [] and report.appeared == []
+    # Two objects that moved from side by side to places far apart stay two moves.
+    far = graph_of([(CUP, tuple(new), 0.1), (part, (2.0, -2.0, 0.8), 0.1)],
+                   [view_towards(old, 2.5)])  # fmt: skip
+    w2 = graph_of([(CUP, tuple(old), 0.1), (part, tuple(old + side), 0.1)],
+                  [view_towards(new, 2.5), view_towards(np.array([2.0, -2.0, 0.8]), 2.5)])  # fmt: skip
+    assert len(detect_changes(w2, far, 0.4, 0.8, geometry=replace(rule, duplicate_move_m=0.25)).moved) == 2
+    with pytest.raises(ValueError, match="duplicate_move_m"):
+        ChangeGeometry(duplicate_move_m=-1.0)
