@@ -29,9 +29,11 @@ Two rules decide what moved:
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
      node, often boxes on no object, must not take a well-seen object's partner by a higher cosine);
-  5. two moves whose walkthrough places and unshuffle places both lie within duplicate_move_m of each other
-     are one object mapped as two nodes in each phase: the pair with the higher cosine is kept, the other's
-     nodes are left unmatched (else the executor lifts whatever stands at the restored object's place).
+  5. two moves whose walkthrough places and unshuffle places both lie within duplicate_move_m of each other,
+     and whose nodes look like each other's partners (object cosine above pair_threshold), are one object
+     mapped as two nodes in each phase: the better pair is kept (well seen first, then the higher cosine)
+     and the other's nodes are left unmatched (else the executor lifts whatever stands at the restored
+     object's place).
   Two nodes of one phase seen in one frame are two objects (the graph's edges). So a node of the other phase
   that stands more than claim_margin_m nearer a look-alike of such a neighbour than the candidate is that
   neighbour's: it is no in-place partner of the candidate and keeps no place of it occupied (`_claimed`).
@@ -156,7 +158,8 @@ class ChangeGeometry:
     duplicate_move_m: float = param(
         0.25,
         "two gone-appeared moves whose walkthrough places and unshuffle places are each within this of one "
-        "another are one object seen as two nodes in both phases: only the better paired is kept (m; 0: off)",
+        "another, and whose nodes look like each other's partners (above pair_threshold), are one object "
+        "seen as two nodes in both phases: only the better pair is kept (m; 0: off)",
     )
     claim_margin_m: float = param(
         math.inf,
@@ -376,19 +379,40 @@ def _report(
     )
 
 
-def _without_duplicate_moves(matches: list[MatchedPair], within_m: float) -> list[MatchedPair]:
-    """Drop a gone-appeared move whose two places both lie within `within_m` of a better paired one's."""
-    if within_m <= 0:
+def _without_duplicate_moves(
+    matches: list[MatchedPair],
+    similarity: np.ndarray,
+    walkthrough: SceneGraph,
+    unshuffle: SceneGraph,
+    g: ChangeGeometry,
+) -> list[MatchedPair]:
+    """Drop a gone-appeared move that is a better one's object seen as two nodes (module docstring, 5)."""
+    if g.duplicate_move_m <= 0:
         return matches
     moves = [m for m in matches if m.evidence == EVIDENCE_GONE_APPEARED]
+
+    def rank(m: MatchedPair) -> tuple[bool, float]:
+        seen = min(
+            walkthrough.observation_counts[m.walkthrough_node], unshuffle.observation_counts[m.unshuffle_node]
+        )
+        return bool(seen >= g.pair_min_observations), m.object_similarity
+
+    def same_move(m: MatchedPair, k: MatchedPair) -> bool:
+        assert m.walkthrough_position is not None and k.walkthrough_position is not None
+        assert m.unshuffle_position is not None and k.unshuffle_position is not None
+        near = (
+            np.linalg.norm(m.walkthrough_position - k.walkthrough_position) <= g.duplicate_move_m
+            and np.linalg.norm(m.unshuffle_position - k.unshuffle_position) <= g.duplicate_move_m
+        )
+        alike = (
+            similarity[m.walkthrough_node, k.unshuffle_node] > g.pair_threshold
+            and similarity[k.walkthrough_node, m.unshuffle_node] > g.pair_threshold
+        )
+        return bool(near and alike)
+
     kept: list[MatchedPair] = []
-    for m in sorted(moves, key=lambda m: -m.object_similarity):
-        assert m.walkthrough_position is not None and m.unshuffle_position is not None
-        if not any(
-            np.linalg.norm(m.walkthrough_position - k.walkthrough_position) <= within_m
-            and np.linalg.norm(m.unshuffle_position - k.unshuffle_position) <= within_m
-            for k in kept
-        ):
+    for m in sorted(moves, key=rank, reverse=True):
+        if not any(same_move(m, k) for k in kept):
             kept.append(m)
     dropped = {id(m) for m in moves} - {id(m) for m in kept}
     return [m for m in matches if id(m) not in dropped]
@@ -560,7 +584,7 @@ def _geometric(
             ))  # fmt: skip
             paired_w.add(w)
             paired_u.add(u)
-    matches = _without_duplicate_moves(matches, g.duplicate_move_m)
+    matches = _without_duplicate_moves(matches, similarity, walkthrough, unshuffle, g)
     return _report(
         matches, n_w, n_u, object_match_threshold, moved_threshold, "geometric",
         [int(w) for w in gone if int(w) not in paired_w],

@@ -504,7 +504,7 @@ def _grid_key(pose: AgentPose, position_tolerance_m: float) -> GridKey | None:
     return (i, j, yaw, horizon, pose.crouching) if on_grid else None
 
 
-FLOOR_MAX_STATES = 50_000  # 3,125 grid positions: about 195 m2 of floor at 0.25 m
+FLOOR_MAX_STATES = 50_000  # 1,562 grid positions (32 poses each): about 98 m2 of floor at 0.25 m
 
 
 def floor_state_graph(graph: StateGraph, max_states: int = FLOOR_MAX_STATES) -> StateGraph:

@@ -4,7 +4,7 @@ Arrays: poses (n, 5) float64 [x, y, yaw, horizon, crouching 0/1] (version 1, bef
 all standing); state_phase_mask (n,) uint8, bit p set when the state
 holds a visible set for phase p (possibly empty); per phase (name in lower case) visible_offsets_<phase>
 (n + 1,) int64 and visible_ids_<phase> int64, sorted within each state (CSR layout); transitions (k, 3)
-int64 [source, target, index into the metadata's "actions" list, ACTIONS when it has none];
+int64 [source, target, index into the metadata's "actions" list; without one, ACTIONS, or version 1's];
 transition_inferred (k,) uint8. Transitions are in StateGraph.transitions() order. The metadata holds the
 tolerances, start state, conflicts, counts and the action vocabulary (version 1's lacked Crouch and Stand).
 """
@@ -91,7 +91,8 @@ def read_header(meta: Mapping[str, Any]) -> None:
             raise ValueError(f"state graph metadata is missing {key!r}")
     if meta.get("format", _FORMAT) != _FORMAT:
         raise ValueError(f"not a state graph: format is {meta.get('format')!r}, expected {_FORMAT!r}")
-    if meta.get("version", _VERSION) not in _READABLE_VERSIONS:
+    version = meta.get("version", _VERSION)
+    if type(version) is not int or version not in _READABLE_VERSIONS:
         raise ValueError(
             f"unsupported state graph version {meta.get('version')!r} (expected one of {_READABLE_VERSIONS})"
         )
@@ -125,7 +126,7 @@ def read_states(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> Lo
     n = _meta_int(meta, "num_states")
     conflicts = _meta_int(meta, "conflicts")
 
-    columns = _POSE_COLUMNS[meta.get("version", _VERSION)]
+    columns = _POSE_COLUMNS.get(meta.get("version", _VERSION), 5)
     poses = _get_array(arrays, "poses", "f")
     if poses.shape != (n, columns):
         raise ValueError(f"poses must have shape ({n}, {columns}), got {poses.shape}")

@@ -30,7 +30,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
-from csr_ros.bag.reader import Bag, open_bag
+from csr_ros.bag.reader import Bag, BagError, open_bag
 from csr_ros.bag.topics import AGENT_STEP_TOPIC
 from csr_ros.nodes.common import (
     RELIABLE_QOS,
@@ -197,6 +197,11 @@ class BagPlayer(Node):
     def _chosen_steps(self, bag: Bag) -> tuple[dict[int, int], list[int]]:
         """stamp -> step_index of the chosen steps of `bag`, and the stamps of all its steps in order; logs
         the steps it skips in one line."""
+        if AGENT_STEP_TOPIC in self._skipped:
+            raise BagError(
+                f"bag {bag.path}: cannot choose steps, {AGENT_STEP_TOPIC} was recorded with another "
+                "definition of its type; re-record the bag to play it"
+            )
         cls = message_class(bag.topics[AGENT_STEP_TOPIC])
         assert cls is not None, "csr_msgs is importable wherever bag_player runs"
         listed = set(self.steps)
@@ -322,7 +327,8 @@ class BagPlayer(Node):
             if self.selects_steps:
                 chosen, step_stamps = self._chosen_steps(bag)
                 slots = skipped_slots(step_stamps, chosen, first)
-                classes = {t: message_class(bag.topics[t]) for t in wanted}
+                # A skipped topic's bytes may not decode as the installed type: never deserialise them.
+                classes = {t: None if t in self._skipped else message_class(bag.topics[t]) for t in wanted}
                 skipped = 0
             wall0 = started = time.monotonic()
             last_log = wall0

@@ -7,14 +7,15 @@ replays exactly in the simulator.
   floor and the receptacles' footprints and surface heights. It samples points 0.1 m apart on every support
   surface (shelf levels included) and plans greedy next-best views over all reachable grid poses (cell x
   stance x yaw x horizon): a pose covers a point inside its camera frustum (90 degree field of view, eye at
-  EYE_HEIGHT standing, CROUCH_DROP_M lower crouching, and then CROUCH_MIN_EYE_ABOVE_SURFACE above the surface)
-  within MAX_VIEW_RANGE, unless another receptacle (a solid box up to its top surface) is in between or, for a
-  point under a shelf board, the line of sight does not pass through the shelf's open front below the board.
-  The next view maximises newly covered points / (shortest action path + COVERAGE_COST_BIAS); every pose along
-  the path counts. When everything reachable has been covered, a second round looks at each point from the
-  sides (+-x, +-y) it was not yet seen from (places that objects hid), until the step budget (default 150) is
-  spent. Planning takes about 0.3 s a room on the AMD EPYC. A random walk on a 0.25 m grid sees 0.2-1 objects
-  per frame; this sees several.
+  EYE_HEIGHT standing, CROUCH_DROP_M lower crouching; a crouching pose covers only points that no standing
+  pose covers, on surfaces at least CROUCH_MIN_EYE_ABOVE_SURFACE below its eye) within MAX_VIEW_RANGE, unless
+  another receptacle (a solid box up to its top surface) is in between or, for a point under a shelf board,
+  the line of sight does not pass through the shelf's open front below the board. The next view maximises
+  newly covered points / (shortest action path + COVERAGE_COST_BIAS); every pose along the path counts. When
+  everything reachable has been covered, a second round looks at each point from the sides (+-x, +-y) it was
+  not yet seen from (places that objects hid), until the step budget (default 150) is spent. Planning takes
+  about 1-2 s a room on the AMD EPYC (0.3 s before the stances). A random walk on a 0.25 m grid sees 0.2-1
+  objects per frame; this sees several.
 - `heuristic_trajectory` is the "GT-T" ablation of the paper's appendix: it uses the ground truth to visit the
   grid cells nearest the shuffled objects (their walkthrough and unshuffle places) in greedy nearest-first
   order, and the unshuffle phase visits them in the reverse of the walkthrough order (or in the same order).

@@ -517,5 +517,9 @@ def test_one_object_mapped_as_two_nodes_in_both_phases_is_one_move() -> None:
     w2 = graph_of([(CUP, tuple(old), 0.1), (part, tuple(old + side), 0.1)],
                   [view_towards(new, 2.5), view_towards(np.array([2.0, -2.0, 0.8]), 2.5)])  # fmt: skip
     assert len(detect_changes(w2, far, 0.4, 0.8, geometry=replace(rule, duplicate_move_m=0.25)).moved) == 2
+    # Two objects unlike each other that moved from side by side to side by side stay two moves.
+    w3 = graph_of([(CUP, tuple(old), 0.1), (BOOK, tuple(old + side), 0.1)], [view_towards(new, 2.5)])
+    u3 = graph_of([(CUP, tuple(new), 0.1), (BOOK, tuple(new + side), 0.1)], [view_towards(old, 2.5)])
+    assert len(detect_changes(w3, u3, 0.4, 0.8, geometry=replace(rule, duplicate_move_m=0.25)).moved) == 2
     with pytest.raises(ValueError, match="duplicate_move_m"):
         ChangeGeometry(duplicate_move_m=-1.0)

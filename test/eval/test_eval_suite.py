@@ -32,7 +32,7 @@ SEED = 201_000  # a test-split room the suite's reduced size also runs
 def runner() -> EpisodeRunner:
     torch.set_num_threads(1)
     detection, mapping, change = load_pipeline_configs()
-    r = EpisodeRunner(mapping, change, detection, steps=30)
+    r = EpisodeRunner(mapping, change, detection, steps=50)  # GT-T sees every moved object in both phases
     yield r
     r.close()
 

@@ -51,3 +51,19 @@ def test_a_topic_recorded_with_another_definition_is_skipped(ros_env: dict[str, 
         skipped = [line for line in player.log().splitlines() if "skipping" in line]
         assert len(skipped) == 1, skipped
         assert "skipping /stale: it was recorded with another definition of std_msgs/msg/String" in skipped[0]
+
+
+def test_choosing_steps_from_an_agent_step_of_another_definition_is_a_clear_error(
+    ros_env: dict[str, str], tmp_path: Path
+) -> None:
+    # Choosing steps reads /agent/step; bytes of an older AgentStep would decode into the wrong fields.
+    bag = tmp_path / "old_steps"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        step = writer.add_connection(
+            "/agent/step", "csr_msgs/msg/AgentStep", msgdef="uint32 step_index", rihs01="RIHS01_" + "cd" * 32
+        )
+        writer.write(step, 100_000_000, bytes([0, 1, 0, 0, 7, 0, 0, 0]))
+    with processes(ros_env, tmp_path) as start:
+        player = start("bag_player", node_command("bag_player", f"bags:=[{bag}]", "steps:=[0]"))
+        assert player.wait(timeout=60) == 2, player.log()
+        assert "cannot choose steps, /agent/step was recorded with another definition" in player.log()
