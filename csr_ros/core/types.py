@@ -81,9 +81,9 @@ STANCES: tuple[bool, ...] = (False, True)  # AgentPose.crouching: standing, crou
 CROUCH_DROP_M = 0.6
 
 
-def eye_height_m(pose: AgentPose, standing_eye_height_m: float) -> float:
-    """The camera's height above the floor at `pose` for a robot whose standing eye is at the given height."""
-    return standing_eye_height_m - (CROUCH_DROP_M if pose.crouching else 0.0)
+def eye_height_m(crouching: bool, standing_eye_height_m: float) -> float:
+    """The camera's height above the floor in a stance, for a robot whose standing eye is that high."""
+    return standing_eye_height_m - (CROUCH_DROP_M if crouching else 0.0)
 
 
 def grid_action_pose(pose: AgentPose, action: str) -> AgentPose | None:

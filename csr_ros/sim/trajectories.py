@@ -34,7 +34,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from csr_ros.core.types import CROUCH_DROP_M, NAVIGATION_ACTIONS, STANCES, AgentPose, Phase
+from csr_ros.core.types import NAVIGATION_ACTIONS, STANCES, AgentPose, Phase, eye_height_m
 from csr_ros.sim.agent import GRID_STEP, HORIZONS, YAWS, GridNavigator
 from csr_ros.sim.episode import Episode
 from csr_ros.sim.room_spec import ReceptacleSpec
@@ -45,7 +45,6 @@ if TYPE_CHECKING:
 
 DEFAULT_STEP_BUDGET = 150
 EYE_HEIGHT = 1.5  # standing; RearrangementEnv's default
-EYE_HEIGHTS: dict[bool, float] = {c: EYE_HEIGHT - (CROUCH_DROP_M if c else 0.0) for c in STANCES}
 # Viewing distance band for a viewpoint, metres from the target (footprint edge or object).
 VIEW_DISTANCE = (0.5, 1.75)
 PREFERRED_DISTANCE = 1.0
@@ -155,9 +154,9 @@ def _yaw_towards(dx: float, dy: float) -> int:
     return min(YAWS, key=lambda y: abs((bearing - y + 180) % 360 - 180))
 
 
-def _horizon_towards(distance: float, height: float, crouching: bool = False) -> int:
+def _horizon_towards(distance: float, height: float) -> int:
     # Horizon is positive looking down; pick the allowed step nearest to the direction of the target.
-    angle = math.degrees(math.atan2(EYE_HEIGHTS[crouching] - height, max(distance, 1e-6)))
+    angle = math.degrees(math.atan2(EYE_HEIGHT - height, max(distance, 1e-6)))
     return min(HORIZONS, key=lambda h: abs(h - angle))
 
 
@@ -330,11 +329,12 @@ class CoverageModel:
         shape = (n_cells, len(STANCES), len(YAWS), len(HORIZONS), len(self.surface.points))
         covers = np.zeros(shape, bool)
         for si, crouching in enumerate(STANCES):
-            eyes = np.column_stack([self.cells, np.full(n_cells, EYE_HEIGHTS[crouching])])
+            eye = eye_height_m(crouching, EYE_HEIGHT)
+            eyes = np.column_stack([self.cells, np.full(n_cells, eye)])
             sight = _line_of_sight(eyes, self.surface, navigator.spec.receptacles)
             if crouching:
                 surface_z = self.surface.points[:, 2] - SURFACE_LIFT
-                sight &= (EYE_HEIGHTS[True] >= surface_z + CROUCH_MIN_EYE_ABOVE_SURFACE)[None, :]
+                sight &= (eye >= surface_z + CROUCH_MIN_EYE_ABOVE_SURFACE)[None, :]
             rel = self.surface.points[None, :, :] - eyes[:, None, :]
             for yi, yaw in enumerate(YAWS):
                 for hi, horizon in enumerate(HORIZONS):

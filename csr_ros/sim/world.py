@@ -57,7 +57,7 @@ def optical_pose(pose: AgentPose, eye_height: float) -> np.ndarray:
     fwd, right, up = camera_axes(pose)
     t = np.eye(4)
     t[:3, 0], t[:3, 1], t[:3, 2] = right, -up, fwd
-    t[:3, 3] = (pose.x, pose.y, eye_height_m(pose, float(eye_height)))
+    t[:3, 3] = (pose.x, pose.y, eye_height_m(pose.crouching, float(eye_height)))
     return t
 
 
@@ -409,7 +409,7 @@ class RoomWorld:
 
     def eye(self, pose: AgentPose) -> np.ndarray:
         """Camera position for an agent pose (lower when it crouches)."""
-        return np.array([pose.x, pose.y, eye_height_m(pose, self.eye_height)])
+        return np.array([pose.x, pose.y, eye_height_m(pose.crouching, self.eye_height)])
 
     def project(self, pose: AgentPose, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (n, 2) (x right, y down) of world points and whether each is in front."""

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csr_ros.core.types import CROUCH_DROP_M, NAVIGATION_ACTIONS, STANCES, AgentPose, Phase
+from csr_ros.core.types import CROUCH_DROP_M, NAVIGATION_ACTIONS, STANCES, AgentPose, Phase, eye_height_m
 from csr_ros.sim.agent import HORIZONS, YAWS
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import make_episode
 from csr_ros.sim.trajectories import (
     CROUCH_MIN_EYE_ABOVE_SURFACE,
-    EYE_HEIGHTS,
+    EYE_HEIGHT,
     CoverageModel,
     coverage_trajectory,
     heuristic_trajectory,
@@ -183,7 +183,7 @@ def test_the_explorer_crouches_to_see_under_shelf_boards(env) -> None:
     only_crouching = under_board & crouching & ~standing
     assert only_crouching.sum() >= 10, "no point under a board is coverable only crouching"
     # A crouching eye does not count a table top level with it.
-    low = model.surface.points[:, 2] - 0.05 > EYE_HEIGHTS[True] - CROUCH_MIN_EYE_ABOVE_SURFACE
+    low = model.surface.points[:, 2] - 0.05 > eye_height_m(True, EYE_HEIGHT) - CROUCH_MIN_EYE_ABOVE_SURFACE
     assert not crouching[low].any()
 
     actions = coverage_trajectory(env.navigator, episode.start_pose, budget=150)
