@@ -26,6 +26,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, Image
 
+import csr_ros
 from csr_ros.core.params import PARAMETER_TYPES, coerce, config_fields
 from csr_ros.nodes.pacing import InFlightWindow
 
@@ -182,7 +183,7 @@ def spin_until_shutdown(node: Node, executor: SingleThreadedExecutor) -> None:
     pending signal handler (KeyboardInterrupt) only once the main thread is back in Python."""
     executor.add_node(node)
     try:
-        while executor.context.ok():
+        while executor.context.ok() and not sigint_recorder.received:
             executor.spin_once(timeout_sec=SPIN_WAKEUP_S)
     finally:
         executor.remove_node(node)
@@ -245,10 +246,37 @@ def run_node(
     return code
 
 
+def _package_dir(module: Any) -> str:
+    return str(Path(module.__file__).resolve().parent) + "/"
+
+
+# Where a KeyboardInterrupt must not be raised: inside rclpy (a fresh-clone CI run caught one inside
+# Task.__init__, whose half-built object's __del__ then printed a traceback) and inside rosidl's message
+# classes (pybind11 turned one into 'Unable to convert call argument').
+_RCLPY = _package_dir(rclpy)
+_OURS = _package_dir(csr_ros)
+
+
+def lands_in_ros_internals(frame: Any) -> bool:
+    """Whether a signal that arrived while `frame` ran came in ROS's own Python code rather than ours: the
+    innermost frame from csr_ros, rclpy or a generated message or service module (/msg/_, /srv/_) decides;
+    library code (numpy, the standard library) belongs to whoever called it. No such frame: ours."""
+    while frame is not None:
+        filename = str(Path(frame.f_code.co_filename).resolve())
+        if filename.startswith(_OURS):
+            return False
+        if filename.startswith(_RCLPY) or "/msg/_" in filename or "/srv/_" in filename:
+            return True
+        frame = frame.f_back
+    return False
+
+
 class SigintRecorder:
     """Python's Ctrl-C behaviour (KeyboardInterrupt), remembering that one came, so that a RuntimeError raised
     meanwhile can be told for the interrupt in disguise (`explains`). Installed before rclpy.init, whose
-    SIGINT handler chains to it."""
+    SIGINT handler chains to it. A Ctrl-C that lands inside rclpy or a message class raises nothing there:
+    rclpy's handler has shut the context down, so rclpy's next call ends the spin (ExternalShutdownException,
+    or an RCLError that `explains`), and spin loops also stop on `received`."""
 
     def __init__(self) -> None:
         self.received = False
@@ -269,7 +297,10 @@ class SigintRecorder:
         return self.received or not rclpy.ok()
 
     def _handle(self, signum: int, frame: Any) -> None:
+        first = not self.received
         self.received = True
+        if first and lands_in_ros_internals(frame):
+            return  # deferred: rclpy's own handler shuts the context down (shutting it here can segfault)
         raise KeyboardInterrupt
 
 

@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 import rclpy
 from rclpy.node import Node
 
-from csr_ros.nodes.common import RCLError, run_node
+import csr_ros.nodes.common
+from csr_ros.nodes.common import RCLError, lands_in_ros_internals, run_node
 
 
 @pytest.fixture(autouse=True)
@@ -78,3 +84,75 @@ def test_a_runtime_error_without_ctrl_c_is_not_swallowed() -> None:
 
     with pytest.raises(RuntimeError, match="Unable to convert"):
         run_node(_node, ["test"], run=broken)
+
+
+def _frame_in(filename: str) -> Any:
+    """A real frame whose code claims to come from `filename` (the handler looks only at the path)."""
+    namespace: dict[str, Any] = {"sys": sys}
+    exec(compile("frame = sys._getframe()", filename, "exec"), namespace)
+    return namespace["frame"]
+
+
+def test_a_signal_in_rclpy_or_a_message_class_counts_as_ros_internals() -> None:
+    rclpy_dir = Path(rclpy.__file__).parent
+    assert lands_in_ros_internals(_frame_in(str(rclpy_dir / "task.py")))
+    assert lands_in_ros_internals(_frame_in("/opt/ros/lib/python3/site-packages/csr_msgs/msg/_agent_step.py"))
+    assert not lands_in_ros_internals(_frame_in(csr_ros.nodes.common.__file__))
+    assert not lands_in_ros_internals(sys._getframe())  # this test: neither ours nor ROS's, the default
+    # Library code belongs to its caller: numpy called from a callback of ours is ours.
+    numpy_frame = _frame_in(np.__file__)
+    numpy_frame_in_rclpy = _frame_in(str(rclpy_dir / "executors.py"))
+    assert not lands_in_ros_internals(numpy_frame)
+    assert lands_in_ros_internals(numpy_frame_in_rclpy)
+
+
+_DEFERRED_CTRL_C = """
+import os, signal, sys
+from pathlib import Path
+import rclpy
+from rclpy.node import Node
+from csr_ros.nodes.common import run_node, sigint_recorder
+
+inside_rclpy = str(Path(rclpy.__file__).parent / "x.py")
+rclpy_code = compile("os.kill(os.getpid(), signal.SIGINT)\\nx = 1", inside_rclpy, "exec")
+
+def interrupted(node):
+    rclpy.spin_once(node, timeout_sec=0.01)  # the global executor exists, as in a node's spin loop
+    exec(rclpy_code, {"os": os, "signal": signal})
+    print("after the signal", sigint_recorder.received, flush=True)  # no KeyboardInterrupt came out of rclpy
+    for _ in range(100):
+        rclpy.spin_once(node, timeout_sec=0.1)
+    print("spun on", flush=True)  # the context was not shut down
+
+sys.exit(run_node(lambda: Node("run_node_test"), ["test"], run=interrupted))
+"""
+
+
+def test_ctrl_c_landing_inside_rclpy_is_deferred_to_the_next_wait(worker_domain_id: int) -> None:
+    # A Ctrl-C raised as KeyboardInterrupt inside rclpy's Task.__init__ left a half-built Task whose __del__
+    # printed a traceback (fresh-clone CI). Landing in rclpy's code, it raises nothing there; rclpy's handler
+    # has shut the context down, and the next spin ends the run cleanly. In a process of its own: rclpy
+    # installs its handler at the first rclpy.init of a process only, as a node's main() does.
+    env = dict(os.environ, ROS_DOMAIN_ID=str(worker_domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    done = subprocess.run(
+        [sys.executable, "-c", _DEFERRED_CTRL_C], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.splitlines() == ["after the signal True"], done.stdout + done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
+
+
+def test_a_second_ctrl_c_inside_rclpy_is_not_deferred() -> None:
+    rclpy_code = compile(
+        "os.kill(os.getpid(), signal.SIGINT)\nos.kill(os.getpid(), signal.SIGINT)\nx = 1",
+        str(Path(rclpy.__file__).parent / "x.py"),
+        "exec",
+    )
+    reached: list[str] = []
+
+    def interrupted(node: Node) -> None:
+        exec(rclpy_code, {"os": os, "signal": signal})
+        reached.append("after the signals")
+
+    assert run_node(_node, ["test"], run=interrupted) == 0
+    assert reached == []
