@@ -380,6 +380,13 @@ def _check_definitions(bag: Bag, topics: Collection[str]) -> None:
                 )
 
 
+def check_bag_definitions(path: str | os.PathLike[str]) -> None:
+    """BagError unless the bag opens and each of its csr_msgs topics has this csr_ros's definition: what a
+    tool checks before it starts a node graph on the bag (bag_player would skip such a topic)."""
+    with open_bag(path) as bag:
+        _check_definitions(bag, list(bag.topics))
+
+
 def read_episode(path: str | os.PathLike[str]) -> RecordedPhase:
     """Decode a recorded phase into per-step records, grouped by header stamp, in stamp order."""
     path = Path(path)

@@ -30,7 +30,7 @@ import numpy as np
 
 from csr_ros import processes
 from csr_ros.bag.episode_bag import write_json_atomic
-from csr_ros.bag.reader import BagError, decode, open_bag, read_episode
+from csr_ros.bag.reader import BagError, check_bag_definitions, decode, open_bag, read_episode
 from csr_ros.config import default_config_path, default_episode
 from csr_ros.model.checkpoint import shipped_checkpoint
 from csr_ros.model.detector import greedy_assignment
@@ -268,6 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in ("walkthrough", "unshuffle"):
             if not (episode / name).exists():
                 raise FileNotFoundError(f"episode {episode} has no {name} bag")
+            check_bag_definitions(episode / name)  # not a node graph left waiting for skipped steps
         shipped = {
             "scene_checkpoint": shipped_checkpoint("scene"),
             "object_checkpoint": shipped_checkpoint("object"),
@@ -276,7 +277,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for key, path in shipped.items():
             if not path.is_file() and not any(key in o for o in args.overrides):
                 raise FileNotFoundError(f"shipped checkpoint missing: {path} (set {key} to use another)")
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, BagError) as exc:
         print(f"[csr_demo] error: {exc}", file=sys.stderr)
         return 2
     out = args.out

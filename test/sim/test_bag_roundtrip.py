@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 from pathlib import Path
 
@@ -24,10 +25,19 @@ from csr_ros.bag.episode_bag import (
     EpisodeBagWriter,
     write_episode_bags,
 )
-from csr_ros.bag.reader import BagError, decode, iter_messages, open_bag, read_episode, read_episode_metadata
+from csr_ros.bag.reader import (
+    BagError,
+    check_bag_definitions,
+    decode,
+    iter_messages,
+    open_bag,
+    read_episode,
+    read_episode_metadata,
+)
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.core.types import ACTIONS, AgentPose, Phase
 from csr_ros.sim.types import Observation
+from csr_ros.tools import demo
 
 WIDTH, HEIGHT = 56, 40  # not square, so that a width/height mix-up shows
 PERIOD_NS = round(DEFAULT_PERIOD_S * 1e9)
@@ -515,9 +525,7 @@ def test_unknown_message_types_are_reported(tmp_path) -> None:
         read_episode(path)
 
 
-def test_a_bag_with_an_older_agent_step_definition_is_refused_by_name(tmp_path) -> None:
-    # An AgentStep recorded before AgentPose.crouching: its bytes would decode into the wrong fields.
-    path = tmp_path / "old"
+def _write_old_agent_step_bag(path) -> None:
     store = csr_typestore()
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         image = writer.add_connection(topics.IMAGE_TOPIC, "sensor_msgs/msg/Image", typestore=store)
@@ -529,8 +537,26 @@ def test_a_bag_with_an_older_agent_step_definition_is_refused_by_name(tmp_path) 
         )
         writer.write(image, 1, b"\x00\x01\x00\x00")  # never decoded: the definitions are checked first
         writer.write(step, 1, b"\x00\x01\x00\x00\x07\x00\x00\x00")
+
+
+def test_a_bag_with_an_older_agent_step_definition_is_refused_by_name(tmp_path) -> None:
+    # An AgentStep recorded before AgentPose.crouching: its bytes would decode into the wrong fields.
+    path = tmp_path / "old"
+    _write_old_agent_step_bag(path)
     with pytest.raises(BagError, match="recorded with another definition of csr_msgs/msg/AgentStep"):
         read_episode(path)
+    with pytest.raises(BagError, match="recorded with another definition of csr_msgs/msg/AgentStep"):
+        check_bag_definitions(path)
+
+
+def test_csr_demo_refuses_an_episode_of_older_bags_before_starting_the_nodes(tmp_path, capsys) -> None:
+    # Before, bag_player skipped the old /agent/step and the node graph waited for frames that never came.
+    _write_old_agent_step_bag(tmp_path / "episode" / "walkthrough")
+    shutil.copytree(tmp_path / "episode" / "walkthrough", tmp_path / "episode" / "unshuffle")
+    code = demo.main(["--episode", str(tmp_path / "episode"), "--out", str(tmp_path / "out")])
+    assert code == 2
+    assert "another definition of csr_msgs/msg/AgentStep" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before anything was started or written
 
 
 def test_existing_output_directory(tmp_path) -> None:
