@@ -326,7 +326,7 @@ class SimRobot(Node):
 
     def run(self) -> None:
         from csr_ros.pipeline import pickup_references
-        from csr_ros.sim.execute import ViewIndex, add_views, execute_plan
+        from csr_ros.sim.execute import ViewIndex, add_fallback_views, add_views, execute_plan
         from csr_ros.sim.metrics import episode_metrics
 
         targets = [
@@ -365,6 +365,7 @@ class SimRobot(Node):
         )
         boxes: dict[Phase, ViewIndex] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
         similarities: dict[tuple[int, int], float] = {}
+        refused: ViewIndex = {}
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
             if det is not None and assignment is not None and len(det) == len(assignment):
@@ -372,7 +373,13 @@ class SimRobot(Node):
                 add_views(boxes[phase], fused, pose, assignment, det, self.lifted.get(stamp_ns), nodes,
                           features=self.object_features.get(stamp_ns),
                           references=references if phase == Phase.UNSHUFFLE else None,
-                          similarities=similarities)  # fmt: skip
+                          similarities=similarities, refused=refused)  # fmt: skip
+        fallback = add_fallback_views(boxes[Phase.UNSHUFFLE], refused, similarities)
+        if fallback:
+            self.get_logger().info(
+                f"no box of unshuffle node(s) {fallback} passed the appearance check: Pickup tries the most "
+                "alike of each"
+            )
         reachable = sum(o.reachable for o in self.plan.objects)
         self.get_logger().info(
             f"plan: {len(self.plan.objects)} objects ({reachable} reachable), {len(self.plan.actions)} "

@@ -60,6 +60,7 @@ def add_views(
     references: dict[int, np.ndarray] | None = None,
     min_similarity: float = PICKUP_MIN_SIMILARITY,
     similarities: dict[tuple[int, int], float] | None = None,
+    refused: ViewIndex | None = None,
 ) -> None:
     """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
     from a state wins. These are Pickup's targets and what orders the states by view size.
@@ -74,7 +75,9 @@ def add_views(
     min_similarity (cosine) is not recorded either: a node that took in a touching neighbour's boxes must not
     make Pickup lift the neighbour. Features of another length than the boxes, and references of another
     dimension than the features, are ignored. `similarities`, when given, gets the cosine of each recorded
-    referenced box (the executor tries the views most like the object first)."""
+    referenced box (the executor tries the views most like the object first). `refused`, when given, gets the
+    boxes refused for their cosine alone, the most alike one per (state, node), their cosines going into
+    `similarities` (`add_fallback_views`)."""
     state = fused.find_state(pose)
     if lifted is not None and len(lifted.valid) != len(boxes):
         lifted = None
@@ -83,18 +86,42 @@ def add_views(
     for k, (node, box) in enumerate(zip(np.asarray(assignment).tolist(), boxes, strict=True)):
         where = None if node_positions is None else node_positions.get(node)
         reference = None if references is None or features is None else references.get(node)
+        if lifted is not None and where is not None and lifted.valid[k]:
+            if float(np.linalg.norm(lifted.positions[k] - np.asarray(where, np.float64))) > tolerance_m:
+                continue
         cosine = None
         if reference is not None and np.shape(reference) == features[k].shape:
             cosine = float(np.dot(features[k], reference))
             if not cosine >= min_similarity:  # NaN too
-                continue
-        if lifted is not None and where is not None and lifted.valid[k]:
-            if float(np.linalg.norm(lifted.positions[k] - np.asarray(where, np.float64))) > tolerance_m:
+                key = (state, node)
+                if refused is not None and math.isfinite(cosine) and key not in views:
+                    if similarities is None or cosine > similarities.get(key, -math.inf):
+                        refused[key] = box
+                        if similarities is not None:
+                            similarities[key] = cosine
                 continue
         if (state, node) not in views:
             views[(state, node)] = box
             if cosine is not None and similarities is not None:
                 similarities[(state, node)] = cosine
+
+
+def add_fallback_views(
+    views: ViewIndex, refused: ViewIndex, similarities: dict[tuple[int, int], float]
+) -> list[int]:
+    """For each node none of whose boxes passed the appearance check, its most alike refused box (`add_views`)
+    as its one Pickup target: better a try than giving the object up. A view from another height can score
+    under the check (a capsule seen crouched in the walkthrough and standing in the unshuffle: 0.47, stop 41).
+    Returns the nodes that got one."""
+    have = {node for _, node in views}
+    best: dict[int, tuple[int, int]] = {}
+    for key in refused:
+        node = key[1]
+        if node not in have and (node not in best or similarities[key] > similarities[best[node]]):
+            best[node] = key
+    for key in best.values():
+        views[key] = refused[key]
+    return sorted(best)
 
 
 def order_views(
