@@ -117,6 +117,12 @@ class ChangeGeometry:
         1.2, "objects larger than this (furniture) are never called moved (m)"
     )
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
+    max_extent_ratio: float = param(
+        math.inf,
+        "in-place matching: two nodes whose extents differ by more than this factor are two objects (an "
+        "object matched in place to the furniture it stood on: 3x; the same object across the phases: within "
+        "2x on val; inf: off)",
+    )
     min_occupier_observations: int = param(
         1,
         "nodes seen fewer times do not keep a look-alike's place occupied (2: a spurious one-view detection "
@@ -178,6 +184,9 @@ class ChangeGeometry:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"change geometry {name} must be a finite number >= 0, got {v!r}")
+        v = self.max_extent_ratio
+        if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or v < 1:
+            raise ValueError(f"change geometry max_extent_ratio must be a number >= 1 (inf: off), got {v!r}")
         v = self.claim_margin_m
         if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or v < 0:
             raise ValueError(f"change geometry claim_margin_m must be a number >= 0 (inf: off), got {v!r}")
@@ -480,7 +489,10 @@ def _geometric(
     # 0.8 +- 0.1, different objects 0.3 +- 0.2 on val), so a look-alike that took the place is not the object.
     scene_all = walkthrough.node_features @ unshuffle.node_features.T if n_w and n_u else np.zeros((n_w, n_u))
     claimed = _claimed(walkthrough, unshuffle, similarity, distance, both, g)
-    same_here = in_place & (scene_all > g.in_place_scene_threshold) & ~claimed
+    smaller = np.minimum(we[:, None], ue[None, :])
+    larger = np.maximum(we[:, None], ue[None, :])
+    alike_size = (smaller <= 0) | (larger <= g.max_extent_ratio * smaller)  # an extent of 0 is not known
+    same_here = in_place & (scene_all > g.in_place_scene_threshold) & ~claimed & alike_size
     if object_matching is None:
         score = np.where(both, similarity - g.distance_weight * distance, similarity)
         score = np.where(both & ~same_here, _REFUSED, score)
@@ -529,7 +541,7 @@ def _geometric(
     own_gate_w = np.maximum(g.gate_m, g.gate_extent_factor * we)[:, None]
     own_gate_u = np.maximum(g.gate_m, g.gate_extent_factor * ue)[None, :]
     look_alike = similarity > g.occupied_threshold
-    look_alike &= scene_all > g.in_place_scene_threshold
+    look_alike &= scene_all > g.in_place_scene_threshold  # sizes apart too: more false alarms on real frames
     u_holds = (ue <= g.max_movable_extent_m) & (unshuffle.observation_counts >= g.min_occupier_observations)
     w_holds = (we <= g.max_movable_extent_m) & (walkthrough.observation_counts >= g.min_occupier_observations)
     occupies_w = both & (distance <= own_gate_w) & look_alike & u_holds[None, :] & ~claimed

@@ -523,3 +523,27 @@ def test_one_object_mapped_as_two_nodes_in_both_phases_is_one_move() -> None:
     assert len(detect_changes(w3, u3, 0.4, 0.8, geometry=replace(rule, duplicate_move_m=0.25)).moved) == 2
     with pytest.raises(ValueError, match="duplicate_move_m"):
         ChangeGeometry(duplicate_move_m=-1.0)
+
+
+def test_an_object_is_not_matched_in_place_to_the_furniture_it_stood_on() -> None:
+    # The demo room's box: its walkthrough node matched, unmoved, an unshuffle node of the shelf it had stood
+    # on (extent 0.30 against 0.91, object cosine 0.74), so the box that went elsewhere was never "gone".
+    old, new = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9])
+    shelf = unit(1, 0.2, 0)  # object cosine 0.98 with the box
+    w = graph_of([(CUP, tuple(old), 0.3), (BOOK, (2.0, 0.0, 0.8), 0.2)], [view_towards(new, 2.5)])
+    u = graph_of([(shelf, tuple(old + [0.0, 0.15, -0.1]), 1.3), (CUP, tuple(new), 0.3)],
+                 [view_towards(old, 2.5)])  # fmt: skip
+    rule = replace(GEO, in_place_scene_threshold=0.0)
+    report = detect_changes(w, u, 0.4, 0.8, geometry=rule)  # off (inf)
+    assert report.moved == [] and (0, 0) in [(m.walkthrough_node, m.unshuffle_node) for m in report.matches]
+    report = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, max_extent_ratio=2.5))
+    assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved] == [
+        (0, 1, EVIDENCE_GONE_APPEARED)
+    ]
+    # The same object seen a little larger in one phase still matches in place.
+    u2 = graph_of([(CUP, tuple(old + [0.0, 0.05, 0.0]), 0.5)], [view_towards(old, 2.5)])
+    report = detect_changes(w, u2, 0.4, 0.8, geometry=replace(rule, max_extent_ratio=2.5))
+    assert [(m.walkthrough_node, m.unshuffle_node, m.moved) for m in report.matches] == [(0, 0, False)]
+    for bad in (0.5, math.nan, True):
+        with pytest.raises(ValueError, match="max_extent_ratio"):
+            ChangeGeometry(max_extent_ratio=bad)
