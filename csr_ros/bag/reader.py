@@ -382,7 +382,8 @@ def _check_definitions(bag: Bag, topics: Collection[str]) -> None:
 
 def check_bag_definitions(path: str | os.PathLike[str]) -> None:
     """BagError unless the bag opens and each of its csr_msgs topics has this csr_ros's definition: what a
-    tool checks before it starts a node graph on the bag (bag_player would skip such a topic)."""
+    tool checks before it starts a node graph on the bag (bag_player would skip such a topic). Types this
+    csr_ros does not know are not checked here; bag_player skips those too, with a warning."""
     with open_bag(path) as bag:
         _check_definitions(bag, list(bag.topics))
 

@@ -9,11 +9,12 @@ Two rules decide what moved:
 - "geometric" (`ChangeGeometry`, when both graphs have node positions):
   1. objects are matched by object features plus position: cos - distance_weight * distance, a pair refused
      when farther apart than the gate max(gate_m, gate_extent_factor * the smaller extent) (an object that
-     went far is not the same object "in place"); the assignment maximises that score, and a pair matches
-     when its object cosine is above in_place_threshold (the paper's 0.4 would take any neighbour; the
-     defaults were calibrated for object features that carry the colour signature,
-     csr_ros.model.colour_signature) and
-     its scene cosine above in_place_scene_threshold (an object often lands where a look-alike stood);
+     went far is not the same object "in place") or when one's extent is more than max_extent_ratio times
+     the other's (an object is not the furniture it stood on); the assignment maximises that score, and a
+     pair matches when its object cosine is above in_place_threshold (the paper's 0.4 would take any
+     neighbour; the defaults were calibrated for object features that carry the colour signature,
+     csr_ros.model.colour_signature) and its scene cosine above in_place_scene_threshold (an object often
+     lands where a look-alike stood);
   2. a matched object moved when its displacement is above moved_distance_m + moved_extent_factor * extent;
   3. an unmatched walkthrough object has gone from its place only if that place was actually seen in the
      unshuffle (at least min_place_views views whose depth there is not nearer than the place, see
@@ -118,7 +119,7 @@ class ChangeGeometry:
     )
     min_observations: int = param(1, "nodes seen fewer times are never called gone or appeared")
     max_extent_ratio: float = param(
-        math.inf,
+        2.5,
         "in-place matching: two nodes whose extents differ by more than this factor are two objects (an "
         "object matched in place to the furniture it stood on: 3x; the same object across the phases: within "
         "2x on val; inf: off)",

@@ -52,7 +52,7 @@ from csr_ros.pipeline import (
 from csr_ros.sim.depth_noise import DepthNoise
 from csr_ros.sim.env import RearrangementEnv
 from csr_ros.sim.episode import Episode, make_episode
-from csr_ros.sim.execute import ViewIndex, add_fallback_views, add_views, execute_plan
+from csr_ros.sim.execute import RefusedViews, ViewIndex, add_fallback_views, add_views, execute_plan
 from csr_ros.sim.metrics import RoomRMetrics, episode_metrics
 from csr_ros.sim.record import simulate_phase
 from csr_ros.sim.trajectories import DEFAULT_STEP_BUDGET
@@ -539,7 +539,7 @@ class EpisodeRunner:
         references[Phase.UNSHUFFLE] = pickup_references(pairs, w.phase_map.scene_graph)
         boxes: dict[Phase, ViewIndex] = {p: {} for p in built}
         similarities: dict[tuple[int, int], float] = {}
-        refused: ViewIndex = {}
+        refused: RefusedViews = {}
         for p, b in built.items():
             nodes = pickup if p == Phase.UNSHUFFLE else place
             for obs, frame, assignment in zip(observations[p], frames[p], b.assignments, strict=True):
@@ -548,8 +548,7 @@ class EpisodeRunner:
                 add_views(boxes[p], fused, obs.pose, assignment, frame.boxes, lifted, nodes,
                           features=features, references=references[p], similarities=similarities,
                           refused=refused)  # fmt: skip
-        if Phase.UNSHUFFLE in boxes:
-            add_fallback_views(boxes[Phase.UNSHUFFLE], refused, similarities)
+        add_fallback_views(boxes[Phase.UNSHUFFLE], refused, similarities)
         # The agent starts where the unshuffle exploration left it, in the shuffled room.
         self.env.reset(episode, Phase.UNSHUFFLE)
         self.env.set_agent_pose(observations[Phase.UNSHUFFLE][-1].pose)

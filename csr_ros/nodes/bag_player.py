@@ -25,7 +25,6 @@ from collections.abc import Container, Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
@@ -37,6 +36,7 @@ from csr_ros.nodes.common import (
     declare,
     run_node,
     spin_for,
+    spin_once,
     spin_until_window,
     wait_for_subscriptions,
 )
@@ -276,7 +276,7 @@ class BagPlayer(Node):
         while not (types := dict(self.get_topic_names_and_types()).get(name)):
             if time.monotonic() > deadline:
                 raise TimeoutError(f"pace_topic {name}: no publisher after {self.wait_timeout_s:.0f} s")
-            rclpy.spin_once(self, timeout_sec=0.05)
+            spin_once(self, 0.05)
         cls = message_class(types[0])
         if cls is None or not hasattr(cls(), "header"):
             raise ValueError(f"pace_topic {name} has type {types[0]}: not importable here, or no header")
@@ -353,7 +353,7 @@ class BagPlayer(Node):
                     wall0 += self._wait_for_window(room=True)  # the bag's clock stops meanwhile
                 due = wall0 + (message.timestamp_ns - cut - first) / 1e9 / self.rate
                 while (delay := due - time.monotonic()) > 0:
-                    rclpy.spin_once(self, timeout_sec=min(delay, 0.05))
+                    spin_once(self, min(delay, 0.05))
                 pub = self._topic_publishers.get(message.topic)
                 if pub is not None:
                     pub.publish(message.rawdata)

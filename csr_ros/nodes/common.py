@@ -117,11 +117,19 @@ def declare_image_input(node: Node) -> tuple[type, str]:
     return (CompressedImage if compressed else Image), topic
 
 
+def spin_once(node: Node, timeout_sec: float) -> None:
+    """rclpy.spin_once for a node's own loops: a Ctrl-C deferred out of rclpy's code (`SigintRecorder`) stops
+    the loop here, as KeyboardInterrupt, even where rclpy's handler had not shut the context down yet."""
+    if sigint_recorder.received:
+        raise KeyboardInterrupt
+    rclpy.spin_once(node, timeout_sec=timeout_sec)
+
+
 def spin_for(node: Node, seconds: float) -> None:
     """Serve the node's callbacks for `seconds` of wall time."""
     end = time.monotonic() + seconds
     while (left := end - time.monotonic()) > 0:
-        rclpy.spin_once(node, timeout_sec=min(left, 0.05))
+        spin_once(node, min(left, 0.05))
 
 
 def wait_for_subscriptions(
@@ -136,7 +144,7 @@ def wait_for_subscriptions(
         if time.monotonic() > deadline:
             counts = ", ".join(f"{t} {p.get_subscription_count()}/{n}" for t, p, n in missing)
             raise TimeoutError(f"subscribers still missing after {timeout_s:.0f} s: {counts}")
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin_once(node, 0.05)
     spin_for(node, settle_s)
 
 
@@ -145,7 +153,7 @@ def spin_until_window(node: Node, window: InFlightWindow, room: bool, answers: s
     stalled frames with a warning naming `answers` (the topic that answers); returns the time waited."""
     start = time.monotonic()
     while window.full() if room else len(window) > 0:
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin_once(node, 0.05)
         if given_up := window.give_up_if_stalled(time.monotonic()):
             node.get_logger().warning(
                 f"pacing: no answer on {answers} for {window.timeout_s:g} s; going on without {given_up} "
@@ -180,7 +188,8 @@ SPIN_WAKEUP_S = 0.5
 def spin_until_shutdown(node: Node, executor: SingleThreadedExecutor) -> None:
     """rclpy.spin, but the wait returns every SPIN_WAKEUP_S: a fresh-clone CI run caught a node idle in
     rcl_wait 60 s after SIGINT (its stack dump); the signal's wake-up had been lost, and Python runs a
-    pending signal handler (KeyboardInterrupt) only once the main thread is back in Python."""
+    pending signal handler (KeyboardInterrupt) only once the main thread is back in Python. A Ctrl-C deferred
+    out of rclpy's code (`SigintRecorder`) ends the loop at its next check."""
     executor.add_node(node)
     try:
         while executor.context.ok() and not sigint_recorder.received:
@@ -209,6 +218,8 @@ def run_node(
     node: Node | None = None
     code = 0
     try:
+        if sigint_recorder.received:  # deferred inside rclpy.init, perhaps before its handler was there
+            raise KeyboardInterrupt
         # The executor exists before the node logs that it is up: a Ctrl-C that lands inside an executor's
         # __init__ leaves it half-built, and its __del__ then prints a traceback.
         executor = SingleThreadedExecutor() if run is None else None
@@ -259,24 +270,30 @@ _OURS = _package_dir(csr_ros)
 
 def lands_in_ros_internals(frame: Any) -> bool:
     """Whether a signal that arrived while `frame` ran came in ROS's own Python code rather than ours: the
-    innermost frame from csr_ros, rclpy or a generated message or service module (/msg/_, /srv/_) decides;
-    library code (numpy, the standard library) belongs to whoever called it. No such frame: ours."""
+    innermost frame from csr_ros, rclpy or a generated interface module (/msg/_, /srv/_, /action/_) decides;
+    library code (numpy, the standard library) and code without a file (<string>) belong to whoever called
+    it. No such frame: ours."""
     while frame is not None:
-        filename = str(Path(frame.f_code.co_filename).resolve())
-        if filename.startswith(_OURS):
-            return False
-        if filename.startswith(_RCLPY) or "/msg/_" in filename or "/srv/_" in filename:
-            return True
+        name = frame.f_code.co_filename
+        if not name.startswith("<"):
+            filename = str(Path(name).resolve())
+            if filename.startswith(_OURS):
+                return False
+            if filename.startswith(_RCLPY) or any(
+                f"/{kind}/_" in filename for kind in ("msg", "srv", "action")
+            ):
+                return True
         frame = frame.f_back
     return False
 
 
 class SigintRecorder:
-    """Python's Ctrl-C behaviour (KeyboardInterrupt), remembering that one came, so that a RuntimeError raised
-    meanwhile can be told for the interrupt in disguise (`explains`). Installed before rclpy.init, whose
-    SIGINT handler chains to it. A Ctrl-C that lands inside rclpy or a message class raises nothing there:
-    rclpy's handler has shut the context down, so rclpy's next call ends the spin (ExternalShutdownException,
-    or an RCLError that `explains`), and spin loops also stop on `received`."""
+    """Ctrl-C as KeyboardInterrupt, remembering that one came, so that a RuntimeError raised meanwhile can be
+    told for the interrupt in disguise (`explains`). Installed before rclpy.init, whose SIGINT handler chains
+    to it. The first Ctrl-C, when it lands inside rclpy or a message class, raises nothing there: rclpy's
+    handler shuts the context down, so rclpy's next call ends the spin (ExternalShutdownException, or an
+    RCLError that `explains`), and the spin loops (`spin_until_shutdown`, `spin_once`) stop on `received`.
+    A second Ctrl-C always raises."""
 
     def __init__(self) -> None:
         self.received = False
@@ -290,10 +307,10 @@ class SigintRecorder:
         signal.signal(signal.SIGINT, self._previous)
 
     def explains(self) -> bool:
-        """Whether a RuntimeError now is a Ctrl-C: pybind11's 'Unable to convert call argument' when the
-        KeyboardInterrupt was raised inside a message class's __init__ while rclpy built a taken message (a
-        flooded node's Ctrl-C, seen in CI), or RCLError when rclpy's handler shut the context down while the
-        executor built its wait set."""
+        """Whether a RuntimeError now is a Ctrl-C: pybind11's 'Unable to convert call argument' when a
+        KeyboardInterrupt (now only a second Ctrl-C's) was raised inside a message class's __init__ while
+        rclpy built a taken message (a flooded node's Ctrl-C, seen in CI), or RCLError when rclpy's handler
+        shut the context down while the executor built its wait set."""
         return self.received or not rclpy.ok()
 
     def _handle(self, signum: int, frame: Any) -> None:

@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rclpy
 from csr_msgs.msg import AgentStep, DetectionArray, GraphUpdate
 from csr_msgs.msg import LocalGraph as LocalGraphMsg
 from csr_msgs.msg import RearrangementPlan as RearrangementPlanMsg
@@ -48,6 +47,7 @@ from csr_ros.nodes.common import (
     declare,
     run_node,
     spin_for,
+    spin_once,
     spin_until_window,
     wait_for_subscriptions,
 )
@@ -304,7 +304,7 @@ class SimRobot(Node):
                 start += paused  # the camera's clock stops meanwhile
                 waited += paused
             while (delay := start + k * period - time.monotonic()) > 0:
-                rclpy.spin_once(self, timeout_sec=min(delay, 0.05))
+                spin_once(self, min(delay, 0.05))
             stamp = t0_ns + k * int(period * 1e9)
             self.publish(phase, obs, stamp, k == len(observations) - 1)
             if self.window is not None:
@@ -326,7 +326,7 @@ class SimRobot(Node):
 
     def run(self) -> None:
         from csr_ros.pipeline import pickup_references
-        from csr_ros.sim.execute import ViewIndex, add_fallback_views, add_views, execute_plan
+        from csr_ros.sim.execute import RefusedViews, ViewIndex, add_fallback_views, add_views, execute_plan
         from csr_ros.sim.metrics import episode_metrics
 
         targets = [
@@ -342,7 +342,7 @@ class SimRobot(Node):
         while self.plan is None or self.fused is None:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no plan for {self.episode_id} within {self.plan_timeout_s:.0f} s")
-            rclpy.spin_once(self, timeout_sec=0.05)
+            spin_once(self, 0.05)
         spin_for(self, 0.5)  # the last graph updates
         fused = self.fused_graph
         # The plan's 3D goals (from the change report's positions), as the in-process evaluation uses them.
@@ -365,7 +365,7 @@ class SimRobot(Node):
         )
         boxes: dict[Phase, ViewIndex] = {Phase.WALKTHROUGH: {}, Phase.UNSHUFFLE: {}}
         similarities: dict[tuple[int, int], float] = {}
-        refused: ViewIndex = {}
+        refused: RefusedViews = {}
         for stamp_ns, (phase, pose) in self.poses.items():
             det, assignment = self.detections.get(stamp_ns), self.updates.get(stamp_ns)
             if det is not None and assignment is not None and len(det) == len(assignment):

@@ -1,7 +1,8 @@
 """The robot's executor: run a rearrangement plan closed loop in the interactive simulator.
 
 `execute_plan` serves the moved objects greedily in the planner's order, replanning from wherever the agent is
-when an action fails; `add_views` records, per (fused state, global node), the box that Pickup aims at.
+when an action fails; `add_views` records, per (fused state, global node), the box that Pickup aims at, and
+`add_fallback_views` gives a node none of whose boxes passed the appearance check its most alike one.
 """
 
 from __future__ import annotations
@@ -18,7 +19,10 @@ from csr_ros.core.state_graph import StateGraph, floor_state_graph
 from csr_ros.core.types import PICKUP, PLACE, AgentPose, Phase
 from csr_ros.sim.env import RearrangementEnv
 
-__all__ = ["ExecutionResult", "ViewIndex", "add_views", "execute_plan", "order_views"]
+__all__ = [
+    "ExecutionResult", "RefusedViews", "ViewIndex", "add_fallback_views", "add_views", "execute_plan",
+    "order_views",
+]  # fmt: skip
 
 
 @dataclass
@@ -37,6 +41,9 @@ class ExecutionResult:
 
 
 ViewIndex = dict[tuple[int, int], np.ndarray]  # (fused state, global node) -> the node's box seen from there
+RefusedViews = dict[
+    tuple[int, int], tuple[np.ndarray, float]
+]  # the same -> (its most alike refused box, cosine)
 
 
 # A box farther than this from its node's 3D position is another object's, gone into the node in one frame.
@@ -60,7 +67,7 @@ def add_views(
     references: dict[int, np.ndarray] | None = None,
     min_similarity: float = PICKUP_MIN_SIMILARITY,
     similarities: dict[tuple[int, int], float] | None = None,
-    refused: ViewIndex | None = None,
+    refused: RefusedViews | None = None,
 ) -> None:
     """Record one frame's boxes under (the fused state of `pose`, each box's global node); the first sighting
     from a state wins. These are Pickup's targets and what orders the states by view size.
@@ -76,8 +83,8 @@ def add_views(
     make Pickup lift the neighbour. Features of another length than the boxes, and references of another
     dimension than the features, are ignored. `similarities`, when given, gets the cosine of each recorded
     referenced box (the executor tries the views most like the object first). `refused`, when given, gets the
-    boxes refused for their cosine alone, the most alike one per (state, node), their cosines going into
-    `similarities` (`add_fallback_views`)."""
+    most alike box per (state, node) refused for its cosine alone, and only one whose 3D position was checked
+    and lies at its node's (`add_fallback_views`)."""
     state = fused.find_state(pose)
     if lifted is not None and len(lifted.valid) != len(boxes):
         lifted = None
@@ -86,19 +93,20 @@ def add_views(
     for k, (node, box) in enumerate(zip(np.asarray(assignment).tolist(), boxes, strict=True)):
         where = None if node_positions is None else node_positions.get(node)
         reference = None if references is None or features is None else references.get(node)
-        if lifted is not None and where is not None and lifted.valid[k]:
-            if float(np.linalg.norm(lifted.positions[k] - np.asarray(where, np.float64))) > tolerance_m:
-                continue
+        placed = lifted is not None and where is not None and bool(lifted.valid[k])
+        if (
+            placed
+            and float(np.linalg.norm(lifted.positions[k] - np.asarray(where, np.float64))) > tolerance_m
+        ):
+            continue
         cosine = None
         if reference is not None and np.shape(reference) == features[k].shape:
             cosine = float(np.dot(features[k], reference))
             if not cosine >= min_similarity:  # NaN too
                 key = (state, node)
-                if refused is not None and math.isfinite(cosine) and key not in views:
-                    if similarities is None or cosine > similarities.get(key, -math.inf):
-                        refused[key] = box
-                        if similarities is not None:
-                            similarities[key] = cosine
+                if refused is not None and placed and math.isfinite(cosine):
+                    if cosine > refused.get(key, (None, -math.inf))[1]:
+                        refused[key] = (box, cosine)
                 continue
         if (state, node) not in views:
             views[(state, node)] = box
@@ -107,20 +115,22 @@ def add_views(
 
 
 def add_fallback_views(
-    views: ViewIndex, refused: ViewIndex, similarities: dict[tuple[int, int], float]
+    views: ViewIndex, refused: RefusedViews, similarities: dict[tuple[int, int], float] | None = None
 ) -> list[int]:
-    """For each node none of whose boxes passed the appearance check, its most alike refused box (`add_views`)
-    as its one Pickup target: better a try than giving the object up. A view from another height can score
-    under the check (a capsule seen crouched in the walkthrough and standing in the unshuffle: 0.47, stop 41).
-    Returns the nodes that got one."""
+    """For each node none of whose boxes passed the appearance check, its most alike refused box (`add_views`,
+    at its node's 3D position) as its one Pickup target: better a try than giving the object up. A view from
+    another height can score under the check (a capsule seen crouched in the walkthrough and standing in the
+    unshuffle: 0.47, stop 41). Its cosine goes into `similarities`. Returns the nodes that got one."""
     have = {node for _, node in views}
     best: dict[int, tuple[int, int]] = {}
-    for key in refused:
+    for key, (_, cosine) in refused.items():
         node = key[1]
-        if node not in have and (node not in best or similarities[key] > similarities[best[node]]):
+        if node not in have and (node not in best or cosine > refused[best[node]][1]):
             best[node] = key
     for key in best.values():
-        views[key] = refused[key]
+        views[key] = refused[key][0]
+        if similarities is not None:
+            similarities[key] = refused[key][1]
     return sorted(best)
 
 

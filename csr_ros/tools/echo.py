@@ -33,7 +33,7 @@ from rosbags.rosbag2 import StoragePlugin
 from csr_ros.bag.rosbag2_writer import Rosbag2Writer
 from csr_ros.bag.typestore import csr_typestore
 from csr_ros.nodes.bag_player import message_class
-from csr_ros.nodes.common import sigint_recorder
+from csr_ros.nodes.common import sigint_recorder, spin_once
 
 DRAIN_S = 0.5  # after --count is reached, seconds to keep taking messages already delivered
 
@@ -226,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         node = Echo(args.topics, args.record, args.quiet)
         t0 = time.monotonic()
         while not sigint_recorder.received:  # a Ctrl-C deferred out of rclpy's code ends the loop here
-            rclpy.spin_once(node, timeout_sec=0.1)
+            spin_once(node, 0.1)
             if args.count:
                 n = node.counts.get(args.until_topic, 0) if args.until_topic else sum(node.counts.values())
                 if n >= args.count:
@@ -234,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     # plan) may still wait in the queue, and one spin takes one callback: take them too.
                     end = time.monotonic() + DRAIN_S
                     while time.monotonic() < end:
-                        rclpy.spin_once(node, timeout_sec=0.05)
+                        spin_once(node, 0.05)
                     break
             if args.timeout and time.monotonic() - t0 > args.timeout:
                 print(

@@ -533,8 +533,8 @@ def test_an_object_is_not_matched_in_place_to_the_furniture_it_stood_on() -> Non
     w = graph_of([(CUP, tuple(old), 0.3), (BOOK, (2.0, 0.0, 0.8), 0.2)], [view_towards(new, 2.5)])
     u = graph_of([(shelf, tuple(old + [0.0, 0.15, -0.1]), 1.3), (CUP, tuple(new), 0.3)],
                  [view_towards(old, 2.5)])  # fmt: skip
-    rule = replace(GEO, in_place_scene_threshold=0.0)
-    report = detect_changes(w, u, 0.4, 0.8, geometry=rule)  # off (inf)
+    rule = replace(GEO, in_place_scene_threshold=0.0, max_extent_ratio=math.inf)
+    report = detect_changes(w, u, 0.4, 0.8, geometry=rule)  # off
     assert report.moved == [] and (0, 0) in [(m.walkthrough_node, m.unshuffle_node) for m in report.matches]
     report = detect_changes(w, u, 0.4, 0.8, geometry=replace(rule, max_extent_ratio=2.5))
     assert [(m.walkthrough_node, m.unshuffle_node, m.evidence) for m in report.moved] == [

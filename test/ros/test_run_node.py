@@ -16,7 +16,7 @@ import rclpy
 from rclpy.node import Node
 
 import csr_ros.nodes.common
-from csr_ros.nodes.common import RCLError, lands_in_ros_internals, run_node
+from csr_ros.nodes.common import RCLError, lands_in_ros_internals, run_node, sigint_recorder, spin_for
 
 
 @pytest.fixture(autouse=True)
@@ -97,6 +97,8 @@ def test_a_signal_in_rclpy_or_a_message_class_counts_as_ros_internals() -> None:
     rclpy_dir = Path(rclpy.__file__).parent
     assert lands_in_ros_internals(_frame_in(str(rclpy_dir / "task.py")))
     assert lands_in_ros_internals(_frame_in("/opt/ros/lib/python3/site-packages/csr_msgs/msg/_agent_step.py"))
+    assert lands_in_ros_internals(_frame_in("/opt/ros/lib/python3/site-packages/std_srvs/srv/_trigger.py"))
+    assert not lands_in_ros_internals(_frame_in("<string>"))
     assert not lands_in_ros_internals(_frame_in(csr_ros.nodes.common.__file__))
     assert not lands_in_ros_internals(sys._getframe())  # this test: neither ours nor ROS's, the default
     # Library code belongs to its caller: numpy called from a callback of ours is ours.
@@ -143,6 +145,8 @@ def test_ctrl_c_landing_inside_rclpy_is_deferred_to_the_next_wait(worker_domain_
 
 
 def test_a_second_ctrl_c_inside_rclpy_is_not_deferred() -> None:
+    # In this process rclpy's handler may be gone (an earlier rclpy.init kept ours in front of it), so this
+    # checks only that the second one raises; the subprocess test above checks the deferral.
     rclpy_code = compile(
         "os.kill(os.getpid(), signal.SIGINT)\nos.kill(os.getpid(), signal.SIGINT)\nx = 1",
         str(Path(rclpy.__file__).parent / "x.py"),
@@ -156,3 +160,20 @@ def test_a_second_ctrl_c_inside_rclpy_is_not_deferred() -> None:
 
     assert run_node(_node, ["test"], run=interrupted) == 0
     assert reached == []
+
+
+def test_a_deferred_ctrl_c_stops_a_nodes_own_loop_even_with_the_context_alive() -> None:
+    # Deferred where rclpy's handler had not shut the context down (inside rclpy.init, say): a node's own loop
+    # (bag_player's playback, spin_for) stops at its next spin, instead of playing the bag to its end.
+    spun: list[float] = []
+
+    def own_loop(node: Node) -> None:
+        sigint_recorder.received = True  # what the handler records when it defers
+        start = time.monotonic()
+        try:
+            spin_for(node, 30.0)
+        finally:
+            spun.append(time.monotonic() - start)
+
+    assert run_node(_node, ["test"], run=own_loop) == 0
+    assert spun and spun[0] < 30.0

@@ -224,36 +224,41 @@ def test_the_views_most_like_the_object_are_tried_first_then_the_larger() -> Non
 def test_a_node_whose_every_box_was_refused_gets_its_most_alike_one_as_a_fallback() -> None:
     """Views from two heights can score under the appearance check (a capsule seen crouched in the walkthrough
     and standing in the unshuffle, cosine 0.47): rather than give the object up, Pickup tries the most alike
-    refused box. A node with one box that passed keeps only that; a box refused for its 3D distance is no
-    fallback."""
+    refused box at the object's 3D position. A node with one box that passed keeps only that; a box refused
+    for its 3D distance, or one whose position was not checked, is no fallback."""
     graph = StateGraph()
     poses = [AgentPose(0.0, 0.0, 0.0, 30.0), AgentPose(0.25, 0.0, 0.0, 30.0), AgentPose(0.5, 0.0, 0.0, 30.0)]
     for pose in poses:
-        graph.add_observation(pose, [5, 6, 7], Phase.UNSHUFFLE)
+        graph.add_observation(pose, [5, 6, 7, 8], Phase.UNSHUFFLE)
     reference = np.array([1.0, 0.0, 0.0])
-    references = {5: reference, 6: reference, 7: reference}
+    references = {5: reference, 6: reference, 7: reference, 8: reference}
 
     def unit(cosine: float) -> np.ndarray:
         return np.array([cosine, math.sqrt(1.0 - cosine**2), 0.0])
 
+    def grounded(*position: float) -> Lifted:
+        return Lifted(np.array([position]), np.zeros(1, np.float32), np.ones(1, bool))
+
     a, b, c = (np.array([k, k, k + 20.0, k + 20.0]) for k in (0.0, 30.0, 60.0))
+    here = (1.0, 0.0, 0.5)
+    node_at = {n: np.array(here) for n in (5, 6, 7, 8)}
     views: dict = {}
     cosines: dict = {}
     refused: dict = {}
-    node_at = {7: np.array([1.0, 0.0, 0.5])}
-    at = Lifted(np.array([[5.0, 5.0, 5.0]]), np.zeros(1, np.float32), np.ones(1, bool))  # 4 m from node 7
     frames = [  # (pose, node, box, cosine, grounding)
-        (0, 5, a, 0.30, None), (1, 5, b, 0.47, None), (1, 5, c, 0.40, None),  # all refused: 0.47 is the best
-        (0, 6, a, 0.45, None), (2, 6, b, 0.62, None),  # one passed
-        (0, 7, c, 0.49, at),  # refused for where it is, not only for how it looks
+        (0, 5, a, 0.30, grounded(*here)), (1, 5, b, 0.47, grounded(*here)), (1, 5, c, 0.40, grounded(*here)),
+        (0, 6, a, 0.45, grounded(*here)), (2, 6, b, 0.62, grounded(*here)),  # one passed
+        (0, 7, c, 0.49, grounded(5.0, 5.0, 5.0)),  # refused for where it is, not only for how it looks
+        (0, 8, c, 0.49, None),  # its position was not checked
     ]  # fmt: skip
     for k, node, box, cosine, grounding in frames:
         add_views(views, graph, poses[k], np.array([node]), box[None], grounding, node_at,
                   features=unit(cosine)[None], references=references, similarities=cosines,
                   refused=refused)  # fmt: skip
     assert set(views) == {(2, 6)}
+    assert cosines == {(2, 6): pytest.approx(0.62)}  # only what was recorded: refused cosines wait
     assert add_fallback_views(views, refused, cosines) == [5]
     assert set(views) == {(2, 6), (1, 5)}
     np.testing.assert_array_equal(views[(1, 5)], b)
-    assert cosines[(1, 5)] == pytest.approx(0.47)
+    assert cosines == {(2, 6): pytest.approx(0.62), (1, 5): pytest.approx(0.47)}
     assert order_views([0, 1, 2], 5, set(), views, cosines)[0] == 1
