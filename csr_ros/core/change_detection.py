@@ -26,7 +26,9 @@ Two rules decide what moved:
      those views saw the place free (a place its views saw free that often is empty, whatever look-alike
      stands within the gate; with one view, that view decides); an occluded or unvisited place is no
      evidence. Unmatched unshuffle objects "appeared" by the same
-     test against the walkthrough views (appeared_clear_fraction);
+     test against the walkthrough views (appeared_clear_fraction). With arrival_explains_occupied, a
+     walkthrough place seen but never free is evidence too when an unshuffle object that appeared stands
+     within both their gates (one object moved onto the place of another that moved away);
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
      node, often boxes on no object, must not take a well-seen object's partner by a higher cosine);
@@ -167,6 +169,12 @@ class ChangeGeometry:
         "two gone-appeared moves whose walkthrough places and unshuffle places are each within this of one "
         "another, and whose nodes look like each other's partners (above pair_threshold), are one object "
         "seen as two nodes in both phases: only the better pair is kept (m; 0: off)",
+    )
+    arrival_explains_occupied: bool = param(
+        True,
+        "a walkthrough place that reads occupied in the unshuffle counts as seen without its object when an "
+        "unshuffle object that appeared there (within both their gates) stands in the way: one object moved "
+        "onto the place of another that moved away",
     )
     claim_margin_m: float = param(
         math.inf,
@@ -571,6 +579,13 @@ def _geometric(
         return (views >= g.min_place_views) & (free >= g.min_free_fraction * views)
 
     w_ok, u_ok = evident(w_views, w_free), evident(u_views, u_free)
+    if g.arrival_explains_occupied and w_cand.size and u_cand.size:
+        # The place reads occupied because another object arrived there: it moved onto the place of one that
+        # moved away (not the other way round: on the real sample's fragments that doubled the false alarms).
+        near = both[np.ix_(w_cand, u_cand)] & (
+            distance[np.ix_(w_cand, u_cand)] <= np.minimum(own_gate_w[w_cand], own_gate_u[:, u_cand])
+        )
+        w_ok |= (w_views >= g.min_place_views) & (near & u_ok[None, :]).any(axis=1)
     gone, gone_views, gone_free = w_cand[w_ok], w_views[w_ok], w_free[w_ok]
     appeared, app_views, app_free = u_cand[u_ok], u_views[u_ok], u_free[u_ok]
 

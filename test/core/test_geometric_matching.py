@@ -547,3 +547,24 @@ def test_an_object_is_not_matched_in_place_to_the_furniture_it_stood_on() -> Non
     for bad in (0.5, math.nan, True):
         with pytest.raises(ValueError, match="max_extent_ratio"):
             ChangeGeometry(max_extent_ratio=bad)
+
+
+def test_an_object_that_arrived_on_a_place_does_not_hide_that_the_one_there_left() -> None:
+    # The demo room's plate: the box was moved onto the plate's old place, so the unshuffle depth there reads
+    # the box and never free. The box itself appeared (the walkthrough saw its place free), so what stands in
+    # the way is a newcomer, and the plate is gone.
+    old, new = np.array([1.0, 1.0, 0.8]), np.array([4.0, 3.0, 0.9])
+    box_at = old + np.array([0.0, 0.0, 0.1])
+    w = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5), view_towards(box_at, 2.5)])
+    u = graph_of([(CUP, tuple(new), 0.1), (BOOK, tuple(box_at), 0.1)], [view_towards(old, 2.0)])
+    off = replace(GEO, arrival_explains_occupied=False)
+    report = detect_changes(w, u, 0.4, 0.8, geometry=off)
+    assert report.moved == [] and report.appeared == [0, 1]  # the plate's place reads occupied: not gone
+    report = detect_changes(w, u, 0.4, 0.8, geometry=replace(GEO, arrival_explains_occupied=True))
+    assert [(m.walkthrough_node, m.unshuffle_node) for m in report.moved] == [(0, 0)]
+    assert report.moved[0].walkthrough_free_views == 0  # the evidence says so: seen, never free
+    assert report.appeared == [1]
+    # What stands there did not arrive (the walkthrough saw something at its place too): no evidence.
+    w2 = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5), view_towards(box_at, 2.0)])
+    report = detect_changes(w2, u, 0.4, 0.8, geometry=replace(GEO, arrival_explains_occupied=True))
+    assert report.moved == []
