@@ -27,8 +27,8 @@ Two rules decide what moved:
      stands within the gate; with one view, that view decides); an occluded or unvisited place is no
      evidence. Unmatched unshuffle objects "appeared" by the same
      test against the walkthrough views (appeared_clear_fraction). With arrival_explains_occupied, a
-     walkthrough place seen but never free is evidence too when an unshuffle object that appeared stands
-     within both their gates (one object moved onto the place of another that moved away);
+     walkthrough place seen but never free is evidence too when an unshuffle object that appeared, and looks
+     unlike it, stands within both their gates (one object moved onto the place of another that moved away);
   4. the gone and the appeared are paired by object features (Hungarian, above pair_threshold) into moves,
      first those seen at least pair_min_observations times, then the rest with what is left (a one-view
      node, often boxes on no object, must not take a well-seen object's partner by a higher cosine);
@@ -173,8 +173,15 @@ class ChangeGeometry:
     arrival_explains_occupied: bool = param(
         True,
         "a walkthrough place that reads occupied in the unshuffle counts as seen without its object when an "
-        "unshuffle object that appeared there (within both their gates) stands in the way: one object moved "
-        "onto the place of another that moved away",
+        "unshuffle object that appeared there (within both their gates), and looks unlike it (object cosine "
+        "at most occupied_threshold), stands in the way: one object moved onto the place of another that "
+        "moved away",
+    )
+    arrival_scene_threshold: float = param(
+        0.9,
+        "arrival_explains_occupied: what arrived counts only when its scene cosine with the candidate is at "
+        "most this too (the same object 0.8 +- 0.1; on val an object that took another's place scored 0.8, "
+        "in the demo room one object across the phases 0.95)",
     )
     claim_margin_m: float = param(
         math.inf,
@@ -209,6 +216,7 @@ class ChangeGeometry:
         validate_threshold(self.in_place_threshold, "in_place_threshold")
         validate_threshold(self.in_place_scene_threshold, "in_place_scene_threshold")
         validate_threshold(self.occupied_threshold, "occupied_threshold")
+        validate_threshold(self.arrival_scene_threshold, "arrival_scene_threshold")
         f = self.min_free_fraction
         if isinstance(f, bool) or not isinstance(f, int | float) or not 0 <= f <= 1:
             raise ValueError(f"change geometry min_free_fraction must be a number in [0, 1], got {f!r}")
@@ -582,9 +590,14 @@ def _geometric(
     if g.arrival_explains_occupied and w_cand.size and u_cand.size:
         # The place reads occupied because another object arrived there: it moved onto the place of one that
         # moved away (not the other way round: on the real sample's fragments that doubled the false alarms).
+        # One that looks like the candidate may be the candidate itself, called appeared by mistake: no
+        # evidence. The object features alone can miss that (the demo room: one object across the phases at
+        # object cosine 0.58, scene cosine 0.95, then flagged as a swap with its look-alike neighbour).
         near = both[np.ix_(w_cand, u_cand)] & (
             distance[np.ix_(w_cand, u_cand)] <= np.minimum(own_gate_w[w_cand], own_gate_u[:, u_cand])
         )
+        near &= similarity[np.ix_(w_cand, u_cand)] <= g.occupied_threshold
+        near &= scene_all[np.ix_(w_cand, u_cand)] <= g.arrival_scene_threshold
         w_ok |= (w_views >= g.min_place_views) & (near & u_ok[None, :]).any(axis=1)
     gone, gone_views, gone_free = w_cand[w_ok], w_views[w_ok], w_free[w_ok]
     appeared, app_views, app_free = u_cand[u_ok], u_views[u_ok], u_free[u_ok]

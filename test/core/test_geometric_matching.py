@@ -200,11 +200,15 @@ def test_crafted_grounding_arrays_are_refused() -> None:
 
 # ---------------------------------------------------------------------------------------- change detection
 def graph_of(
-    objects: list[tuple[np.ndarray, tuple | None, float]], views: list[CameraView] = ()
+    objects: list[tuple[np.ndarray, tuple | None, float]],
+    views: list[CameraView] = (),
+    scene: list[int] | None = None,
 ) -> SceneGraph:
-    """A graph with one node per (object feature, position, extent); scene features all equal."""
+    """A graph with one node per (object feature, position, extent); node k has scene feature k (or scene[k]),
+    so node k of two graphs share one."""
     g = SceneGraph(L, LO, 0.5, "ema", GEOMETRY)
-    feats = [unit(1, k, k * k, 0) for k in range(len(objects))]  # distinct scene features: no merging
+    keys = scene if scene is not None else range(len(objects))
+    feats = [unit(1, k, k * k, 0) for k in keys]  # distinct scene features: no merging
     g.update(frame(0, feats, [o[1] for o in objects], obj=[o[0] for o in objects],
                    extents=[o[2] for o in objects]), assignment=np.full(len(objects), -1))  # fmt: skip
     for v in views:
@@ -568,3 +572,21 @@ def test_an_object_that_arrived_on_a_place_does_not_hide_that_the_one_there_left
     w2 = graph_of([(CUP, tuple(old), 0.1)], [view_towards(new, 2.5), view_towards(box_at, 2.0)])
     report = detect_changes(w2, u, 0.4, 0.8, geometry=replace(GEO, arrival_explains_occupied=True))
     assert report.moved == []
+    # What arrived looks like the object (cosine 0.8, above occupied_threshold): it may be the object itself,
+    # called appeared by mistake, so it is no evidence either.
+    like = unit(1, 0.75, 0)
+    u3 = graph_of([(CUP, tuple(new), 0.1), (like, tuple(box_at), 0.1)], [view_towards(old, 2.0)])
+    rule = replace(GEO, arrival_explains_occupied=True, in_place_threshold=0.99, occupied_threshold=0.95)
+    assert [
+        (m.walkthrough_node, m.unshuffle_node) for m in detect_changes(w, u3, 0.4, 0.8, geometry=rule).moved
+    ] == [(0, 0)]
+    rule = replace(rule, occupied_threshold=0.7)  # now it counts as a look-alike: no evidence
+    assert detect_changes(w, u3, 0.4, 0.8, geometry=rule).moved == []
+    # Nor when its scene features say it is the object: the box gets the cup's walkthrough scene feature
+    # (scene cosine 1), the cup at its new place another one.
+    on = replace(GEO, arrival_explains_occupied=True)
+    u4 = graph_of(
+        [(CUP, tuple(new), 0.1), (BOOK, tuple(box_at), 0.1)], [view_towards(old, 2.0)], scene=[2, 0]
+    )
+    assert detect_changes(w, u4, 0.4, 0.8, geometry=replace(on, arrival_scene_threshold=1.0)).moved != []
+    assert detect_changes(w, u4, 0.4, 0.8, geometry=replace(on, arrival_scene_threshold=0.9)).moved == []
