@@ -590,3 +590,6 @@ def test_an_object_that_arrived_on_a_place_does_not_hide_that_the_one_there_left
     )
     assert detect_changes(w, u4, 0.4, 0.8, geometry=replace(on, arrival_scene_threshold=1.0)).moved != []
     assert detect_changes(w, u4, 0.4, 0.8, geometry=replace(on, arrival_scene_threshold=0.9)).moved == []
+    for bad in (2.0, math.nan, True):
+        with pytest.raises(ValueError, match="arrival_scene_threshold"):
+            ChangeGeometry(arrival_scene_threshold=bad)
