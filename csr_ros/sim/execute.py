@@ -41,9 +41,8 @@ class ExecutionResult:
 
 
 ViewIndex = dict[tuple[int, int], np.ndarray]  # (fused state, global node) -> the node's box seen from there
-RefusedViews = dict[
-    tuple[int, int], tuple[np.ndarray, float]
-]  # the same -> (its most alike refused box, cosine)
+# (fused state, global node) -> its most alike box refused for its cosine alone, and that cosine
+RefusedViews = dict[tuple[int, int], tuple[np.ndarray, float]]
 
 
 # A box farther than this from its node's 3D position is another object's, gone into the node in one frame.

@@ -225,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         node = Echo(args.topics, args.record, args.quiet)
         t0 = time.monotonic()
-        while not sigint_recorder.received:  # a Ctrl-C deferred out of rclpy's code ends the loop here
+        while True:  # spin_once ends it on a Ctrl-C deferred out of rclpy's code
             spin_once(node, 0.1)
             if args.count:
                 n = node.counts.get(args.until_topic, 0) if args.until_topic else sum(node.counts.values())
